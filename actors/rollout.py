@@ -1,0 +1,102 @@
+"""Rollout with exploration (paper Algorithm 2), as a plain class with no bus code.
+
+One episode: command the breadcrumb with the stochastic policy until it is
+reached (the env's own success test, or within ``reach_epsilon``), the state is
+stuck (unchanged for ``stuck_steps`` steps: truly blocked, not merely slow), or the
+go-phase cap runs out; then take ``explore_steps`` sticky random actions. Steps
+that changed nothing (bumping a wall, no-op) are cut from the stored trajectory.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import gymnasium as gym
+import numpy as np
+
+from fewhug.config import ExplorationConfig
+from fewhug.types import Trajectory
+
+PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (obs[None], goal[None]) -> action[None]
+
+
+class RandomActions:
+    """Sticky uniform random actions: repeat the previous one with probability ``sticky_prob``."""
+
+    def __init__(self, space: gym.Space, sticky_prob: float, rng: np.random.Generator):
+        self.space, self.sticky_prob, self.rng = space, sticky_prob, rng
+        self.last = None
+
+    def reset(self) -> None:
+        self.last = None
+
+    def __call__(self):
+        if self.last is None or self.rng.random() >= self.sticky_prob:
+            if isinstance(self.space, gym.spaces.Discrete):
+                self.last = int(self.rng.integers(self.space.n))
+            else:
+                self.last = self.rng.uniform(self.space.low, self.space.high).astype(self.space.dtype)
+        return self.last
+
+
+def cut_unchanged(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarray):
+    """Drop transitions whose next observation equals the current one (paper D.5, 'redundant steps')."""
+    moved = np.any(observations[1:] != observations[:-1], axis=tuple(range(1, observations.ndim)))
+    keep_states = np.concatenate([[True], moved])
+    return observations[keep_states], achieved[keep_states], actions[moved]
+
+
+class ExplorationActor:
+    """Steps one env: go to a breadcrumb, then explore; returns the stored Trajectory."""
+
+    def __init__(self, env: gym.Env, cfg: ExplorationConfig, rng: np.random.Generator, seed: int = 0):
+        self.env = env
+        self.task = env.unwrapped
+        self.cfg = cfg
+        self.rng = rng
+        self.random_actions = RandomActions(env.action_space, cfg.sticky_prob, rng)
+        self._next_seed: Optional[int] = seed  # seed only the first reset; later resets continue the stream
+
+    def reached(self, achieved: np.ndarray, target: np.ndarray) -> bool:
+        if self.cfg.reach_epsilon is not None:
+            return float(np.linalg.norm(achieved - target)) < self.cfg.reach_epsilon
+        return bool(self.task.is_success(achieved, target))
+
+    def run_episode(self, policy: Optional[PolicyFn], breadcrumb: Optional[np.ndarray], go_steps: int) -> Trajectory:
+        """One episode. ``policy=None`` means random actions throughout (the warm-up episodes)."""
+        obs, _ = self.env.reset(seed=self._next_seed)
+        self._next_seed = None
+        goal = obs["desired_goal"].copy()
+        target = goal if breadcrumb is None else np.asarray(breadcrumb, dtype=obs["achieved_goal"].dtype)
+        observations, achieved, actions = [obs["observation"]], [obs["achieved_goal"]], []
+        self.random_actions.reset()
+        done = reached = False
+        unchanged = 0
+
+        def step(action) -> bool:
+            nonlocal obs, unchanged
+            prev = obs["observation"]
+            obs, _, terminated, truncated, _ = self.env.step(action)
+            observations.append(obs["observation"])
+            achieved.append(obs["achieved_goal"])
+            actions.append(action)
+            unchanged = unchanged + 1 if np.array_equal(obs["observation"], prev) else 0
+            return terminated or truncated
+
+        if policy is not None:
+            for _ in range(go_steps):
+                done = step(policy(obs["observation"][None], target[None])[0])
+                reached = self.reached(obs["achieved_goal"], target)
+                if done or reached or unchanged >= self.cfg.stuck_steps:
+                    break
+        explore = self.cfg.explore_steps if policy is not None else go_steps + self.cfg.explore_steps
+        for _ in range(explore):
+            if done:
+                break
+            done = step(self.random_actions())
+
+        env_steps = len(actions)
+        o, ag, a = cut_unchanged(np.asarray(observations), np.asarray(achieved), np.asarray(actions))
+        return Trajectory(observations=o, achieved_goals=ag, actions=a, commanded_goal=goal,
+                          breadcrumb=None if breadcrumb is None else target.copy(),
+                          env_steps=env_steps, reached_breadcrumb=reached)

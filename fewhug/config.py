@@ -1,0 +1,346 @@
+"""FewHug's one configuration system.
+
+Every component has a dataclass here with one docstring line per field. A run's
+configuration is built in three layers, later ones winning:
+
+1. the dataclass defaults below, with the env's preset (``ENV_PRESETS``) applied;
+2. a YAML or JSON file (``--config FILE``), nested like the dataclasses;
+3. command-line flags (``--policy.lr 1e-3``), parsed by tyro from these classes.
+
+An unknown key, a value of the wrong type or an invalid value raises
+``ConfigError`` naming the field (e.g. ``selector.temperature``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal, Optional
+
+import dacite
+import tyro
+import yaml
+
+METHODS = ("fewhug", "oracle", "gcsl", "uniform")
+LABELLER_PROFILES = ("perfect", "noisy", "dont_know", "flip", "left_bias", "adversarial", "silent")
+
+
+class ConfigError(ValueError):
+    """A configuration value is unknown or invalid; the message names the field."""
+
+
+# A JSON object on the command line, e.g. --env-kwargs '{"goal": [0.3, 0.3]}'.
+JsonDict = Annotated[
+    dict[str, Any],
+    tyro.constructors.PrimitiveConstructorSpec(
+        nargs=1,
+        metavar="JSON",
+        instance_from_str=lambda args: _parse_json_object(args[0]),
+        is_instance=lambda x: isinstance(x, dict),
+        str_from_instance=lambda x: [json.dumps(x)],
+    ),
+]
+
+
+def _parse_json_object(text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"not valid JSON ({e})") from None
+    if not isinstance(value, dict):
+        raise ValueError("must be a JSON object like '{\"goal\": [0.3, 0.3]}'")
+    return value
+
+
+@dataclass
+class NetworkConfig:
+    """Architecture shared by the policy and the goal selector (paper B.0.1)."""
+
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """MLP trunk widths; the paper's policy uses 400 600 600 300."""
+    fourier_features: bool = True
+    """Prepend a learned Fourier layer with 40 x input-dim features."""
+    fourier_scale: float = 0.5
+    """Variance of the Fourier layer's initial weights is fourier_scale / input_dim."""
+
+
+@dataclass
+class PolicyConfig:
+    """The goal-conditioned policy and its GCSL learner."""
+
+    net: NetworkConfig = field(default_factory=NetworkConfig)
+    """Policy network architecture."""
+    lr: float = 5e-4
+    """Adam learning rate."""
+    batch_size: int = 100
+    """Relabelled (state, goal, action) samples per gradient step."""
+    max_grad_norm: float = 5.0
+    """Gradient-norm clip."""
+    replay_ratio: float = 150.0
+    """Relabelled gradient samples per collected env step (paper's code: ~150 for four rooms)."""
+    buffer_trajectories: int = 5000
+    """Replay buffer capacity in trajectories (oldest dropped first)."""
+
+
+@dataclass
+class SelectorConfig:
+    """The goal selector f(s, g) trained on comparisons with the Bradley-Terry loss."""
+
+    net: NetworkConfig = field(default_factory=NetworkConfig)
+    """Selector network architecture."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    batch_size: int = 64
+    """Comparisons per gradient step."""
+    steps_per_round: int = 200
+    """Gradient steps after each batch of new labels (one new selector version per round)."""
+    label_buffer_size: int = 5000
+    """Comparisons kept (FIFO); 'don't know' answers are kept but not trained on."""
+    temperature: float = 1.0
+    """Softmax temperature over z-scored selector distances when sampling breadcrumbs."""
+    num_candidates: int = 1000
+    """Visited states scored per breadcrumb draw."""
+    freeze_after_labels: Optional[int] = None
+    """Stop training the selector once this many labels were used (robustness ablation)."""
+
+
+@dataclass
+class ExplorationConfig:
+    """Rollout to a breadcrumb, then random exploration (paper Algorithm 2)."""
+
+    reach_epsilon: Optional[float] = None
+    """Breadcrumb counts as reached within this oracle-free L2 distance (default: env's success radius)."""
+    stuck_steps: int = 8
+    """Go phase ends when the state has not changed at all for this many steps."""
+    explore_steps: int = 20
+    """Random steps after the breadcrumb is reached or the go phase ends."""
+    sticky_prob: float = 0.25
+    """Probability that a random exploration step repeats the previous random action."""
+    horizon_start: int = 20
+    """Initial cap on go-phase steps (the growing episode frontier)."""
+    horizon_growth: int = 10
+    """Go-phase cap grows by this many steps ..."""
+    horizon_every: int = 100
+    """... every this many episodes, up to the env's T."""
+    random_episodes: int = 10
+    """First episodes use uniformly random actions only."""
+
+
+@dataclass
+class QueryConfig:
+    """Which comparisons are asked, and how often (paper 2.2.1, D.2)."""
+
+    every_episodes: int = 20
+    """Ask a batch of comparisons every N episodes."""
+    pairs_per_round: int = 4
+    """M: comparisons asked per batch."""
+    last_trajectories: int = 20
+    """K: pairs are drawn from the last K trajectories ..."""
+    last_steps: int = 20
+    """... from their last k states (mostly the exploration tails)."""
+
+
+@dataclass
+class LabellerConfig:
+    """Synthetic labeller that answers comparisons from the env's oracle distance."""
+
+    sigma: float = 0.5
+    """'noisy': std of the Gaussian noise added to each distance."""
+    dont_know_margin: float = 0.25
+    """'dont_know': answer "don't know" when |d1 - d2| < this."""
+    flip_prob: float = 0.2
+    """'flip': probability of giving the wrong answer."""
+    left_prob: float = 0.3
+    """'left_bias': probability of answering 'left' whatever is shown."""
+    wrong_goal: Optional[tuple[float, ...]] = None
+    """'adversarial': answer as if this were the goal (default: the start state)."""
+    silent_after: int = 30
+    """'silent': stop answering after this many labels."""
+
+
+@dataclass
+class DemoConfig:
+    """Demonstrations (paper D.1): BC pretraining and selector warm start."""
+
+    num_demos: int = 0
+    """Scripted demonstrations put in the replay buffer before training (0 = none)."""
+    pretrain_steps: int = 2000
+    """Behaviour-cloning (relabelled) gradient steps on the demos before exploring."""
+    warm_start_pairs: int = 200
+    """Later-is-closer comparisons from the demos given to the selector (not counted as labels)."""
+
+
+@dataclass
+class TrainConfig:
+    """``fewhug train``: one process runs the paper's Algorithm 1 top to bottom."""
+
+    env: str = "four_rooms"
+    """Registered env name (see ``fewhug envs``)."""
+    method: Literal["fewhug", "oracle", "gcsl", "uniform"] = "fewhug"
+    """Breadcrumb choice: learned selector, true distance, always the true goal, or lowest density."""
+    seed: int = 0
+    """Seeds the env, torch and every sampler."""
+    budget_steps: int = 100_000
+    """Training env steps (evaluation steps are not counted)."""
+    labeller: Literal["perfect", "noisy", "dont_know", "flip", "left_bias", "adversarial", "silent"] = "perfect"
+    """Synthetic labeller profile (its parameters are under labeller-params)."""
+    env_kwargs: JsonDict = field(default_factory=dict)
+    """Keyword arguments for the env, as a JSON object, e.g. '{"goal": [0.3, 0.3]}'."""
+    out: Path = Path("runs/train")
+    """Output directory: metrics.jsonl, summary.json, checkpoint.pt, plots/."""
+    target_success: float = 0.9
+    """Success rate that counts as solved."""
+    full_budget: bool = False
+    """Keep training after two consecutive evaluations at the target."""
+    eval_every_steps: int = 2500
+    """Evaluate after every this many training env steps."""
+    eval_episodes: int = 10
+    """Greedy episodes per evaluation, commanding the true goal."""
+    device: str = "auto"
+    """Torch device: auto (GPU when present), cpu or cuda."""
+    progress: bool = True
+    """Show the live progress bar."""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    """Policy and GCSL learner."""
+    selector: SelectorConfig = field(default_factory=SelectorConfig)
+    """Goal selector."""
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    """Rollout and exploration."""
+    queries: QueryConfig = field(default_factory=QueryConfig)
+    """Comparison queries."""
+    labeller_params: LabellerConfig = field(default_factory=LabellerConfig)
+    """Synthetic labeller parameters."""
+    demos: DemoConfig = field(default_factory=DemoConfig)
+    """Demonstrations."""
+
+
+# Env-specific defaults (paper Table B.1 and the reference code's schedule).
+ENV_PRESETS: dict[str, dict[str, Any]] = {
+    "four_rooms": {},
+    "maze": {
+        "budget_steps": 3_000_000,
+        "eval_every_steps": 20_000,
+        "policy": {"replay_ratio": 20.0, "buffer_trajectories": 3000},
+        "exploration": {
+            "explore_steps": 50,
+            "sticky_prob": 0.9,
+            "horizon_start": 50,
+            "horizon_growth": 25,
+            "horizon_every": 100,
+            "stuck_steps": 10,
+        },
+        "queries": {"every_episodes": 10, "pairs_per_round": 4, "last_steps": 50},
+    },
+}
+
+
+# -- validation ---------------------------------------------------------------------
+
+def _check(cond: bool, name: str, why: str) -> None:
+    if not cond:
+        raise ConfigError(f"{name}: {why}")
+
+
+def validate(cfg: TrainConfig) -> TrainConfig:
+    """Raise ConfigError naming the first invalid field; return cfg unchanged otherwise."""
+    _check(cfg.budget_steps > 0, "budget_steps", "must be > 0")
+    _check(0.0 < cfg.target_success <= 1.0, "target_success", "must be in (0, 1]")
+    _check(cfg.eval_every_steps > 0, "eval_every_steps", "must be > 0")
+    _check(cfg.eval_episodes >= 1, "eval_episodes", "must be >= 1")
+    _check(cfg.device in ("auto", "cpu", "cuda") or cfg.device.startswith("cuda:"), "device",
+           "must be auto, cpu, cuda or cuda:N")
+    for prefix, net in (("policy.net", cfg.policy.net), ("selector.net", cfg.selector.net)):
+        _check(len(net.hidden_sizes) >= 1 and all(h > 0 for h in net.hidden_sizes),
+               f"{prefix}.hidden_sizes", "needs at least one positive width")
+        _check(net.fourier_scale > 0, f"{prefix}.fourier_scale", "must be > 0")
+    p = cfg.policy
+    _check(p.lr > 0, "policy.lr", "must be > 0")
+    _check(p.batch_size >= 1, "policy.batch_size", "must be >= 1")
+    _check(p.max_grad_norm > 0, "policy.max_grad_norm", "must be > 0")
+    _check(p.replay_ratio >= 0, "policy.replay_ratio", "must be >= 0")
+    _check(p.buffer_trajectories >= 1, "policy.buffer_trajectories", "must be >= 1")
+    s = cfg.selector
+    _check(s.lr > 0, "selector.lr", "must be > 0")
+    _check(s.batch_size >= 1, "selector.batch_size", "must be >= 1")
+    _check(s.steps_per_round >= 0, "selector.steps_per_round", "must be >= 0")
+    _check(s.label_buffer_size >= 1, "selector.label_buffer_size", "must be >= 1")
+    _check(s.temperature > 0, "selector.temperature", "must be > 0")
+    _check(s.num_candidates >= 1, "selector.num_candidates", "must be >= 1")
+    _check(s.freeze_after_labels is None or s.freeze_after_labels >= 0, "selector.freeze_after_labels",
+           "must be >= 0")
+    e = cfg.exploration
+    _check(e.reach_epsilon is None or e.reach_epsilon > 0, "exploration.reach_epsilon", "must be > 0")
+    _check(e.stuck_steps >= 1, "exploration.stuck_steps", "must be >= 1")
+    _check(e.explore_steps >= 0, "exploration.explore_steps", "must be >= 0")
+    _check(0.0 <= e.sticky_prob <= 1.0, "exploration.sticky_prob", "must be in [0, 1]")
+    _check(e.horizon_start >= 1, "exploration.horizon_start", "must be >= 1")
+    _check(e.horizon_growth >= 0, "exploration.horizon_growth", "must be >= 0")
+    _check(e.horizon_every >= 1, "exploration.horizon_every", "must be >= 1")
+    _check(e.random_episodes >= 0, "exploration.random_episodes", "must be >= 0")
+    q = cfg.queries
+    _check(q.every_episodes >= 1, "queries.every_episodes", "must be >= 1")
+    _check(q.pairs_per_round >= 0, "queries.pairs_per_round", "must be >= 0")
+    _check(q.last_trajectories >= 1, "queries.last_trajectories", "must be >= 1")
+    _check(q.last_steps >= 2, "queries.last_steps", "must be >= 2")
+    lab = cfg.labeller_params
+    _check(lab.sigma >= 0, "labeller_params.sigma", "must be >= 0")
+    _check(lab.dont_know_margin >= 0, "labeller_params.dont_know_margin", "must be >= 0")
+    _check(0.0 <= lab.flip_prob <= 1.0, "labeller_params.flip_prob", "must be in [0, 1]")
+    _check(0.0 <= lab.left_prob <= 1.0, "labeller_params.left_prob", "must be in [0, 1]")
+    _check(lab.silent_after >= 0, "labeller_params.silent_after", "must be >= 0")
+    d = cfg.demos
+    _check(d.num_demos >= 0, "demos.num_demos", "must be >= 0")
+    _check(d.pretrain_steps >= 0, "demos.pretrain_steps", "must be >= 0")
+    _check(d.warm_start_pairs >= 0, "demos.warm_start_pairs", "must be >= 0")
+    return cfg
+
+
+# -- building a config from layers --------------------------------------------------
+
+def _deep_merge(base: dict, override: dict) -> dict:
+    out = dict(base)
+    for k, v in override.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+_TUPLE_FIELDS = dacite.Config(strict=True, cast=[tuple, Path])
+
+
+def from_dict(data: dict[str, Any], cls: type = TrainConfig):
+    """Build a config dataclass from a nested dict; unknown keys and wrong types name the field."""
+    try:
+        return dacite.from_dict(cls, data, config=_TUPLE_FIELDS)
+    except dacite.UnexpectedDataError as e:
+        raise ConfigError(f"unknown field(s): {', '.join(sorted(e.keys))}") from None
+    except dacite.WrongTypeError as e:
+        raise ConfigError(f"{e.field_path}: expected {e.field_type}, got {e.value!r}") from None
+    except dacite.DaciteError as e:
+        raise ConfigError(str(e)) from None
+
+
+def load_file(path: str | Path) -> dict[str, Any]:
+    """Read a YAML or JSON config file into a nested dict."""
+    text = Path(path).read_text()
+    data = json.loads(text) if str(path).endswith(".json") else yaml.safe_load(text)
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of field names")
+    return data
+
+
+def defaults_for(env: str, file_data: dict[str, Any] | None = None) -> TrainConfig:
+    """Dataclass defaults + the env's preset + a config file's values (not yet validated)."""
+    data = dataclasses.asdict(TrainConfig())
+    data = _deep_merge(data, ENV_PRESETS.get(env, {}))
+    data = _deep_merge(data, file_data or {})
+    data["env"] = env
+    return from_dict(data)
+
+
+def to_dict(cfg) -> dict[str, Any]:
+    """JSON-friendly nested dict of a config (Paths as strings)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))

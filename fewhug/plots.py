@@ -1,0 +1,50 @@
+"""Plots people would rather look at than read: learning curves and selector heatmaps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Optional
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def learning_curve(rows: list[dict], path: Path, title: str, target: float = 0.9) -> None:
+    """Success vs env steps and vs labels used, from metrics.jsonl rows."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    steps = [r["env_steps"] for r in rows]
+    labels = [r["labels_used"] for r in rows]
+    success = [r["success_rate"] for r in rows]
+    for ax, x, name in ((axes[0], steps, "env steps"), (axes[1], labels, "labels used")):
+        ax.plot(x, success, marker="o", ms=3)
+        ax.axhline(target, color="grey", ls="--", lw=1)
+        ax.set_xlabel(name)
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.03, 1.03)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def distance_heatmap(env, distance_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], goal: np.ndarray,
+                     path: Path, title: str, visited: Optional[np.ndarray] = None, n: int = 60) -> None:
+    """A 2-D env's map coloured by a distance to ``goal`` (like the paper's Fig. D.5), visited states on top."""
+    xs, ys, points = env.heatmap_grid(n)
+    values = distance_fn(points.astype(np.float32), goal).reshape(len(ys), len(xs))
+    fig, ax = plt.subplots(figsize=(5, 4.4))
+    mesh = ax.pcolormesh(xs, ys, values, cmap="coolwarm", shading="auto")
+    fig.colorbar(mesh, ax=ax, label="distance to goal (blue = close)")
+    if visited is not None and len(visited):
+        ax.scatter(visited[:, 0], visited[:, 1], s=1, c="k", alpha=0.25, label="visited")
+    ax.scatter([goal[0]], [goal[1]], marker="*", s=200, c="gold", edgecolors="k", label="goal")
+    ax.set_aspect("equal")
+    ax.legend(loc="upper left", fontsize=7)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,98 @@
+"""Goal selector f(s, g): an unnormalised distance learned from binary comparisons.
+
+Convention: smaller f means closer. The Bradley-Terry / Luce-Shepard model of
+paper Eq. 2.3 then reads P(s1 closer than s2 | g) = sigmoid(f(s2, g) - f(s1, g)).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import deque
+
+import numpy as np
+import torch
+from torch import nn
+
+from fewhug.config import NetworkConfig, SelectorConfig
+from fewhug.nets import as_tensor, trunk
+from fewhug.types import Comparison
+
+
+class GoalSelectorNet(nn.Module):
+    def __init__(self, goal_dim: int, cfg: NetworkConfig):
+        super().__init__()
+        self.body, width = trunk(2 * goal_dim, cfg)
+        self.head = nn.Linear(width, 1)
+
+    def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        return self.head(self.body(torch.cat([states, goals], dim=-1))).squeeze(-1)
+
+
+def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, left_closer: torch.Tensor) -> torch.Tensor:
+    """Negative log-likelihood of Eq. 2.3 with f as a distance (``left_closer`` is 1.0 or 0.0)."""
+    return nn.functional.binary_cross_entropy_with_logits(f_right - f_left, left_closer)
+
+
+class LabelBuffer:
+    """FIFO of comparisons. "don't know" answers are kept (and counted) but never trained on."""
+
+    def __init__(self, capacity: int):
+        self.items: deque[Comparison] = deque(maxlen=capacity)
+        self.excluded_labellers: set[str] = set()
+
+    def add(self, c: Comparison) -> None:
+        self.items.append(c)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def trainable(self) -> list[Comparison]:
+        return [c for c in self.items if c.answer != "dont_know" and c.labeller_id not in self.excluded_labellers]
+
+
+class GoalSelector:
+    """Trains f on a label buffer in rounds; each round is a new immutable version."""
+
+    def __init__(self, goal_dim: int, cfg: SelectorConfig, device: torch.device, seed: int = 0):
+        self.cfg = cfg
+        self.device = device
+        self.net = GoalSelectorNet(goal_dim, cfg.net).to(device)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+        self.labels = LabelBuffer(cfg.label_buffer_size)
+        self.rng = np.random.default_rng(seed)
+        self.version = 0
+        self.last_loss = float("nan")
+
+    def train_round(self, steps: int | None = None) -> bool:
+        """Gradient steps on the trainable labels; bumps the version. False if nothing to train on."""
+        data = self.labels.trainable()
+        if not data:
+            return False
+        d = self.device
+        left = as_tensor(np.stack([c.state_left for c in data]), d)
+        right = as_tensor(np.stack([c.state_right for c in data]), d)
+        goal = as_tensor(np.stack([c.goal for c in data]), d)
+        target = torch.tensor([1.0 if c.answer == "left" else 0.0 for c in data], device=d)
+        for _ in range(self.cfg.steps_per_round if steps is None else steps):
+            i = torch.as_tensor(self.rng.integers(len(data), size=self.cfg.batch_size), device=d)
+            loss = bradley_terry_loss(self.net(left[i], goal[i]), self.net(right[i], goal[i]), target[i])
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            self.last_loss = float(loss.detach())
+        self.version += 1
+        return True
+
+    @torch.no_grad()
+    def distance(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """f(s, g) for a batch of states and one goal (or a batch of goals)."""
+        s = as_tensor(states, self.device)
+        g = as_tensor(np.ascontiguousarray(np.broadcast_to(goal, states.shape)), self.device)
+        return self.net(s, g).cpu().numpy()
+
+    def snapshot(self) -> dict:
+        """An immutable copy of the current version's weights (for serving or checkpoints)."""
+        return {"version": self.version, "state_dict": copy.deepcopy(self.net.state_dict())}
+
+    def state_dict(self) -> dict:
+        return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict(), "version": self.version}

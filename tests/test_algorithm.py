@@ -1,0 +1,206 @@
+"""The algorithm pieces on their own: relabelling, Bradley-Terry, samplers, rollout, labellers."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from actors.rollout import ExplorationActor, cut_unchanged
+from fewhug.config import ExplorationConfig, LabellerConfig, NetworkConfig, SelectorConfig
+from fewhug.types import Comparison, Trajectory
+from labeller_gateway.synthetic import SyntheticLabeller
+from learner.policy import GoalConditionedPolicy
+from learner.replay import TrajectoryBuffer
+from selector.breadcrumbs import LowDensitySampler, OracleSampler, SelectorSampler, softmax_probs
+from selector.model import GoalSelector, bradley_terry_loss
+
+torch.set_num_threads(1)
+
+
+def line_trajectory(n: int, offset: float = 0.0) -> Trajectory:
+    """States 0..n on a line (x = t + offset); action t is the index t, so t1 < t2 is checkable."""
+    xs = (np.arange(n + 1, dtype=np.float32) + offset)[:, None]
+    return Trajectory(observations=xs, achieved_goals=xs, actions=np.arange(n), commanded_goal=xs[-1])
+
+
+def test_relabelling_yields_only_future_goals():
+    buffer = TrajectoryBuffer(capacity=10)
+    for k in range(5):
+        buffer.add(line_trajectory(3 + 4 * k, offset=1000.0 * k))
+    obs, goals, actions = buffer.sample_relabelled(5000, np.random.default_rng(0))
+    t1 = obs[:, 0] % 1000
+    t2 = goals[:, 0] % 1000
+    assert np.all(obs[:, 0] // 1000 == goals[:, 0] // 1000), "goal from another trajectory"
+    assert np.all(t2 > t1), "goal is not strictly in the future"
+    assert np.array_equal(actions, t1.astype(int)), "target is not the action at t1"
+    # every future offset occurs, including the last state
+    assert set(np.unique(t2 - t1)) >= {1.0, 2.0, 3.0}
+
+
+def test_buffer_capacity_drops_oldest_and_ignores_empty():
+    buffer = TrajectoryBuffer(capacity=2)
+    buffer.add(line_trajectory(0))  # no transition: not stored
+    assert len(buffer) == 0
+    for k in range(3):
+        buffer.add(line_trajectory(2, offset=10.0 * k))
+    assert len(buffer) == 2 and buffer.trajectories[0].observations[0, 0] == 10.0
+
+
+def test_bradley_terry_ranks_a_toy():
+    """States on a line, goal at 0: trained on comparisons, f must order states by |x|."""
+    rng = np.random.default_rng(0)
+    selector = GoalSelector(1, SelectorConfig(net=NetworkConfig(hidden_sizes=(32, 32)), steps_per_round=400),
+                            torch.device("cpu"), seed=0)
+    goal = np.zeros(1, dtype=np.float32)
+    for _ in range(200):
+        a, b = rng.uniform(0, 1, size=(2, 1)).astype(np.float32)
+        selector.labels.add(Comparison(a, b, goal, "left" if abs(a[0]) < abs(b[0]) else "right"))
+    selector.labels.add(Comparison(np.ones(1, np.float32), goal, goal, "dont_know"))
+    assert len(selector.labels.trainable()) == 200
+    assert selector.train_round() and selector.version == 1
+    xs = np.linspace(0.05, 0.95, 10, dtype=np.float32)[:, None]
+    f = selector.distance(xs, goal)
+    assert stats.spearmanr(xs[:, 0], f).statistic > 0.95
+
+
+def test_bradley_terry_loss_prefers_the_right_order():
+    f_close, f_far = torch.tensor([0.0]), torch.tensor([3.0])
+    good = bradley_terry_loss(f_close, f_far, torch.tensor([1.0]))
+    bad = bradley_terry_loss(f_far, f_close, torch.tensor([1.0]))
+    assert good < 0.1 < bad
+
+
+def test_selector_sampler_frequencies_match_softmax():
+    rng = np.random.default_rng(123)
+    distances = np.array([0.1, 0.5, 1.0, 2.0, 4.0])
+    candidates = np.arange(5, dtype=np.float32)[:, None]
+    sampler = SelectorSampler(lambda c, g: distances[c[:, 0].astype(int)], temperature=1.0)
+    counts = np.bincount([sampler.choose(candidates, None, rng) for _ in range(20000)], minlength=5)
+    p = softmax_probs(distances, 1.0)
+    assert p[0] > p[-1] and np.isclose(p.sum(), 1.0)
+    chi2 = stats.chisquare(counts, 20000 * p)
+    assert chi2.pvalue > 0.001, (counts, 20000 * p)
+
+
+def test_oracle_and_density_samplers():
+    rng = np.random.default_rng(0)
+    cands = np.array([[0.0, 0.0], [1.0, 1.0], [0.2, 0.1]], dtype=np.float32)
+    oracle = OracleSampler(lambda c, g: np.linalg.norm(c - g, axis=-1))
+    assert oracle.choose(cands, np.array([0.9, 0.9]), rng) == 1
+    cluster = rng.normal(0.0, 0.05, size=(200, 2))
+    lonely = np.array([[3.0, 3.0]])
+    assert LowDensitySampler(k=5).choose(np.concatenate([cluster, lonely]), None, rng) == 200
+
+
+class Corridor(gym.Env):
+    """1-D corridor [0, 1] with a wall at x=0.5 that blocks moving right; actions: 0 stay, 1 left, 2 right."""
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Dict({k: gym.spaces.Box(0, 1, (1,), np.float32)
+                                                  for k in ("observation", "achieved_goal", "desired_goal")})
+        self.action_space = gym.spaces.Discrete(3)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = np.array([0.1], dtype=np.float32)
+        return self._obs(), {}
+
+    def step(self, a):
+        nx = self.x + {0: 0.0, 1: -0.1, 2: 0.1}[int(a)]
+        if 0.0 <= nx[0] <= 0.45:
+            self.x = nx.astype(np.float32)
+        return self._obs(), 0.0, False, False, {}
+
+    def _obs(self):
+        return {"observation": self.x.copy(), "achieved_goal": self.x.copy(), "desired_goal": np.array([0.9], np.float32)}
+
+    def is_success(self, achieved, goal):
+        return np.abs(np.asarray(achieved) - goal)[..., 0] < 0.05
+
+
+def test_stuck_detection_ends_the_go_phase_and_cuts_unchanged_steps():
+    env = Corridor()
+    cfg = ExplorationConfig(stuck_steps=3, explore_steps=4, sticky_prob=1.0)
+    actor = ExplorationActor(env, cfg, np.random.default_rng(0))
+    always_right = lambda obs, goal: np.array([2])  # noqa: E731
+    traj = actor.run_episode(always_right, np.array([0.9], np.float32), go_steps=50)
+    # 0.1 -> 0.4 in 3 moves, then 3 blocked steps trigger "stuck", then 4 exploration steps
+    assert traj.env_steps == 3 + 3 + 4
+    assert not traj.reached_breadcrumb
+    # stored trajectory has no transition that left the state unchanged
+    assert np.all(np.abs(np.diff(traj.observations[:, 0])) > 1e-6)
+    assert len(traj.actions) == len(traj.observations) - 1
+
+
+def test_reaching_the_breadcrumb_ends_the_go_phase():
+    env = Corridor()
+    actor = ExplorationActor(env, ExplorationConfig(stuck_steps=3, explore_steps=0), np.random.default_rng(0))
+    traj = actor.run_episode(lambda o, g: np.array([2]), np.array([0.3], np.float32), go_steps=50)
+    assert traj.reached_breadcrumb and traj.env_steps == 2
+
+
+def test_slow_progress_is_not_stuck():
+    """A policy that moves every other step is never 'stuck' (the displacement-test pitfall)."""
+    env = Corridor()
+    actor = ExplorationActor(env, ExplorationConfig(stuck_steps=2, explore_steps=0), np.random.default_rng(0))
+    seq = iter([2, 0] * 20)
+    traj = actor.run_episode(lambda o, g: np.array([next(seq)]), np.array([0.9], np.float32), go_steps=6)
+    assert traj.env_steps == 6
+
+
+def test_cut_unchanged_keeps_chain_consistent():
+    obs = np.array([[0.0], [0.0], [1.0], [1.0], [2.0]])
+    o, ag, a = cut_unchanged(obs, obs, np.array([7, 8, 9, 10]))
+    assert o[:, 0].tolist() == [0.0, 1.0, 2.0] and a.tolist() == [8, 10]
+
+
+def oracle_1d(states, goal):
+    return np.abs(np.asarray(states) - goal)[..., 0]
+
+
+CLOSE, FAR, GOAL = np.array([0.1]), np.array([0.9]), np.array([0.0])
+
+
+def labeller(profile, **params):
+    return SyntheticLabeller(profile, LabellerConfig(**params), oracle_1d, np.random.default_rng(0),
+                             default_wrong_goal=np.array([1.0]))
+
+
+def test_labeller_profiles():
+    assert labeller("perfect").answer(CLOSE, FAR, GOAL) == "left"
+    assert labeller("perfect").answer(FAR, CLOSE, GOAL) == "right"
+    dk = labeller("dont_know", dont_know_margin=0.25)
+    assert dk.answer(np.array([0.5]), np.array([0.6]), GOAL) == "dont_know"
+    assert dk.answer(CLOSE, FAR, GOAL) == "left"
+    assert labeller("adversarial").answer(CLOSE, FAR, GOAL) == "right"  # answers for goal 1.0
+    silent = labeller("silent", silent_after=3)
+    assert [silent.answer(CLOSE, FAR, GOAL) for _ in range(5)] == ["left"] * 3 + [None] * 2
+
+
+@pytest.mark.parametrize("profile,param,expected_wrong", [("flip", {"flip_prob": 0.2}, 0.2),
+                                                          ("left_bias", {"left_prob": 0.3}, 0.3)])
+def test_labeller_error_rates(profile, param, expected_wrong):
+    lab = labeller(profile, **param)
+    # FAR on the left: the true answer is "right", so every "left" is wrong
+    wrong = np.mean([lab.answer(FAR, CLOSE, GOAL) == "left" for _ in range(4000)])
+    assert abs(wrong - expected_wrong) < 0.03
+
+
+def test_noisy_labeller_errs_more_on_close_pairs():
+    lab = labeller("noisy", sigma=0.5)
+    near = np.mean([lab.answer(np.array([0.45]), np.array([0.55]), GOAL) == "left" for _ in range(3000)])
+    far = np.mean([lab.answer(CLOSE, FAR, GOAL) == "left" for _ in range(3000)])
+    assert 0.5 < near < 0.65 and far > 0.8
+
+
+def test_policy_heads():
+    disc = GoalConditionedPolicy(2, 2, gym.spaces.Discrete(9), NetworkConfig(hidden_sizes=(16,)))
+    a = disc.act(np.zeros((4, 2)), np.ones((4, 2)))
+    assert a.shape == (4,) and a.dtype.kind == "i" and a.max() < 9
+    box = gym.spaces.Box(low=np.array([-1.0, 0.0]), high=np.array([1.0, 2.0]))
+    cont = GoalConditionedPolicy(2, 2, box, NetworkConfig(hidden_sizes=(16,)))
+    a = cont.act(np.zeros((500, 2)), np.ones((500, 2)))
+    assert a.shape == (500, 2) and np.all(a >= box.low) and np.all(a <= box.high)
+    lp = cont.log_prob(torch.zeros(3, 2), torch.zeros(3, 2), torch.tensor([[0.0, 1.0]] * 3))
+    assert torch.isfinite(lp).all()
