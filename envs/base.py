@@ -12,9 +12,16 @@ algorithm and the people need:
 
 All three take batches: arrays of shape (..., goal_dim) give results of shape (...).
 A goal lives in the ``achieved_goal`` space; breadcrumbs are visited achieved goals.
+
+Optional extras (2-D envs implement them; others may raise ``NotImplementedError``):
+
+* ``scripted_demo(rng)``: actions of one demonstration from the current state;
+* ``heatmap_grid(n)`` / ``free_space_mask(points)``: a grid over the map for plots.
 """
 
 from __future__ import annotations
+
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -23,12 +30,14 @@ import numpy as np
 class GoalEnv(gym.Env):
     """Base class: subclasses set the spaces and implement the abstract methods."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     #: Episode length T used by the registration's TimeLimit.
     max_episode_steps: int = 100
     #: Dimension of achieved_goal / desired_goal vectors.
     goal_dim: int = 2
+    #: ``is_success`` radius (L2 in achieved-goal space) where the test is a radius; else None.
+    success_radius: float | None = None
 
     def oracle_distance(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -43,6 +52,24 @@ class GoalEnv(gym.Env):
     def scripted_demo(self, rng: np.random.Generator) -> list[int]:
         """Actions of one scripted demonstration from the current state to the goal (optional)."""
         raise NotImplementedError(f"{type(self).__name__} has no scripted demonstrations")
+
+    def heatmap_grid(self, n: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A regular grid over a 2-D map, for heatmaps (optional, 2-D envs only).
+
+        Returns ``(xs, ys, points)``: ``xs`` (n,) and ``ys`` (n,) are the cell-centre coordinates
+        and ``points`` (n*n, 2) lists them row by row (y-major), so that
+        ``values(points).reshape(len(ys), len(xs))`` is an image with row i at ``ys[i]``
+        (``pcolormesh(xs, ys, values)`` / ``imshow(..., origin="lower")``).
+        """
+        raise NotImplementedError(f"{type(self).__name__} is not a 2-D map env")
+
+    def free_space_mask(self, points: np.ndarray) -> np.ndarray:
+        """Boolean (...) mask of the points (..., 2) that lie in free space (optional, 2-D envs)."""
+        raise NotImplementedError(f"{type(self).__name__} is not a 2-D map env")
+
+    def compute_reward(self, achieved: np.ndarray, goal: np.ndarray, info=None) -> np.ndarray:
+        """Sparse reward, 1 on success else 0 (the algorithm does not use rewards)."""
+        return np.asarray(self.is_success(achieved, goal), dtype=np.float64)
 
     # -- shared helpers -------------------------------------------------------------
     @property

@@ -64,9 +64,10 @@ def cmd_envs(argv: list[str]) -> int:
     parser.parse_args(argv)
     import envs
 
-    for name in envs.names():
-        spec = envs.spec(name)
-        print(f"{name:16s} {spec.id:28s} T={spec.max_episode_steps}")
+    import gymnasium as gym
+
+    for name, gid in sorted(envs.ENVS.items()):
+        print(f"{name:16s} {gid:28s} T={gym.spec(gid).max_episode_steps}")
     return 0
 
 

@@ -41,7 +41,7 @@ def make_env(cfg: TrainConfig):
     except TypeError as e:  # unexpected keyword from the env constructor
         raise ConfigError(f"env_kwargs: {e}") from None
     except ValueError as e:
-        raise ConfigError(f"env_kwargs: {e}" if cfg.env in envs.names() else f"env: {e}") from None
+        raise ConfigError(f"env_kwargs: {e}" if cfg.env in envs.ENVS else f"env: {e}") from None
 
 
 def make_sampler(cfg: TrainConfig, selector: GoalSelector, task):

@@ -1,0 +1,215 @@
+"""Benchmarks: methods x envs x seeds with ``fewhug train``, then a table and plots.
+
+    python -m bench.run --suite main --envs four_rooms --seeds 0 1 2
+    python -m bench.run --suite robustness --seeds 0 1 2
+
+Each run is its own ``fewhug train`` process (one torch thread each, ``--jobs`` at
+a time). Results go to ``--out``: ``<suite>.json`` (every run's summary plus the
+medians), ``<suite>.md`` (the table) and ``<suite>_<env>.png`` (learning curves).
+Finished runs are reused unless ``--rerun``; the runs folder itself is not committed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+METHODS = ("fewhug", "oracle", "gcsl", "uniform")
+BUDGETS = {"four_rooms": 100_000, "maze": 3_000_000}
+
+
+@dataclass
+class Row:
+    """One line of a results table: an env, a method, a labeller and any extra flags."""
+
+    env: str
+    method: str
+    labeller: str = "perfect"
+    flags: list[str] = field(default_factory=list)
+    name: str = ""
+
+    def __post_init__(self):
+        self.name = self.name or f"{self.method}" + ("" if self.labeller == "perfect" else f"-{self.labeller}")
+
+
+def suite_rows(suite: str, envs: list[str], methods: list[str]) -> list[Row]:
+    if suite == "main":
+        return [Row(env, m) for env in envs for m in methods]
+    if suite == "robustness":
+        return [
+            Row("four_rooms", "fewhug", "noisy", ["--labeller-params.sigma", "0.5"], "fewhug-noisy-sigma0.5"),
+            Row("four_rooms", "fewhug", "noisy", ["--labeller-params.sigma", "1.0"], "fewhug-noisy-sigma1.0"),
+            Row("four_rooms", "fewhug", "dont_know", ["--labeller-params.dont-know-margin", "0.25"],
+                "fewhug-dont-know-0.25"),
+            Row("four_rooms", "fewhug", "adversarial", [], "fewhug-adversarial"),
+            Row("four_rooms", "fewhug", "perfect", ["--selector.freeze-after-labels", "30"], "fewhug-frozen-after-30"),
+        ]
+    raise SystemExit(f"unknown suite {suite!r} (main, robustness)")
+
+
+def machine_info() -> dict:
+    cpu = "unknown"
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    import os
+
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()}
+
+
+def run_one(row: Row, seed: int, budget: int, runs_dir: Path, rerun: bool, extra: list[str]) -> dict:
+    out = runs_dir / row.env / row.name / f"seed{seed}"
+    summary_path = out / "summary.json"
+    if summary_path.exists() and not rerun:
+        return json.loads(summary_path.read_text())
+    cmd = [sys.executable, "-m", "fewhug.cli", "train", "--env", row.env, "--method", row.method,
+           "--seed", str(seed), "--budget-steps", str(budget), "--labeller", row.labeller,
+           "--out", str(out), "--no-progress", *row.flags, *extra]
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "log.txt", "w") as log:
+        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT)
+    if proc.returncode != 0:
+        raise RuntimeError(f"run failed ({proc.returncode}): {' '.join(cmd)}; see {out / 'log.txt'}")
+    return json.loads(summary_path.read_text())
+
+
+def median_or_none(values: list) -> float | None:
+    """Median over seeds; a seed that never reached the target counts as infinitely slow."""
+    vals = [np.inf if v is None else v for v in values]
+    m = statistics.median(vals) if vals else None
+    return None if m is None or m == np.inf else float(m)
+
+
+def aggregate(row: Row, runs: list[dict], budget: int) -> dict:
+    dist = [r["final_distance"] for r in runs if r["final_distance"] is not None]
+    return {
+        "env": row.env, "method": row.method, "labeller": row.labeller, "name": row.name, "flags": row.flags,
+        "budget_steps": budget, "seeds": [r["seed"] for r in runs],
+        "reached": sum(r["env_steps_to_target"] is not None for r in runs),
+        "median_env_steps_to_target": median_or_none([r["env_steps_to_target"] for r in runs]),
+        "median_labels_to_target": median_or_none([r["labels_to_target"] for r in runs]),
+        "median_wall_s_to_target": median_or_none([r["wall_s_to_target"] for r in runs]),
+        "median_final_success": statistics.median(r["final_success_rate"] for r in runs),
+        "final_distance_mean": float(np.mean(dist)) if dist else None,
+        "final_distance_std": float(np.std(dist)) if dist else None,
+        "median_wall_s": statistics.median(r["wall_s"] for r in runs),
+        "runs": runs,
+    }
+
+
+def fmt(v, spec="{:.0f}") -> str:
+    return "never" if v is None else spec.format(v)
+
+
+def markdown(suite: str, rows: list[dict], machine: dict, target: float) -> str:
+    lines = [f"# Benchmark `{suite}`", "",
+             f"Machine: {machine['cpu']}, {machine['cores']} cores, one torch thread per run. "
+             f"Target: success >= {target} (fraction of 10 greedy episodes commanding the true goal). "
+             "Medians over seeds; a seed that never reached the target counts as never. "
+             "Env steps are true training steps (evaluation steps are not counted).", "",
+             "| env | row | seeds at target | median env steps to target | steps per seed | median labels to target "
+             "| labels per seed | final success (median) | final distance (mean ± std) | median wall s to target "
+             "| median wall s | budget |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for a in rows:
+        per_seed = ", ".join(fmt(r["env_steps_to_target"]) for r in a["runs"])
+        labels = ", ".join(fmt(r["labels_to_target"]) for r in a["runs"])
+        dist = "n/a" if a["final_distance_mean"] is None else f"{a['final_distance_mean']:.3f} ± {a['final_distance_std']:.3f}"
+        lines.append(f"| {a['env']} | {a['name']} | {a['reached']}/{len(a['runs'])} | "
+                     f"{fmt(a['median_env_steps_to_target'])} | {per_seed} | {fmt(a['median_labels_to_target'])} | "
+                     f"{labels} | {a['median_final_success']:.2f} | {dist} | {fmt(a['median_wall_s_to_target'])} | "
+                     f"{a['median_wall_s']:.0f} | {a['budget_steps']} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(rows: list[dict], runs_dir: Path, path: Path, env: str, target: float) -> None:
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, a in enumerate(r for r in rows if r["env"] == env):
+        for j, run in enumerate(a["runs"]):
+            metrics = runs_dir / env / a["name"] / f"seed{run['seed']}" / "metrics.jsonl"
+            data = [json.loads(line) for line in metrics.read_text().splitlines()]
+            kw = {"color": colors[k % len(colors)], "alpha": 0.8, "lw": 1.2, "label": a["name"] if j == 0 else None}
+            axes[0].plot([d["env_steps"] for d in data], [d["success_rate"] for d in data], **kw)
+            if a["method"] == "fewhug":
+                axes[1].plot([d["labels_used"] for d in data], [d["success_rate"] for d in data], **kw)
+    for ax, xl in ((axes[0], "env steps"), (axes[1], "labels used (fewhug rows)")):
+        ax.axhline(target, color="grey", ls="--", lw=1)
+        ax.set_xlabel(xl)
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.03, 1.03)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"{env}: success vs env steps and labels, one line per seed")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--suite", default="main", choices=["main", "robustness"])
+    parser.add_argument("--envs", nargs="+", default=["four_rooms"])
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--budget", type=int, default=None, help="env steps per run (default: per env)")
+    parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one core each)")
+    parser.add_argument("--out", type=Path, default=Path("bench/results"))
+    parser.add_argument("--runs-dir", type=Path, default=Path("runs/bench"))
+    parser.add_argument("--rerun", action="store_true", help="ignore finished runs in --runs-dir")
+    parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="flags passed to every run")
+    args = parser.parse_args(argv)
+
+    rows = suite_rows(args.suite, args.envs, args.methods)
+    jobs = [(row, seed) for row in rows for seed in args.seeds]
+    t0 = time.perf_counter()
+    done = 0
+
+    def task(job):
+        nonlocal done
+        row, seed = job
+        budget = args.budget or BUDGETS.get(row.env, 100_000)
+        result = run_one(row, seed, budget, args.runs_dir, args.rerun, args.extra)
+        done += 1
+        hit = result["env_steps_to_target"]
+        print(f"[{done}/{len(jobs)} {time.perf_counter() - t0:6.0f}s] {row.env} {row.name} seed {seed}: "
+              f"success {result['final_success_rate']:.2f}, steps to target {fmt(hit)}, "
+              f"labels {result['labels_used']}, {result['wall_s']:.0f}s", flush=True)
+        return result
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        results = list(pool.map(task, jobs))
+
+    by_row = [aggregate(row, [r for (rw, _), r in zip(jobs, results) if rw is row],
+                        args.budget or BUDGETS.get(row.env, 100_000)) for row in rows]
+    machine = machine_info()
+    args.out.mkdir(parents=True, exist_ok=True)
+    payload = {"suite": args.suite, "machine": machine, "target_success": 0.9, "rows": by_row,
+               "command": " ".join(["python -m bench.run", *(argv if argv is not None else sys.argv[1:])]),
+               "total_wall_s": round(time.perf_counter() - t0, 1)}
+    (args.out / f"{args.suite}.json").write_text(json.dumps(payload, indent=2))
+    (args.out / f"{args.suite}.md").write_text(markdown(args.suite, by_row, machine, 0.9))
+    for env in sorted({r.env for r in rows}):
+        plot_curves(by_row, args.runs_dir, args.out / f"{args.suite}_{env}.png", env, 0.9)
+    print((args.out / f"{args.suite}.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
