@@ -102,6 +102,12 @@ class SelectorConfig:
     """Softmax temperature over z-scored selector distances when sampling breadcrumbs."""
     num_candidates: int = 1000
     """Visited states scored per breadcrumb draw."""
+    candidates: Literal["all", "recent"] = "all"
+    """Draw candidates from every visited state, or from the last states of recent trajectories."""
+    candidate_trajectories: int = 20
+    """'recent': the last this many trajectories ..."""
+    candidate_steps: int = 20
+    """... their last this many states."""
     freeze_after_labels: Optional[int] = None
     """Stop training the selector once this many labels were used (robustness ablation)."""
 

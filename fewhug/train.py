@@ -54,6 +54,16 @@ def make_sampler(cfg: TrainConfig, selector: GoalSelector, task):
     return LowDensitySampler()
 
 
+def breadcrumb_candidates(buffer: TrajectoryBuffer, cfg, rng: np.random.Generator) -> np.ndarray:
+    """Visited states the sampler chooses a breadcrumb from."""
+    if cfg.candidates == "recent":
+        pool = buffer.recent_states(cfg.candidate_trajectories, cfg.candidate_steps)
+        if len(pool) > cfg.num_candidates:
+            pool = pool[rng.choice(len(pool), cfg.num_candidates, replace=False)]
+        return pool
+    return buffer.sample_states(cfg.num_candidates, rng)
+
+
 def machine() -> str:
     return f"{platform.node()} {platform.machine()} {torch.get_num_threads()} torch thread(s), device {{}}"
 
@@ -135,7 +145,8 @@ def train(cfg: TrainConfig) -> dict:
         warmup = episodes < cfg.exploration.random_episodes and not cfg.demos.num_demos
         breadcrumb = None
         if not warmup and len(buffer):
-            idx = sampler.choose(candidates := buffer.sample_states(cfg.selector.num_candidates, rng), goal, rng)
+            candidates = breadcrumb_candidates(buffer, cfg.selector, rng)
+            idx = sampler.choose(candidates, goal, rng)
             breadcrumb = None if idx is None else candidates[idx]
         e = cfg.exploration
         go_steps = min(T, e.horizon_start + e.horizon_growth * (episodes // e.horizon_every))

@@ -16,13 +16,30 @@ class TrajectoryBuffer:
         self.trajectories: deque[Trajectory] = deque(maxlen=capacity)
         self._lengths = np.zeros(0, dtype=np.int64)  # transitions per stored trajectory
         self.total_added = 0
+        self._flat = None
 
     def add(self, traj: Trajectory) -> None:
         if len(traj) == 0:
             return  # nothing moved: no transition to learn from
         self.trajectories.append(traj)
         self._lengths = np.array([len(t) for t in self.trajectories], dtype=np.int64)
+        self._flat = None  # rebuilt lazily, once per add, so sampling is vectorised
         self.total_added += 1
+
+    def _flatten(self):
+        """All stored states in one array; ``starts[i]`` is trajectory i's first row.
+
+        Actions are padded with one dummy row per trajectory so that action t sits
+        on the same row as state t.
+        """
+        if self._flat is None:
+            trajs = self.trajectories
+            obs = np.concatenate([t.observations for t in trajs])
+            ag = np.concatenate([t.achieved_goals for t in trajs])
+            acts = np.concatenate([np.concatenate([t.actions, t.actions[-1:]]) for t in trajs])
+            starts = np.concatenate([[0], np.cumsum(self._lengths + 1)[:-1]])
+            self._flat = (obs, ag, acts, starts)
+        return self._flat
 
     def __len__(self) -> int:
         return len(self.trajectories)
@@ -41,21 +58,14 @@ class TrajectoryBuffer:
         lengths = self._lengths[idx]
         t1 = (rng.random(batch_size) * lengths).astype(np.int64)
         t2 = t1 + 1 + (rng.random(batch_size) * (lengths - t1)).astype(np.int64)
-        trajs = self.trajectories
-        obs = np.stack([trajs[i].observations[t] for i, t in zip(idx, t1)])
-        goals = np.stack([trajs[i].achieved_goals[t] for i, t in zip(idx, t2)])
-        actions = np.stack([trajs[i].actions[t] for i, t in zip(idx, t1)])
-        return obs, goals, actions
+        obs, ag, acts, starts = self._flatten()
+        row1, row2 = starts[idx] + t1, starts[idx] + t2
+        return obs[row1], ag[row2], acts[row1]
 
     def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Up to ``n`` visited achieved goals, uniformly over all stored states (breadcrumb candidates)."""
-        sizes = self._lengths + 1
-        total = int(sizes.sum())
-        flat = rng.choice(total, size=min(n, total), replace=False)
-        ends = np.cumsum(sizes)
-        traj_idx = np.searchsorted(ends, flat, side="right")
-        t = flat - (ends[traj_idx] - sizes[traj_idx])
-        return np.stack([self.trajectories[i].achieved_goals[j] for i, j in zip(traj_idx, t)])
+        ag = self._flatten()[1]
+        return ag[rng.choice(len(ag), size=min(n, len(ag)), replace=False)]
 
     def recent_states(self, last_trajectories: int, last_steps: int) -> np.ndarray:
         """The last ``last_steps`` states of each of the last ``last_trajectories`` trajectories."""
