@@ -102,7 +102,7 @@ class SelectorConfig:
     """Softmax temperature over z-scored selector distances when sampling breadcrumbs."""
     num_candidates: int = 1000
     """Visited states scored per breadcrumb draw."""
-    candidates: Literal["all", "recent"] = "all"
+    candidates: Literal["all", "recent"] = "recent"
     """Draw candidates from every visited state, or from the last states of recent trajectories."""
     candidate_trajectories: int = 20
     """'recent': the last this many trajectories ..."""

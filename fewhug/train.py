@@ -191,8 +191,8 @@ def train(cfg: TrainConfig) -> dict:
             rows.append(row)
             metrics_file.write(json.dumps(row) + "\n")
             metrics_file.flush()
-            bar.set_postfix(success=f"{result.success_rate:.2f}", labels=labels_used, pol_v=learner.version,
-                            sel_v=selector.version, sps=f"{row['steps_per_s']:.0f}")
+            bar.set_postfix_str(f"success {result.success_rate:.2f} labels {labels_used} "
+                                f"policy v{learner.version} selector v{selector.version} {row['steps_per_s']:.0f} steps/s")
             at_target_streak = at_target_streak + 1 if result.success_rate >= cfg.target_success else 0
             _checkpoint(out, cfg, learner, selector, row)
             if at_target_streak >= 2 and not cfg.full_budget:
