@@ -129,6 +129,7 @@ def train(cfg: TrainConfig) -> dict:
 
     # -- the loop ------------------------------------------------------------------------
     env_steps = episodes = labels_used = eval_env_steps = 0
+    frontier_distance = float("inf")  # closest any visited state got to the goal (oracle units)
     next_eval = cfg.eval_every_steps
     rows: list[dict] = []
     at_target_streak = 0
@@ -158,6 +159,7 @@ def train(cfg: TrainConfig) -> dict:
 
         # 2. Store and train the policy by hindsight relabelling at the replay ratio.
         buffer.add(traj)
+        frontier_distance = min(frontier_distance, float(task.oracle_distance(traj.achieved_goals, goal).min()))
         learner.earn(traj.env_steps)
         learner.train(buffer)
 
@@ -184,6 +186,7 @@ def train(cfg: TrainConfig) -> dict:
             row = {"env_steps": env_steps, "episodes": episodes, "labels_used": labels_used,
                    "success_rate": result.success_rate, "eval_env_steps": eval_env_steps,
                    "mean_final_distance": round(result.mean_final_distance, 4),
+                   "frontier_distance": round(frontier_distance, 4),
                    "policy_version": learner.version, "selector_version": selector.version,
                    "grad_samples": learner.samples_trained, "wall_s": round(wall, 2),
                    "steps_per_s": round(env_steps / wall, 1),
@@ -221,6 +224,7 @@ def _summary(cfg, rows, env_steps, labels_used, episodes, demo_steps, wall, devi
         "final_success_rate": rows[-1]["success_rate"] if rows else 0.0,
         "best_success_rate": max((r["success_rate"] for r in rows), default=0.0),
         "final_distance": rows[-1]["mean_final_distance"] if rows else None,
+        "frontier_distance": rows[-1]["frontier_distance"] if rows else None,
         "env_steps_to_target": hit["env_steps"] if hit else None,
         "labels_to_target": hit["labels_used"] if hit else None,
         "wall_s_to_target": hit["wall_s"] if hit else None,

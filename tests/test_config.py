@@ -1,0 +1,93 @@
+"""One configuration system: defaults + env preset, then a file, then flags; errors name the field."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from fewhug.cli import main, parse_train_args
+from fewhug.config import ConfigError, TrainConfig, from_dict, validate
+from fewhug.train import make_env
+
+
+def test_layers_preset_then_file_then_flags(tmp_path):
+    cfg_file = tmp_path / "run.yaml"
+    cfg_file.write_text("method: oracle\nselector: {temperature: 2.0}\npolicy: {net: {hidden_sizes: [64, 32]}}\n")
+    cfg = parse_train_args(["--config", str(cfg_file), "--env", "maze", "--selector.temperature", "0.5"])
+    assert cfg.method == "oracle"  # from the file
+    assert cfg.selector.temperature == 0.5  # flag beats file
+    assert cfg.policy.net.hidden_sizes == (64, 32)
+    assert cfg.exploration.sticky_prob == 0.9  # maze preset
+    assert cfg.budget_steps == 3_000_000
+
+
+def test_env_kwargs_from_the_command_line():
+    cfg = parse_train_args(["--env-kwargs", '{"goal": [0.3, 0.3], "start_jitter": 0.0}'])
+    assert cfg.env_kwargs == {"goal": [0.3, 0.3], "start_jitter": 0.0}
+    env = make_env(cfg)
+    obs, _ = env.reset(seed=0)
+    assert obs["desired_goal"].tolist() == pytest.approx([0.3, 0.3])
+
+
+@pytest.mark.parametrize("data,field", [
+    ({"selector": {"temprature": 1.0}}, "temprature"),
+    ({"policy": {"lr": "fast"}}, "policy.lr"),
+    ({"nonsense": 1}, "nonsense"),
+])
+def test_file_errors_name_the_field(data, field):
+    with pytest.raises(ConfigError, match=field):
+        from_dict(data)
+
+
+@pytest.mark.parametrize("mutate,field", [
+    (lambda c: setattr(c.selector, "temperature", 0.0), "selector.temperature"),
+    (lambda c: setattr(c.policy, "batch_size", 0), "policy.batch_size"),
+    (lambda c: setattr(c.exploration, "sticky_prob", 1.5), "exploration.sticky_prob"),
+    (lambda c: setattr(c.policy.net, "hidden_sizes", ()), "policy.net.hidden_sizes"),
+    (lambda c: setattr(c, "budget_steps", -5), "budget_steps"),
+])
+def test_invalid_values_name_the_field(mutate, field):
+    cfg = TrainConfig()
+    mutate(cfg)
+    with pytest.raises(ConfigError, match=field):
+        validate(cfg)
+
+
+@pytest.mark.parametrize("kwargs,field", [({"goal": [5.0, 5.0]}, "goal"), ({"gaol": [0.1, 0.1]}, "gaol"),
+                                          ({"start_jitter": -1}, "start_jitter")])
+def test_invalid_env_kwargs_name_the_field(kwargs, field):
+    cfg = TrainConfig(env_kwargs=kwargs)
+    with pytest.raises(ConfigError, match=rf"env_kwargs.*{field}"):
+        make_env(cfg)
+
+
+def test_unknown_env_is_an_error():
+    with pytest.raises(ConfigError, match="env.*four_rooms"):
+        make_env(TrainConfig(env="nowhere"))
+
+
+def test_cli_reports_errors_with_the_field_and_exit_code_2(capsys, tmp_path):
+    assert main(["train", "--selector.temperature", "-1", "--out", str(tmp_path)]) == 2
+    assert "selector.temperature" in capsys.readouterr().err
+    assert main(["train", "--env-kwargs", '{"goal": [9, 9]}', "--out", str(tmp_path)]) == 2
+    assert "env_kwargs" in capsys.readouterr().err
+
+
+def test_every_subcommand_has_help():
+    for cmd in (["--help"], ["train", "--help"], ["envs", "--help"]):
+        proc = subprocess.run([sys.executable, "-m", "fewhug.cli", *cmd], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        assert "usage" in proc.stdout.lower()
+    out = subprocess.run([sys.executable, "-m", "fewhug.cli", "train", "--help"], capture_output=True, text=True).stdout
+    assert "--selector.temperature" in out and "Softmax temperature" in out  # docstrings become help
+
+
+def test_config_round_trips_through_json(tmp_path):
+    from fewhug.config import to_dict
+
+    cfg = parse_train_args(["--method", "uniform", "--seed", "3"])
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(to_dict(cfg)))
+    again = parse_train_args(["--config", str(path)])
+    assert to_dict(again) == to_dict(cfg)

@@ -1,0 +1,76 @@
+"""End to end on four rooms: fewhug from synthetic comparisons beats random actions.
+
+Not a timing test: every run is seeded and single-threaded, so the outcome is
+the same on any machine; the assertions leave wide margins over random.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+import envs
+from actors.rollout import RandomActions
+from fewhug.cli import parse_train_args
+from fewhug.train import train
+
+BUDGET = 10_000
+
+
+def random_action_baseline(steps: int, seed: int) -> tuple[float, float]:
+    """Sticky random 70-step episodes for ``steps`` env steps: (closest visited, mean final) oracle distance."""
+    env = envs.make("four_rooms")
+    task = env.unwrapped
+    rng = np.random.default_rng(seed)
+    actions = RandomActions(env.action_space, 0.25, rng)
+    closest, finals, taken = np.inf, [], 0
+    obs, _ = env.reset(seed=seed)
+    while taken < steps:
+        actions.reset()
+        for _ in range(70):
+            obs, _, _, truncated, _ = env.step(actions())
+            taken += 1
+            closest = min(closest, float(task.oracle_distance(obs["achieved_goal"], obs["desired_goal"])))
+            if truncated:
+                break
+        finals.append(float(task.oracle_distance(obs["achieved_goal"], obs["desired_goal"])))
+        obs, _ = env.reset()
+    return closest, float(np.mean(finals))
+
+
+@pytest.fixture(scope="module")
+def fewhug_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fewhug_run")
+    # Small networks keep the test under a minute; the benchmark runs the default ones.
+    cfg = parse_train_args(["--env", "four_rooms", "--method", "fewhug", "--seed", "0", "--budget-steps", str(BUDGET),
+                            "--full-budget", "--eval-every-steps", "5000", "--out", str(out), "--no-progress",
+                            "--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64"])
+    return out, train(cfg)
+
+
+def test_fewhug_explores_beyond_random_actions(fewhug_run):
+    """Same env steps: random walks get no further than the left door (0.68 from the goal);
+    breadcrumbs from the learned selector take exploration into the top-left room and beyond
+    (measured: 0.03, 0.25 and 0.40 for seeds 0, 1, 2 at 10k steps)."""
+    out, summary = fewhug_run
+    random_closest, _ = random_action_baseline(summary["env_steps"], seed=0)
+    assert random_closest > 0.6
+    assert summary["frontier_distance"] < 0.5, summary
+    assert summary["frontier_distance"] < random_closest - 0.15, (summary, random_closest)
+    assert 0 < summary["labels_used"] <= 100
+
+
+def test_run_writes_metrics_summary_checkpoint_and_plots(fewhug_run):
+    out, summary = fewhug_run
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in rows] == sorted(r["env_steps"] for r in rows)
+    last = rows[-1]
+    assert last["env_steps"] == summary["env_steps"] >= BUDGET
+    assert last["eval_env_steps"] > 0 and last["labels_used"] == summary["labels_used"]
+    assert 0.0 <= last["success_rate"] <= 1.0 and last["policy_version"] > 0 and last["selector_version"] > 0
+    for key in ("env", "method", "seed", "env_steps", "labels_used", "final_success_rate", "best_success_rate",
+                "env_steps_to_target", "labels_to_target", "wall_s"):
+        assert key in summary
+    assert (out / "checkpoint.pt").stat().st_size > 0
+    for plot in ("learning_curve.png", "selector_heatmap.png", "oracle_heatmap.png"):
+        assert (out / "plots" / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
