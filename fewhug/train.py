@@ -141,6 +141,31 @@ def train(cfg: TrainConfig) -> dict:
     def act(obs, g):
         return policy.act(obs, g)
 
+    def log_evaluation() -> bool:
+        """Evaluate, write a metrics row and a checkpoint; True when it is time to stop."""
+        nonlocal eval_env_steps, at_target_streak
+        result = evaluate(policy, eval_envs, seed=1_000_000 + cfg.seed * 1000)
+        eval_env_steps += result.env_steps
+        wall = time.perf_counter() - t0
+        row = {"env_steps": env_steps, "episodes": episodes, "labels_used": labels_used,
+               "success_rate": result.success_rate, "eval_env_steps": eval_env_steps,
+               "mean_final_distance": round(result.mean_final_distance, 4),
+               "frontier_distance": round(frontier_distance, 4) if frontier_distance < float("inf") else None,
+               "policy_version": learner.version, "selector_version": selector.version,
+               "grad_samples": learner.samples_trained, "wall_s": round(wall, 2),
+               "steps_per_s": round(env_steps / wall, 1),
+               "grad_samples_per_s": round(learner.samples_trained / wall, 1)}
+        rows.append(row)
+        metrics_file.write(json.dumps(row) + "\n")
+        metrics_file.flush()
+        bar.set_postfix_str(f"success {result.success_rate:.2f} labels {labels_used} "
+                            f"policy v{learner.version} selector v{selector.version} {row['steps_per_s']:.0f} steps/s")
+        at_target_streak = at_target_streak + 1 if result.success_rate >= cfg.target_success else 0
+        _checkpoint(out, cfg, learner, selector, row)
+        return at_target_streak >= 2 and not cfg.full_budget
+
+    if cfg.demos.num_demos:
+        log_evaluation()  # what behaviour cloning alone achieves, at 0 env steps
     while env_steps < cfg.budget_steps:
         # 1. Exploration: command a breadcrumb, then explore (Algorithm 2).
         warmup = episodes < cfg.exploration.random_episodes and not cfg.demos.num_demos
@@ -180,26 +205,11 @@ def train(cfg: TrainConfig) -> dict:
         # 4. Evaluate on the true goal every eval_every_steps training steps.
         if env_steps >= next_eval or env_steps >= cfg.budget_steps:
             next_eval += cfg.eval_every_steps
-            result = evaluate(policy, eval_envs, seed=1_000_000 + cfg.seed * 1000)
-            eval_env_steps += result.env_steps
-            wall = time.perf_counter() - t0
-            row = {"env_steps": env_steps, "episodes": episodes, "labels_used": labels_used,
-                   "success_rate": result.success_rate, "eval_env_steps": eval_env_steps,
-                   "mean_final_distance": round(result.mean_final_distance, 4),
-                   "frontier_distance": round(frontier_distance, 4),
-                   "policy_version": learner.version, "selector_version": selector.version,
-                   "grad_samples": learner.samples_trained, "wall_s": round(wall, 2),
-                   "steps_per_s": round(env_steps / wall, 1),
-                   "grad_samples_per_s": round(learner.samples_trained / wall, 1)}
-            rows.append(row)
-            metrics_file.write(json.dumps(row) + "\n")
-            metrics_file.flush()
-            bar.set_postfix_str(f"success {result.success_rate:.2f} labels {labels_used} "
-                                f"policy v{learner.version} selector v{selector.version} {row['steps_per_s']:.0f} steps/s")
-            at_target_streak = at_target_streak + 1 if result.success_rate >= cfg.target_success else 0
-            _checkpoint(out, cfg, learner, selector, row)
-            if at_target_streak >= 2 and not cfg.full_budget:
+            if log_evaluation():
                 break
+    bar.close()
+    metrics_file.close()
+
     bar.close()
     metrics_file.close()
 
