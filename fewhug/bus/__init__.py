@@ -1,0 +1,1 @@
+"""The wire protocol: the key space (keys.py) and the one message codec (codec.py)."""

@@ -1,0 +1,215 @@
+"""The one message codec: msgpack envelopes with named, versioned message types.
+
+    bytes = encode(msg)          # msg is one of the dataclasses below
+    msg = decode(bytes)          # raises CodecError with a reason on bad input
+
+Envelope: ``{"type": name, "v": schema version, "body": {field: value}}``. numpy
+arrays travel as a msgpack extension holding (dtype, shape, raw bytes). decode
+checks the size limit, the envelope, the type name and version, that the body
+has exactly the declared fields with the declared kinds, and that every array's
+bytes match its dtype and shape. Consumers count and drop what fails.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import msgpack
+import numpy as np
+
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+_ARRAY_EXT = 1
+_ALLOWED_DTYPES = {"bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
+                   "float16", "float32", "float64"}
+
+
+class CodecError(ValueError):
+    """A message could not be decoded; ``reason`` is a short machine-friendly tag."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+MESSAGES: dict[str, type] = {}
+
+
+def message(name: str, version: int = 1):
+    """Register a dataclass as a message type with a wire name and schema version."""
+
+    def wrap(cls):
+        cls = dataclass(cls)
+        cls.TYPE, cls.VERSION = name, version
+        cls._hints = typing.get_type_hints(cls)
+        MESSAGES[name] = cls
+        return cls
+
+    return wrap
+
+
+# -- the messages -------------------------------------------------------------------
+
+@message("trajectory")
+class TrajectoryMsg:
+    actor_id: str
+    seq: int
+    observations: np.ndarray
+    achieved_goals: np.ndarray
+    actions: np.ndarray
+    commanded_goal: np.ndarray
+    breadcrumb: Optional[np.ndarray]
+    env_steps: int
+    reached_breadcrumb: bool
+    policy_version: int
+    selector_version: int
+
+
+@message("policy_weights")
+class PolicyWeights:
+    version: int
+    weights: dict[str, np.ndarray]
+    samples_trained: int = 0
+
+
+@message("selector_snapshot")
+class SelectorSnapshot:
+    version: int
+    weights: dict[str, np.ndarray]
+    labels_used: int = 0
+
+
+@message("breadcrumb_request")
+class BreadcrumbRequest:
+    actor_id: str
+    goal: np.ndarray
+    candidates: np.ndarray
+
+
+@message("breadcrumb_reply")
+class BreadcrumbReply:
+    index: Optional[int]
+    selector_version: int
+
+
+@message("label_request")
+class LabelRequest:
+    question_id: str
+    env: str
+    goal: np.ndarray
+    state_a: np.ndarray
+    state_b: np.ndarray
+    selector_version: int
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+@message("label_answer")
+class LabelAnswer:
+    question_id: str
+    labeller_id: str
+    seq: int
+    answer: str
+    left_is_a: bool
+    goal: np.ndarray
+    state_a: np.ndarray
+    state_b: np.ndarray
+
+
+@message("selector_control")
+class SelectorControl:
+    action: str
+    version: Optional[int] = None
+
+
+# -- encoding -----------------------------------------------------------------------
+
+def _default(obj):
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.name not in _ALLOWED_DTYPES:
+            raise TypeError(f"array dtype {obj.dtype} cannot travel on the bus")
+        arr = np.ascontiguousarray(obj)
+        return msgpack.ExtType(_ARRAY_EXT, msgpack.packb([arr.dtype.name, list(arr.shape), arr.tobytes()]))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def encode(msg) -> bytes:
+    if type(msg).__name__ not in {c.__name__ for c in MESSAGES.values()}:
+        raise TypeError(f"{type(msg).__name__} is not a registered message type")
+    body = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+    return msgpack.packb({"type": msg.TYPE, "v": msg.VERSION, "body": body}, default=_default, use_bin_type=True)
+
+
+def _ext_hook(code: int, data: bytes):
+    if code != _ARRAY_EXT:
+        raise CodecError("bad_extension", f"unknown extension type {code}")
+    try:
+        dtype, shape, raw = msgpack.unpackb(data, raw=False)
+        if dtype not in _ALLOWED_DTYPES or not isinstance(shape, list) or not all(
+                isinstance(s, int) and s >= 0 for s in shape):
+            raise CodecError("bad_array", f"dtype {dtype!r} shape {shape!r}")
+        arr = np.frombuffer(raw, dtype=np.dtype(dtype))
+        return arr.reshape(shape)
+    except CodecError:
+        raise
+    except Exception as e:  # wrong sizes, wrong types inside the extension
+        raise CodecError("bad_array", str(e)) from None
+
+
+def _kind_ok(value, hint) -> bool:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_kind_ok(value, h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if hint is Any:
+        return True
+    if hint is np.ndarray:
+        return isinstance(value, np.ndarray)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if origin is dict:
+        k, v = typing.get_args(hint)
+        return isinstance(value, dict) and all(_kind_ok(a, k) and _kind_ok(b, v) for a, b in value.items())
+    if origin is list:
+        (v,) = typing.get_args(hint)
+        return isinstance(value, list) and all(_kind_ok(b, v) for b in value)
+    return isinstance(value, hint)
+
+
+def decode(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES):
+    """Bytes to a message dataclass; any problem raises CodecError (never anything else)."""
+    if len(data) > max_bytes:
+        raise CodecError("oversize", f"{len(data)} bytes > limit {max_bytes}")
+    try:
+        env = msgpack.unpackb(data, raw=False, ext_hook=_ext_hook, strict_map_key=True)
+    except CodecError:
+        raise
+    except Exception as e:  # truncated or garbage bytes
+        raise CodecError("malformed", f"{type(e).__name__}: {e}") from None
+    if not isinstance(env, dict) or set(env) != {"type", "v", "body"} or not isinstance(env["body"], dict):
+        raise CodecError("bad_envelope", "expected {type, v, body}")
+    cls = MESSAGES.get(env["type"]) if isinstance(env["type"], str) else None
+    if cls is None:
+        raise CodecError("unknown_type", repr(env["type"]))
+    if env["v"] != cls.VERSION:
+        raise CodecError("wrong_version", f"{cls.TYPE} v{env['v']!r}, this process speaks v{cls.VERSION}")
+    body = env["body"]
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(body) - set(fields)
+    if unknown:
+        raise CodecError("bad_body", f"{cls.TYPE}: unknown field(s) {sorted(unknown)}")
+    for name, f in fields.items():
+        if name not in body:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise CodecError("bad_body", f"{cls.TYPE}: missing field {name!r}")
+            continue
+        if not _kind_ok(body[name], cls._hints[name]):
+            raise CodecError("bad_body", f"{cls.TYPE}.{name}: got {type(body[name]).__name__}")
+    return cls(**body)

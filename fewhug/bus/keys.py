@@ -1,0 +1,116 @@
+"""The one place that defines FewHug's Zenoh key space. Nothing else builds keys by hand.
+
+    fewhug/<run>/traj/<actor>                      trajectories (sequence-numbered)
+    fewhug/<run>/policy                            policy weights, latest value
+    fewhug/<run>/policy/latest                     queryable: current weights for late joiners
+    fewhug/<run>/selector/<version>/snapshot       a selector version's weights
+    fewhug/<run>/selector/<version>/distance       queryable: f(states, goal) of that version
+    fewhug/<run>/selector/breadcrumb               queryable: breadcrumb from the active version
+    fewhug/<run>/labels/request/<question>         a comparison to answer
+    fewhug/<run>/labels/answer/<labeller>          answers (sequence-numbered)
+    fewhug/<run>/control/selector                  promote / pin / rollback
+    fewhug/<run>/alive/<role>/<id>                 liveliness tokens (carry the metrics port)
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+ROOT = "fewhug"
+ROLES = ("router", "learner", "selector", "actor", "labeller", "gateway", "recorder", "launcher")
+_SEGMENT = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def _seg(name: str, value: object) -> str:
+    text = str(value)
+    if not _SEGMENT.match(text):
+        raise ValueError(f"{name}: {text!r} is not a valid key segment (letters, digits, _ . - only)")
+    return text
+
+
+@dataclass(frozen=True)
+class KeySpace:
+    """All keys of one run; ``run`` separates runs sharing a router."""
+
+    run: str = "default"
+
+    def __post_init__(self):
+        _seg("run", self.run)
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.run}"
+
+    # trajectories
+    def trajectory(self, actor: str) -> str:
+        return f"{self.prefix}/traj/{_seg('actor', actor)}"
+
+    @property
+    def all_trajectories(self) -> str:
+        return f"{self.prefix}/traj/*"
+
+    # policy
+    @property
+    def policy(self) -> str:
+        return f"{self.prefix}/policy"
+
+    @property
+    def policy_latest(self) -> str:
+        return f"{self.prefix}/policy/latest"
+
+    # selector
+    def selector_snapshot(self, version: int) -> str:
+        return f"{self.prefix}/selector/{int(version)}/snapshot"
+
+    @property
+    def all_selector_snapshots(self) -> str:
+        return f"{self.prefix}/selector/*/snapshot"
+
+    def selector_distance(self, version: int) -> str:
+        return f"{self.prefix}/selector/{int(version)}/distance"
+
+    @property
+    def breadcrumb(self) -> str:
+        return f"{self.prefix}/selector/breadcrumb"
+
+    @property
+    def selector_control(self) -> str:
+        return f"{self.prefix}/control/selector"
+
+    # labels
+    def label_request(self, question: str) -> str:
+        return f"{self.prefix}/labels/request/{_seg('question', question)}"
+
+    @property
+    def all_label_requests(self) -> str:
+        return f"{self.prefix}/labels/request/*"
+
+    def label_answer(self, labeller: str) -> str:
+        return f"{self.prefix}/labels/answer/{_seg('labeller', labeller)}"
+
+    @property
+    def all_label_answers(self) -> str:
+        return f"{self.prefix}/labels/answer/*"
+
+    # liveliness
+    def alive(self, role: str, ident: str, metrics_port: int | None = None) -> str:
+        if role not in ROLES:
+            raise ValueError(f"role: {role!r} is not one of {', '.join(ROLES)}")
+        key = f"{self.prefix}/alive/{role}/{_seg('id', ident)}"
+        return key if metrics_port is None else f"{key}/{int(metrics_port)}"
+
+    @property
+    def all_alive(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    def parse_alive(self, key: str) -> tuple[str, str, int | None]:
+        """(role, id, metrics port or None) from a liveliness key."""
+        parts = key[len(self.prefix) + 1:].split("/")
+        if len(parts) not in (3, 4) or parts[0] != "alive":
+            raise ValueError(f"not a liveliness key of run {self.run!r}: {key!r}")
+        return parts[1], parts[2], int(parts[3]) if len(parts) == 4 else None

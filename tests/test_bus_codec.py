@@ -1,0 +1,80 @@
+"""The wire protocol: one codec, one key space; bad input is a CodecError, never a crash."""
+
+import msgpack
+import numpy as np
+import pytest
+
+from fewhug.bus.codec import (CodecError, LabelAnswer, PolicyWeights, SelectorControl, TrajectoryMsg, decode,
+                              encode)
+from fewhug.bus.keys import KeySpace
+
+
+def trajectory(**over):
+    base = dict(actor_id="a0", seq=3, observations=np.zeros((5, 2), np.float32),
+                achieved_goals=np.ones((5, 2), np.float32), actions=np.arange(4), commanded_goal=np.zeros(2),
+                breadcrumb=None, env_steps=7, reached_breadcrumb=False, policy_version=10, selector_version=2)
+    base.update(over)
+    return TrajectoryMsg(**base)
+
+
+def test_round_trip_keeps_arrays_and_fields():
+    msg = trajectory(breadcrumb=np.array([0.1, 0.2], np.float32))
+    out = decode(encode(msg))
+    assert isinstance(out, TrajectoryMsg) and out.seq == 3 and out.breadcrumb.dtype == np.float32
+    assert np.array_equal(out.actions, msg.actions) and out.observations.shape == (5, 2)
+    w = decode(encode(PolicyWeights(version=4, weights={"w": np.eye(3, dtype=np.float32)})))
+    assert w.version == 4 and np.array_equal(w.weights["w"], np.eye(3))
+
+
+@pytest.mark.parametrize("data,reason", [
+    (b"\xc1\xff\x00", "malformed"),
+    (encode(SelectorControl("promote", 3))[:-1], "malformed"),
+    (msgpack.packb([1, 2, 3]), "bad_envelope"),
+    (msgpack.packb({"type": "nope", "v": 1, "body": {}}), "unknown_type"),
+    (msgpack.packb({"type": "selector_control", "v": 99, "body": {"action": "pin"}}), "wrong_version"),
+    (msgpack.packb({"type": "selector_control", "v": 1, "body": {"action": 5}}), "bad_body"),
+    (msgpack.packb({"type": "selector_control", "v": 1, "body": {"action": "pin", "extra": 1}}), "bad_body"),
+    (msgpack.packb({"type": "label_answer", "v": 1, "body": {"question_id": "q"}}), "bad_body"),
+    (msgpack.packb({"type": "policy_weights", "v": 1, "body": {"version": 1, "weights": {
+        "w": msgpack.ExtType(1, msgpack.packb(["float32", [10], b"\x00" * 8]))}}}), "bad_array"),
+    (msgpack.packb({"type": "policy_weights", "v": 1, "body": {"version": 1, "weights": {
+        "w": msgpack.ExtType(1, msgpack.packb(["object", [1], b"\x00" * 8]))}}}), "bad_array"),
+    (msgpack.packb({"type": "policy_weights", "v": 1, "body": {"version": 1, "weights": {
+        "w": msgpack.ExtType(7, b"")}}}), "bad_extension"),
+])
+def test_bad_input_is_a_codec_error_with_a_reason(data, reason):
+    with pytest.raises(CodecError) as e:
+        decode(data)
+    assert e.value.reason == reason
+
+
+def test_oversize_is_rejected_before_parsing():
+    with pytest.raises(CodecError) as e:
+        decode(encode(trajectory()), max_bytes=10)
+    assert e.value.reason == "oversize"
+
+
+def test_fuzzed_bytes_never_raise_anything_but_codec_error():
+    rng = np.random.default_rng(0)
+    good = encode(LabelAnswer("q1", "lab", 1, "left", True, np.zeros(2), np.ones(2), np.ones(2)))
+    for _ in range(3000):
+        data = bytearray(good)
+        for i in rng.integers(len(data), size=rng.integers(1, 6)):
+            data[i] = rng.integers(256)
+        data = bytes(data[: rng.integers(1, len(data) + 1)])
+        try:
+            decode(data)
+        except CodecError:
+            pass
+
+
+def test_key_space():
+    ks = KeySpace("run1")
+    assert ks.trajectory("actor-3") == "fewhug/run1/traj/actor-3"
+    assert ks.selector_distance(4) == "fewhug/run1/selector/4/distance"
+    key = ks.alive("actor", "a1", 9100)
+    assert ks.parse_alive(key) == ("actor", "a1", 9100)
+    with pytest.raises(ValueError, match="actor"):
+        ks.trajectory("bad/actor")
+    with pytest.raises(ValueError, match="role"):
+        ks.alive("wizard", "x")
