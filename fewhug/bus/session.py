@@ -1,0 +1,149 @@
+"""A thin wrapper over a Zenoh session that speaks FewHug's codec and counts everything.
+
+Every process talks to the bus only through ``Bus``: publish/subscribe of codec
+messages, queryables, liveliness. Input that fails to decode is counted in
+``fewhug_bus_malformed_dropped_total{reason}``, logged once per sender key, and
+dropped: no callback ever sees it and nothing crashes.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Callable, Optional
+
+import zenoh
+
+from fewhug.bus import metrics
+from fewhug.bus.codec import CodecError, decode, encode
+from fewhug.bus.keys import KeySpace
+
+log = logging.getLogger("fewhug.bus")
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def zenoh_config(mode: str = "client", connect: Optional[str] = DEFAULT_ENDPOINT, listen: Optional[str] = None,
+                 config_file: Optional[str] = None) -> zenoh.Config:
+    """Client by default. A Zenoh config file (TLS, user/password) is the base when given."""
+    cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    cfg.insert_json5("mode", f'"{mode}"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    if connect and mode != "router":
+        cfg.insert_json5("connect/endpoints", f'["{connect}"]')
+        cfg.insert_json5("connect/timeout_ms", "-1")  # wait for the router instead of failing at start
+    if listen:
+        cfg.insert_json5("listen/endpoints", f'["{listen}"]')
+    return cfg
+
+
+class Bus:
+    def __init__(self, keys: KeySpace, config: zenoh.Config, max_message_bytes: int = 64 * 1024 * 1024):
+        self.keys = keys
+        self.max_message_bytes = max_message_bytes
+        self.session = zenoh.open(config)
+        self._entities: list = []
+        self._warned: set[str] = set()
+        self._lock = threading.Lock()
+
+    # -- publishing ----------------------------------------------------------------
+    def publish(self, key: str, msg, block: bool = False) -> None:
+        """Encode and put. ``block=True`` (congestion control BLOCK) for what must not be dropped."""
+        data = encode(msg)
+        cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self.session.put(key, data, congestion_control=cc)
+        metrics.BUS_MESSAGES_OUT.labels(msg.TYPE).inc()
+        metrics.BUS_BYTES_OUT.inc(len(data))
+
+    # -- receiving -----------------------------------------------------------------
+    def _decode(self, key: str, data: bytes):
+        metrics.BUS_BYTES_IN.inc(len(data))
+        try:
+            msg = decode(data, self.max_message_bytes)
+        except CodecError as e:
+            metrics.BUS_MALFORMED.labels(e.reason).inc()
+            with self._lock:
+                first = key not in self._warned
+                self._warned.add(key)
+            if first:  # once per sender key, so a broken sender cannot flood the log
+                log.warning("dropped malformed message on %s: %s", key, e)
+            return None
+        metrics.BUS_MESSAGES_IN.labels(msg.TYPE).inc()
+        return msg
+
+    def subscribe(self, key_expr: str, callback: Callable[[str, object], None]) -> None:
+        """``callback(key, msg)`` on a Zenoh thread for every well-formed message."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            msg = self._decode(key, sample.payload.to_bytes())
+            if msg is not None:
+                try:
+                    callback(key, msg)
+                except Exception:  # a bug in a handler must not kill the zenoh thread
+                    log.exception("handler for %s failed", key)
+
+        self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def queryable(self, key_expr: str, handler: Callable[[object], object]) -> None:
+        """Serve ``handler(request_msg) -> reply_msg`` (request None when the query had no payload)."""
+
+        def on_query(query: zenoh.Query) -> None:
+            request = None
+            if query.payload is not None:
+                request = self._decode(str(query.key_expr), query.payload.to_bytes())
+                if request is None:
+                    query.reply_err(b"malformed request")
+                    return
+            try:
+                reply = handler(request)
+            except Exception as e:
+                log.exception("queryable %s failed", key_expr)
+                query.reply_err(str(e).encode())
+                return
+            if reply is not None:
+                data = encode(reply)
+                metrics.BUS_MESSAGES_OUT.labels(reply.TYPE).inc()
+                metrics.BUS_BYTES_OUT.inc(len(data))
+                query.reply(query.key_expr, data)
+
+        self._entities.append(self.session.declare_queryable(key_expr, on_query))
+
+    def query(self, key: str, msg=None, timeout: float = 1.0):
+        """The first good reply to a get, or None (no queryable, timeout, error or malformed reply)."""
+        payload = encode(msg) if msg is not None else None
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                out = self._decode(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+                if out is not None:
+                    return out
+        return None
+
+    # -- liveliness ----------------------------------------------------------------
+    def declare_alive(self, role: str, ident: str, metrics_port: Optional[int] = None) -> None:
+        self._entities.append(self.session.liveliness().declare_token(self.keys.alive(role, ident, metrics_port)))
+
+    def alive(self, timeout: float = 1.0) -> list[tuple[str, str, Optional[int]]]:
+        """(role, id, metrics port) of every process alive on this run's bus."""
+        out = []
+        for reply in self.session.liveliness().get(self.keys.all_alive, timeout=timeout):
+            if reply.ok is not None:
+                try:
+                    out.append(self.keys.parse_alive(str(reply.ok.key_expr)))
+                except ValueError:
+                    pass
+        return out
+
+    def close(self) -> None:
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        self._entities.clear()
+        self.session.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

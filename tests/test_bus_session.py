@@ -1,0 +1,81 @@
+"""The Bus wrapper over a real Zenoh router on a free loopback port."""
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from fewhug.bus import metrics
+from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, SelectorControl
+from fewhug.bus.keys import KeySpace
+from fewhug.bus.session import Bus, zenoh_config
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture()
+def bus_pair():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = KeySpace("test")
+    router = Bus(keys, zenoh_config("router", listen=endpoint))
+    a = Bus(keys, zenoh_config("client", connect=endpoint))
+    b = Bus(keys, zenoh_config("client", connect=endpoint))
+    yield keys, a, b
+    for bus in (a, b, router):
+        bus.close()
+
+
+def wait_for(cond, timeout=5.0):
+    """Poll a condition (not a sleep-and-hope): fail only if it never holds within the timeout."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_publish_subscribe_and_malformed_input_is_counted_and_dropped(bus_pair):
+    keys, a, b = bus_pair
+    got = []
+    event = threading.Event()
+
+    def on_msg(key, msg):
+        got.append(msg)
+        event.set()
+
+    b.subscribe(keys.selector_control, on_msg)
+    before = metrics.BUS_MALFORMED.labels("malformed")._value.get()
+    # publish until the subscription is live, then a burst of garbage, then one good message
+    assert wait_for(lambda: (a.publish(keys.selector_control, SelectorControl("pin", 1)), event.is_set())[1])
+    got.clear()
+    for _ in range(5):
+        a.session.put(keys.selector_control, b"\xc1garbage")
+    a.publish(keys.selector_control, SelectorControl("promote", 7), block=True)
+    assert wait_for(lambda: any(m.version == 7 for m in got))
+    assert wait_for(lambda: metrics.BUS_MALFORMED.labels("malformed")._value.get() >= before + 5)
+    assert all(isinstance(m, SelectorControl) for m in got)
+
+
+def test_queryable_round_trip_and_no_queryable(bus_pair):
+    keys, a, b = bus_pair
+    b.queryable(keys.breadcrumb, lambda req: BreadcrumbReply(index=int(req.candidates.shape[0]) - 1,
+                                                             selector_version=3))
+    req = BreadcrumbRequest("a0", np.zeros(2, np.float32), np.zeros((5, 2), np.float32))
+    assert wait_for(lambda: a.query(keys.breadcrumb, req, timeout=0.5) is not None)
+    reply = a.query(keys.breadcrumb, req)
+    assert reply.index == 4 and reply.selector_version == 3
+    assert a.query(keys.selector_distance(99), req, timeout=0.2) is None
+
+
+def test_liveliness_carries_role_and_metrics_port(bus_pair):
+    keys, a, b = bus_pair
+    a.declare_alive("actor", "a0", 9123)
+    assert wait_for(lambda: ("actor", "a0", 9123) in b.alive())
