@@ -9,7 +9,7 @@ that changed nothing (bumping a wall, no-op) are cut from the stored trajectory.
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -55,15 +55,20 @@ class ExplorationActor:
         self.cfg = cfg
         self.rng = rng
         self.random_actions = RandomActions(env.action_space, cfg.sticky_prob, rng)
-        self._next_seed: Optional[int] = seed  # seed only the first reset; later resets continue the stream
+        self._next_seed: int | None = seed  # seed only the first reset; later resets continue the stream
 
     def reached(self, achieved: np.ndarray, target: np.ndarray) -> bool:
         if self.cfg.reach_epsilon is not None:
             return float(np.linalg.norm(achieved - target)) < self.cfg.reach_epsilon
         return bool(self.task.is_success(achieved, target))
 
-    def run_episode(self, policy: Optional[PolicyFn], breadcrumb: Optional[np.ndarray], go_steps: int) -> Trajectory:
-        """One episode. ``policy=None`` means random actions throughout (the warm-up episodes)."""
+    def episode(self, breadcrumb: np.ndarray | None, go_steps: int, use_policy: bool = True):
+        """One episode as a generator: yields (observation, commanded target) whenever it needs a
+        policy action and receives the action via ``send``; returns the stored Trajectory.
+
+        Written this way so one driver can step many envs in lockstep with one batched
+        policy forward (``run_lockstep``), and one env alone (``run_episode``).
+        """
         obs, _ = self.env.reset(seed=self._next_seed)
         self._next_seed = None
         goal = obs["desired_goal"].copy()
@@ -83,13 +88,13 @@ class ExplorationActor:
             unchanged = unchanged + 1 if np.array_equal(obs["observation"], prev) else 0
             return terminated or truncated
 
-        if policy is not None:
+        if use_policy:
             for _ in range(go_steps):
-                done = step(policy(obs["observation"][None], target[None])[0])
+                done = step((yield obs["observation"], target))
                 reached = self.reached(obs["achieved_goal"], target)
                 if done or reached or unchanged >= self.cfg.stuck_steps:
                     break
-        explore = self.cfg.explore_steps if policy is not None else go_steps + self.cfg.explore_steps
+        explore = self.cfg.explore_steps if use_policy else go_steps + self.cfg.explore_steps
         for _ in range(explore):
             if done:
                 break
@@ -100,3 +105,30 @@ class ExplorationActor:
         return Trajectory(observations=o, achieved_goals=ag, actions=a, commanded_goal=goal,
                           breadcrumb=None if breadcrumb is None else target.copy(),
                           env_steps=env_steps, reached_breadcrumb=reached)
+
+    def run_episode(self, policy: PolicyFn | None, breadcrumb: np.ndarray | None, go_steps: int) -> Trajectory:
+        """One episode in this env. ``policy=None`` means random actions throughout (warm-up)."""
+        return run_lockstep([self], policy, [breadcrumb], go_steps, use_policy=policy is not None)[0]
+
+
+def run_lockstep(actors: list[ExplorationActor], policy: PolicyFn | None, breadcrumbs: list,
+                 go_steps: int, use_policy: bool = True) -> list[Trajectory]:
+    """One episode in each actor's env, stepped together: one batched policy call per tick."""
+    gens = [a.episode(b, go_steps, use_policy) for a, b in zip(actors, breadcrumbs)]
+    results: list[Trajectory | None] = [None] * len(gens)
+    pending: dict[int, tuple] = {}
+    for i, g in enumerate(gens):
+        try:
+            pending[i] = next(g)
+        except StopIteration as stop:
+            results[i] = stop.value
+    while pending:
+        idx = list(pending)
+        acts = policy(np.stack([pending[i][0] for i in idx]), np.stack([pending[i][1] for i in idx]))
+        for i, a in zip(idx, acts):
+            try:
+                pending[i] = gens[i].send(a)
+            except StopIteration as stop:
+                results[i] = stop.value
+                del pending[i]
+    return results

@@ -25,8 +25,8 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
 BUDGETS = {"four_rooms": 100_000, "maze": 3_000_000}

@@ -62,9 +62,9 @@ def cmd_train(argv: list[str]) -> int:
 def cmd_envs(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="fewhug envs", description="List the registered environments.")
     parser.parse_args(argv)
-    import envs
-
     import gymnasium as gym
+
+    import envs
 
     for name, gid in sorted(envs.ENVS.items()):
         print(f"{name:16s} {gid:28s} T={gym.spec(gid).max_episode_steps}")

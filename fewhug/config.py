@@ -17,7 +17,7 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, Optional
+from typing import Annotated, Any, Literal
 
 import dacite
 import tyro
@@ -108,7 +108,7 @@ class SelectorConfig:
     """'recent': the last this many trajectories ..."""
     candidate_steps: int = 20
     """... their last this many states."""
-    freeze_after_labels: Optional[int] = None
+    freeze_after_labels: int | None = None
     """Stop training the selector once this many labels were used (robustness ablation)."""
 
 
@@ -116,7 +116,7 @@ class SelectorConfig:
 class ExplorationConfig:
     """Rollout to a breadcrumb, then random exploration (paper Algorithm 2)."""
 
-    reach_epsilon: Optional[float] = None
+    reach_epsilon: float | None = None
     """Breadcrumb counts as reached within this oracle-free L2 distance (default: env's success radius)."""
     stuck_steps: int = 8
     """Go phase ends when the state has not changed at all for this many steps."""
@@ -160,7 +160,7 @@ class LabellerConfig:
     """'flip': probability of giving the wrong answer."""
     left_prob: float = 0.3
     """'left_bias': probability of answering 'left' whatever is shown."""
-    wrong_goal: Optional[tuple[float, ...]] = None
+    wrong_goal: tuple[float, ...] | None = None
     """'adversarial': answer as if this were the goal (default: the start state)."""
     silent_after: int = 30
     """'silent': stop answering after this many labels."""

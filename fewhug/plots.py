@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 
 def learning_curve(rows: list[dict], path: Path, title: str, target: float = 0.9) -> None:
@@ -32,7 +32,7 @@ def learning_curve(rows: list[dict], path: Path, title: str, target: float = 0.9
 
 
 def distance_heatmap(env, distance_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], goal: np.ndarray,
-                     path: Path, title: str, visited: Optional[np.ndarray] = None, n: int = 60) -> None:
+                     path: Path, title: str, visited: np.ndarray | None = None, n: int = 60) -> None:
     """A 2-D env's map coloured by a distance to ``goal`` (like the paper's Fig. D.5), visited states on top."""
     xs, ys, points = env.heatmap_grid(n)
     values = distance_fn(points.astype(np.float32), goal).reshape(len(ys), len(xs))

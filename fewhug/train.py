@@ -9,21 +9,15 @@ are what the distributed services wrap; here one loop drives them in turn:
 
 from __future__ import annotations
 
-import json
-import platform
-import time
-from pathlib import Path
-
 import numpy as np
 import torch
 from tqdm import tqdm
 
 import envs
 from actors.rollout import ExplorationActor, cut_unchanged
-from fewhug import plots
-from fewhug.config import ConfigError, TrainConfig, to_dict, validate
-from fewhug.evaluation import evaluate
+from fewhug.config import ConfigError, TrainConfig, validate
 from fewhug.nets import pick_device
+from fewhug.reporting import RunReport
 from fewhug.types import Comparison, Trajectory
 from labeller_gateway.synthetic import SyntheticLabeller
 from learner.gcsl import GCSLLearner
@@ -64,10 +58,6 @@ def breadcrumb_candidates(buffer: TrajectoryBuffer, cfg, rng: np.random.Generato
     return buffer.sample_states(cfg.num_candidates, rng)
 
 
-def machine() -> str:
-    return f"{platform.node()} {platform.machine()} {torch.get_num_threads()} torch thread(s), device {{}}"
-
-
 def demo_trajectories(cfg: TrainConfig, rng: np.random.Generator) -> list[Trajectory]:
     """Scripted demonstrations from jittered starts, with no-change steps cut like any rollout."""
     env = make_env(cfg)
@@ -91,10 +81,6 @@ def train(cfg: TrainConfig) -> dict:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     device = pick_device(cfg.device)
-    out = Path(cfg.out)
-    (out / "plots").mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
-
     # -- assemble the pieces ---------------------------------------------------------
     env = make_env(cfg)
     task = env.unwrapped
@@ -128,13 +114,10 @@ def train(cfg: TrainConfig) -> dict:
         selector.train_round()
 
     # -- the loop ------------------------------------------------------------------------
-    env_steps = episodes = labels_used = eval_env_steps = 0
+    report = RunReport(cfg, eval_envs, device)
+    env_steps = episodes = labels_used = 0
     frontier_distance = float("inf")  # closest any visited state got to the goal (oracle units)
     next_eval = cfg.eval_every_steps
-    rows: list[dict] = []
-    at_target_streak = 0
-    t0 = time.perf_counter()
-    metrics_file = (out / "metrics.jsonl").open("w")
     bar = tqdm(total=cfg.budget_steps, unit="step", dynamic_ncols=True, disable=not cfg.progress,
                desc=f"{cfg.env}/{cfg.method}/s{cfg.seed}", mininterval=1.0)
 
@@ -143,26 +126,13 @@ def train(cfg: TrainConfig) -> dict:
 
     def log_evaluation() -> bool:
         """Evaluate, write a metrics row and a checkpoint; True when it is time to stop."""
-        nonlocal eval_env_steps, at_target_streak
-        result = evaluate(policy, eval_envs, seed=1_000_000 + cfg.seed * 1000)
-        eval_env_steps += result.env_steps
-        wall = time.perf_counter() - t0
-        row = {"env_steps": env_steps, "episodes": episodes, "labels_used": labels_used,
-               "success_rate": result.success_rate, "eval_env_steps": eval_env_steps,
-               "mean_final_distance": round(result.mean_final_distance, 4),
-               "frontier_distance": round(frontier_distance, 4) if frontier_distance < float("inf") else None,
-               "policy_version": learner.version, "selector_version": selector.version,
-               "grad_samples": learner.samples_trained, "wall_s": round(wall, 2),
-               "steps_per_s": round(env_steps / wall, 1),
-               "grad_samples_per_s": round(learner.samples_trained / wall, 1)}
-        rows.append(row)
-        metrics_file.write(json.dumps(row) + "\n")
-        metrics_file.flush()
-        bar.set_postfix_str(f"success {result.success_rate:.2f} labels {labels_used} "
-                            f"policy v{learner.version} selector v{selector.version} {row['steps_per_s']:.0f} steps/s")
-        at_target_streak = at_target_streak + 1 if result.success_rate >= cfg.target_success else 0
-        _checkpoint(out, cfg, learner, selector, row)
-        return at_target_streak >= 2 and not cfg.full_budget
+        stop = report.evaluate(policy, {
+            "env_steps": env_steps, "episodes": episodes, "labels_used": labels_used,
+            "frontier_distance": frontier_distance, "policy_version": learner.version,
+            "selector_version": selector.version, "grad_samples": learner.samples_trained})
+        bar.set_postfix_str(report.progress_text())
+        report.checkpoint({"learner": learner.state_dict(), "selector": selector.state_dict()})
+        return stop
 
     if cfg.demos.num_demos:
         log_evaluation()  # what behaviour cloning alone achieves, at 0 env steps
@@ -208,55 +178,8 @@ def train(cfg: TrainConfig) -> dict:
             if log_evaluation():
                 break
     bar.close()
-    metrics_file.close()
-
-    bar.close()
-    metrics_file.close()
-
-    summary = _summary(cfg, rows, env_steps, labels_used, episodes, demo_steps, time.perf_counter() - t0, device)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    _plots(cfg, out, rows, task, selector, buffer, goal, rng)
-    return summary
-
-
-def _checkpoint(out: Path, cfg: TrainConfig, learner: GCSLLearner, selector: GoalSelector, row: dict) -> None:
-    tmp = out / "checkpoint.pt.tmp"
-    torch.save({"config": to_dict(cfg), "learner": learner.state_dict(), "selector": selector.state_dict(),
-                "progress": row}, tmp)
-    tmp.replace(out / "checkpoint.pt")  # atomic: a crash never leaves a half-written checkpoint
-
-
-def _summary(cfg, rows, env_steps, labels_used, episodes, demo_steps, wall, device) -> dict:
-    hit = next((r for r in rows if r["success_rate"] >= cfg.target_success), None)
-    return {
-        "env": cfg.env, "method": cfg.method, "seed": cfg.seed, "labeller": cfg.labeller,
-        "env_steps": env_steps, "episodes": episodes, "labels_used": labels_used,
-        "final_success_rate": rows[-1]["success_rate"] if rows else 0.0,
-        "best_success_rate": max((r["success_rate"] for r in rows), default=0.0),
-        "final_distance": rows[-1]["mean_final_distance"] if rows else None,
-        "frontier_distance": rows[-1]["frontier_distance"] if rows else None,
-        "env_steps_to_target": hit["env_steps"] if hit else None,
-        "labels_to_target": hit["labels_used"] if hit else None,
-        "wall_s_to_target": hit["wall_s"] if hit else None,
-        "eval_env_steps": rows[-1]["eval_env_steps"] if rows else 0,
-        "demo_env_steps": demo_steps,
-        "wall_s": round(wall, 2),
-        "steps_per_s": round(env_steps / max(wall, 1e-9), 1),
-        "machine": machine().format(device),
-    }
-
-
-def _plots(cfg, out, rows, task, selector, buffer, goal, rng) -> None:
-    if rows:
-        plots.learning_curve(rows, out / "plots" / "learning_curve.png", f"{cfg.env} / {cfg.method} / seed {cfg.seed}",
-                             cfg.target_success)
-    try:
-        task.heatmap_grid(2)
-    except (NotImplementedError, AttributeError):
-        return  # not a 2-D env
+    counters = {"env_steps": env_steps, "episodes": episodes, "labels_used": labels_used}
     visited = buffer.sample_states(3000, rng) if len(buffer) else None
-    if cfg.method == "fewhug":
-        plots.distance_heatmap(task, selector.distance, goal, out / "plots" / "selector_heatmap.png",
-                               f"learned selector v{selector.version} ({cfg.env})", visited)
-    plots.distance_heatmap(task, task.oracle_distance, goal, out / "plots" / "oracle_heatmap.png",
-                           f"oracle distance ({cfg.env})", visited)
+    return report.finish(counters, task, goal, visited,
+                         selector.distance if cfg.method == "fewhug" else None, selector.version,
+                         extra={"demo_env_steps": demo_steps})

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Optional
+from typing import Literal
 
 import numpy as np
 
@@ -23,7 +23,7 @@ class Trajectory:
     achieved_goals: np.ndarray
     actions: np.ndarray
     commanded_goal: np.ndarray
-    breadcrumb: Optional[np.ndarray] = None
+    breadcrumb: np.ndarray | None = None
     env_steps: int = 0
     """Env steps actually taken, including the cut ones."""
     reached_breadcrumb: bool = False

@@ -7,7 +7,7 @@ closer), "right", "dont_know", or None (no answer: the annotator is silent).
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import numpy as np
 
@@ -28,7 +28,7 @@ class SyntheticLabeller:
 
     def __init__(self, profile: str, params: LabellerConfig,
                  oracle_distance: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                 rng: np.random.Generator, default_wrong_goal: Optional[np.ndarray] = None,
+                 rng: np.random.Generator, default_wrong_goal: np.ndarray | None = None,
                  labeller_id: str = "synthetic"):
         if profile not in LABELLER_PROFILES:
             raise ValueError(f"labeller: unknown profile {profile!r}; choose from {', '.join(LABELLER_PROFILES)}")
@@ -43,7 +43,7 @@ class SyntheticLabeller:
         if profile == "adversarial" and self.wrong_goal is None:
             raise ValueError("labeller_params.wrong_goal: the adversarial profile needs a wrong goal")
 
-    def answer(self, left: np.ndarray, right: np.ndarray, goal: np.ndarray) -> Optional[str]:
+    def answer(self, left: np.ndarray, right: np.ndarray, goal: np.ndarray) -> str | None:
         p, prof = self.params, self.profile
         if prof == "silent" and self.answered >= p.silent_after:
             return None

@@ -7,13 +7,14 @@ true goal".
 
 from __future__ import annotations
 
-from typing import Callable, Optional, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
 
 class BreadcrumbSampler(Protocol):
-    def choose(self, candidates: np.ndarray, goal: np.ndarray, rng: np.random.Generator) -> Optional[int]: ...
+    def choose(self, candidates: np.ndarray, goal: np.ndarray, rng: np.random.Generator) -> int | None: ...
 
 
 def softmax_probs(distances: np.ndarray, temperature: float) -> np.ndarray:

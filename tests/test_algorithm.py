@@ -123,7 +123,7 @@ def test_stuck_detection_ends_the_go_phase_and_cuts_unchanged_steps():
     env = Corridor()
     cfg = ExplorationConfig(stuck_steps=3, explore_steps=4, sticky_prob=1.0)
     actor = ExplorationActor(env, cfg, np.random.default_rng(0))
-    always_right = lambda obs, goal: np.array([2])  # noqa: E731
+    always_right = lambda obs, goal: np.array([2])
     traj = actor.run_episode(always_right, np.array([0.9], np.float32), go_steps=50)
     # 0.1 -> 0.4 in 3 moves, then 3 blocked steps trigger "stuck", then 4 exploration steps
     assert traj.env_steps == 3 + 3 + 4

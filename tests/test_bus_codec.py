@@ -4,8 +4,15 @@ import msgpack
 import numpy as np
 import pytest
 
-from fewhug.bus.codec import (CodecError, LabelAnswer, PolicyWeights, SelectorControl, TrajectoryMsg, decode,
-                              encode)
+from fewhug.bus.codec import (
+    CodecError,
+    LabelAnswer,
+    PolicyWeights,
+    SelectorControl,
+    TrajectoryMsg,
+    decode,
+    encode,
+)
 from fewhug.bus.keys import KeySpace
 
 

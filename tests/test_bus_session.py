@@ -6,7 +6,6 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
 from fewhug.bus import metrics
 from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, SelectorControl

@@ -16,7 +16,7 @@ import dataclasses
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -61,7 +61,7 @@ class TrajectoryMsg:
     achieved_goals: np.ndarray
     actions: np.ndarray
     commanded_goal: np.ndarray
-    breadcrumb: Optional[np.ndarray]
+    breadcrumb: np.ndarray | None
     env_steps: int
     reached_breadcrumb: bool
     policy_version: int
@@ -91,7 +91,7 @@ class BreadcrumbRequest:
 
 @message("breadcrumb_reply")
 class BreadcrumbReply:
-    index: Optional[int]
+    index: int | None
     selector_version: int
 
 
@@ -121,7 +121,7 @@ class LabelAnswer:
 @message("selector_control")
 class SelectorControl:
     action: str
-    version: Optional[int] = None
+    version: int | None = None
 
 
 # -- encoding -----------------------------------------------------------------------

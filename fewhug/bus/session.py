@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import zenoh
 
@@ -22,8 +22,8 @@ log = logging.getLogger("fewhug.bus")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
-def zenoh_config(mode: str = "client", connect: Optional[str] = DEFAULT_ENDPOINT, listen: Optional[str] = None,
-                 config_file: Optional[str] = None) -> zenoh.Config:
+def zenoh_config(mode: str = "client", connect: str | None = DEFAULT_ENDPOINT, listen: str | None = None,
+                 config_file: str | None = None) -> zenoh.Config:
     """Client by default. A Zenoh config file (TLS, user/password) is the base when given."""
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     cfg.insert_json5("mode", f'"{mode}"')
@@ -119,10 +119,10 @@ class Bus:
         return None
 
     # -- liveliness ----------------------------------------------------------------
-    def declare_alive(self, role: str, ident: str, metrics_port: Optional[int] = None) -> None:
+    def declare_alive(self, role: str, ident: str, metrics_port: int | None = None) -> None:
         self._entities.append(self.session.liveliness().declare_token(self.keys.alive(role, ident, metrics_port)))
 
-    def alive(self, timeout: float = 1.0) -> list[tuple[str, str, Optional[int]]]:
+    def alive(self, timeout: float = 1.0) -> list[tuple[str, str, int | None]]:
         """(role, id, metrics port) of every process alive on this run's bus."""
         out = []
         for reply in self.session.liveliness().get(self.keys.all_alive, timeout=timeout):

@@ -1,0 +1,121 @@
+"""What a run reports, shared by ``fewhug train`` and the distributed learner.
+
+Evaluation rows to ``metrics.jsonl``, atomic checkpoints, ``summary.json`` and the
+plots (learning curve; for 2-D envs the selector and oracle heatmaps).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fewhug import plots
+from fewhug.config import TrainConfig, to_dict
+from fewhug.evaluation import evaluate
+
+
+def machine(device: torch.device) -> str:
+    return f"{platform.node()} {platform.machine()} {torch.get_num_threads()} torch thread(s), device {device}"
+
+
+class RunReport:
+    def __init__(self, cfg: TrainConfig, eval_envs: list, device: torch.device):
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        (self.out / "plots").mkdir(parents=True, exist_ok=True)
+        (self.out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+        self.eval_envs = eval_envs
+        self.device = device
+        self.rows: list[dict] = []
+        self.eval_env_steps = 0
+        self.at_target_streak = 0
+        self.t0 = time.perf_counter()
+        self._metrics = (self.out / "metrics.jsonl").open("w")
+
+    def wall(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def evaluate(self, policy, counters: dict) -> bool:
+        """Evaluate greedily on the true goal, write a row; True once it is time to stop.
+
+        ``counters``: env_steps, episodes, labels_used, frontier_distance, policy_version,
+        selector_version, grad_samples (plus anything extra, written as is).
+        """
+        result = evaluate(policy, self.eval_envs, seed=1_000_000 + self.cfg.seed * 1000)
+        self.eval_env_steps += result.env_steps
+        wall = self.wall()
+        frontier = counters.get("frontier_distance", float("inf"))
+        row = {"env_steps": counters["env_steps"], "episodes": counters["episodes"],
+               "labels_used": counters["labels_used"], "success_rate": result.success_rate,
+               "eval_env_steps": self.eval_env_steps, "mean_final_distance": round(result.mean_final_distance, 4),
+               "frontier_distance": round(frontier, 4) if frontier < float("inf") else None,
+               "policy_version": counters["policy_version"], "selector_version": counters["selector_version"],
+               "grad_samples": counters["grad_samples"], "wall_s": round(wall, 2),
+               "steps_per_s": round(counters["env_steps"] / wall, 1),
+               "grad_samples_per_s": round(counters["grad_samples"] / wall, 1)}
+        row.update({k: v for k, v in counters.items() if k not in row and k != "frontier_distance"})
+        self.rows.append(row)
+        self._metrics.write(json.dumps(row) + "\n")
+        self._metrics.flush()
+        self.at_target_streak = self.at_target_streak + 1 if result.success_rate >= self.cfg.target_success else 0
+        return self.at_target_streak >= 2 and not self.cfg.full_budget
+
+    def progress_text(self) -> str:
+        r = self.rows[-1] if self.rows else None
+        if r is None:
+            return ""
+        return (f"success {r['success_rate']:.2f} labels {r['labels_used']} policy v{r['policy_version']} "
+                f"selector v{r['selector_version']} {r['steps_per_s']:.0f} steps/s")
+
+    def checkpoint(self, state: dict) -> None:
+        tmp = self.out / "checkpoint.pt.tmp"
+        torch.save({"config": to_dict(self.cfg), "progress": self.rows[-1] if self.rows else None, **state}, tmp)
+        tmp.replace(self.out / "checkpoint.pt")  # atomic: a crash never leaves a half-written checkpoint
+
+    def finish(self, counters: dict, task, goal: np.ndarray, visited: np.ndarray | None,
+               selector_distance: Callable | None = None, selector_version: int = 0, extra: dict | None = None) -> dict:
+        """Write summary.json and the plots; returns the summary."""
+        self._metrics.close()
+        cfg, rows, wall = self.cfg, self.rows, self.wall()
+        hit = next((r for r in rows if r["success_rate"] >= cfg.target_success), None)
+        summary = {
+            "env": cfg.env, "method": cfg.method, "seed": cfg.seed, "labeller": cfg.labeller,
+            "env_steps": counters["env_steps"], "episodes": counters["episodes"],
+            "labels_used": counters["labels_used"],
+            "final_success_rate": rows[-1]["success_rate"] if rows else 0.0,
+            "best_success_rate": max((r["success_rate"] for r in rows), default=0.0),
+            "final_distance": rows[-1]["mean_final_distance"] if rows else None,
+            "frontier_distance": rows[-1]["frontier_distance"] if rows else None,
+            "env_steps_to_target": hit["env_steps"] if hit else None,
+            "labels_to_target": hit["labels_used"] if hit else None,
+            "wall_s_to_target": hit["wall_s"] if hit else None,
+            "eval_env_steps": self.eval_env_steps,
+            "wall_s": round(wall, 2),
+            "steps_per_s": round(counters["env_steps"] / max(wall, 1e-9), 1),
+            "machine": machine(self.device),
+            **(extra or {}),
+        }
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        self._plots(task, goal, visited, selector_distance, selector_version)
+        return summary
+
+    def _plots(self, task, goal, visited, selector_distance, selector_version) -> None:
+        cfg, out = self.cfg, self.out / "plots"
+        if self.rows:
+            plots.learning_curve(self.rows, out / "learning_curve.png", f"{cfg.env} / {cfg.method} / seed {cfg.seed}",
+                                 cfg.target_success)
+        try:
+            task.heatmap_grid(2)
+        except (NotImplementedError, AttributeError):
+            return  # not a 2-D env
+        if selector_distance is not None:
+            plots.distance_heatmap(task, selector_distance, goal, out / "selector_heatmap.png",
+                                   f"learned selector v{selector_version} ({cfg.env})", visited)
+        plots.distance_heatmap(task, task.oracle_distance, goal, out / "oracle_heatmap.png",
+                               f"oracle distance ({cfg.env})", visited)
