@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import tyro
 
@@ -13,8 +14,15 @@ from fewhug.config import ConfigError, TrainConfig, defaults_for, load_file, val
 USAGE = """usage: fewhug <command> [options]
 
 commands:
-  train    train one env/method/seed in a single process (paper Algorithm 1)
-  envs     list the registered environments
+  train      train one env/method/seed in a single process (paper Algorithm 1)
+  run        the same, distributed: router, learner, selector, K actors, labeller, recorder
+  router     a Zenoh router in this Python process (the embedded default)
+  learner    the GCSL learner service
+  selector   the selector service (serve) and its operator controls (pin, promote, rollback, latest)
+  actor      an actor service stepping K envs in lockstep
+  labeller   a synthetic annotator on the bus
+  record     record all bus traffic of a run to MCAP files
+  envs       list the registered environments
 
 Run `fewhug <command> --help` for a command's options."""
 
@@ -33,7 +41,7 @@ def _split_config_flag(argv: list[str]) -> tuple[str | None, list[str]]:
     return known.config, rest
 
 
-def parse_train_args(argv: list[str]) -> TrainConfig:
+def parse_train_args(argv: list[str], prog: str = "fewhug train") -> TrainConfig:
     """Build and validate a TrainConfig from ``--config`` and flags; raises ConfigError."""
     config_path, rest = _split_config_flag(argv)
     file_data = load_file(config_path) if config_path else {}
@@ -41,7 +49,7 @@ def parse_train_args(argv: list[str]) -> TrainConfig:
     pre.add_argument("--env")
     env = pre.parse_known_args(rest)[0].env or file_data.get("env", TrainConfig.env)
     default = defaults_for(env, file_data)
-    cfg = tyro.cli(TrainConfig, args=rest, default=default, prog="fewhug train",
+    cfg = tyro.cli(TrainConfig, args=rest, default=default, prog=prog,
                    description=TRAIN_HELP + "\n\n--config FILE  load a YAML/JSON config file first")
     return validate(cfg)
 
@@ -71,7 +79,161 @@ def cmd_envs(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "envs": cmd_envs}
+def _stop_event():
+    """A threading.Event set by SIGTERM / SIGINT, so services close their Zenoh session cleanly."""
+    import signal
+    import threading
+
+    event = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: event.set())
+    return event
+
+
+def _role_args(prog: str, argv: list[str], *flags: tuple[str, dict]):
+    """Role-specific flags (e.g. --id) first; everything else is the run's TrainConfig."""
+    parser = argparse.ArgumentParser(prog=prog, add_help=False)
+    for name, kw in flags:
+        parser.add_argument(name, **kw)
+    known, rest = parser.parse_known_args(argv)
+    if "-h" in rest or "--help" in rest:
+        extra = "\n".join(f"  {name}  {kw.get('help', '')}" for name, kw in flags)
+        print(f"{prog}: role options:\n{extra}\n" if flags else "", end="")
+    return known, parse_train_args(rest, prog=prog)
+
+
+def _service(run, argv, prog, *flags):
+    try:
+        known, cfg = _role_args(prog, argv, *flags)
+    except ConfigError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    run(known, cfg)
+    return 0
+
+
+def cmd_router(argv):
+    def run(known, cfg):
+        from fewhug.bus.session import bus_from_config
+
+        stop = _stop_event()
+        bus = bus_from_config(cfg.bus, mode="router", listen=known.listen or cfg.bus.connect)
+        print(f"router listening on {known.listen or cfg.bus.connect}", flush=True)
+        stop.wait()
+        bus.close()
+
+    return _service(run, argv, "fewhug router", ("--listen", {"help": "endpoint to listen on, tcp/HOST:PORT"}))
+
+
+def cmd_learner(argv):
+    def run(known, cfg):
+        from learner.service import run_learner
+
+        print(json.dumps(run_learner(cfg, _stop_event()), indent=2), flush=True)
+
+    return _service(run, argv, "fewhug learner")
+
+
+def cmd_selector(argv):
+    if argv and argv[0] in ("pin", "promote", "rollback", "latest", "list"):
+        return _selector_control(argv[0], argv[1:])
+    if argv and argv[0] == "serve":
+        argv = argv[1:]
+
+    def run(known, cfg):
+        from selector.service import run_selector
+
+        run_selector(cfg, _stop_event())
+
+    return _service(run, argv, "fewhug selector serve")
+
+
+def _selector_control(action: str, argv: list[str]) -> int:
+    from fewhug.bus.codec import SelectorControl
+    from fewhug.bus.session import bus_from_config
+
+    version = None
+    if action in ("pin", "promote"):
+        if not argv or not argv[0].isdigit():
+            print(f"fewhug selector {action}: error: give a version number", file=sys.stderr)
+            return 2
+        version, argv = int(argv[0]), argv[1:]
+    try:
+        cfg = parse_train_args(argv, prog=f"fewhug selector {action}")
+    except ConfigError as e:
+        print(f"fewhug selector {action}: error: {e}", file=sys.stderr)
+        return 2
+    with bus_from_config(cfg.bus) as bus:
+        if action == "list":
+            reply = bus.query(bus.keys.selector_versions, timeout=2.0)
+            print(json.dumps(reply.__dict__ if reply else {"error": "no selector service answered"}, indent=2))
+            return 0 if reply else 1
+        bus.publish(bus.keys.selector_control, SelectorControl(action, version), block=True)
+    return 0
+
+
+def cmd_actor(argv):
+    def run(known, cfg):
+        from actors.service import run_actor
+
+        run_actor(cfg, known.id, known.index, _stop_event())
+
+    return _service(run, argv, "fewhug actor", ("--id", {"default": "actor-0", "help": "actor id on the bus"}),
+                    ("--index", {"type": int, "default": 0, "help": "actor index (seeds its envs)"}))
+
+
+def cmd_labeller(argv):
+    def run(known, cfg):
+        from labeller_gateway.bus_labeller import run_labeller
+
+        if known.profile:
+            cfg.labeller = known.profile  # validated by SyntheticLabeller, which names the choices
+        run_labeller(cfg, known.id, _stop_event())
+
+    return _service(run, argv, "fewhug labeller", ("--id", {"default": "synthetic-0", "help": "labeller id"}),
+                    ("--profile", {"default": None, "help": "labeller profile (same as --labeller)"}))
+
+
+def cmd_record(argv):
+    def run(known, cfg):
+        from fewhug.bus.session import bus_from_config
+        from fewhug.recorder import Recorder
+
+        stop = _stop_event()
+        bus = bus_from_config(cfg.bus)
+        rec = Recorder(bus, Path(known.dir or Path(cfg.out) / "mcap"))
+        rec.start()
+        stop.wait()
+        rec.close()
+        bus.close()
+
+    return _service(run, argv, "fewhug record", ("--dir", {"default": None, "help": "output folder (OUT/mcap)"}))
+
+
+def cmd_run(argv):
+    from fewhug.launcher import Launcher
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--actors", type=int)
+    known, rest = pre.parse_known_args(argv)
+    if known.actors is not None:
+        rest += ["--bus.actors", str(known.actors)]
+    try:
+        cfg = parse_train_args(rest, prog="fewhug run")
+        summary = Launcher(cfg).run()
+    except ConfigError as e:
+        print(f"fewhug run: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fewhug run: stopped; every child process was stopped", file=sys.stderr)
+        return 130
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "run": cmd_run, "router": cmd_router, "learner": cmd_learner,
+            "selector": cmd_selector, "actor": cmd_actor, "labeller": cmd_labeller, "record": cmd_record,
+            "envs": cmd_envs}
 
 
 def main(argv: list[str] | None = None) -> int:

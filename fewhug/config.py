@@ -179,6 +179,30 @@ class DemoConfig:
 
 
 @dataclass
+class BusConfig:
+    """The distributed runner (``fewhug run`` and the processes it starts)."""
+
+    connect: str = "tcp/127.0.0.1:7447"
+    """Zenoh router endpoint every process connects to (the router listens here)."""
+    run_id: str = "default"
+    """Separates runs sharing one router (first segment of every key after 'fewhug/')."""
+    zenoh_config: str | None = None
+    """Zenoh config file (JSON5) for TLS or user/password auth across machines."""
+    actors: int = 2
+    """Actor processes started by ``fewhug run``."""
+    envs_per_actor: int = 1
+    """Envs each actor steps in lockstep with one batched policy forward."""
+    weights_every_s: float = 0.25
+    """The learner publishes policy weights at most this often."""
+    max_backlog_steps: int = 300
+    """Actors pause while the learner has more than this many collected steps not yet trained on."""
+    breadcrumb_timeout_s: float = 0.5
+    """An actor falls back (last good breadcrumb, else the true goal) when the selector is slower."""
+    record: bool = True
+    """Record all bus traffic to OUT/mcap."""
+
+
+@dataclass
 class TrainConfig:
     """``fewhug train``: one process runs the paper's Algorithm 1 top to bottom."""
 
@@ -220,6 +244,8 @@ class TrainConfig:
     """Synthetic labeller parameters."""
     demos: DemoConfig = field(default_factory=DemoConfig)
     """Demonstrations."""
+    bus: BusConfig = field(default_factory=BusConfig)
+    """Distributed runner (ignored by ``fewhug train``)."""
 
 
 # Env-specific defaults (paper Table B.1 and the reference code's schedule).
@@ -296,6 +322,12 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(0.0 <= lab.flip_prob <= 1.0, "labeller_params.flip_prob", "must be in [0, 1]")
     _check(0.0 <= lab.left_prob <= 1.0, "labeller_params.left_prob", "must be in [0, 1]")
     _check(lab.silent_after >= 0, "labeller_params.silent_after", "must be >= 0")
+    b = cfg.bus
+    _check(b.actors >= 1, "bus.actors", "must be >= 1")
+    _check(b.envs_per_actor >= 1, "bus.envs_per_actor", "must be >= 1")
+    _check(b.weights_every_s > 0, "bus.weights_every_s", "must be > 0")
+    _check(b.max_backlog_steps >= 1, "bus.max_backlog_steps", "must be >= 1")
+    _check(b.breadcrumb_timeout_s > 0, "bus.breadcrumb_timeout_s", "must be > 0")
     d = cfg.demos
     _check(d.num_demos >= 0, "demos.num_demos", "must be >= 0")
     _check(d.pretrain_steps >= 0, "demos.pretrain_steps", "must be >= 0")

@@ -65,12 +65,11 @@ def test_publish_subscribe_and_malformed_input_is_counted_and_dropped(bus_pair):
 
 def test_queryable_round_trip_and_no_queryable(bus_pair):
     keys, a, b = bus_pair
-    b.queryable(keys.breadcrumb, lambda req: BreadcrumbReply(index=int(req.candidates.shape[0]) - 1,
-                                                             selector_version=3))
-    req = BreadcrumbRequest("a0", np.zeros(2, np.float32), np.zeros((5, 2), np.float32))
+    b.queryable(keys.breadcrumb, lambda req: BreadcrumbReply(breadcrumb=req.goal + 1, selector_version=3))
+    req = BreadcrumbRequest("a0", np.zeros(2, np.float32))
     assert wait_for(lambda: a.query(keys.breadcrumb, req, timeout=0.5) is not None)
     reply = a.query(keys.breadcrumb, req)
-    assert reply.index == 4 and reply.selector_version == 3
+    assert reply.breadcrumb.tolist() == [1.0, 1.0] and reply.selector_version == 3
     assert a.query(keys.selector_distance(99), req, timeout=0.2) is None
 
 

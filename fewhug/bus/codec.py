@@ -86,13 +86,24 @@ class SelectorSnapshot:
 class BreadcrumbRequest:
     actor_id: str
     goal: np.ndarray
-    candidates: np.ndarray
 
 
 @message("breadcrumb_reply")
 class BreadcrumbReply:
-    index: int | None
+    breadcrumb: np.ndarray | None
+    """None: command the true goal."""
     selector_version: int
+
+
+@message("learner_status")
+class LearnerStatus:
+    policy_version: int
+    env_steps: int
+    episodes: int
+    backlog_steps: int
+    """Collected env steps the learner has not yet trained on at its replay ratio."""
+    success_rate: float
+    stop: bool
 
 
 @message("label_request")
@@ -116,6 +127,13 @@ class LabelAnswer:
     goal: np.ndarray
     state_a: np.ndarray
     state_b: np.ndarray
+
+
+@message("selector_versions")
+class SelectorVersions:
+    versions: list[int]
+    active: int
+    pinned: bool
 
 
 @message("selector_control")
@@ -213,3 +231,32 @@ def decode(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES):
         if not _kind_ok(body[name], cls._hints[name]):
             raise CodecError("bad_body", f"{cls.TYPE}.{name}: got {type(body[name]).__name__}")
     return cls(**body)
+
+
+# -- conversions between the algorithm's plain data and messages ------------------------
+
+def trajectory_to_msg(traj, actor_id: str, seq: int) -> TrajectoryMsg:
+    return TrajectoryMsg(actor_id=actor_id, seq=seq, observations=traj.observations,
+                         achieved_goals=traj.achieved_goals, actions=np.asarray(traj.actions),
+                         commanded_goal=traj.commanded_goal, breadcrumb=traj.breadcrumb, env_steps=traj.env_steps,
+                         reached_breadcrumb=traj.reached_breadcrumb, policy_version=traj.policy_version,
+                         selector_version=traj.selector_version)
+
+
+def trajectory_from_msg(msg: TrajectoryMsg):
+    from fewhug.types import Trajectory
+
+    return Trajectory(observations=msg.observations, achieved_goals=msg.achieved_goals, actions=msg.actions,
+                      commanded_goal=msg.commanded_goal, breadcrumb=msg.breadcrumb, env_steps=msg.env_steps,
+                      reached_breadcrumb=msg.reached_breadcrumb, policy_version=msg.policy_version,
+                      selector_version=msg.selector_version)
+
+
+def state_dict_to_numpy(state_dict) -> dict[str, np.ndarray]:
+    return {k: v.detach().cpu().numpy() for k, v in state_dict.items()}
+
+
+def numpy_to_state_dict(weights: dict[str, np.ndarray]):
+    import torch
+
+    return {k: torch.from_numpy(np.array(v)) for k, v in weights.items()}

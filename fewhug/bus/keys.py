@@ -8,7 +8,9 @@
     fewhug/<run>/selector/breadcrumb               queryable: breadcrumb from the active version
     fewhug/<run>/labels/request/<question>         a comparison to answer
     fewhug/<run>/labels/answer/<labeller>          answers (sequence-numbered)
-    fewhug/<run>/control/selector                  promote / pin / rollback
+    fewhug/<run>/control/selector                  promote / pin / rollback / latest
+    fewhug/<run>/control/selector/versions         queryable: versions held, active, pinned
+    fewhug/<run>/learner/status                    learner progress, backlog and stop flag
     fewhug/<run>/alive/<role>/<id>                 liveliness tokens (carry the metrics port)
 """
 
@@ -73,6 +75,14 @@ class KeySpace:
     @property
     def breadcrumb(self) -> str:
         return f"{self.prefix}/selector/breadcrumb"
+
+    @property
+    def selector_versions(self) -> str:
+        return f"{self.prefix}/control/selector/versions"
+
+    @property
+    def learner_status(self) -> str:
+        return f"{self.prefix}/learner/status"
 
     @property
     def selector_control(self) -> str:

@@ -147,3 +147,30 @@ class Bus:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def bus_from_config(bus_cfg, mode: str = "client", listen: str | None = None) -> Bus:
+    """A Bus for one process of a run, from the run's BusConfig."""
+    from fewhug.bus.keys import KeySpace
+
+    connect = None if mode == "router" else bus_cfg.connect
+    return Bus(KeySpace(bus_cfg.run_id), zenoh_config(mode, connect=connect, listen=listen,
+                                                      config_file=bus_cfg.zenoh_config))
+
+
+class Deduplicator:
+    """Drops repeats of (sender, seq): resends after a reconnect must not count twice."""
+
+    def __init__(self, kind: str):
+        self.kind = kind
+        self._seen: dict[str, set[int]] = {}
+        self._lock = threading.Lock()
+
+    def first_time(self, sender: str, seq: int) -> bool:
+        with self._lock:
+            seen = self._seen.setdefault(sender, set())
+            if seq in seen:
+                metrics.BUS_DUPLICATES.labels(self.kind).inc()
+                return False
+            seen.add(seq)
+            return True

@@ -1,0 +1,118 @@
+"""An actor process: K envs in lockstep, rolling out to breadcrumbs from the selector service.
+
+Wraps the same pieces as ``fewhug train`` (ExplorationActor, run_lockstep). Takes
+newer policy weights between episodes; asks the selector for one breadcrumb per
+episode and falls back (last good breadcrumb, else the true goal) if it does not
+answer in time; publishes each trajectory with a sequence number.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+
+import numpy as np
+import torch
+
+from actors.rollout import ExplorationActor, run_lockstep
+from fewhug.bus import metrics
+from fewhug.bus.codec import (BreadcrumbReply, BreadcrumbRequest, LearnerStatus, PolicyWeights, numpy_to_state_dict,
+                              trajectory_to_msg)
+from fewhug.bus.session import bus_from_config
+from fewhug.config import TrainConfig
+from learner.policy import GoalConditionedPolicy
+
+log = logging.getLogger("fewhug.actor")
+
+
+def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threading.Event | None = None) -> int:
+    """Returns the number of env steps this actor collected."""
+    from fewhug.train import make_env
+
+    torch.set_num_threads(1)
+    seed = cfg.seed * 1000 + 17 * (index + 1)
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    k = cfg.bus.envs_per_actor
+    actors = [ExplorationActor(make_env(cfg), cfg.exploration, rng, seed=seed + i) for i in range(k)]
+    env = actors[0].env
+    first_obs, _ = env.reset(seed=seed)
+    goal = first_obs["desired_goal"].copy()
+    policy = GoalConditionedPolicy(first_obs["observation"].shape[-1], first_obs["achieved_goal"].shape[-1],
+                                   env.action_space, cfg.policy.net)
+    T = env.spec.max_episode_steps
+    metrics_port = metrics.serve_metrics()
+    state = {"weights": None, "status": None}
+    lock = threading.Lock()
+
+    def on_weights(key, msg) -> None:
+        if isinstance(msg, PolicyWeights):
+            with lock:
+                if state["weights"] is None or msg.version > state["weights"].version:
+                    state["weights"] = msg
+
+    def on_status(key, msg) -> None:
+        if isinstance(msg, LearnerStatus):
+            with lock:
+                state["status"] = msg
+
+    bus = bus_from_config(cfg.bus)
+    keys = bus.keys
+    bus.subscribe(keys.policy, on_weights)
+    bus.subscribe(keys.learner_status, on_status)
+    bus.declare_alive("actor", actor_id, metrics_port)
+    late = bus.query(keys.policy_latest, timeout=2.0)  # a late joiner starts from the current weights
+    if isinstance(late, PolicyWeights):
+        on_weights(keys.policy_latest, late)
+
+    policy_version = -1
+    last_good = [None] * k
+    seq = episodes = steps = 0
+    random_episodes = math.ceil(cfg.exploration.random_episodes / max(cfg.bus.actors, 1))
+
+    def breadcrumb(i: int):
+        t = time.perf_counter()
+        reply = bus.query(keys.breadcrumb, BreadcrumbRequest(actor_id=actor_id, goal=goal),
+                          timeout=cfg.bus.breadcrumb_timeout_s)
+        metrics.BREADCRUMB_LATENCY.observe(time.perf_counter() - t)
+        if isinstance(reply, BreadcrumbReply):
+            last_good[i] = reply.breadcrumb
+            return reply.breadcrumb, reply.selector_version
+        metrics.BREADCRUMB_FALLBACKS.labels("last_good" if last_good[i] is not None else "true_goal").inc()
+        return last_good[i], -1
+
+    try:
+        while not (stop_event and stop_event.is_set()):
+            metrics.HEARTBEAT.set(time.time())
+            with lock:
+                weights, status = state["weights"], state["status"]
+            if status is not None and status.stop:
+                break
+            if status is not None and status.backlog_steps > cfg.bus.max_backlog_steps:
+                time.sleep(0.002)  # the learner is behind its replay ratio: wait rather than outrun it
+                continue
+            if weights is not None and weights.version != policy_version:
+                policy.load_state_dict(numpy_to_state_dict(weights.weights))
+                policy_version = weights.version
+                metrics.POLICY_VERSION.set(policy_version)
+            if status is not None:
+                metrics.POLICY_LAG.set(max(status.policy_version - max(policy_version, 0), 0))
+            global_episodes = status.episodes if status is not None else episodes
+            warmup = episodes < random_episodes
+            crumbs, sel_versions = zip(*[breadcrumb(i) for i in range(k)]) if not warmup else ([None] * k, [0] * k)
+            e = cfg.exploration
+            go_steps = min(T, e.horizon_start + e.horizon_growth * (global_episodes // e.horizon_every))
+            trajs = run_lockstep(actors, lambda o, g: policy.act(o, g), list(crumbs), go_steps, use_policy=not warmup)
+            for traj, sv in zip(trajs, sel_versions):
+                traj.policy_version, traj.selector_version = max(policy_version, 0), sv
+                bus.publish(keys.trajectory(actor_id), trajectory_to_msg(traj, actor_id, seq), block=True)
+                seq += 1
+                steps += traj.env_steps
+                metrics.ENV_STEPS.inc(traj.env_steps)
+                metrics.EPISODES.inc()
+            episodes += k
+        return steps
+    finally:
+        bus.close()

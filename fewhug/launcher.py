@@ -1,0 +1,133 @@
+"""``fewhug run``: router, learner, selector, K actors, a synthetic labeller and the recorder.
+
+Each is its own process (``python -m fewhug.cli <role> --config OUT/run_config.json``),
+so the same commands start any of them on another machine against the same router.
+Children get SIGTERM if the launcher dies for any reason (Linux parent-death signal),
+and Ctrl-C / SIGTERM on the launcher stops them all; no orphans.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from fewhug.config import TrainConfig, to_dict
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass  # not Linux: Ctrl-C / SIGTERM handling below still stops the children
+
+
+def _endpoint_host_port(endpoint: str) -> tuple[str, int]:
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        raise ValueError(f"bus.connect: expected tcp/HOST:PORT, got {endpoint!r}")
+    return host, int(port)
+
+
+def _wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the router exited with code {proc.returncode}; is {host}:{port} already in use?")
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise RuntimeError(f"the router did not listen on {host}:{port} within {timeout:.0f} s")
+
+
+class Launcher:
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        self.children: dict[str, subprocess.Popen] = {}
+        self.logs = self.out / "logs"
+
+    def spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+        log = open(self.logs / f"{name}.log", "w")
+        proc = subprocess.Popen([sys.executable, "-m", "fewhug.cli", *args], stdout=log, stderr=subprocess.STDOUT,
+                                preexec_fn=_die_with_parent)
+        self.children[name] = proc
+        return proc
+
+    def stop_all(self, grace: float = 5.0) -> None:
+        for proc in self.children.values():
+            if proc.poll() is None:
+                proc.terminate()
+        end = time.monotonic() + grace
+        for proc in self.children.values():
+            try:
+                proc.wait(timeout=max(end - time.monotonic(), 0.01))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def run(self) -> dict:
+        cfg = self.cfg
+        self.logs.mkdir(parents=True, exist_ok=True)
+        config_path = self.out / "run_config.json"
+        config_path.write_text(json.dumps(to_dict(cfg), indent=2))
+        common = ["--config", str(config_path)]
+        host, port = _endpoint_host_port(cfg.bus.connect)
+
+        def on_signal(signum, frame):
+            raise KeyboardInterrupt
+
+        previous = signal.signal(signal.SIGTERM, on_signal)
+        try:
+            router = self.spawn("router", ["router", "--listen", cfg.bus.connect, *common])
+            _wait_for_port(host, port, 15.0, router)
+            if cfg.bus.record:
+                self.spawn("recorder", ["record", *common, "--dir", str(self.out / "mcap")])
+            learner = self.spawn("learner", ["learner", *common])
+            self.spawn("selector", ["selector", "serve", *common])
+            if cfg.method == "fewhug":
+                self.spawn("labeller", ["labeller", *common, "--id", "synthetic-0"])
+            for i in range(cfg.bus.actors):
+                self.spawn(f"actor-{i}", ["actor", *common, "--id", f"actor-{i}", "--index", str(i)])
+            self._watch(learner)
+        finally:
+            self.stop_all()
+            signal.signal(signal.SIGTERM, previous)
+        summary_path = self.out / "summary.json"
+        if learner.returncode != 0 or not summary_path.exists():
+            raise RuntimeError(f"the learner failed (exit {learner.returncode}); see {self.logs / 'learner.log'}")
+        return json.loads(summary_path.read_text())
+
+    def _watch(self, learner: subprocess.Popen) -> None:
+        """Live progress from the learner's metrics until it exits; a dead helper stops the run."""
+        metrics = self.out / "metrics.jsonl"
+        bar = tqdm(total=self.cfg.budget_steps, unit="step", disable=not self.cfg.progress, dynamic_ncols=True,
+                   desc=f"run {self.cfg.env}/{self.cfg.method} x{self.cfg.bus.actors}", mininterval=1.0)
+        seen = 0
+        while learner.poll() is None:
+            for name, proc in self.children.items():
+                if name != "learner" and proc.poll() not in (None, 0):
+                    raise RuntimeError(f"{name} exited with code {proc.returncode}; see {self.logs / (name + '.log')}")
+            if metrics.exists():
+                lines = metrics.read_text().splitlines()
+                if len(lines) > seen:
+                    row = json.loads(lines[-1])
+                    bar.update(row["env_steps"] - bar.n)
+                    bar.set_postfix_str(f"success {row['success_rate']:.2f} labels {row['labels_used']} "
+                                        f"policy v{row['policy_version']} selector v{row['selector_version']} "
+                                        f"lag {row.get('mean_policy_lag', 0)} {row['steps_per_s']:.0f} steps/s")
+                    seen = len(lines)
+            time.sleep(0.5)
+        bar.close()

@@ -1,0 +1,116 @@
+"""``fewhug record``: all of a run's bus traffic to rotating MCAP files.
+
+The Zenoh callback only appends (key, bytes, time) to a bounded ring; a writer
+thread drains it, so a slow disk never slows a publisher (a full ring drops the
+oldest message and counts it). Messages keep their msgpack payload as is
+(message encoding ``msgpack``), one channel per key. Each file is flushed at least
+every second and rotated by size; on start, footer-less files left by a crash are
+recovered by re-writing every complete record into a valid file.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from pathlib import Path
+
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from prometheus_client import Counter
+
+from fewhug.bus.session import Bus
+
+log = logging.getLogger("fewhug.recorder")
+RECORDED = Counter("fewhug_recorder_messages_total", "Messages written to MCAP")
+LOST = Counter("fewhug_recorder_lost_total", "Messages dropped because the ring was full")
+
+
+def recover(path: Path) -> Path | None:
+    """Rewrite the complete records of a crashed (footer-less) file; returns the new file or None."""
+    from mcap.records import Channel, Message, Schema
+
+    out = path.with_suffix(".recovered.mcap")
+    count = 0
+    with open(path, "rb") as f, open(out, "wb") as g:
+        writer = Writer(g, compression=CompressionType.NONE)
+        writer.start(profile="fewhug", library="fewhug-recorder")
+        channels: dict[int, int] = {}
+        try:
+            for record in StreamReader(f, skip_magic=False).records:
+                if isinstance(record, Channel) and record.id not in channels:
+                    channels[record.id] = writer.register_channel(record.topic, record.message_encoding, 0)
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    writer.add_message(channels[record.channel_id], record.log_time, record.data, record.publish_time)
+                    count += 1
+                elif isinstance(record, Schema):
+                    pass
+        except Exception as e:  # the torn tail of the file
+            log.info("recovered %d messages from %s (%s)", count, path, type(e).__name__)
+        writer.finish()
+    path.rename(path.with_suffix(".crashed"))
+    return out
+
+
+def is_complete(path: Path) -> bool:
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        if f.tell() < 8:
+            return False
+        f.seek(-8, 2)
+        return f.read(8) == b"\x89MCAP0\r\n"
+
+
+class Recorder:
+    def __init__(self, bus: Bus, directory: Path, ring_size: int = 100_000, rotate_bytes: int = 256 * 2**20):
+        self.bus, self.dir = bus, Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for old in sorted(self.dir.glob("*.mcap")):
+            if not old.name.endswith(".recovered.mcap") and not is_complete(old):
+                recover(old)
+        self.ring: collections.deque = collections.deque(maxlen=ring_size)
+        self.rotate_bytes = rotate_bytes
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._write_loop, daemon=True)
+
+    def on_sample(self, sample) -> None:
+        if len(self.ring) == self.ring.maxlen:
+            LOST.inc()
+        self.ring.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    def start(self) -> None:
+        self.bus._entities.append(self.bus.session.declare_subscriber(self.bus.keys.everything, self.on_sample))
+        self.thread.start()
+
+    def _open(self):
+        path = self.dir / f"fewhug-{time.strftime('%Y%m%d-%H%M%S')}-{time.time_ns() % 10**6:06d}.mcap"
+        f = open(path, "wb")
+        writer = Writer(f, use_chunking=False, compression=CompressionType.NONE)
+        writer.start(profile="fewhug", library="fewhug-recorder")
+        return f, writer, {}
+
+    def _write_loop(self) -> None:
+        f, writer, channels = self._open()
+        last_flush = time.monotonic()
+        while not self.stop.is_set() or self.ring:
+            while self.ring:
+                key, data, t = self.ring.popleft()
+                if key not in channels:
+                    channels[key] = writer.register_channel(key, "msgpack", 0)
+                writer.add_message(channels[key], t, data, t)
+                RECORDED.inc()
+            if time.monotonic() - last_flush >= 0.5:
+                f.flush()
+                last_flush = time.monotonic()
+                if f.tell() > self.rotate_bytes:
+                    writer.finish()
+                    f.close()
+                    f, writer, channels = self._open()
+            time.sleep(0.01)
+        writer.finish()
+        f.close()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=10)

@@ -1,0 +1,57 @@
+"""``fewhug labeller``: a synthetic annotator on the bus.
+
+Answers label requests with a SyntheticLabeller profile and publishes each answer,
+sequence-numbered, under its own labeller id. Many can run at once and join or
+leave at any time; the selector never waits for them. The web gateway publishes
+the same LabelAnswer messages on the same keys.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+
+import numpy as np
+
+from fewhug.bus import metrics
+from fewhug.bus.codec import LabelAnswer, LabelRequest
+from fewhug.bus.session import bus_from_config
+from fewhug.config import TrainConfig
+from labeller_gateway.synthetic import SyntheticLabeller
+
+
+def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event | None = None,
+                 max_answers: int | None = None) -> int:
+    """Answer until stopped (or ``max_answers``); returns how many answers were published."""
+    from fewhug.train import make_env
+
+    task = make_env(cfg).unwrapped
+    first_obs, _ = make_env(cfg).reset(seed=cfg.seed)
+    labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance,
+                                 np.random.default_rng(hash(labeller_id) % 2**32),
+                                 default_wrong_goal=first_obs["achieved_goal"], labeller_id=labeller_id)
+    requests: collections.deque[LabelRequest] = collections.deque()
+    bus = bus_from_config(cfg.bus)
+    keys = bus.keys
+    bus.subscribe(keys.all_label_requests, lambda key, msg: requests.append(msg) if isinstance(msg, LabelRequest)
+                  else None)
+    bus.declare_alive("labeller", labeller_id, metrics.serve_metrics())
+    seq = 0
+    try:
+        while not (stop_event and stop_event.is_set()) and (max_answers is None or seq < max_answers):
+            metrics.HEARTBEAT.set(time.time())
+            if not requests:
+                time.sleep(0.005)
+                continue
+            req = requests.popleft()
+            answer = labeller.answer(req.state_a, req.state_b, req.goal)  # a is shown on the left
+            if answer is None:
+                continue  # silent: the question goes unanswered
+            bus.publish(keys.label_answer(labeller_id), LabelAnswer(
+                question_id=req.question_id, labeller_id=labeller_id, seq=seq, answer=answer, left_is_a=True,
+                goal=req.goal, state_a=req.state_a, state_b=req.state_b), block=True)
+            seq += 1
+        return seq
+    finally:
+        bus.close()

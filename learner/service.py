@@ -1,0 +1,146 @@
+"""The learner process: GCSL on trajectories from the bus; publishes weights; evaluates.
+
+Wraps the same pieces as ``fewhug train`` (GCSLLearner, TrajectoryBuffer, RunReport).
+Trains at the configured replay ratio on the env steps it *received*; publishes its
+backlog so actors pause rather than outrun it (which would silently lower the ratio).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+
+import numpy as np
+import torch
+
+from fewhug.bus import metrics
+from fewhug.bus.codec import (LearnerStatus, PolicyWeights, SelectorSnapshot, TrajectoryMsg, numpy_to_state_dict,
+                              state_dict_to_numpy, trajectory_from_msg)
+from fewhug.bus.session import Deduplicator, bus_from_config
+from fewhug.config import TrainConfig
+from fewhug.nets import pick_device
+from fewhug.reporting import RunReport
+from learner.gcsl import GCSLLearner
+from learner.policy import GoalConditionedPolicy
+from learner.replay import TrajectoryBuffer
+from selector.model import GoalSelectorNet
+
+log = logging.getLogger("fewhug.learner")
+
+
+def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> dict:
+    from fewhug.train import make_env  # the one place envs are built from a config
+
+    torch.set_num_threads(1)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    device = pick_device(cfg.device)
+    env = make_env(cfg)
+    task = env.unwrapped
+    first_obs, _ = env.reset(seed=cfg.seed)
+    goal = first_obs["desired_goal"].copy()
+    obs_dim, goal_dim = first_obs["observation"].shape[-1], first_obs["achieved_goal"].shape[-1]
+    policy = GoalConditionedPolicy(obs_dim, goal_dim, env.action_space, cfg.policy.net).to(device)
+    learner = GCSLLearner(policy, cfg.policy, seed=cfg.seed)
+    buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
+    report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device)
+    metrics_port = metrics.serve_metrics()
+
+    inbox: collections.deque[TrajectoryMsg] = collections.deque()
+    dedup = Deduplicator("trajectory")
+    latest_selector: dict = {"version": 0, "labels_used": 0, "weights": None}
+    weights_lock = threading.Lock()
+    published = {"msg": PolicyWeights(version=0, weights=state_dict_to_numpy(policy.state_dict()))}
+
+    def on_trajectory(key: str, msg) -> None:
+        if isinstance(msg, TrajectoryMsg) and dedup.first_time(msg.actor_id, msg.seq):
+            inbox.append(msg)
+
+    def on_snapshot(key: str, msg) -> None:
+        if isinstance(msg, SelectorSnapshot) and msg.version >= latest_selector["version"]:
+            latest_selector.update(version=msg.version, labels_used=msg.labels_used, weights=msg.weights)
+
+    def latest_weights(_request):
+        with weights_lock:
+            return published["msg"]
+
+    bus = bus_from_config(cfg.bus)
+    keys = bus.keys
+    bus.subscribe(keys.all_trajectories, on_trajectory)
+    bus.subscribe(keys.all_selector_snapshots, on_snapshot)
+    bus.queryable(keys.policy_latest, latest_weights)
+    bus.declare_alive("learner", "learner", metrics_port)
+
+    env_steps = episodes = 0
+    frontier = float("inf")
+    next_eval = cfg.eval_every_steps
+    last_publish = 0.0
+    stop = False
+    lags = collections.deque(maxlen=200)
+
+    def publish(stop_flag: bool) -> None:
+        msg = PolicyWeights(version=learner.version, weights=state_dict_to_numpy(policy.state_dict()),
+                            samples_trained=learner.samples_trained)
+        with weights_lock:
+            published["msg"] = msg
+        bus.publish(keys.policy, msg)
+        backlog = int(learner.sample_credit / max(cfg.policy.replay_ratio, 1e-9))
+        bus.publish(keys.learner_status, LearnerStatus(
+            policy_version=learner.version, env_steps=env_steps, episodes=episodes, backlog_steps=backlog,
+            success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0, stop=stop_flag), block=stop_flag)
+        metrics.POLICY_VERSION.set(learner.version)
+
+    try:
+        while not stop and not (stop_event and stop_event.is_set()):
+            metrics.HEARTBEAT.set(time.time())
+            # 1. Take in what the actors sent.
+            while inbox and env_steps < cfg.budget_steps:
+                traj = trajectory_from_msg(inbox.popleft())
+                buffer.add(traj)
+                learner.earn(traj.env_steps)
+                env_steps += traj.env_steps
+                episodes += 1
+                lags.append(learner.version - traj.policy_version)
+                metrics.ENV_STEPS.inc(traj.env_steps)
+                metrics.EPISODES.inc()
+                frontier = min(frontier, float(task.oracle_distance(traj.achieved_goals, goal).min()))
+            # 2. Train a slice at the replay ratio (small slices keep the loop responsive).
+            trained = learner.train(buffer, max_steps=25)
+            if not trained and not inbox:
+                time.sleep(0.002)
+            now = time.perf_counter()
+            if now - last_publish >= cfg.bus.weights_every_s:
+                publish(False)
+                last_publish = now
+            # 3. Evaluate every eval_every_steps received steps.
+            if env_steps >= next_eval or env_steps >= cfg.budget_steps:
+                next_eval += cfg.eval_every_steps
+                stop = report.evaluate(policy, {
+                    "env_steps": env_steps, "episodes": episodes, "labels_used": latest_selector["labels_used"],
+                    "frontier_distance": frontier, "policy_version": learner.version,
+                    "selector_version": latest_selector["version"], "grad_samples": learner.samples_trained,
+                    "mean_policy_lag": round(float(np.mean(lags)), 1) if lags else 0.0})
+                stop = stop or env_steps >= cfg.budget_steps
+                report.checkpoint({"learner": learner.state_dict()})
+                metrics.SUCCESS_RATE.set(report.rows[-1]["success_rate"])
+                print(f"[learner] env steps {env_steps} {report.progress_text()}", flush=True)
+        publish(True)  # tells actors to stop
+        # 4. Summary and plots, with the latest selector version for the heatmap.
+        selector_distance = None
+        if latest_selector["weights"] is not None:
+            net = GoalSelectorNet(goal_dim, cfg.selector.net)
+            net.load_state_dict(numpy_to_state_dict(latest_selector["weights"]))
+
+            def selector_distance(states, g):
+                with torch.no_grad():
+                    s = torch.as_tensor(states, dtype=torch.float32)
+                    return net(s, torch.as_tensor(np.broadcast_to(g, states.shape).copy(), dtype=torch.float32)).numpy()
+        visited = buffer.sample_states(3000, rng) if len(buffer) else None
+        return report.finish({"env_steps": env_steps, "episodes": episodes,
+                              "labels_used": latest_selector["labels_used"]}, task, goal, visited, selector_distance,
+                             latest_selector["version"], extra={"actors": cfg.bus.actors,
+                                                               "envs_per_actor": cfg.bus.envs_per_actor})
+    finally:
+        bus.close()

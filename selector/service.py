@@ -1,0 +1,195 @@
+"""The selector process: learns f from labels on the bus, serves breadcrumbs, asks questions.
+
+Wraps the same pieces as ``fewhug train`` (GoalSelector, the samplers, choose_pairs).
+Training runs in this process's main loop; breadcrumbs are served from a separate
+copy of the *active* version, so a training round never blocks an actor and a
+hot swap (promote / pin / rollback) is one pointer change under a lock.
+"""
+
+from __future__ import annotations
+
+import collections
+import copy
+import logging
+import threading
+import time
+import uuid
+
+import numpy as np
+import torch
+
+from fewhug.bus import metrics
+from fewhug.bus.codec import (BreadcrumbReply, BreadcrumbRequest, LabelAnswer, LabelRequest, SelectorControl,
+                              SelectorSnapshot, SelectorVersions, TrajectoryMsg, state_dict_to_numpy, trajectory_from_msg)
+from fewhug.bus.session import Deduplicator, bus_from_config
+from fewhug.config import TrainConfig
+from fewhug.nets import pick_device
+from fewhug.types import Comparison
+from learner.replay import TrajectoryBuffer
+from selector.breadcrumbs import SelectorSampler
+from selector.model import GoalSelector
+from selector.queries import choose_pairs
+
+log = logging.getLogger("fewhug.selector")
+KEEP_VERSIONS = 50
+
+
+class VersionStore:
+    """Immutable selector versions and which one actors are served (latest unless pinned)."""
+
+    def __init__(self, selector: GoalSelector):
+        self.template = selector.net
+        self.nets: dict[int, torch.nn.Module] = {}
+        self.active: int = 0
+        self.pinned = False
+        self.history: list[int] = []
+        self.lock = threading.Lock()
+        self.add(selector.version, selector.net.state_dict())
+
+    def add(self, version: int, state_dict) -> None:
+        net = copy.deepcopy(self.template)
+        net.load_state_dict(state_dict)
+        net.eval()
+        with self.lock:
+            self.nets[version] = net
+            for old in sorted(self.nets)[:-KEEP_VERSIONS]:
+                if old != self.active:
+                    del self.nets[old]
+            if not self.pinned:
+                self._activate(version)
+
+    def _activate(self, version: int) -> None:
+        if version != self.active:
+            self.history.append(self.active)
+        self.active = version
+        metrics.SELECTOR_VERSION.set(version)
+
+    def control(self, msg: SelectorControl) -> None:
+        with self.lock:
+            if msg.action in ("pin", "promote") and msg.version in self.nets:
+                self.pinned = msg.action == "pin"
+                self._activate(msg.version)
+            elif msg.action == "rollback" and self.history:
+                self.pinned = True
+                self.active = self.history.pop()
+                metrics.SELECTOR_VERSION.set(self.active)
+            elif msg.action == "latest":
+                self.pinned = False
+                self._activate(max(self.nets))
+            else:
+                log.warning("ignored selector control %s (versions held: %s)", msg, sorted(self.nets))
+
+    def describe(self, _request=None) -> SelectorVersions:
+        with self.lock:
+            return SelectorVersions(versions=sorted(self.nets), active=self.active, pinned=self.pinned)
+
+    def serving(self) -> tuple[int, torch.nn.Module]:
+        with self.lock:
+            return self.active, self.nets[self.active]
+
+
+def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
+    from fewhug.train import make_env, make_sampler
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(cfg.seed + 7)
+    device = pick_device(cfg.device)
+    env = make_env(cfg)
+    task = env.unwrapped
+    first_obs, _ = env.reset(seed=cfg.seed)
+    goal_dim = first_obs["achieved_goal"].shape[-1]
+    selector = GoalSelector(goal_dim, cfg.selector, device, seed=cfg.seed)
+    versions = VersionStore(selector)
+    frontier = TrajectoryBuffer(max(cfg.selector.candidate_trajectories, cfg.queries.last_trajectories))
+    frontier_lock = threading.Lock()
+    answers: collections.deque[LabelAnswer] = collections.deque()
+    traj_dedup, label_dedup = Deduplicator("trajectory"), Deduplicator("label_answer")
+    answered: set[str] = set()  # the first answer to a question is used; later ones are only counted
+    episodes = {"n": 0, "asked_at": 0}
+    labels_used = 0
+    metrics_port = metrics.serve_metrics()
+
+    def on_trajectory(key, msg) -> None:
+        if isinstance(msg, TrajectoryMsg) and traj_dedup.first_time(msg.actor_id, msg.seq):
+            with frontier_lock:
+                frontier.add(trajectory_from_msg(msg))
+                episodes["n"] += 1
+
+    def on_answer(key, msg) -> None:
+        if isinstance(msg, LabelAnswer) and label_dedup.first_time(msg.labeller_id, msg.seq):
+            metrics.LABELS_RECEIVED.labels(msg.labeller_id).inc()
+            if msg.question_id not in answered:
+                answered.add(msg.question_id)
+                answers.append(msg)
+
+    def serve_breadcrumb(request) -> BreadcrumbReply:
+        version, net = versions.serving()
+        if not isinstance(request, BreadcrumbRequest):
+            raise ValueError("expected a breadcrumb_request")
+        with frontier_lock:
+            candidates = _candidates(frontier, cfg, rng)
+        if len(candidates) == 0:
+            return BreadcrumbReply(breadcrumb=None, selector_version=version)
+        sampler = make_sampler(cfg, selector, task)
+        if isinstance(sampler, SelectorSampler):
+            sampler = SelectorSampler(lambda s, g: _distance(net, s, g), cfg.selector.temperature)
+        idx = sampler.choose(candidates, request.goal, np.random.default_rng())
+        return BreadcrumbReply(breadcrumb=None if idx is None else candidates[idx], selector_version=version)
+
+    bus = bus_from_config(cfg.bus)
+    keys = bus.keys
+    bus.subscribe(keys.all_trajectories, on_trajectory)
+    bus.subscribe(keys.all_label_answers, on_answer)
+    bus.subscribe(keys.selector_control, lambda key, msg: versions.control(msg) if isinstance(msg, SelectorControl)
+                  else None)
+    bus.queryable(keys.breadcrumb, serve_breadcrumb)
+    bus.queryable(keys.selector_versions, versions.describe)
+    bus.declare_alive("selector", "selector", metrics_port)
+    goal = first_obs["desired_goal"].copy()
+    try:
+        while not (stop_event and stop_event.is_set()):
+            metrics.HEARTBEAT.set(time.time())
+            frozen = cfg.selector.freeze_after_labels is not None and labels_used >= cfg.selector.freeze_after_labels
+            # Ask questions every N episodes (fewhug only: the other methods use no labels).
+            if cfg.method == "fewhug" and not frozen and episodes["n"] - episodes["asked_at"] >= cfg.queries.every_episodes:
+                episodes["asked_at"] = episodes["n"]
+                with frontier_lock:
+                    pairs = choose_pairs(frontier, cfg.queries, rng)
+                for a, b in pairs:
+                    qid = uuid.uuid4().hex[:12]
+                    bus.publish(keys.label_request(qid), LabelRequest(
+                        question_id=qid, env=cfg.env, goal=goal, state_a=a, state_b=b,
+                        selector_version=selector.version, env_kwargs=cfg.env_kwargs), block=True)
+            # Train on whatever answers arrived; each round is a new version.
+            new = 0
+            while answers and not frozen:
+                m = answers.popleft()
+                left, right = (m.state_a, m.state_b) if m.left_is_a else (m.state_b, m.state_a)
+                selector.labels.add(Comparison(left, right, m.goal, m.answer, m.labeller_id))
+                labels_used += 1
+                new += 1
+            if new and selector.train_round():
+                versions.add(selector.version, selector.net.state_dict())
+                bus.publish(keys.selector_snapshot(selector.version), SelectorSnapshot(
+                    version=selector.version, weights=state_dict_to_numpy(selector.net.state_dict()),
+                    labels_used=labels_used), block=True)
+                metrics.LABELS_USED.set(labels_used)
+            elif not new:
+                time.sleep(0.01)
+    finally:
+        bus.close()
+
+
+def _candidates(buffer: TrajectoryBuffer, cfg: TrainConfig, rng) -> np.ndarray:
+    from fewhug.train import breadcrumb_candidates
+
+    if len(buffer) == 0:
+        return np.zeros((0, 0), np.float32)
+    return breadcrumb_candidates(buffer, cfg.selector, rng)
+
+
+@torch.no_grad()
+def _distance(net: torch.nn.Module, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    s = torch.as_tensor(np.asarray(states, dtype=np.float32))
+    g = torch.as_tensor(np.ascontiguousarray(np.broadcast_to(goal, states.shape), dtype=np.float32))
+    return net(s, g).numpy()
