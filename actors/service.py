@@ -44,7 +44,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
                                    env.action_space, cfg.policy.net)
     T = env.spec.max_episode_steps
     metrics_port = metrics.serve_metrics()
-    state = {"weights": None, "status": None}
+    state = {"weights": None, "status": None, "unseen_steps": 0}
     lock = threading.Lock()
 
     def on_weights(key, msg) -> None:
@@ -57,6 +57,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
         if isinstance(msg, LearnerStatus):
             with lock:
                 state["status"] = msg
+                state["unseen_steps"] = 0  # the learner's backlog now includes what we sent
 
     bus = bus_from_config(cfg.bus)
     keys = bus.keys
@@ -87,11 +88,14 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
         while not (stop_event and stop_event.is_set()):
             metrics.HEARTBEAT.set(time.time())
             with lock:
-                weights, status = state["weights"], state["status"]
+                weights, status, unseen = state["weights"], state["status"], state["unseen_steps"]
             if status is not None and status.stop:
                 break
-            if status is not None and status.backlog_steps > cfg.bus.max_backlog_steps:
-                time.sleep(0.002)  # the learner is behind its replay ratio: wait rather than outrun it
+            # Wait rather than outrun the learner (that would silently lower its replay ratio):
+            # its last reported backlog plus what we sent since, counted for every actor.
+            backlog = (status.backlog_steps if status is not None else 0) + unseen * cfg.bus.actors
+            if backlog > cfg.bus.max_backlog_steps:
+                time.sleep(0.002)
                 continue
             if weights is not None and weights.version != policy_version:
                 policy.load_state_dict(numpy_to_state_dict(weights.weights))
@@ -110,6 +114,8 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
                 bus.publish(keys.trajectory(actor_id), trajectory_to_msg(traj, actor_id, seq), block=True)
                 seq += 1
                 steps += traj.env_steps
+                with lock:
+                    state["unseen_steps"] += traj.env_steps
                 metrics.ENV_STEPS.inc(traj.env_steps)
                 metrics.EPISODES.inc()
             episodes += k

@@ -76,21 +76,24 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     env_steps = episodes = 0
     frontier = float("inf")
     next_eval = cfg.eval_every_steps
-    last_publish = 0.0
+    last_publish = last_status = 0.0
     stop = False
     lags = collections.deque(maxlen=200)
 
-    def publish(stop_flag: bool) -> None:
+    def publish_weights() -> None:
         msg = PolicyWeights(version=learner.version, weights=state_dict_to_numpy(policy.state_dict()),
                             samples_trained=learner.samples_trained)
         with weights_lock:
             published["msg"] = msg
         bus.publish(keys.policy, msg)
+        metrics.POLICY_VERSION.set(learner.version)
+
+    def publish_status(stop_flag: bool) -> None:
+        """Small and frequent: actors pause on the backlog, so it must be fresh."""
         backlog = int(learner.sample_credit / max(cfg.policy.replay_ratio, 1e-9))
         bus.publish(keys.learner_status, LearnerStatus(
             policy_version=learner.version, env_steps=env_steps, episodes=episodes, backlog_steps=backlog,
             success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0, stop=stop_flag), block=stop_flag)
-        metrics.POLICY_VERSION.set(learner.version)
 
     try:
         while not stop and not (stop_event and stop_event.is_set()):
@@ -112,8 +115,11 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                 time.sleep(0.002)
             now = time.perf_counter()
             if now - last_publish >= cfg.bus.weights_every_s:
-                publish(False)
+                publish_weights()
                 last_publish = now
+            if now - last_status >= 0.01:
+                publish_status(env_steps >= cfg.budget_steps)  # at the budget, actors stop at once
+                last_status = now
             # 3. Evaluate every eval_every_steps received steps.
             if env_steps >= next_eval or env_steps >= cfg.budget_steps:
                 next_eval += cfg.eval_every_steps
@@ -126,7 +132,8 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                 report.checkpoint({"learner": learner.state_dict()})
                 metrics.SUCCESS_RATE.set(report.rows[-1]["success_rate"])
                 print(f"[learner] env steps {env_steps} {report.progress_text()}", flush=True)
-        publish(True)  # tells actors to stop
+        publish_weights()
+        publish_status(True)  # tells actors to stop
         # 4. Summary and plots, with the latest selector version for the heatmap.
         selector_distance = None
         if latest_selector["weights"] is not None:

@@ -1,0 +1,130 @@
+"""The distributed runner end to end: real processes, a real router on a free port."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+from mcap.reader import make_reader
+
+from fewhug.bus.codec import SelectorControl, decode
+from fewhug.config import NetworkConfig, SelectorConfig
+from selector.model import GoalSelector
+from selector.service import VersionStore
+
+SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64"]
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is dead for our purposes
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def wait_until(cond, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_fewhug_run_trains_records_and_leaves_no_process(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "2", "--seed", "0",
+           "--budget-steps", "3000", "--full-budget", "--eval-every-steps", "1500", "--out", str(out),
+           "--bus.connect", free_endpoint(), "--no-progress", *SMALL]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["env_steps"] >= 3000 and summary["actors"] == 2 and summary["labels_used"] > 0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["policy_version"] > 0 and rows[-1]["selector_version"] > 0
+    pids = json.loads((out / "pids.json").read_text())
+    assert set(pids) >= {"router", "learner", "selector", "actor-0", "actor-1", "labeller", "recorder"}
+    assert not [n for n, pid in pids.items() if alive(pid)]
+    # every bus message type of the run is in the recording, and decodes
+    types = {}
+    for path in (out / "mcap").glob("*.mcap"):
+        with open(path, "rb") as f:
+            for _schema, channel, message in make_reader(f).iter_messages():
+                assert channel.message_encoding == "msgpack"
+                t = decode(message.data).TYPE
+                types[t] = types.get(t, 0) + 1
+    assert {"trajectory", "policy_weights", "label_request", "label_answer", "selector_snapshot"} <= set(types)
+    # the learner used every trajectory up to its budget; actors stop once told, so few more were sent
+    assert summary["episodes"] <= types["trajectory"] <= 1.5 * summary["episodes"] + 10, (types, summary)
+
+
+def test_killing_the_launcher_takes_every_child_down(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "fewhug.cli", "run", "--actors", "1", "--budget-steps", "10000000",
+           "--out", str(out), "--bus.connect", free_endpoint(), "--no-progress", *SMALL]
+    launcher = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        pids_file = out / "pids.json"
+        assert wait_until(lambda: pids_file.exists() and "actor-0" in json.loads(pids_file.read_text()), 60)
+        assert wait_until(lambda: (out / "logs" / "learner.log").exists(), 30)
+        pids = json.loads(pids_file.read_text())
+        launcher.send_signal(signal.SIGKILL)
+        launcher.wait()
+        assert wait_until(lambda: not any(alive(p) for p in pids.values()), 30), {
+            n: p for n, p in pids.items() if alive(p)}
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+
+
+def test_hot_swap_never_fails_a_breadcrumb_request():
+    sel = GoalSelector(2, SelectorConfig(net=NetworkConfig(hidden_sizes=(8,))), torch.device("cpu"))
+    store = VersionStore(sel)
+    for v in range(1, 6):
+        sel.version = v
+        store.add(v, sel.net.state_dict())
+    assert store.serving()[0] == 5
+    failures, served = [], []
+    stop = threading.Event()
+
+    def serve():
+        while not stop.is_set():
+            try:
+                version, net = store.serving()
+                with torch.no_grad():
+                    net(torch.zeros(4, 2), torch.zeros(4, 2))
+                served.append(version)
+            except Exception as e:  # noqa: BLE001 - any failure is what we count
+                failures.append(e)
+
+    t = threading.Thread(target=serve)
+    t.start()
+    for action, version in [("pin", 2), ("promote", 4), ("rollback", None), ("latest", None), ("pin", 1)] * 40:
+        store.control(SelectorControl(action, version))
+    stop.set()
+    t.join()
+    assert not failures and len(served) > 0
+    assert store.describe().active == 1 and store.describe().pinned
+    store.control(SelectorControl("rollback"))
+    assert store.serving()[0] == 5  # back to what was active before pinning 1 (latest)
+    store.control(SelectorControl("pin", 99))  # unknown version: ignored, nothing breaks
+    assert store.serving()[0] == 5
+    assert np.isfinite(served).all()
