@@ -111,9 +111,31 @@ class Launcher:
             raise RuntimeError(f"the learner failed (exit {learner.returncode}); see {self.logs / 'learner.log'}")
         return json.loads(summary_path.read_text())
 
+    def write_scrape_targets(self, bus) -> None:
+        """Prometheus file_sd targets from the liveliness tokens (every process advertises its port)."""
+        groups: dict[str, list[str]] = {}
+        for role, ident, port in bus.alive(timeout=0.5):
+            if port:
+                groups.setdefault(role, []).append(f"127.0.0.1:{port}")
+        targets = [{"targets": sorted(t), "labels": {"role": role, "run": self.cfg.bus.run_id}}
+                   for role, t in sorted(groups.items())]
+        tmp = self.out / "prometheus_targets.json.tmp"
+        tmp.write_text(json.dumps(targets, indent=2))
+        tmp.replace(self.out / "prometheus_targets.json")
+
     def _watch(self, learner: subprocess.Popen) -> None:
         """Live progress from the learner's metrics until it exits; a dead helper stops the run."""
+        from fewhug.bus.session import bus_from_config
+
+        bus = bus_from_config(self.cfg.bus)
+        try:
+            self._watch_loop(learner, bus)
+        finally:
+            bus.close()
+
+    def _watch_loop(self, learner: subprocess.Popen, bus) -> None:
         metrics = self.out / "metrics.jsonl"
+        last_targets = 0.0
         bar = tqdm(total=self.cfg.budget_steps, unit="step", disable=not self.cfg.progress, dynamic_ncols=True,
                    desc=f"run {self.cfg.env}/{self.cfg.method} x{self.cfg.bus.actors}", mininterval=1.0)
         seen = 0
@@ -130,5 +152,8 @@ class Launcher:
                                         f"policy v{row['policy_version']} selector v{row['selector_version']} "
                                         f"lag {row.get('mean_policy_lag', 0)} {row['steps_per_s']:.0f} steps/s")
                     seen = len(lines)
+            if time.monotonic() - last_targets > 2.0:
+                self.write_scrape_targets(bus)
+                last_targets = time.monotonic()
             time.sleep(0.5)
         bar.close()

@@ -131,6 +131,8 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                 stop = stop or env_steps >= cfg.budget_steps
                 report.checkpoint({"learner": learner.state_dict()})
                 metrics.SUCCESS_RATE.set(report.rows[-1]["success_rate"])
+                metrics.STEPS_PER_SECOND.set(report.rows[-1]["steps_per_s"])
+                metrics.TRAIN_SAMPLES_PER_SECOND.set(report.rows[-1]["grad_samples_per_s"])
                 print(f"[learner] env steps {env_steps} {report.progress_text()}", flush=True)
         publish_weights()
         publish_status(True)  # tells actors to stop

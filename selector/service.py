@@ -146,9 +146,15 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     bus.queryable(keys.selector_versions, versions.describe)
     bus.declare_alive("selector", "selector", metrics_port)
     goal = first_obs["desired_goal"].copy()
+    last_census = 0.0
     try:
         while not (stop_event and stop_event.is_set()):
             metrics.HEARTBEAT.set(time.time())
+            if time.monotonic() - last_census > 2.0:  # alive processes by role, from liveliness
+                roles = collections.Counter(role for role, _, _ in bus.alive(timeout=0.2))
+                for role in ("learner", "selector", "actor", "labeller", "gateway", "recorder"):
+                    metrics.ALIVE.labels(role).set(roles.get(role, 0))
+                last_census = time.monotonic()
             frozen = cfg.selector.freeze_after_labels is not None and labels_used >= cfg.selector.freeze_after_labels
             # Ask questions every N episodes (fewhug only: the other methods use no labels).
             if cfg.method == "fewhug" and not frozen and episodes["n"] - episodes["asked_at"] >= cfg.queries.every_episodes:

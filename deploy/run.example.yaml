@@ -1,0 +1,12 @@
+# /etc/fewhug/run.yaml: one file, read by every FewHug process of a run.
+env: four_rooms
+method: fewhug
+seed: 0
+budget_steps: 100000
+out: /var/lib/fewhug/runs/four_rooms
+bus:
+  connect: tcp/router.example.org:7447   # every process connects here
+  run_id: four-rooms-0
+  actors: 2                              # used by `fewhug run` only
+  envs_per_actor: 4
+  # zenoh_config: /etc/fewhug/zenoh-client-tls.json5
