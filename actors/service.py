@@ -18,8 +18,14 @@ import torch
 
 from actors.rollout import ExplorationActor, run_lockstep
 from fewhug.bus import metrics
-from fewhug.bus.codec import (BreadcrumbReply, BreadcrumbRequest, LearnerStatus, PolicyWeights, numpy_to_state_dict,
-                              trajectory_to_msg)
+from fewhug.bus.codec import (
+    BreadcrumbReply,
+    BreadcrumbRequest,
+    LearnerStatus,
+    PolicyWeights,
+    numpy_to_state_dict,
+    trajectory_to_msg,
+)
 from fewhug.bus.session import bus_from_config
 from fewhug.config import TrainConfig
 from learner.policy import GoalConditionedPolicy

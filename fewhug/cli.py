@@ -201,7 +201,7 @@ def cmd_record(argv):
 
         stop = _stop_event()
         bus = bus_from_config(cfg.bus)
-        rec = Recorder(bus, Path(known.dir or Path(cfg.out) / "mcap"))
+        rec = Recorder(bus, Path(known.dir or Path(cfg.out) / "mcap"), weights_every_s=cfg.bus.record_weights_every_s)
         rec.start()
         stop.wait()
         rec.close()

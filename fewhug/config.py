@@ -192,7 +192,7 @@ class BusConfig:
     """Actor processes started by ``fewhug run``."""
     envs_per_actor: int = 1
     """Envs each actor steps in lockstep with one batched policy forward."""
-    weights_every_s: float = 0.25
+    weights_every_s: float = 0.5
     """The learner publishes policy weights at most this often."""
     max_backlog_steps: int = 300
     """Actors pause while the learner has more than this many collected steps not yet trained on."""
@@ -200,6 +200,8 @@ class BusConfig:
     """An actor falls back (last good breadcrumb, else the true goal) when the selector is slower."""
     record: bool = True
     """Record all bus traffic to OUT/mcap."""
+    record_weights_every_s: float = 10.0
+    """Policy weights are large (~0.4 MB at 4 Hz): the recorder keeps one every this many seconds (0 = all)."""
 
 
 @dataclass

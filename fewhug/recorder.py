@@ -4,7 +4,8 @@ The Zenoh callback only appends (key, bytes, time) to a bounded ring; a writer
 thread drains it, so a slow disk never slows a publisher (a full ring drops the
 oldest message and counts it). Messages keep their msgpack payload as is
 (message encoding ``msgpack``), one channel per key. Each file is flushed at least
-every second and rotated by size; on start, footer-less files left by a crash are
+every second and rotated by size; policy weights, the one big message, are
+decimated to one per ``bus.record_weights_every_s`` (counted); on start, footer-less files left by a crash are
 recovered by re-writing every complete record into a valid file.
 """
 
@@ -25,6 +26,7 @@ from fewhug.bus.session import Bus
 log = logging.getLogger("fewhug.recorder")
 RECORDED = Counter("fewhug_recorder_messages_total", "Messages written to MCAP")
 LOST = Counter("fewhug_recorder_lost_total", "Messages dropped because the ring was full")
+SKIPPED_WEIGHTS = Counter("fewhug_recorder_weights_skipped_total", "Policy weight messages not recorded (decimated)")
 
 
 def recover(path: Path) -> Path | None:
@@ -63,8 +65,11 @@ def is_complete(path: Path) -> bool:
 
 
 class Recorder:
-    def __init__(self, bus: Bus, directory: Path, ring_size: int = 100_000, rotate_bytes: int = 256 * 2**20):
+    def __init__(self, bus: Bus, directory: Path, ring_size: int = 100_000, rotate_bytes: int = 256 * 2**20,
+                 weights_every_s: float = 0.0):
         self.bus, self.dir = bus, Path(directory)
+        self.weights_every_s = weights_every_s
+        self._last_weights = -float("inf")
         self.dir.mkdir(parents=True, exist_ok=True)
         for old in sorted(self.dir.glob("*.mcap")):
             if not old.name.endswith(".recovered.mcap") and not is_complete(old):
@@ -75,9 +80,16 @@ class Recorder:
         self.thread = threading.Thread(target=self._write_loop, daemon=True)
 
     def on_sample(self, sample) -> None:
+        key = str(sample.key_expr)
+        if key == self.bus.keys.policy and self.weights_every_s > 0:
+            now = time.monotonic()
+            if now - self._last_weights < self.weights_every_s:
+                SKIPPED_WEIGHTS.inc()
+                return
+            self._last_weights = now
         if len(self.ring) == self.ring.maxlen:
             LOST.inc()
-        self.ring.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        self.ring.append((key, sample.payload.to_bytes(), time.time_ns()))
 
     def start(self) -> None:
         self.bus._entities.append(self.bus.session.declare_subscriber(self.bus.keys.everything, self.on_sample))

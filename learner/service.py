@@ -16,8 +16,15 @@ import numpy as np
 import torch
 
 from fewhug.bus import metrics
-from fewhug.bus.codec import (LearnerStatus, PolicyWeights, SelectorSnapshot, TrajectoryMsg, numpy_to_state_dict,
-                              state_dict_to_numpy, trajectory_from_msg)
+from fewhug.bus.codec import (
+    LearnerStatus,
+    PolicyWeights,
+    SelectorSnapshot,
+    TrajectoryMsg,
+    numpy_to_state_dict,
+    state_dict_to_numpy,
+    trajectory_from_msg,
+)
 from fewhug.bus.session import Deduplicator, bus_from_config
 from fewhug.config import TrainConfig
 from fewhug.nets import pick_device
