@@ -22,6 +22,7 @@ commands:
   actor      an actor service stepping K envs in lockstep
   labeller   a synthetic annotator on the bus
   record     record all bus traffic of a run to MCAP files
+  replay     retrain the selector and/or policy offline from MCAP recordings
   envs       list the registered environments
 
 Run `fewhug <command> --help` for a command's options."""
@@ -231,7 +232,18 @@ def cmd_run(argv):
     return 0
 
 
-COMMANDS = {"train": cmd_train, "run": cmd_run, "router": cmd_router, "learner": cmd_learner,
+def cmd_replay(argv):
+    def run(known, cfg):
+        from fewhug.replay import replay
+
+        print(json.dumps(replay(cfg, [Path(p) for p in known.files], known.what), indent=2))
+
+    return _service(run, argv, "fewhug replay", ("files", {"nargs": "+", "help": "MCAP files of a recording"}),
+                    ("--what", {"choices": ["selector", "policy", "both"], "default": "both",
+                                "help": "retrain the selector from labels, the policy from trajectories, or both"}))
+
+
+COMMANDS = {"train": cmd_train, "run": cmd_run, "replay": cmd_replay, "router": cmd_router, "learner": cmd_learner,
             "selector": cmd_selector, "actor": cmd_actor, "labeller": cmd_labeller, "record": cmd_record,
             "envs": cmd_envs}
 

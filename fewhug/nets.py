@@ -49,4 +49,7 @@ def trunk(in_dim: int, cfg: NetworkConfig) -> tuple[nn.Sequential, int]:
 
 
 def as_tensor(x: np.ndarray, device: torch.device) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(x, dtype=np.float32), device=device)
+    arr = np.asarray(x, dtype=np.float32)
+    if not arr.flags.writeable:  # arrays decoded from the bus are read-only views
+        arr = arr.copy()
+    return torch.as_tensor(arr, device=device)

@@ -73,6 +73,13 @@ def test_fewhug_run_trains_records_and_leaves_no_process(tmp_path):
     assert {"trajectory", "policy_weights", "label_request", "label_answer", "selector_snapshot"} <= set(types)
     # the learner used every trajectory up to its budget; actors stop once told, so few more were sent
     assert summary["episodes"] <= types["trajectory"] <= 1.5 * summary["episodes"] + 10, (types, summary)
+    # fewhug replay retrains offline from that recording
+    replay = subprocess.run([sys.executable, "-m", "fewhug.cli", "replay", *map(str, (out / "mcap").glob("*.mcap")),
+                             "--out", str(tmp_path / "replay"), *SMALL], capture_output=True, text=True, timeout=300)
+    assert replay.returncode == 0, replay.stderr[-2000:]
+    result = json.loads((tmp_path / "replay" / "replay_summary.json").read_text())
+    assert result["trajectories"] == types["trajectory"] and result["answers"] == types["label_answer"]
+    assert result["selector_label_agreement"] > 0.8 and result["policy_gradient_steps"] > 0
 
 
 def test_killing_the_launcher_takes_every_child_down(tmp_path):

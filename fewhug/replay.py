@@ -1,0 +1,83 @@
+"""``fewhug replay FILE...``: retrain from a recording, offline.
+
+Reads MCAP files written by ``fewhug record`` and rebuilds what the run learned
+from: the selector from the recorded label answers (first answer per question,
+as the selector service uses them) and/or the policy from the recorded
+trajectories (GCSL at the configured replay ratio), then evaluates the policy.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from mcap.reader import make_reader
+
+from fewhug.bus.codec import CodecError, LabelAnswer, TrajectoryMsg, decode, trajectory_from_msg
+from fewhug.config import TrainConfig
+from fewhug.evaluation import evaluate
+from fewhug.types import Comparison
+
+
+def read_recording(paths: list[Path]) -> tuple[list[TrajectoryMsg], list[LabelAnswer], int]:
+    """Trajectories and answers in log-time order, deduplicated; also how many records failed to decode."""
+    trajs, answers, bad = {}, {}, 0
+    for path in paths:
+        with open(path, "rb") as f:
+            for _schema, _channel, record in make_reader(f).iter_messages(log_time_order=True):
+                try:
+                    msg = decode(record.data)
+                except CodecError:
+                    bad += 1
+                    continue
+                if isinstance(msg, TrajectoryMsg):
+                    trajs.setdefault((msg.actor_id, msg.seq), msg)
+                elif isinstance(msg, LabelAnswer):
+                    answers.setdefault(msg.question_id, msg)
+    return list(trajs.values()), list(answers.values()), bad
+
+
+def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
+    from fewhug.train import make_env
+    from learner.gcsl import GCSLLearner
+    from learner.policy import GoalConditionedPolicy
+    from learner.replay import TrajectoryBuffer
+    from selector.model import GoalSelector
+
+    torch.set_num_threads(1)
+    torch.manual_seed(cfg.seed)
+    trajs, answers, bad = read_recording(paths)
+    env = make_env(cfg)
+    obs, _ = env.reset(seed=cfg.seed)
+    goal_dim = obs["achieved_goal"].shape[-1]
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result: dict = {"trajectories": len(trajs), "answers": len(answers), "undecodable_records": bad}
+    if what in ("selector", "both") and answers:
+        selector = GoalSelector(goal_dim, cfg.selector, torch.device("cpu"), seed=cfg.seed)
+        for m in answers:
+            left, right = (m.state_a, m.state_b) if m.left_is_a else (m.state_b, m.state_a)
+            selector.labels.add(Comparison(left, right, m.goal, m.answer, m.labeller_id))
+        selector.train_round(steps=cfg.selector.steps_per_round * max(1, len(answers) // 4))
+        trainable = selector.labels.trainable()
+        agree = [(selector.distance(np.stack([c.state_left]), c.goal)[0] < selector.distance(
+            np.stack([c.state_right]), c.goal)[0]) == (c.answer == "left") for c in trainable]
+        result["selector_label_agreement"] = float(np.mean(agree)) if agree else None
+        torch.save({"selector": selector.state_dict()}, out / "replayed_selector.pt")
+    if what in ("policy", "both") and trajs:
+        policy = GoalConditionedPolicy(obs["observation"].shape[-1], goal_dim, env.action_space, cfg.policy.net)
+        learner = GCSLLearner(policy, cfg.policy, seed=cfg.seed)
+        buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
+        for m in trajs:
+            t = trajectory_from_msg(m)
+            buffer.add(t)
+            learner.earn(t.env_steps)
+        learner.train(buffer)
+        ev = evaluate(policy, [make_env(cfg) for _ in range(cfg.eval_episodes)], seed=1_000_000 + cfg.seed * 1000)
+        result.update(policy_gradient_steps=learner.version, success_rate=ev.success_rate,
+                      mean_final_distance=ev.mean_final_distance)
+        torch.save({"learner": learner.state_dict()}, out / "replayed_policy.pt")
+    (out / "replay_summary.json").write_text(json.dumps(result, indent=2))
+    return result

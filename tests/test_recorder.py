@@ -1,0 +1,80 @@
+"""MCAP recording: crash recovery keeps every complete record; the writer never blocks the bus callback."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from fewhug.bus.codec import SelectorControl, decode, encode
+from fewhug.recorder import is_complete, recover
+
+
+def write_torn_file(path, n: int) -> None:
+    """What a kill -9 leaves: records flushed to disk, no summary, no footer."""
+    with open(path, "wb") as f:
+        w = Writer(f, use_chunking=False, compression=CompressionType.NONE)
+        w.start(profile="fewhug", library="test")
+        ch = w.register_channel("fewhug/r/control/selector", "msgpack", 0)
+        for i in range(n):
+            w.add_message(ch, i, encode(SelectorControl("pin", i)), i)
+        f.flush()
+        data = open(path, "rb").read()
+    with open(path, "wb") as f:
+        f.write(data[:-7])  # tear the last record
+
+
+def test_recover_a_footerless_file(tmp_path):
+    torn = tmp_path / "crashed.mcap"
+    write_torn_file(torn, 50)
+    assert not is_complete(torn)
+    fixed = recover(torn)
+    assert is_complete(fixed)
+    with open(fixed, "rb") as f:
+        versions = [decode(m.data).version for _, _, m in make_reader(f).iter_messages()]
+    assert versions == list(range(49))  # every complete record; the torn one is gone
+    assert (tmp_path / "crashed.crashed").exists()
+
+
+def test_kill_minus_9_mid_recording_then_restart_recovers(tmp_path):
+    """A real writer process killed with SIGKILL; the next Recorder start repairs its file."""
+    script = textwrap.dedent(f"""
+        import time, sys
+        from mcap.writer import Writer, CompressionType
+        sys.path.insert(0, {str(os.getcwd())!r})
+        from fewhug.bus.codec import encode, SelectorControl
+        f = open({str(tmp_path / 'live.mcap')!r}, "wb")
+        w = Writer(f, use_chunking=False, compression=CompressionType.NONE)
+        w.start(profile="fewhug", library="test")
+        ch = w.register_channel("fewhug/r/control/selector", "msgpack", 0)
+        i = 0
+        while True:
+            w.add_message(ch, i, encode(SelectorControl("pin", i)), i)
+            i += 1
+            if i % 100 == 0:
+                f.flush()
+                print(i, flush=True)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if int(line) >= 1000:
+            break
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+
+    from fewhug.bus.keys import KeySpace
+    from fewhug.recorder import Recorder
+
+    class NoBus:  # the recovery runs in the constructor; no bus is needed for it
+        keys = KeySpace("r")
+
+    Recorder(NoBus(), tmp_path)
+    recovered = list(tmp_path.glob("*.recovered.mcap"))
+    assert len(recovered) == 1
+    with open(recovered[0], "rb") as f:
+        n = sum(1 for _ in make_reader(f).iter_messages())
+    assert n >= 1000
