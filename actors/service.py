@@ -70,6 +70,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     bus.subscribe(keys.policy, on_weights)
     bus.subscribe(keys.learner_status, on_status)
     bus.declare_alive("actor", actor_id, metrics_port)
+    traj_pub = bus.reliable_publisher(keys.trajectory(actor_id))
     late = bus.query(keys.policy_latest, timeout=2.0)  # a late joiner starts from the current weights
     if isinstance(late, PolicyWeights):
         on_weights(keys.policy_latest, late)
@@ -117,7 +118,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
             trajs = run_lockstep(actors, lambda o, g: policy.act(o, g), list(crumbs), go_steps, use_policy=not warmup)
             for traj, sv in zip(trajs, sel_versions):
                 traj.policy_version, traj.selector_version = max(policy_version, 0), sv
-                bus.publish(keys.trajectory(actor_id), trajectory_to_msg(traj, actor_id, seq), block=True)
+                traj_pub.publish(trajectory_to_msg(traj, actor_id, seq))
                 seq += 1
                 steps += traj.env_steps
                 with lock:

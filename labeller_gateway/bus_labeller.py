@@ -37,6 +37,7 @@ def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event
     bus.subscribe(keys.all_label_requests, lambda key, msg: requests.append(msg) if isinstance(msg, LabelRequest)
                   else None)
     bus.declare_alive("labeller", labeller_id, metrics.serve_metrics())
+    answers = bus.reliable_publisher(keys.label_answer(labeller_id))
     seq = 0
     try:
         while not (stop_event and stop_event.is_set()) and (max_answers is None or seq < max_answers):
@@ -48,9 +49,9 @@ def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event
             answer = labeller.answer(req.state_a, req.state_b, req.goal)  # a is shown on the left
             if answer is None:
                 continue  # silent: the question goes unanswered
-            bus.publish(keys.label_answer(labeller_id), LabelAnswer(
+            answers.publish(LabelAnswer(
                 question_id=req.question_id, labeller_id=labeller_id, seq=seq, answer=answer, left_is_a=True,
-                goal=req.goal, state_a=req.state_a, state_b=req.state_b), block=True)
+                goal=req.goal, state_a=req.state_a, state_b=req.state_b))
             seq += 1
         return seq
     finally:

@@ -75,7 +75,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
 
     bus = bus_from_config(cfg.bus)
     keys = bus.keys
-    bus.subscribe(keys.all_trajectories, on_trajectory)
+    bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
     bus.subscribe(keys.all_selector_snapshots, on_snapshot)
     bus.queryable(keys.policy_latest, latest_weights)
     bus.declare_alive("learner", "learner", metrics_port)

@@ -148,8 +148,8 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
 
     bus = bus_from_config(cfg.bus)
     keys = bus.keys
-    bus.subscribe(keys.all_trajectories, on_trajectory)
-    bus.subscribe(keys.all_label_answers, on_answer)
+    bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
+    bus.subscribe(keys.all_label_answers, on_answer, reliable=True)
     bus.subscribe(keys.selector_control, lambda key, msg: versions.control(msg) if isinstance(msg, SelectorControl)
                   else None)
     bus.queryable(keys.breadcrumb, serve_breadcrumb)

@@ -77,3 +77,57 @@ def test_liveliness_carries_role_and_metrics_port(bus_pair):
     keys, a, b = bus_pair
     a.declare_alive("actor", "a0", 9123)
     assert wait_for(lambda: ("actor", "a0", 9123) in b.alive())
+
+
+def test_reliable_messages_survive_a_router_restart(tmp_path):
+    """Kill the router process, publish during the outage, restart it: every message arrives, once after dedup."""
+    import subprocess
+    import sys
+
+    from fewhug.bus.codec import LabelAnswer
+    from fewhug.bus.session import Deduplicator
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def start_router():
+        return subprocess.Popen([sys.executable, "-m", "fewhug.cli", "router", "--listen", endpoint,
+                                 "--bus.connect", endpoint], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def port_open():
+        host, port = endpoint[4:].split(":")
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.2):
+                return True
+        except OSError:
+            return False
+
+    keys = KeySpace("restart")
+    router = start_router()
+    try:
+        assert wait_for(port_open, 20)
+        a = Bus(keys, zenoh_config("client", connect=endpoint))
+        b = Bus(keys, zenoh_config("client", connect=endpoint))
+        dedup, got = Deduplicator("label_answer"), []
+        b.subscribe(keys.all_label_answers, lambda k, m: got.append(m.seq) if dedup.first_time(m.labeller_id, m.seq)
+                    else None, reliable=True)
+        pub = a.reliable_publisher(keys.label_answer("lab"))
+
+        def answer(seq):
+            return LabelAnswer("q", "lab", seq, "left", True, np.zeros(2), np.zeros(2), np.ones(2))
+
+        assert wait_for(lambda: (pub.publish(answer(0)), 0 in got)[1], 10)
+        for seq in range(1, 50):
+            pub.publish(answer(seq))
+        assert wait_for(lambda: len(got) == 50, 10)
+        router.kill()
+        router.wait()
+        for seq in range(50, 100):  # published while no router exists
+            pub.publish(answer(seq))
+        router = start_router()
+        assert wait_for(lambda: len(got) == 100, 30), sorted(set(range(100)) - set(got))
+        assert sorted(got) == list(range(100))
+        a.close()
+        b.close()
+    finally:
+        router.kill()
+        router.wait()

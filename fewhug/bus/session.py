@@ -13,6 +13,7 @@ import threading
 from collections.abc import Callable
 
 import zenoh
+import zenoh.ext as zext
 
 from fewhug.bus import metrics
 from fewhug.bus.codec import CodecError, decode, encode
@@ -54,6 +55,16 @@ class Bus:
         metrics.BUS_MESSAGES_OUT.labels(msg.TYPE).inc()
         metrics.BUS_BYTES_OUT.inc(len(data))
 
+    def reliable_publisher(self, key: str, cache: int = 10_000) -> "ReliablePublisher":
+        """For what must survive a router restart (trajectories, answers): Zenoh's advanced
+        publisher keeps the last ``cache`` samples, and advanced subscribers recover misses."""
+        pub = zext.declare_advanced_publisher(
+            self.session, key, congestion_control=zenoh.CongestionControl.BLOCK,
+            cache=zext.CacheConfig(max_samples=cache), sample_miss_detection=zext.MissDetectionConfig(heartbeat=0.5),
+            publisher_detection=True)
+        self._entities.append(pub)
+        return ReliablePublisher(pub)
+
     # -- receiving -----------------------------------------------------------------
     def _decode(self, key: str, data: bytes):
         metrics.BUS_BYTES_IN.inc(len(data))
@@ -70,8 +81,12 @@ class Bus:
         metrics.BUS_MESSAGES_IN.labels(msg.TYPE).inc()
         return msg
 
-    def subscribe(self, key_expr: str, callback: Callable[[str, object], None]) -> None:
-        """``callback(key, msg)`` on a Zenoh thread for every well-formed message."""
+    def subscribe(self, key_expr: str, callback: Callable[[str, object], None], reliable: bool = False) -> None:
+        """``callback(key, msg)`` on a Zenoh thread for every well-formed message.
+
+        ``reliable``: an advanced subscriber that recovers samples missed while the router was
+        away (pair it with ``reliable_publisher``; recovered repeats are the consumer's to dedup).
+        """
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
@@ -82,7 +97,12 @@ class Bus:
                 except Exception:  # a bug in a handler must not kill the zenoh thread
                     log.exception("handler for %s failed", key)
 
-        self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
+        if reliable:
+            self._entities.append(zext.declare_advanced_subscriber(
+                self.session, key_expr, on_sample, history=zext.HistoryConfig(detect_late_publishers=True),
+                recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True))
+        else:
+            self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
 
     def queryable(self, key_expr: str, handler: Callable[[object], object]) -> None:
         """Serve ``handler(request_msg) -> reply_msg`` (request None when the query had no payload)."""
@@ -147,6 +167,17 @@ class Bus:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class ReliablePublisher:
+    def __init__(self, publisher):
+        self._publisher = publisher
+
+    def publish(self, msg) -> None:
+        data = encode(msg)
+        self._publisher.put(data)
+        metrics.BUS_MESSAGES_OUT.labels(msg.TYPE).inc()
+        metrics.BUS_BYTES_OUT.inc(len(data))
 
 
 def bus_from_config(bus_cfg, mode: str = "client", listen: str | None = None) -> Bus:
