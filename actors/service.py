@@ -34,7 +34,11 @@ log = logging.getLogger("fewhug.actor")
 
 
 def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threading.Event | None = None) -> int:
-    """Returns the number of env steps this actor collected."""
+    """Returns the number of env steps this actor collected.
+
+    Trajectories are sent as ``<actor_id>@<start ms>`` so a restarted actor's sequence
+    numbers never collide with its previous life's in the consumers' deduplication.
+    """
     from fewhug.train import make_env
 
     torch.set_num_threads(1)
@@ -70,6 +74,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     bus.subscribe(keys.policy, on_weights)
     bus.subscribe(keys.learner_status, on_status)
     bus.declare_alive("actor", actor_id, metrics_port)
+    sender = f"{actor_id}@{int(time.time() * 1000)}"
     traj_pub = bus.reliable_publisher(keys.trajectory(actor_id))
     late = bus.query(keys.policy_latest, timeout=2.0)  # a late joiner starts from the current weights
     if isinstance(late, PolicyWeights):
@@ -118,7 +123,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
             trajs = run_lockstep(actors, lambda o, g: policy.act(o, g), list(crumbs), go_steps, use_policy=not warmup)
             for traj, sv in zip(trajs, sel_versions):
                 traj.policy_version, traj.selector_version = max(policy_version, 0), sv
-                traj_pub.publish(trajectory_to_msg(traj, actor_id, seq))
+                traj_pub.publish(trajectory_to_msg(traj, sender, seq))
                 seq += 1
                 steps += traj.env_steps
                 with lock:

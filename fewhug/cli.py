@@ -109,7 +109,12 @@ def _service(run, argv, prog, *flags):
     except ConfigError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
-    run(known, cfg)
+    from fewhug.bus.session import close_all
+
+    try:
+        run(known, cfg)
+    finally:
+        close_all()  # even after a crash, so the process exits instead of hanging on Zenoh threads
     return 0
 
 

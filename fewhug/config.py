@@ -200,6 +200,8 @@ class BusConfig:
     """An actor falls back (last good breadcrumb, else the true goal) when the selector is slower."""
     record: bool = True
     """Record all bus traffic to OUT/mcap."""
+    resume: bool = False
+    """Learner: continue from OUT/checkpoint.pt (policy, optimiser, counters); replay rebuilt from OUT/mcap."""
     record_weights_every_s: float = 10.0
     """Policy weights are large (~0.4 MB at 4 Hz): the recorder keeps one every this many seconds (0 = all)."""
 

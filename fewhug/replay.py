@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from mcap.reader import make_reader
+from mcap.records import Message
+from mcap.stream_reader import StreamReader
 
 from fewhug.bus.codec import CodecError, LabelAnswer, TrajectoryMsg, decode, trajectory_from_msg
 from fewhug.config import TrainConfig
@@ -25,18 +27,35 @@ def read_recording(paths: list[Path]) -> tuple[list[TrajectoryMsg], list[LabelAn
     """Trajectories and answers in log-time order, deduplicated; also how many records failed to decode."""
     trajs, answers, bad = {}, {}, 0
     for path in paths:
-        with open(path, "rb") as f:
-            for _schema, _channel, record in make_reader(f).iter_messages(log_time_order=True):
-                try:
-                    msg = decode(record.data)
-                except CodecError:
-                    bad += 1
-                    continue
-                if isinstance(msg, TrajectoryMsg):
-                    trajs.setdefault((msg.actor_id, msg.seq), msg)
-                elif isinstance(msg, LabelAnswer):
-                    answers.setdefault(msg.question_id, msg)
+        for data in _payloads(Path(path)):
+            try:
+                msg = decode(data)
+            except CodecError:
+                bad += 1
+                continue
+            if isinstance(msg, TrajectoryMsg):
+                trajs.setdefault((msg.actor_id, msg.seq), msg)
+            elif isinstance(msg, LabelAnswer):
+                answers.setdefault(msg.question_id, msg)
     return list(trajs.values()), list(answers.values()), bad
+
+
+def _payloads(path: Path):
+    """Message payloads of a finished file, or every complete record of one still being
+    written or left by a crash (no footer yet)."""
+    from fewhug.recorder import is_complete
+
+    with open(path, "rb") as f:
+        if is_complete(path):
+            for _schema, _channel, record in make_reader(f).iter_messages(log_time_order=True):
+                yield record.data
+            return
+        try:
+            for record in StreamReader(f, skip_magic=False).records:
+                if isinstance(record, Message):
+                    yield record.data
+        except Exception:  # the torn or still-growing tail
+            return
 
 
 def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:

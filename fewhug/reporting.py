@@ -25,18 +25,22 @@ def machine(device: torch.device) -> str:
 
 
 class RunReport:
-    def __init__(self, cfg: TrainConfig, eval_envs: list, device: torch.device):
+    def __init__(self, cfg: TrainConfig, eval_envs: list, device: torch.device, resume: bool = False):
+        """``resume``: keep the rows already in OUT/metrics.jsonl and append; wall clock continues."""
         self.cfg = cfg
         self.out = Path(cfg.out)
         (self.out / "plots").mkdir(parents=True, exist_ok=True)
         (self.out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
         self.eval_envs = eval_envs
         self.device = device
+        metrics_path = self.out / "metrics.jsonl"
         self.rows: list[dict] = []
-        self.eval_env_steps = 0
+        if resume and metrics_path.exists():
+            self.rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+        self.eval_env_steps = self.rows[-1]["eval_env_steps"] if self.rows else 0
         self.at_target_streak = 0
-        self.t0 = time.perf_counter()
-        self._metrics = (self.out / "metrics.jsonl").open("w")
+        self.t0 = time.perf_counter() - (self.rows[-1]["wall_s"] if self.rows else 0.0)
+        self._metrics = metrics_path.open("a" if resume else "w")
 
     def wall(self) -> float:
         return time.perf_counter() - self.t0

@@ -52,7 +52,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     policy = GoalConditionedPolicy(obs_dim, goal_dim, env.action_space, cfg.policy.net).to(device)
     learner = GCSLLearner(policy, cfg.policy, seed=cfg.seed)
     buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
-    report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device)
+    report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device, resume=cfg.bus.resume)
     metrics_port = metrics.serve_metrics()
 
     inbox: collections.deque[TrajectoryMsg] = collections.deque()
@@ -82,7 +82,6 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
 
     env_steps = episodes = 0
     frontier = float("inf")
-    next_eval = cfg.eval_every_steps
     last_publish = last_status = 0.0
     stop = False
     lags = collections.deque(maxlen=200)
@@ -103,6 +102,11 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
             success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0, stop=stop_flag), block=stop_flag)
 
     try:
+        if cfg.bus.resume:
+            env_steps, episodes, frontier = resume_from(cfg, learner, buffer, dedup)
+            print(f"[learner] resumed at env steps {env_steps}, policy v{learner.version}, "
+                  f"{len(buffer)} trajectories rebuilt from the recording", flush=True)
+        next_eval = (env_steps // cfg.eval_every_steps + 1) * cfg.eval_every_steps
         while not stop and not (stop_event and stop_event.is_set()):
             metrics.HEARTBEAT.set(time.time())
             # 1. Take in what the actors sent.
@@ -136,7 +140,8 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                     "selector_version": latest_selector["version"], "grad_samples": learner.samples_trained,
                     "mean_policy_lag": round(float(np.mean(lags)), 1) if lags else 0.0})
                 stop = stop or env_steps >= cfg.budget_steps
-                report.checkpoint({"learner": learner.state_dict()})
+                report.checkpoint({"learner": learner.state_dict(), "counters": {
+                    "env_steps": env_steps, "episodes": episodes, "frontier_distance": frontier}})
                 metrics.SUCCESS_RATE.set(report.rows[-1]["success_rate"])
                 metrics.STEPS_PER_SECOND.set(report.rows[-1]["steps_per_s"])
                 metrics.TRAIN_SAMPLES_PER_SECOND.set(report.rows[-1]["grad_samples_per_s"])
@@ -160,3 +165,24 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                                                                "envs_per_actor": cfg.bus.envs_per_actor})
     finally:
         bus.close()
+
+
+def resume_from(cfg: TrainConfig, learner: GCSLLearner, buffer: TrajectoryBuffer,
+                dedup: Deduplicator) -> tuple[int, int, float]:
+    """Load OUT/checkpoint.pt and rebuild the replay buffer from the run's recording."""
+    from pathlib import Path
+
+    from fewhug.replay import read_recording
+
+    path = Path(cfg.out) / "checkpoint.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"bus.resume: no checkpoint at {path}")
+    state = torch.load(path, weights_only=False)
+    learner.load_state_dict(state["learner"])
+    counters = state["counters"]
+    trajs, _answers, _bad = read_recording(sorted((Path(cfg.out) / "mcap").glob("*.mcap")))
+    for msg in trajs[-cfg.policy.buffer_trajectories:]:
+        buffer.add(trajectory_from_msg(msg))
+    for msg in trajs:
+        dedup.first_time(msg.actor_id, msg.seq)  # a resend of an old one is not new data
+    return counters["env_steps"], counters["episodes"], counters["frontier_distance"]

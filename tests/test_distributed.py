@@ -82,6 +82,24 @@ def test_fewhug_run_trains_records_and_leaves_no_process(tmp_path):
     assert result["selector_label_agreement"] > 0.8 and result["policy_gradient_steps"] > 0
 
 
+def test_resume_continues_from_the_checkpoint_and_recording(tmp_path):
+    out, endpoint = tmp_path / "run", free_endpoint()
+    base = [sys.executable, "-m", "fewhug.cli", "run", "--actors", "1", "--full-budget", "--eval-every-steps", "1000",
+            "--out", str(out), "--bus.connect", endpoint, "--no-progress", *SMALL]
+    first = subprocess.run(base + ["--budget-steps", "2000"], capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr[-2000:]
+    before = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    second = subprocess.run(base + ["--budget-steps", "3500", "--bus.resume"], capture_output=True, text=True,
+                            timeout=300)
+    assert second.returncode == 0, second.stderr[-2000:]
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows[: len(before)] == before  # history kept
+    new = rows[len(before):]
+    assert new and new[0]["env_steps"] > before[-1]["env_steps"] and new[-1]["env_steps"] >= 3500
+    assert new[0]["policy_version"] > before[-1]["policy_version"]  # optimiser state and version continued
+    assert "rebuilt from the recording" in (out / "logs" / "learner.log").read_text()
+
+
 def test_killing_the_launcher_takes_every_child_down(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "fewhug.cli", "run", "--actors", "1", "--budget-steps", "10000000",

@@ -38,6 +38,8 @@ def zenoh_config(mode: str = "client", connect: str | None = DEFAULT_ENDPOINT, l
 
 
 class Bus:
+    _open: set["Bus"] = set()  # so a crashing service can still close its sessions (see close_all)
+
     def __init__(self, keys: KeySpace, config: zenoh.Config, max_message_bytes: int = 64 * 1024 * 1024):
         self.keys = keys
         self.max_message_bytes = max_message_bytes
@@ -45,6 +47,7 @@ class Bus:
         self._entities: list = []
         self._warned: set[str] = set()
         self._lock = threading.Lock()
+        Bus._open.add(self)
 
     # -- publishing ----------------------------------------------------------------
     def publish(self, key: str, msg, block: bool = False) -> None:
@@ -154,6 +157,9 @@ class Bus:
         return out
 
     def close(self) -> None:
+        if self not in Bus._open:
+            return
+        Bus._open.discard(self)
         for e in reversed(self._entities):
             try:
                 e.undeclare()
@@ -167,6 +173,12 @@ class Bus:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def close_all() -> None:
+    """Close every Bus still open: a Zenoh session left open with callbacks hangs the process at exit."""
+    for bus in list(Bus._open):
+        bus.close()
 
 
 class ReliablePublisher:
