@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from actors.rollout import ExplorationActor, run_lockstep
+from fewhug.builder import env_info, go_steps, make_env, make_policy
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     BreadcrumbReply,
@@ -28,7 +29,6 @@ from fewhug.bus.codec import (
 )
 from fewhug.bus.session import bus_from_config
 from fewhug.config import TrainConfig
-from learner.policy import GoalConditionedPolicy
 
 log = logging.getLogger("fewhug.actor")
 
@@ -39,20 +39,15 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     Trajectories are sent as ``<actor_id>@<start ms>`` so a restarted actor's sequence
     numbers never collide with its previous life's in the consumers' deduplication.
     """
-    from fewhug.train import make_env
-
     torch.set_num_threads(1)
     seed = cfg.seed * 1000 + 17 * (index + 1)
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     k = cfg.bus.envs_per_actor
     actors = [ExplorationActor(make_env(cfg), cfg.exploration, rng, seed=seed + i) for i in range(k)]
-    env = actors[0].env
-    first_obs, _ = env.reset(seed=seed)
-    goal = first_obs["desired_goal"].copy()
-    policy = GoalConditionedPolicy(first_obs["observation"].shape[-1], first_obs["achieved_goal"].shape[-1],
-                                   env.action_space, cfg.policy.net)
-    T = env.spec.max_episode_steps
+    info = env_info(make_env(cfg), seed)
+    goal = info.goal
+    policy = make_policy(cfg, info)
     metrics_port = metrics.serve_metrics()
     state = {"weights": None, "status": None, "unseen_steps": 0}
     lock = threading.Lock()
@@ -118,9 +113,8 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
             global_episodes = status.episodes if status is not None else episodes
             warmup = episodes < random_episodes
             crumbs, sel_versions = zip(*[breadcrumb(i) for i in range(k)]) if not warmup else ([None] * k, [0] * k)
-            e = cfg.exploration
-            go_steps = min(T, e.horizon_start + e.horizon_growth * (global_episodes // e.horizon_every))
-            trajs = run_lockstep(actors, lambda o, g: policy.act(o, g), list(crumbs), go_steps, use_policy=not warmup)
+            trajs = run_lockstep(actors, lambda o, g: policy.act(o, g), list(crumbs),
+                                 go_steps(cfg, global_episodes, info.horizon), use_policy=not warmup)
             for traj, sv in zip(trajs, sel_versions):
                 traj.policy_version, traj.selector_version = max(policy_version, 0), sv
                 traj_pub.publish(trajectory_to_msg(traj, sender, seq))

@@ -64,7 +64,9 @@ class Launcher:
         proc = subprocess.Popen([sys.executable, "-m", "fewhug.cli", *args], stdout=log, stderr=subprocess.STDOUT,
                                 preexec_fn=_die_with_parent)
         self.children[name] = proc
-        (self.out / "pids.json").write_text(json.dumps({n: p.pid for n, p in self.children.items()}))
+        tmp = self.out / "pids.json.tmp"  # written whole, then renamed: readers never see half a file
+        tmp.write_text(json.dumps({n: p.pid for n, p in self.children.items()}))
+        tmp.replace(self.out / "pids.json")
         return proc
 
     def stop_all(self, grace: float = 5.0) -> None:

@@ -59,7 +59,7 @@ def _payloads(path: Path):
 
 
 def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
-    from fewhug.train import make_env
+    from fewhug.builder import make_env
     from learner.gcsl import GCSLLearner
     from learner.policy import GoalConditionedPolicy
     from learner.replay import TrajectoryBuffer

@@ -13,49 +13,17 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-import envs
 from actors.rollout import ExplorationActor, cut_unchanged
-from fewhug.config import ConfigError, TrainConfig, validate
+from fewhug.builder import breadcrumb_candidates, env_info, go_steps, make_env, make_policy, make_sampler
+from fewhug.config import TrainConfig, validate
 from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
 from fewhug.types import Comparison, Trajectory
 from labeller_gateway.synthetic import SyntheticLabeller
 from learner.gcsl import GCSLLearner
-from learner.policy import GoalConditionedPolicy
 from learner.replay import TrajectoryBuffer
-from selector.breadcrumbs import LowDensitySampler, OracleSampler, SelectorSampler, TrueGoalSampler
 from selector.model import GoalSelector
 from selector.queries import choose_pairs
-
-
-def make_env(cfg: TrainConfig):
-    """The configured env; a bad env kwarg becomes a ConfigError naming it."""
-    try:
-        return envs.make(cfg.env, **cfg.env_kwargs)
-    except TypeError as e:  # unexpected keyword from the env constructor
-        raise ConfigError(f"env_kwargs: {e}") from None
-    except ValueError as e:
-        raise ConfigError(f"env_kwargs: {e}" if cfg.env in envs.ENVS else f"env: {e}") from None
-
-
-def make_sampler(cfg: TrainConfig, selector: GoalSelector, task):
-    if cfg.method == "fewhug":
-        return SelectorSampler(selector.distance, cfg.selector.temperature)
-    if cfg.method == "oracle":
-        return OracleSampler(task.oracle_distance)
-    if cfg.method == "gcsl":
-        return TrueGoalSampler()
-    return LowDensitySampler()
-
-
-def breadcrumb_candidates(buffer: TrajectoryBuffer, cfg, rng: np.random.Generator) -> np.ndarray:
-    """Visited states the sampler chooses a breadcrumb from."""
-    if cfg.candidates == "recent":
-        pool = buffer.recent_states(cfg.candidate_trajectories, cfg.candidate_steps)
-        if len(pool) > cfg.num_candidates:
-            pool = pool[rng.choice(len(pool), cfg.num_candidates, replace=False)]
-        return pool
-    return buffer.sample_states(cfg.num_candidates, rng)
 
 
 def demo_trajectories(cfg: TrainConfig, rng: np.random.Generator) -> list[Trajectory]:
@@ -85,18 +53,16 @@ def train(cfg: TrainConfig) -> dict:
     env = make_env(cfg)
     task = env.unwrapped
     eval_envs = [make_env(cfg) for _ in range(cfg.eval_episodes)]
-    first_obs, _ = env.reset(seed=cfg.seed)
-    goal = first_obs["desired_goal"].copy()
-    obs_dim, goal_dim = first_obs["observation"].shape[-1], first_obs["achieved_goal"].shape[-1]
-    policy = GoalConditionedPolicy(obs_dim, goal_dim, env.action_space, cfg.policy.net).to(device)
+    info = env_info(env, cfg.seed)
+    goal = info.goal
+    policy = make_policy(cfg, info, device)
     learner = GCSLLearner(policy, cfg.policy, seed=cfg.seed)
     buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
-    selector = GoalSelector(goal_dim, cfg.selector, device, seed=cfg.seed)
-    sampler = make_sampler(cfg, selector, task)
+    selector = GoalSelector(info.goal_dim, cfg.selector, device, seed=cfg.seed)
+    sampler = make_sampler(cfg, selector.distance, task)
     labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance, rng,
-                                 default_wrong_goal=first_obs["achieved_goal"])
+                                 default_wrong_goal=info.start)
     actor = ExplorationActor(env, cfg.exploration, rng, seed=cfg.seed)
-    T = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else task.max_episode_steps
 
     # -- demonstrations (paper D.1): BC pretraining and selector warm start -----------
     demo_steps = 0
@@ -144,9 +110,7 @@ def train(cfg: TrainConfig) -> dict:
             candidates = breadcrumb_candidates(buffer, cfg.selector, rng)
             idx = sampler.choose(candidates, goal, rng)
             breadcrumb = None if idx is None else candidates[idx]
-        e = cfg.exploration
-        go_steps = min(T, e.horizon_start + e.horizon_growth * (episodes // e.horizon_every))
-        traj = actor.run_episode(None if warmup else act, breadcrumb, go_steps)
+        traj = actor.run_episode(None if warmup else act, breadcrumb, go_steps(cfg, episodes, info.horizon))
         traj.policy_version, traj.selector_version = learner.version, selector.version
         episodes += 1
         env_steps += traj.env_steps

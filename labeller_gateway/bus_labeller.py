@@ -11,6 +11,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
+import zlib
 
 import numpy as np
 
@@ -24,13 +25,12 @@ from labeller_gateway.synthetic import SyntheticLabeller
 def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event | None = None,
                  max_answers: int | None = None) -> int:
     """Answer until stopped (or ``max_answers``); returns how many answers were published."""
-    from fewhug.train import make_env
+    from fewhug.builder import env_info, make_env
 
-    task = make_env(cfg).unwrapped
-    first_obs, _ = make_env(cfg).reset(seed=cfg.seed)
-    labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance,
-                                 np.random.default_rng(hash(labeller_id) % 2**32),
-                                 default_wrong_goal=first_obs["achieved_goal"], labeller_id=labeller_id)
+    env = make_env(cfg)
+    labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, env.unwrapped.oracle_distance,
+                                 np.random.default_rng(zlib.crc32(labeller_id.encode())),
+                                 default_wrong_goal=env_info(env, cfg.seed).start, labeller_id=labeller_id)
     requests: collections.deque[LabelRequest] = collections.deque()
     bus = bus_from_config(cfg.bus)
     keys = bus.keys

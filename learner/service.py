@@ -15,6 +15,7 @@ import time
 import numpy as np
 import torch
 
+from fewhug.builder import env_info, make_env, make_policy
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     LearnerStatus,
@@ -30,7 +31,6 @@ from fewhug.config import TrainConfig
 from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
 from learner.gcsl import GCSLLearner
-from learner.policy import GoalConditionedPolicy
 from learner.replay import TrajectoryBuffer
 from selector.model import GoalSelectorNet
 
@@ -38,18 +38,15 @@ log = logging.getLogger("fewhug.learner")
 
 
 def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> dict:
-    from fewhug.train import make_env  # the one place envs are built from a config
-
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     device = pick_device(cfg.device)
     env = make_env(cfg)
     task = env.unwrapped
-    first_obs, _ = env.reset(seed=cfg.seed)
-    goal = first_obs["desired_goal"].copy()
-    obs_dim, goal_dim = first_obs["observation"].shape[-1], first_obs["achieved_goal"].shape[-1]
-    policy = GoalConditionedPolicy(obs_dim, goal_dim, env.action_space, cfg.policy.net).to(device)
+    info = env_info(env, cfg.seed)
+    goal = info.goal
+    policy = make_policy(cfg, info, device)
     learner = GCSLLearner(policy, cfg.policy, seed=cfg.seed)
     buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
     report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device, resume=cfg.bus.resume)
@@ -151,7 +148,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         # 4. Summary and plots, with the latest selector version for the heatmap.
         selector_distance = None
         if latest_selector["weights"] is not None:
-            net = GoalSelectorNet(goal_dim, cfg.selector.net)
+            net = GoalSelectorNet(info.goal_dim, cfg.selector.net)
             net.load_state_dict(numpy_to_state_dict(latest_selector["weights"]))
 
             def selector_distance(states, g):

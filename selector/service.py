@@ -18,6 +18,7 @@ import uuid
 import numpy as np
 import torch
 
+from fewhug.builder import breadcrumb_candidates, env_info, make_env, make_sampler
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     BreadcrumbReply,
@@ -36,7 +37,6 @@ from fewhug.config import TrainConfig
 from fewhug.nets import pick_device
 from fewhug.types import Comparison
 from learner.replay import TrajectoryBuffer
-from selector.breadcrumbs import SelectorSampler
 from selector.model import GoalSelector
 from selector.queries import choose_pairs
 
@@ -99,16 +99,13 @@ class VersionStore:
 
 
 def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
-    from fewhug.train import make_env, make_sampler
-
     torch.set_num_threads(1)
     rng = np.random.default_rng(cfg.seed + 7)
     device = pick_device(cfg.device)
     env = make_env(cfg)
     task = env.unwrapped
-    first_obs, _ = env.reset(seed=cfg.seed)
-    goal_dim = first_obs["achieved_goal"].shape[-1]
-    selector = GoalSelector(goal_dim, cfg.selector, device, seed=cfg.seed)
+    info = env_info(env, cfg.seed)
+    selector = GoalSelector(info.goal_dim, cfg.selector, device, seed=cfg.seed)
     versions = VersionStore(selector)
     frontier = TrajectoryBuffer(max(cfg.selector.candidate_trajectories, cfg.queries.last_trajectories))
     frontier_lock = threading.Lock()
@@ -137,12 +134,10 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
         if not isinstance(request, BreadcrumbRequest):
             raise ValueError("expected a breadcrumb_request")
         with frontier_lock:
-            candidates = _candidates(frontier, cfg, rng)
+            candidates = breadcrumb_candidates(frontier, cfg.selector, rng)
         if len(candidates) == 0:
             return BreadcrumbReply(breadcrumb=None, selector_version=version)
-        sampler = make_sampler(cfg, selector, task)
-        if isinstance(sampler, SelectorSampler):
-            sampler = SelectorSampler(lambda s, g: _distance(net, s, g), cfg.selector.temperature)
+        sampler = make_sampler(cfg, lambda s, g: _distance(net, s, g), task)
         idx = sampler.choose(candidates, request.goal, np.random.default_rng())
         return BreadcrumbReply(breadcrumb=None if idx is None else candidates[idx], selector_version=version)
 
@@ -155,7 +150,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     bus.queryable(keys.breadcrumb, serve_breadcrumb)
     bus.queryable(keys.selector_versions, versions.describe)
     bus.declare_alive("selector", "selector", metrics_port)
-    goal = first_obs["desired_goal"].copy()
+    goal = info.goal
     last_census = 0.0
     try:
         while not (stop_event and stop_event.is_set()):
@@ -194,14 +189,6 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
                 time.sleep(0.01)
     finally:
         bus.close()
-
-
-def _candidates(buffer: TrajectoryBuffer, cfg: TrainConfig, rng) -> np.ndarray:
-    from fewhug.train import breadcrumb_candidates
-
-    if len(buffer) == 0:
-        return np.zeros((0, 0), np.float32)
-    return breadcrumb_candidates(buffer, cfg.selector, rng)
 
 
 @torch.no_grad()

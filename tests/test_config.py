@@ -6,9 +6,9 @@ import sys
 
 import pytest
 
+from fewhug.builder import make_env
 from fewhug.cli import main, parse_train_args
 from fewhug.config import ConfigError, TrainConfig, from_dict, validate
-from fewhug.train import make_env
 
 
 def test_layers_preset_then_file_then_flags(tmp_path):

@@ -6,7 +6,6 @@ import subprocess
 import sys
 import textwrap
 
-
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
