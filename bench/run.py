@@ -41,6 +41,8 @@ class Row:
     labeller: str = "perfect"
     flags: list[str] = field(default_factory=list)
     name: str = ""
+    budget: int | None = None
+    """Env steps per run; None: the env's default budget (or --budget)."""
 
     def __post_init__(self):
         self.name = self.name or f"{self.method}" + ("" if self.labeller == "perfect" else f"-{self.labeller}")
@@ -55,8 +57,10 @@ def suite_rows(suite: str, envs: list[str], methods: list[str]) -> list[Row]:
             Row("four_rooms", "fewhug", "noisy", ["--labeller-params.sigma", "1.0"], "fewhug-noisy-sigma1.0"),
             Row("four_rooms", "fewhug", "dont_know", ["--labeller-params.dont-know-margin", "0.25"],
                 "fewhug-dont-know-0.25"),
-            Row("four_rooms", "fewhug", "adversarial", [], "fewhug-adversarial"),
-            Row("four_rooms", "fewhug", "perfect", ["--selector.freeze-after-labels", "30"], "fewhug-frozen-after-30"),
+            # Expected never to reach the target: a smaller budget keeps the suite affordable.
+            Row("four_rooms", "fewhug", "adversarial", [], "fewhug-adversarial", budget=30_000),
+            Row("four_rooms", "fewhug", "perfect", ["--selector.freeze-after-labels", "30"], "fewhug-frozen-after-30",
+                budget=60_000),
         ]
     raise SystemExit(f"unknown suite {suite!r} (main, robustness)")
 
@@ -177,6 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     rows = suite_rows(args.suite, args.envs, args.methods)
+
+    def row_budget(row: Row) -> int:
+        return row.budget or args.budget or BUDGETS.get(row.env, 100_000)
+
     jobs = [(row, seed) for row in rows for seed in args.seeds]
     t0 = time.perf_counter()
     done = 0
@@ -184,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     def task(job):
         nonlocal done
         row, seed = job
-        budget = args.budget or BUDGETS.get(row.env, 100_000)
+        budget = row_budget(row)
         result = run_one(row, seed, budget, args.runs_dir, args.rerun, args.extra)
         done += 1
         hit = result["env_steps_to_target"]
@@ -196,8 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     with ThreadPoolExecutor(args.jobs) as pool:
         results = list(pool.map(task, jobs))
 
-    by_row = [aggregate(row, [r for (rw, _), r in zip(jobs, results) if rw is row],
-                        args.budget or BUDGETS.get(row.env, 100_000)) for row in rows]
+    by_row = [aggregate(row, [r for (rw, _), r in zip(jobs, results) if rw is row], row_budget(row)) for row in rows]
     machine = machine_info()
     args.out.mkdir(parents=True, exist_ok=True)
     payload = {"suite": args.suite, "machine": machine, "target_success": 0.9, "rows": by_row,
