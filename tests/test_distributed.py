@@ -152,3 +152,55 @@ def test_hot_swap_never_fails_a_breadcrumb_request():
     store.control(SelectorControl("pin", 99))  # unknown version: ignored, nothing breaks
     assert store.serving()[0] == 5
     assert np.isfinite(served).all()
+
+
+def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp_path):
+    """A real selector service on a real router: the CLI's pin/rollback reach actors' breadcrumbs in < 1 s."""
+    from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, LabelAnswer, SelectorVersions, TrajectoryMsg
+    from fewhug.bus.session import bus_from_config
+    from fewhug.cli import parse_train_args
+    from selector.service import run_selector
+
+    endpoint = free_endpoint()
+    cfg = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", "swap", "--selector.steps-per-round", "5",
+                            "--out", str(tmp_path), *SMALL])
+    router = bus_from_config(cfg.bus, mode="router", listen=endpoint)
+    stop = threading.Event()
+    service = threading.Thread(target=run_selector, args=(cfg, stop), daemon=True)
+    service.start()
+    client = bus_from_config(cfg.bus)
+    keys = client.keys
+    try:
+        traj = client.reliable_publisher(keys.trajectory("a0"))
+        answers = client.reliable_publisher(keys.label_answer("lab"))
+        xs = np.linspace([0.4, -0.4], [0.1, -0.3], 30).astype(np.float32)
+        traj.publish(TrajectoryMsg("a0", 0, xs, xs, np.zeros(29, np.int64), np.array([0.25, 0.25], np.float32), None,
+                                   29, False, 0, 0))
+        request = BreadcrumbRequest("a0", np.array([0.25, 0.25], np.float32))
+        assert wait_until(lambda: isinstance(client.query(keys.breadcrumb, request, timeout=0.5), BreadcrumbReply), 20)
+        for seq in range(6):  # each answer batch becomes a new selector version
+            answers.publish(LabelAnswer(f"q{seq}", "lab", seq, "left", True, np.array([0.25, 0.25], np.float32),
+                                        xs[-1], xs[0]))
+            assert wait_until(lambda: client.query(keys.breadcrumb, request).selector_version >= 1, 10)
+
+        def versions():
+            v = client.query(keys.selector_versions, timeout=1.0)
+            return v if isinstance(v, SelectorVersions) else None
+
+        assert wait_until(lambda: versions() is not None and max(versions().versions) >= 2, 20)
+        latest = max(versions().versions)
+        cli = [sys.executable, "-m", "fewhug.cli", "selector"]
+        flags = ["--bus.connect", endpoint, "--bus.run-id", "swap"]
+        assert subprocess.run(cli + ["pin", "1", *flags], timeout=60).returncode == 0
+        # the control message is out when the CLI exits: actors must be served version 1 within 1 s
+        assert wait_until(lambda: client.query(keys.breadcrumb, request).selector_version == 1, 1.0)
+        assert versions().pinned and versions().active == 1
+        assert subprocess.run(cli + ["rollback", *flags], timeout=60).returncode == 0
+        assert wait_until(lambda: client.query(keys.breadcrumb, request).selector_version == latest, 1.0)
+        listing = subprocess.run(cli + ["list", *flags], capture_output=True, text=True, timeout=60)
+        assert listing.returncode == 0 and json.loads(listing.stdout)["active"] == latest
+    finally:
+        stop.set()
+        service.join(timeout=10)
+        client.close()
+        router.close()
