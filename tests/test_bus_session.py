@@ -2,21 +2,15 @@
 
 import socket
 import threading
-import time
 
 import numpy as np
 import pytest
+from helpers import free_port, wait_until
 
 from fewhug.bus import metrics
 from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, SelectorControl
 from fewhug.bus.keys import KeySpace
 from fewhug.bus.session import Bus, zenoh_config
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture()
@@ -31,16 +25,6 @@ def bus_pair():
         bus.close()
 
 
-def wait_for(cond, timeout=5.0):
-    """Poll a condition (not a sleep-and-hope): fail only if it never holds within the timeout."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return False
-
-
 def test_publish_subscribe_and_malformed_input_is_counted_and_dropped(bus_pair):
     keys, a, b = bus_pair
     got = []
@@ -53,13 +37,13 @@ def test_publish_subscribe_and_malformed_input_is_counted_and_dropped(bus_pair):
     b.subscribe(keys.selector_control, on_msg)
     before = metrics.BUS_MALFORMED.labels("malformed")._value.get()
     # publish until the subscription is live, then a burst of garbage, then one good message
-    assert wait_for(lambda: (a.publish(keys.selector_control, SelectorControl("pin", 1)), event.is_set())[1])
+    assert wait_until(lambda: (a.publish(keys.selector_control, SelectorControl("pin", 1)), event.is_set())[1], 5.0)
     got.clear()
     for _ in range(5):
         a.session.put(keys.selector_control, b"\xc1garbage")
     a.publish(keys.selector_control, SelectorControl("promote", 7), block=True)
-    assert wait_for(lambda: any(m.version == 7 for m in got))
-    assert wait_for(lambda: metrics.BUS_MALFORMED.labels("malformed")._value.get() >= before + 5)
+    assert wait_until(lambda: any(m.version == 7 for m in got), 5.0)
+    assert wait_until(lambda: metrics.BUS_MALFORMED.labels("malformed")._value.get() >= before + 5, 5.0)
     assert all(isinstance(m, SelectorControl) for m in got)
 
 
@@ -67,7 +51,7 @@ def test_queryable_round_trip_and_no_queryable(bus_pair):
     keys, a, b = bus_pair
     b.queryable(keys.breadcrumb, lambda req: BreadcrumbReply(breadcrumb=req.goal + 1, selector_version=3))
     req = BreadcrumbRequest("a0", np.zeros(2, np.float32))
-    assert wait_for(lambda: a.query(keys.breadcrumb, req, timeout=0.5) is not None)
+    assert wait_until(lambda: a.query(keys.breadcrumb, req, timeout=0.5) is not None, 5.0)
     reply = a.query(keys.breadcrumb, req)
     assert reply.breadcrumb.tolist() == [1.0, 1.0] and reply.selector_version == 3
     assert a.query(keys.selector_distance(99), req, timeout=0.2) is None
@@ -76,7 +60,7 @@ def test_queryable_round_trip_and_no_queryable(bus_pair):
 def test_liveliness_carries_role_and_metrics_port(bus_pair):
     keys, a, b = bus_pair
     a.declare_alive("actor", "a0", 9123)
-    assert wait_for(lambda: ("actor", "a0", 9123) in b.alive())
+    assert wait_until(lambda: ("actor", "a0", 9123) in b.alive(), 5.0)
 
 
 def test_reliable_messages_survive_a_router_restart(tmp_path):
@@ -104,7 +88,7 @@ def test_reliable_messages_survive_a_router_restart(tmp_path):
     keys = KeySpace("restart")
     router = start_router()
     try:
-        assert wait_for(port_open, 20)
+        assert wait_until(port_open, 20)
         a = Bus(keys, zenoh_config("client", connect=endpoint))
         b = Bus(keys, zenoh_config("client", connect=endpoint))
         dedup, got = Deduplicator("label_answer"), []
@@ -115,16 +99,16 @@ def test_reliable_messages_survive_a_router_restart(tmp_path):
         def answer(seq):
             return LabelAnswer("q", "lab", seq, "left", True, np.zeros(2), np.zeros(2), np.ones(2))
 
-        assert wait_for(lambda: (pub.publish(answer(0)), 0 in got)[1], 10)
+        assert wait_until(lambda: (pub.publish(answer(0)), 0 in got)[1], 10)
         for seq in range(1, 50):
             pub.publish(answer(seq))
-        assert wait_for(lambda: len(got) == 50, 10)
+        assert wait_until(lambda: len(got) == 50, 10)
         router.kill()
         router.wait()
         for seq in range(50, 100):  # published while no router exists
             pub.publish(answer(seq))
         router = start_router()
-        assert wait_for(lambda: len(got) == 100, 30), sorted(set(range(100)) - set(got))
+        assert wait_until(lambda: len(got) == 100, 30), sorted(set(range(100)) - set(got))
         assert sorted(got) == list(range(100))
         a.close()
         b.close()

@@ -3,14 +3,13 @@
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import torch
+from helpers import free_endpoint, wait_until
 from mcap.reader import make_reader
 
 from fewhug.bus.codec import SelectorControl, decode
@@ -19,12 +18,6 @@ from selector.model import GoalSelector
 from selector.service import VersionStore
 
 SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64"]
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def alive(pid: int) -> bool:
@@ -37,15 +30,6 @@ def alive(pid: int) -> bool:
             return f.read().split()[2] != "Z"
     except OSError:
         return False
-
-
-def wait_until(cond, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def test_fewhug_run_trains_records_and_leaves_no_process(tmp_path):
