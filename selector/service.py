@@ -23,6 +23,8 @@ from fewhug.bus import metrics
 from fewhug.bus.codec import (
     BreadcrumbReply,
     BreadcrumbRequest,
+    DistanceReply,
+    DistanceRequest,
     LabelAnswer,
     LabelRequest,
     SelectorControl,
@@ -93,6 +95,10 @@ class VersionStore:
         with self.lock:
             return SelectorVersions(versions=sorted(self.nets), active=self.active, pinned=self.pinned)
 
+    def get(self, version: int) -> torch.nn.Module | None:
+        with self.lock:
+            return self.nets.get(version)
+
     def serving(self) -> tuple[int, torch.nn.Module]:
         with self.lock:
             return self.active, self.nets[self.active]
@@ -141,6 +147,17 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
         idx = sampler.choose(candidates, request.goal, np.random.default_rng())
         return BreadcrumbReply(breadcrumb=None if idx is None else candidates[idx], selector_version=version)
 
+    def serve_distances(query_key: str, request) -> DistanceReply:
+        """f(states, goal) of the version named in the key (``selector/<v>/distance``)."""
+        version = int(query_key.split("/")[-2])
+        net = versions.get(version)
+        if net is None:
+            raise ValueError(f"selector version {version} is not held (have {versions.describe().versions})")
+        if not isinstance(request, DistanceRequest):
+            raise ValueError("expected a distance_request")
+        return DistanceReply(distances=_distance(net, request.states, request.goal).astype(np.float32),
+                             selector_version=version)
+
     bus = bus_from_config(cfg.bus)
     keys = bus.keys
     bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
@@ -149,6 +166,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
                   else None)
     bus.queryable(keys.breadcrumb, serve_breadcrumb)
     bus.queryable(keys.selector_versions, versions.describe)
+    bus.queryable(keys.all_selector_distances, serve_distances, with_key=True)
     bus.declare_alive("selector", "selector", metrics_port)
     goal = info.goal
     last_census = 0.0

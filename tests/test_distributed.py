@@ -140,7 +140,15 @@ def test_hot_swap_never_fails_a_breadcrumb_request():
 
 def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp_path):
     """A real selector service on a real router: the CLI's pin/rollback reach actors' breadcrumbs in < 1 s."""
-    from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, LabelAnswer, SelectorVersions, TrajectoryMsg
+    from fewhug.bus.codec import (
+        BreadcrumbReply,
+        BreadcrumbRequest,
+        DistanceReply,
+        DistanceRequest,
+        LabelAnswer,
+        SelectorVersions,
+        TrajectoryMsg,
+    )
     from fewhug.bus.session import bus_from_config
     from fewhug.cli import parse_train_args
     from selector.service import run_selector
@@ -162,17 +170,17 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
                                    29, False, 0, 0))
         request = BreadcrumbRequest("a0", np.array([0.25, 0.25], np.float32))
         assert wait_until(lambda: isinstance(client.query(keys.breadcrumb, request, timeout=0.5), BreadcrumbReply), 20)
-        for seq in range(6):  # each answer batch becomes a new selector version
+        for seq in range(6):  # one answer at a time, so each becomes exactly one new version
             answers.publish(LabelAnswer(f"q{seq}", "lab", seq, "left", True, np.array([0.25, 0.25], np.float32),
                                         xs[-1], xs[0]))
-            assert wait_until(lambda: client.query(keys.breadcrumb, request).selector_version >= 1, 10)
+            assert wait_until(lambda: client.query(keys.breadcrumb, request).selector_version == seq + 1, 10)
 
         def versions():
             v = client.query(keys.selector_versions, timeout=1.0)
             return v if isinstance(v, SelectorVersions) else None
 
-        assert wait_until(lambda: versions() is not None and max(versions().versions) >= 2, 20)
-        latest = max(versions().versions)
+        latest = 6
+        assert versions().versions[-1] == latest and versions().active == latest
         cli = [sys.executable, "-m", "fewhug.cli", "selector"]
         flags = ["--bus.connect", endpoint, "--bus.run-id", "swap"]
         assert subprocess.run(cli + ["pin", "1", *flags], timeout=60).returncode == 0
@@ -183,6 +191,12 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
         assert wait_until(lambda: client.query(keys.breadcrumb, request).selector_version == latest, 1.0)
         listing = subprocess.run(cli + ["list", *flags], capture_output=True, text=True, timeout=60)
         assert listing.returncode == 0 and json.loads(listing.stdout)["active"] == latest
+        # distances of any held version, by key; an unknown version is an error reply, not a crash
+        dist = client.query(keys.selector_distance(latest), DistanceRequest(xs, np.array([0.25, 0.25], np.float32)))
+        assert isinstance(dist, DistanceReply) and dist.selector_version == latest and dist.distances.shape == (30,)
+        assert dist.distances[-1] < dist.distances[0]  # trained: the later state (answered closer) scores closer
+        assert client.query(keys.selector_distance(999), DistanceRequest(xs, xs[0]), timeout=1.0) is None
+        assert isinstance(client.query(keys.breadcrumb, request), BreadcrumbReply)  # still serving
     finally:
         stop.set()
         service.join(timeout=10)

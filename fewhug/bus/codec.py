@@ -95,6 +95,18 @@ class BreadcrumbReply:
     selector_version: int
 
 
+@message("distance_request")
+class DistanceRequest:
+    states: np.ndarray
+    goal: np.ndarray
+
+
+@message("distance_reply")
+class DistanceReply:
+    distances: np.ndarray
+    selector_version: int
+
+
 @message("learner_status")
 class LearnerStatus:
     policy_version: int

@@ -73,6 +73,10 @@ class KeySpace:
         return f"{self.prefix}/selector/{int(version)}/distance"
 
     @property
+    def all_selector_distances(self) -> str:
+        return f"{self.prefix}/selector/*/distance"
+
+    @property
     def breadcrumb(self) -> str:
         return f"{self.prefix}/selector/breadcrumb"
 

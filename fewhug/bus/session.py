@@ -107,8 +107,9 @@ class Bus:
         else:
             self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
 
-    def queryable(self, key_expr: str, handler: Callable[[object], object]) -> None:
-        """Serve ``handler(request_msg) -> reply_msg`` (request None when the query had no payload)."""
+    def queryable(self, key_expr: str, handler: Callable, with_key: bool = False) -> None:
+        """Serve ``handler(request_msg) -> reply_msg`` (request None when the query had no payload);
+        ``with_key``: ``handler(query_key, request_msg)``, for key expressions with wildcards."""
 
         def on_query(query: zenoh.Query) -> None:
             request = None
@@ -118,7 +119,7 @@ class Bus:
                     query.reply_err(b"malformed request")
                     return
             try:
-                reply = handler(request)
+                reply = handler(str(query.key_expr), request) if with_key else handler(request)
             except Exception as e:
                 log.exception("queryable %s failed", key_expr)
                 query.reply_err(str(e).encode())
