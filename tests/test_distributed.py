@@ -8,6 +8,7 @@ import sys
 import threading
 
 import numpy as np
+import pytest
 import torch
 from helpers import free_endpoint, wait_until
 from mcap.reader import make_reader
@@ -84,18 +85,21 @@ def test_resume_continues_from_the_checkpoint_and_recording(tmp_path):
     assert "rebuilt from the recording" in (out / "logs" / "learner.log").read_text()
 
 
-def test_killing_the_launcher_takes_every_child_down(tmp_path):
+@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM])
+def test_stopping_or_killing_the_launcher_takes_every_child_down(tmp_path, how):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "fewhug.cli", "run", "--actors", "1", "--budget-steps", "10000000",
            "--out", str(out), "--bus.connect", free_endpoint(), "--no-progress", *SMALL]
-    launcher = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    launcher = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         pids_file = out / "pids.json"
         assert wait_until(lambda: pids_file.exists() and "actor-0" in json.loads(pids_file.read_text()), 60)
-        assert wait_until(lambda: (out / "logs" / "learner.log").exists(), 30)
+        assert wait_until(lambda: (out / "metrics.jsonl").exists(), 60)  # the run is really running
         pids = json.loads(pids_file.read_text())
-        launcher.send_signal(signal.SIGKILL)
-        launcher.wait()
+        launcher.send_signal(how)
+        _, err = launcher.communicate(timeout=60)
+        if how == signal.SIGTERM:
+            assert launcher.returncode == 130 and "every child process was stopped" in err
         assert wait_until(lambda: not any(alive(p) for p in pids.values()), 30), {
             n: p for n, p in pids.items() if alive(p)}
     finally:
