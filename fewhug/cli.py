@@ -45,6 +45,7 @@ def _split_config_flag(argv: list[str]) -> tuple[str | None, list[str]]:
 def parse_train_args(argv: list[str], prog: str = "fewhug train") -> TrainConfig:
     """Build and validate a TrainConfig from ``--config`` and flags; raises ConfigError."""
     config_path, rest = _split_config_flag(argv)
+    rest = ["--bus.connect" if a == "--connect" else a for a in rest]  # the short form every role accepts
     file_data = load_file(config_path) if config_path else {}
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--env")

@@ -202,8 +202,8 @@ class BusConfig:
     """Record all bus traffic to OUT/mcap."""
     resume: bool = False
     """Learner: continue from OUT/checkpoint.pt (policy, optimiser, counters); replay rebuilt from OUT/mcap."""
-    record_weights_every_s: float = 10.0
-    """Policy weights are large (~0.4 MB at 4 Hz): the recorder keeps one every this many seconds (0 = all)."""
+    record_weights_every_s: float = 0.0
+    """Record policy weights at most this often (0 = every one; they are ~0.4 MB each, 2 per second)."""
 
 
 @dataclass

@@ -36,7 +36,7 @@ from fewhug.bus.codec import (
 )
 from fewhug.bus.session import Deduplicator, bus_from_config
 from fewhug.config import TrainConfig
-from fewhug.nets import pick_device
+from fewhug.nets import as_tensor, pick_device
 from fewhug.types import Comparison
 from learner.replay import TrajectoryBuffer
 from selector.model import GoalSelector
@@ -211,6 +211,6 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
 
 @torch.no_grad()
 def _distance(net: torch.nn.Module, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    s = torch.as_tensor(np.asarray(states, dtype=np.float32))
-    g = torch.as_tensor(np.ascontiguousarray(np.broadcast_to(goal, states.shape), dtype=np.float32))
+    s = as_tensor(states, torch.device("cpu"))
+    g = as_tensor(np.ascontiguousarray(np.broadcast_to(goal, states.shape)), torch.device("cpu"))
     return net(s, g).numpy()
