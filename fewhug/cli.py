@@ -81,14 +81,30 @@ def cmd_envs(argv: list[str]) -> int:
     return 0
 
 
-def _stop_event():
-    """A threading.Event set by SIGTERM / SIGINT, so services close their Zenoh session cleanly."""
+def _stop_event(grace_s: float = 10.0):
+    """A threading.Event set by SIGTERM / SIGINT, so services close their Zenoh session cleanly.
+
+    The signals are taken by a thread of their own (sigwait), not by a Python handler, which
+    would only run once the main thread is back in Python: a call blocked inside Zenoh (say,
+    waiting for a router that died) would never see it. If a clean stop takes longer than
+    ``grace_s``, the process exits anyway: no orphan outlives its launcher.
+    """
+    import os
     import signal
     import threading
+    import time
 
     event = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: event.set())
+    signals = {signal.SIGTERM, signal.SIGINT}
+    signal.pthread_sigmask(signal.SIG_BLOCK, signals)  # threads started from here on inherit the mask
+
+    def wait_for_signal():
+        signal.sigwait(signals)
+        event.set()
+        time.sleep(grace_s)
+        os._exit(143)
+
+    threading.Thread(target=wait_for_signal, name="stop-signal", daemon=True).start()
     return event
 
 
