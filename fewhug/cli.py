@@ -121,6 +121,8 @@ def _role_args(prog: str, argv: list[str], *flags: tuple[str, dict]):
 
 
 def _service(run, argv, prog, *flags):
+    """Run a service: ``run(known_flags, cfg, stop_event)``; Zenoh sessions always closed at the end."""
+    stop = _stop_event()  # first, before anything (zenoh's import) starts threads that would take the signal
     try:
         known, cfg = _role_args(prog, argv, *flags)
     except ConfigError as e:
@@ -129,17 +131,16 @@ def _service(run, argv, prog, *flags):
     from fewhug.bus.session import close_all
 
     try:
-        run(known, cfg)
+        run(known, cfg, stop)
     finally:
         close_all()  # even after a crash, so the process exits instead of hanging on Zenoh threads
     return 0
 
 
 def cmd_router(argv):
-    def run(known, cfg):
+    def run(known, cfg, stop):
         from fewhug.bus.session import bus_from_config
 
-        stop = _stop_event()
         bus = bus_from_config(cfg.bus, mode="router", listen=known.listen or cfg.bus.connect)
         print(f"router listening on {known.listen or cfg.bus.connect}", flush=True)
         stop.wait()
@@ -149,10 +150,10 @@ def cmd_router(argv):
 
 
 def cmd_learner(argv):
-    def run(known, cfg):
+    def run(known, cfg, stop):
         from learner.service import run_learner
 
-        print(json.dumps(run_learner(cfg, _stop_event()), indent=2), flush=True)
+        print(json.dumps(run_learner(cfg, stop), indent=2), flush=True)
 
     return _service(run, argv, "fewhug learner")
 
@@ -163,10 +164,10 @@ def cmd_selector(argv):
     if argv and argv[0] == "serve":
         argv = argv[1:]
 
-    def run(known, cfg):
+    def run(known, cfg, stop):
         from selector.service import run_selector
 
-        run_selector(cfg, _stop_event())
+        run_selector(cfg, stop)
 
     return _service(run, argv, "fewhug selector serve")
 
@@ -196,33 +197,32 @@ def _selector_control(action: str, argv: list[str]) -> int:
 
 
 def cmd_actor(argv):
-    def run(known, cfg):
+    def run(known, cfg, stop):
         from actors.service import run_actor
 
-        run_actor(cfg, known.id, known.index, _stop_event())
+        run_actor(cfg, known.id, known.index, stop)
 
     return _service(run, argv, "fewhug actor", ("--id", {"default": "actor-0", "help": "actor id on the bus"}),
                     ("--index", {"type": int, "default": 0, "help": "actor index (seeds its envs)"}))
 
 
 def cmd_labeller(argv):
-    def run(known, cfg):
+    def run(known, cfg, stop):
         from labeller_gateway.bus_labeller import run_labeller
 
         if known.profile:
             cfg.labeller = known.profile  # validated by SyntheticLabeller, which names the choices
-        run_labeller(cfg, known.id, _stop_event())
+        run_labeller(cfg, known.id, stop)
 
     return _service(run, argv, "fewhug labeller", ("--id", {"default": "synthetic-0", "help": "labeller id"}),
                     ("--profile", {"default": None, "help": "labeller profile (same as --labeller)"}))
 
 
 def cmd_record(argv):
-    def run(known, cfg):
+    def run(known, cfg, stop):
         from fewhug.bus.session import bus_from_config
         from fewhug.recorder import Recorder
 
-        stop = _stop_event()
         bus = bus_from_config(cfg.bus)
         rec = Recorder(bus, Path(known.dir or Path(cfg.out) / "mcap"), weights_every_s=cfg.bus.record_weights_every_s)
         rec.start()
@@ -255,7 +255,7 @@ def cmd_run(argv):
 
 
 def cmd_replay(argv):
-    def run(known, cfg):
+    def run(known, cfg, stop):
         from fewhug.replay import replay
 
         print(json.dumps(replay(cfg, [Path(p) for p in known.files], known.what), indent=2))

@@ -70,16 +70,21 @@ class Launcher:
         return proc
 
     def stop_all(self, grace: float = 5.0) -> None:
-        for proc in self.children.values():
-            if proc.poll() is None:
-                proc.terminate()
-        end = time.monotonic() + grace
-        for proc in self.children.values():
-            try:
-                proc.wait(timeout=max(end - time.monotonic(), 0.01))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        """Workers first, then the recorder (so it keeps their last messages), then the router."""
+        last = ("recorder", "router")
+        workers = [n for n in self.children if n not in last]
+        for group in (workers, ["recorder"], ["router"]):
+            procs = [self.children[n] for n in group if n in self.children]
+            for proc in procs:
+                if proc.poll() is None:
+                    proc.terminate()
+            end = time.monotonic() + grace
+            for proc in procs:
+                try:
+                    proc.wait(timeout=max(end - time.monotonic(), 0.01))
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
 
     def run(self) -> dict:
         cfg = self.cfg

@@ -92,7 +92,7 @@ class Recorder:
         self.ring.append((key, sample.payload.to_bytes(), time.time_ns()))
 
     def start(self) -> None:
-        self.bus._entities.append(self.bus.session.declare_subscriber(self.bus.keys.everything, self.on_sample))
+        self.subscriber = self.bus.session.declare_subscriber(self.bus.keys.everything, self.on_sample)
         self.thread.start()
 
     def _open(self):
@@ -124,5 +124,7 @@ class Recorder:
         f.close()
 
     def close(self) -> None:
+        """Stop taking messages first, then drain the ring and finish the file (footer and index)."""
+        self.subscriber.undeclare()
         self.stop.set()
-        self.thread.join(timeout=10)
+        self.thread.join()
