@@ -87,9 +87,6 @@ def train(cfg: TrainConfig) -> dict:
     bar = tqdm(total=cfg.budget_steps, unit="step", dynamic_ncols=True, disable=not cfg.progress,
                desc=f"{cfg.env}/{cfg.method}/s{cfg.seed}", mininterval=1.0)
 
-    def act(obs, g):
-        return policy.act(obs, g)
-
     def log_evaluation() -> bool:
         """Evaluate, write a metrics row and a checkpoint; True when it is time to stop."""
         stop = report.evaluate(policy, {
@@ -110,7 +107,7 @@ def train(cfg: TrainConfig) -> dict:
             candidates = breadcrumb_candidates(buffer, cfg.selector, rng)
             idx = sampler.choose(candidates, goal, rng)
             breadcrumb = None if idx is None else candidates[idx]
-        traj = actor.run_episode(None if warmup else act, breadcrumb, go_steps(cfg, episodes, info.horizon))
+        traj = actor.run_episode(None if warmup else policy.act, breadcrumb, go_steps(cfg, episodes, info.horizon))
         traj.policy_version, traj.selector_version = learner.version, selector.version
         episodes += 1
         env_steps += traj.env_steps
