@@ -31,7 +31,7 @@ SKIPPED_WEIGHTS = Counter("fewhug_recorder_weights_skipped_total", "Policy weigh
 
 def recover(path: Path) -> Path | None:
     """Rewrite the complete records of a crashed (footer-less) file; returns the new file or None."""
-    from mcap.records import Channel, Message, Schema
+    from mcap.records import Channel, Message
 
     out = path.with_suffix(".recovered.mcap")
     count = 0
@@ -46,8 +46,6 @@ def recover(path: Path) -> Path | None:
                 elif isinstance(record, Message) and record.channel_id in channels:
                     writer.add_message(channels[record.channel_id], record.log_time, record.data, record.publish_time)
                     count += 1
-                elif isinstance(record, Schema):
-                    pass
         except Exception as e:  # the torn tail of the file
             log.info("recovered %d messages from %s (%s)", count, path, type(e).__name__)
         writer.finish()

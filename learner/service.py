@@ -32,7 +32,7 @@ from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
 from learner.gcsl import GCSLLearner
 from learner.replay import TrajectoryBuffer
-from selector.model import GoalSelectorNet
+from selector.model import GoalSelectorNet, net_distance
 
 log = logging.getLogger("fewhug.learner")
 
@@ -152,9 +152,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
             net.load_state_dict(numpy_to_state_dict(latest_selector["weights"]))
 
             def selector_distance(states, g):
-                with torch.no_grad():
-                    s = torch.as_tensor(states, dtype=torch.float32)
-                    return net(s, torch.as_tensor(np.broadcast_to(g, states.shape).copy(), dtype=torch.float32)).numpy()
+                return net_distance(net, states, g)
         visited = buffer.sample_states(3000, rng) if len(buffer) else None
         return report.finish({"env_steps": env_steps, "episodes": episodes,
                               "labels_used": latest_selector["labels_used"]}, task, goal, visited, selector_distance,

@@ -33,6 +33,15 @@ def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, left_closer:
     return nn.functional.binary_cross_entropy_with_logits(f_right - f_left, left_closer)
 
 
+@torch.no_grad()
+def net_distance(net: nn.Module, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """f(s, g) of a selector net for a batch of states and one goal (or a batch of goals)."""
+    device = next(net.parameters()).device
+    s = as_tensor(states, device)
+    g = as_tensor(np.ascontiguousarray(np.broadcast_to(goal, np.shape(states))), device)
+    return net(s, g).cpu().numpy()
+
+
 class LabelBuffer:
     """FIFO of comparisons. "don't know" answers are kept (and counted) but never trained on."""
 
@@ -83,12 +92,9 @@ class GoalSelector:
         self.version += 1
         return True
 
-    @torch.no_grad()
     def distance(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """f(s, g) for a batch of states and one goal (or a batch of goals)."""
-        s = as_tensor(states, self.device)
-        g = as_tensor(np.ascontiguousarray(np.broadcast_to(goal, states.shape)), self.device)
-        return self.net(s, g).cpu().numpy()
+        return net_distance(self.net, states, goal)
 
     def snapshot(self) -> dict:
         """An immutable copy of the current version's weights (for serving or checkpoints)."""

@@ -36,10 +36,10 @@ from fewhug.bus.codec import (
 )
 from fewhug.bus.session import Deduplicator, bus_from_config
 from fewhug.config import TrainConfig
-from fewhug.nets import as_tensor, pick_device
+from fewhug.nets import pick_device
 from fewhug.types import Comparison
 from learner.replay import TrajectoryBuffer
-from selector.model import GoalSelector
+from selector.model import GoalSelector, net_distance
 from selector.queries import choose_pairs
 
 log = logging.getLogger("fewhug.selector")
@@ -143,7 +143,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
             candidates = breadcrumb_candidates(frontier, cfg.selector, rng)
         if len(candidates) == 0:
             return BreadcrumbReply(breadcrumb=None, selector_version=version)
-        sampler = make_sampler(cfg, lambda s, g: _distance(net, s, g), task)
+        sampler = make_sampler(cfg, lambda s, g: net_distance(net, s, g), task)
         idx = sampler.choose(candidates, request.goal, np.random.default_rng())
         return BreadcrumbReply(breadcrumb=None if idx is None else candidates[idx], selector_version=version)
 
@@ -155,7 +155,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
             raise ValueError(f"selector version {version} is not held (have {versions.describe().versions})")
         if not isinstance(request, DistanceRequest):
             raise ValueError("expected a distance_request")
-        return DistanceReply(distances=_distance(net, request.states, request.goal).astype(np.float32),
+        return DistanceReply(distances=net_distance(net, request.states, request.goal).astype(np.float32),
                              selector_version=version)
 
     bus = bus_from_config(cfg.bus)
@@ -207,10 +207,3 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
                 time.sleep(0.01)
     finally:
         bus.close()
-
-
-@torch.no_grad()
-def _distance(net: torch.nn.Module, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    s = as_tensor(states, torch.device("cpu"))
-    g = as_tensor(np.ascontiguousarray(np.broadcast_to(goal, states.shape)), torch.device("cpu"))
-    return net(s, g).numpy()
