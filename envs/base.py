@@ -38,6 +38,8 @@ class GoalEnv(gym.Env):
     goal_dim: int = 2
     #: ``is_success`` radius (L2 in achieved-goal space) where the test is a radius; else None.
     success_radius: float | None = None
+    #: What a person labelling comparisons is told (the gateway's page shows it above the images).
+    label_instructions: str = "Which picture shows the robot closer to reaching the goal?"
 
     def oracle_distance(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         raise NotImplementedError

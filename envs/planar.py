@@ -43,6 +43,10 @@ def action_index(dx: int, dy: int) -> int:
 class PlanarWallEnv(GoalEnv):
     """A point moving on a 2-D map with rectangular walls. Subclasses give the layout and oracle."""
 
+    label_instructions = ("The blue dot is the agent, the red disc is the goal, dark lines are walls. "
+                          "In which picture is the blue dot closer to the goal, walking around the walls "
+                          "(through the openings), not through them?")
+
     step_size: float = 0.05
     success_radius: float = 0.05
 

@@ -18,9 +18,12 @@ commands:
   run        the same, distributed: router, learner, selector, K actors, labeller, recorder
   router     a Zenoh router in this Python process (the embedded default)
   learner    the GCSL learner service
-  selector   the selector service (serve) and its operator controls (pin, promote, rollback, latest)
+  selector   the selector service (serve) and its operator controls (pin, promote, rollback, latest,
+             weight LABELLER W, list)
   actor      an actor service stepping K envs in lockstep
   labeller   a synthetic annotator on the bus
+  gateway    the label gateway: a web page where people answer comparisons
+  annotate   synthetic annotators that answer through the gateway's HTTP API
   record     record all bus traffic of a run to MCAP files
   replay     retrain the selector and/or policy offline from MCAP recordings
   envs       list the registered environments
@@ -159,7 +162,7 @@ def cmd_learner(argv):
 
 
 def cmd_selector(argv):
-    if argv and argv[0] in ("pin", "promote", "rollback", "latest", "list"):
+    if argv and argv[0] in ("pin", "promote", "rollback", "latest", "list", "weight"):
         return _selector_control(argv[0], argv[1:])
     if argv and argv[0] == "serve":
         argv = argv[1:]
@@ -176,12 +179,21 @@ def _selector_control(action: str, argv: list[str]) -> int:
     from fewhug.bus.codec import SelectorControl
     from fewhug.bus.session import bus_from_config
 
-    version = None
+    version, control = None, None
     if action in ("pin", "promote"):
         if not argv or not argv[0].isdigit():
             print(f"fewhug selector {action}: error: give a version number", file=sys.stderr)
             return 2
         version, argv = int(argv[0]), argv[1:]
+    if action == "weight":
+        try:
+            labeller, weight, argv = argv[0], float(argv[1]), argv[2:]
+            if weight < 0:
+                raise ValueError
+        except (IndexError, ValueError):
+            print("fewhug selector weight: error: give LABELLER WEIGHT (a number >= 0; 0 excludes)", file=sys.stderr)
+            return 2
+        control = SelectorControl("weight", labeller_id=labeller, weight=weight)
     try:
         cfg = parse_train_args(argv, prog=f"fewhug selector {action}")
     except ConfigError as e:
@@ -192,7 +204,7 @@ def _selector_control(action: str, argv: list[str]) -> int:
             reply = bus.query(bus.keys.selector_versions, timeout=2.0)
             print(json.dumps(reply.__dict__ if reply else {"error": "no selector service answered"}, indent=2))
             return 0 if reply else 1
-        bus.publish(bus.keys.selector_control, SelectorControl(action, version), block=True)
+        bus.publish(bus.keys.selector_control, control or SelectorControl(action, version), block=True)
     return 0
 
 
@@ -216,6 +228,32 @@ def cmd_labeller(argv):
 
     return _service(run, argv, "fewhug labeller", ("--id", {"default": "synthetic-0", "help": "labeller id"}),
                     ("--profile", {"default": None, "help": "labeller profile (same as --labeller)"}))
+
+
+def cmd_gateway(argv):
+    def run(known, cfg, stop):
+        from labeller_gateway.service import run_gateway
+
+        run_gateway(cfg, stop)
+
+    return _service(run, argv, "fewhug gateway")
+
+
+def cmd_annotate(argv):
+    def run(known, cfg, stop):
+        from labeller_gateway.http_annotator import annotate_until_stopped
+
+        if known.profile:
+            cfg.labeller = known.profile
+        annotate_until_stopped(cfg, known.url, known.invite, known.count, (known.think_min, known.think_max), stop)
+
+    return _service(run, argv, "fewhug annotate",
+                    ("--url", {"default": None, "help": "gateway URL (default: from OUT/gateway.json)"}),
+                    ("--invite", {"default": None, "help": "invite token (default: from OUT/gateway.json)"}),
+                    ("--count", {"type": int, "default": 1, "help": "annotators in this process"}),
+                    ("--profile", {"default": None, "help": "labeller profile (same as --labeller)"}),
+                    ("--think-min", {"type": float, "default": 0.0, "help": "shortest think time, s"}),
+                    ("--think-max", {"type": float, "default": 0.0, "help": "longest think time, s"}))
 
 
 def cmd_record(argv):
@@ -267,6 +305,7 @@ def cmd_replay(argv):
 
 COMMANDS = {"train": cmd_train, "run": cmd_run, "replay": cmd_replay, "router": cmd_router, "learner": cmd_learner,
             "selector": cmd_selector, "actor": cmd_actor, "labeller": cmd_labeller, "record": cmd_record,
+            "gateway": cmd_gateway, "annotate": cmd_annotate,
             "envs": cmd_envs}
 
 

@@ -64,6 +64,8 @@ class NetworkConfig:
     """Prepend a learned Fourier layer with 40 x input-dim features."""
     fourier_scale: float = 0.5
     """Variance of the Fourier layer's initial weights is fourier_scale / input_dim."""
+    input_range: tuple[float, float] | None = None
+    """Rescale every input coordinate from [lo, hi] to [-1, 1] before the first layer (None: as is)."""
 
 
 @dataclass
@@ -207,6 +209,48 @@ class BusConfig:
 
 
 @dataclass
+class GatewayConfig:
+    """The label gateway: a web page where people (and synthetic annotators) answer comparisons."""
+
+    enabled: bool = False
+    """``fewhug run`` starts the gateway, and labels come through it instead of the bus labeller."""
+    synthetic_annotators: int = 1
+    """With the gateway on: synthetic annotators answering through its HTTP API (0 = people only)."""
+    host: str = "127.0.0.1"
+    """Address to bind. Public hosting: keep 127.0.0.1 behind a TLS reverse proxy (deploy/README.md)."""
+    port: int = 8700
+    """HTTP port (0 = pick a free one; the chosen URL is written to OUT/gateway.json)."""
+    db: Path | None = None
+    """SQLite database of questions and answers (default OUT/labels.sqlite)."""
+    invite_tokens: tuple[str, ...] = ()
+    """Invite tokens accepted in links (?invite=...); one is generated and stored if none exist."""
+    admin_token: str | None = None
+    """Token for the admin page and API (generated and stored in the database if not set)."""
+    question_timeout_s: float = 30.0
+    """Seconds an annotator has per question (the page's countdown); then it is a timeout."""
+    lease_grace_s: float = 10.0
+    """Extra seconds a lease is held past the countdown for slow networks; later answers get a 410."""
+    prefetch: int = 1
+    """Questions leased ahead to each annotator so the next one's images are already loaded."""
+    batch_size: int = 20
+    """Answers per batch; each completed batch shows a completion code."""
+    completion_url: str | None = None
+    """Where the page sends an annotator after a batch, with {code} filled in (e.g. Prolific's)."""
+    rate_per_s: float = 5.0
+    """Per-annotator request rate limit (token bucket refill per second); past it: 429."""
+    rate_burst: int = 20
+    """Per-annotator burst allowance of the rate limit."""
+    max_body_bytes: int = 16_384
+    """Largest request body accepted; larger: 413."""
+    cors_origins: tuple[str, ...] = ()
+    """Origins allowed to call the API from other sites (empty = CORS closed)."""
+    gold_fraction: float = 0.0
+    """Fraction of extra gold questions (answer known from the env's oracle) mixed in for quality."""
+    image_px: int = 256
+    """Side of the images shown to annotators."""
+
+
+@dataclass
 class TrainConfig:
     """``fewhug train``: one process runs the paper's Algorithm 1 top to bottom."""
 
@@ -250,6 +294,8 @@ class TrainConfig:
     """Demonstrations."""
     bus: BusConfig = field(default_factory=BusConfig)
     """Distributed runner (ignored by ``fewhug train``)."""
+    gateway: GatewayConfig = field(default_factory=GatewayConfig)
+    """Label gateway (web page for people; used by ``fewhug run`` and ``fewhug gateway``)."""
 
 
 # Env-specific defaults (paper Table B.1 and the reference code's schedule).
@@ -258,7 +304,9 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     "maze": {
         "budget_steps": 3_000_000,
         "eval_every_steps": 20_000,
-        "policy": {"replay_ratio": 20.0, "buffer_trajectories": 3000},
+        # positions are in cell units, [0, 10]: rescale them to [-1, 1] for both networks
+        "policy": {"replay_ratio": 20.0, "buffer_trajectories": 3000, "net": {"input_range": (0.0, 10.0)}},
+        "selector": {"net": {"input_range": (0.0, 10.0)}},
         "exploration": {
             "explore_steps": 50,
             "sticky_prob": 0.9,
@@ -291,6 +339,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         _check(len(net.hidden_sizes) >= 1 and all(h > 0 for h in net.hidden_sizes),
                f"{prefix}.hidden_sizes", "needs at least one positive width")
         _check(net.fourier_scale > 0, f"{prefix}.fourier_scale", "must be > 0")
+        _check(net.input_range is None or (len(net.input_range) == 2 and net.input_range[0] < net.input_range[1]),
+               f"{prefix}.input_range", "must be two numbers lo < hi")
     p = cfg.policy
     _check(p.lr > 0, "policy.lr", "must be > 0")
     _check(p.batch_size >= 1, "policy.batch_size", "must be >= 1")
@@ -332,6 +382,20 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(b.weights_every_s > 0, "bus.weights_every_s", "must be > 0")
     _check(b.max_backlog_steps >= 1, "bus.max_backlog_steps", "must be >= 1")
     _check(b.breadcrumb_timeout_s > 0, "bus.breadcrumb_timeout_s", "must be > 0")
+    g = cfg.gateway
+    _check(g.synthetic_annotators >= 0, "gateway.synthetic_annotators", "must be >= 0")
+    _check(0 <= g.port <= 65535, "gateway.port", "must be in [0, 65535]")
+    _check(g.question_timeout_s > 0, "gateway.question_timeout_s", "must be > 0")
+    _check(g.lease_grace_s >= 0, "gateway.lease_grace_s", "must be >= 0")
+    _check(g.prefetch >= 0, "gateway.prefetch", "must be >= 0")
+    _check(g.batch_size >= 1, "gateway.batch_size", "must be >= 1")
+    _check(g.rate_per_s > 0, "gateway.rate_per_s", "must be > 0")
+    _check(g.rate_burst >= 1, "gateway.rate_burst", "must be >= 1")
+    _check(g.max_body_bytes >= 256, "gateway.max_body_bytes", "must be >= 256")
+    _check(0.0 <= g.gold_fraction <= 1.0, "gateway.gold_fraction", "must be in [0, 1]")
+    _check(32 <= g.image_px <= 1024, "gateway.image_px", "must be in [32, 1024]")
+    _check(g.completion_url is None or "{code}" in g.completion_url, "gateway.completion_url",
+           "must contain {code}")
     d = cfg.demos
     _check(d.num_demos >= 0, "demos.num_demos", "must be >= 0")
     _check(d.pretrain_steps >= 0, "demos.pretrain_steps", "must be >= 0")

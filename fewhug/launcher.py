@@ -1,4 +1,5 @@
-"""``fewhug run``: router, learner, selector, K actors, a synthetic labeller and the recorder.
+"""``fewhug run``: router, learner, selector, K actors, a synthetic labeller and the recorder
+(or, with ``--gateway.enabled``, the label gateway and synthetic annotators using its HTTP API).
 
 Each is its own process (``python -m fewhug.cli <role> --config OUT/run_config.json``),
 so the same commands start any of them on another machine against the same router.
@@ -105,7 +106,13 @@ class Launcher:
                 self.spawn("recorder", ["record", *common, "--dir", str(self.out / "mcap")])
             learner = self.spawn("learner", ["learner", *common])
             self.spawn("selector", ["selector", "serve", *common])
-            if cfg.method == "fewhug":
+            if cfg.gateway.enabled:  # labels come through the web gateway (people and/or synthetic annotators)
+                (self.out / "gateway.json").unlink(missing_ok=True)  # not a previous run's URLs
+                self.spawn("gateway", ["gateway", *common])
+                if cfg.method == "fewhug" and cfg.gateway.synthetic_annotators > 0:
+                    self.spawn("annotate", ["annotate", *common, "--count", str(cfg.gateway.synthetic_annotators)])
+                self._announce_gateway()
+            elif cfg.method == "fewhug":
                 self.spawn("labeller", ["labeller", *common, "--id", "synthetic-0"])
             for i in range(cfg.bus.actors):
                 self.spawn(f"actor-{i}", ["actor", *common, "--id", f"actor-{i}", "--index", str(i)])
@@ -117,6 +124,21 @@ class Launcher:
         if learner.returncode != 0 or not summary_path.exists():
             raise RuntimeError(f"the learner failed (exit {learner.returncode}); see {self.logs / 'learner.log'}")
         return json.loads(summary_path.read_text())
+
+    def _announce_gateway(self, timeout_s: float = 60.0) -> None:
+        """Wait for the gateway's URLs and print the link to share and the admin page."""
+        path = self.out / "gateway.json"
+        end = time.monotonic() + timeout_s
+        while not path.exists():
+            proc = self.children["gateway"]
+            if proc.poll() is not None:
+                raise RuntimeError(f"the gateway exited with code {proc.returncode}; see {self.logs / 'gateway.log'}")
+            if time.monotonic() > end:
+                raise RuntimeError(f"the gateway wrote no {path} within {timeout_s:.0f} s")
+            time.sleep(0.1)
+        info = json.loads(path.read_text())
+        print(f"label gateway: share {info['invite_url']}\n  admin page: {info['admin_url']}\n"
+              f"  answers are stored in {info['db']}", file=sys.stderr, flush=True)
 
     def write_scrape_targets(self, bus) -> None:
         """Prometheus file_sd targets from the liveliness tokens (every process advertises its port)."""

@@ -28,9 +28,12 @@ class GoalSelectorNet(nn.Module):
         return self.head(self.body(torch.cat([states, goals], dim=-1))).squeeze(-1)
 
 
-def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, left_closer: torch.Tensor) -> torch.Tensor:
-    """Negative log-likelihood of Eq. 2.3 with f as a distance (``left_closer`` is 1.0 or 0.0)."""
-    return nn.functional.binary_cross_entropy_with_logits(f_right - f_left, left_closer)
+def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, left_closer: torch.Tensor,
+                       weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Negative log-likelihood of Eq. 2.3 with f as a distance (``left_closer`` is 1.0 or 0.0),
+    optionally weighted per comparison (an operator's trust in its annotator)."""
+    losses = nn.functional.binary_cross_entropy_with_logits(f_right - f_left, left_closer, reduction="none")
+    return losses.mean() if weight is None else (losses * weight).sum() / weight.sum().clamp_min(1e-8)
 
 
 @torch.no_grad()
@@ -43,11 +46,12 @@ def net_distance(net: nn.Module, states: np.ndarray, goal: np.ndarray) -> np.nda
 
 
 class LabelBuffer:
-    """FIFO of comparisons. "don't know" answers are kept (and counted) but never trained on."""
+    """FIFO of comparisons. "don't know" answers are kept (and counted) but never trained on;
+    labellers weighted 0 by an operator are kept but not trained on either."""
 
     def __init__(self, capacity: int):
         self.items: deque[Comparison] = deque(maxlen=capacity)
-        self.excluded_labellers: set[str] = set()
+        self.labeller_weights: dict[str, float] = {}
 
     def add(self, c: Comparison) -> None:
         self.items.append(c)
@@ -56,7 +60,10 @@ class LabelBuffer:
         return len(self.items)
 
     def trainable(self) -> list[Comparison]:
-        return [c for c in self.items if c.answer != "dont_know" and c.labeller_id not in self.excluded_labellers]
+        return [c for c in self.items if c.answer != "dont_know" and self.weight(c.labeller_id) > 0]
+
+    def weight(self, labeller_id: str) -> float:
+        return self.labeller_weights.get(labeller_id, 1.0)
 
 
 class GoalSelector:
@@ -82,9 +89,12 @@ class GoalSelector:
         right = as_tensor(np.stack([c.state_right for c in data]), d)
         goal = as_tensor(np.stack([c.goal for c in data]), d)
         target = torch.tensor([1.0 if c.answer == "left" else 0.0 for c in data], device=d)
+        weights = [self.labels.weight(c.labeller_id) for c in data]
+        weight = None if all(w == 1.0 for w in weights) else torch.tensor(weights, device=d)
         for _ in range(self.cfg.steps_per_round if steps is None else steps):
             i = torch.as_tensor(self.rng.integers(len(data), size=self.cfg.batch_size), device=d)
-            loss = bradley_terry_loss(self.net(left[i], goal[i]), self.net(right[i], goal[i]), target[i])
+            loss = bradley_terry_loss(self.net(left[i], goal[i]), self.net(right[i], goal[i]), target[i],
+                                      None if weight is None else weight[i])
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()

@@ -162,8 +162,16 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     keys = bus.keys
     bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
     bus.subscribe(keys.all_label_answers, on_answer, reliable=True)
-    bus.subscribe(keys.selector_control, lambda key, msg: versions.control(msg) if isinstance(msg, SelectorControl)
-                  else None)
+    def on_control(key, msg) -> None:
+        if not isinstance(msg, SelectorControl):
+            return
+        if msg.action == "weight" and msg.labeller_id is not None and msg.weight is not None and msg.weight >= 0:
+            selector.labels.labeller_weights[msg.labeller_id] = float(msg.weight)  # applies from the next round
+            log.warning("labeller %s weighted %.2f", msg.labeller_id, msg.weight)
+        else:
+            versions.control(msg)
+
+    bus.subscribe(keys.selector_control, on_control)
     bus.queryable(keys.breadcrumb, serve_breadcrumb)
     bus.queryable(keys.selector_versions, versions.describe)
     bus.queryable(keys.all_selector_distances, serve_distances, with_key=True)

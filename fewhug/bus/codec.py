@@ -151,7 +151,11 @@ class SelectorVersions:
 @message("selector_control")
 class SelectorControl:
     action: str
+    """promote / pin / rollback / latest (versions), or weight (an annotator's labels)."""
     version: int | None = None
+    labeller_id: str | None = None
+    weight: float | None = None
+    """For ``weight``: 0 excludes the labeller's answers from training, 1 is normal."""
 
 
 # -- encoding -----------------------------------------------------------------------

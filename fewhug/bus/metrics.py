@@ -30,6 +30,15 @@ LABELS_USED = Gauge("fewhug_labels_used", "Answered comparisons in the selector'
 BREADCRUMB_LATENCY = Histogram("fewhug_breadcrumb_latency_seconds", "Breadcrumb request round trip",
                                buckets=(1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5, 1.0))
 BREADCRUMB_FALLBACKS = Counter("fewhug_breadcrumb_fallbacks_total", "Breadcrumb requests that fell back", ["why"])
+GATEWAY_REQUESTS = Counter("fewhug_gateway_requests_total", "Gateway HTTP requests", ["route", "status"])
+GATEWAY_LATENCY = Histogram("fewhug_gateway_request_seconds", "Gateway HTTP request handling time", ["route"],
+                            buckets=(1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5, 1.0, 2.5))
+GATEWAY_ANSWERS = Counter("fewhug_gateway_answers_total", "Answers committed by the gateway", ["answer"])
+GATEWAY_LATE = Counter("fewhug_gateway_late_answers_total", "Answers committed after the countdown (in the grace)")
+GATEWAY_REJECTED = Counter("fewhug_gateway_rejected_answers_total", "Answers refused, by HTTP status", ["status"])
+GATEWAY_QUEUE = Gauge("fewhug_gateway_queue_depth", "Questions waiting for an annotator")
+GATEWAY_OUTBOX = Gauge("fewhug_gateway_outbox_pending", "Committed answers not yet published to the bus")
+GATEWAY_ANNOTATORS = Gauge("fewhug_gateway_active_annotators", "Annotators who answered in the last 2 minutes")
 ALIVE = Gauge("fewhug_alive_processes", "Processes alive on the bus, by role", ["role"])
 HEARTBEAT = Gauge("fewhug_heartbeat_timestamp_seconds", "Unix time of this process's last loop iteration")
 

@@ -1,0 +1,383 @@
+"""The gateway's web app: the annotator page, its JSON API, and the operator's admin API.
+
+Annotators: ``POST /api/join`` with an invite token (401 without one) gives a session; questions
+are pushed on ``GET /api/events`` (server-sent events: the current question and the prefetched
+next one); answers are ``POST /api/answers`` with an ``Idempotency-Key`` header and are committed
+before the reply. The bus is behind ``links`` (None in tests that need no bus).
+Endpoints that touch SQLite are plain ``def`` (FastAPI runs them in its thread pool), so the
+event loop only streams.
+"""
+
+
+import asyncio
+import csv
+import io
+import json
+import re
+import threading
+import time
+from collections.abc import AsyncIterable
+from pathlib import Path
+from typing import Annotated, Callable, Literal, Protocol
+
+from fastapi import Depends, FastAPI, Header, HTTPException, Request, Response
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, Field
+from starlette.concurrency import run_in_threadpool
+
+from fewhug.bus import metrics
+from fewhug.config import GatewayConfig
+from labeller_gateway.quality import annotator_stats
+from labeller_gateway.store import AnswerRejected, LabelStore, completion_code
+
+STATIC = Path(__file__).parent / "static"
+SESSION_COOKIE = "fewhug_session"
+_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+MTURK_PREVIEW = "ASSIGNMENT_ID_NOT_AVAILABLE"
+
+
+class BusLinks(Protocol):
+    """What the admin API needs from the bus (``service.GatewayBus`` implements it)."""
+
+    def versions(self) -> dict | None: ...
+    def control(self, action: str, version: int | None) -> None: ...
+    def weight(self, annotator_id: str, weight: float) -> None: ...
+    def learning_curve(self) -> list[dict]: ...
+    def heatmap_png(self) -> bytes | None: ...
+
+
+# -- request and reply bodies (they are the OpenAPI schema the fuzz test uses) ---------------
+
+class JoinRequest(BaseModel):
+    invite: str = Field(min_length=1, max_length=200)
+    params: dict[str, Annotated[str, Field(max_length=200)]] = Field(default_factory=dict, max_length=30)
+    """The invite link's query parameters (crowd-platform ids such as PROLIFIC_PID, workerId)."""
+    client_id: str | None = Field(default=None, max_length=64)
+    """A random id the browser keeps, for annotators without a platform id."""
+
+
+class JoinReply(BaseModel):
+    session: str
+    annotator_id: str
+    preview: bool
+    answered: int
+    batch_size: int
+    timeout_s: float
+    instructions: str
+
+
+class AnswerRequest(BaseModel):
+    question_id: str = Field(min_length=1, max_length=100)
+    lease_id: str = Field(min_length=1, max_length=100)
+    answer: Literal["left", "right", "dont_know", "timeout"]
+    client_latency_ms: float | None = Field(default=None, ge=0, le=86_400_000)
+    """Milliseconds from showing the question to the click, measured in the browser."""
+
+
+class AnswerReply(BaseModel):
+    stored: bool
+    answer_id: int
+    late: bool
+    answered: int
+    replayed: bool
+    batch_done: bool
+    completion_code: str | None = None
+    completion_url: str | None = None
+
+
+class ControlRequest(BaseModel):
+    action: Literal["promote", "pin", "rollback", "latest"]
+    version: int | None = Field(default=None, ge=0)
+
+
+class WeightRequest(BaseModel):
+    weight: float = Field(ge=0, le=10)
+    """0 excludes the annotator's labels from selector training; 1 is normal."""
+
+
+class GoldRequest(BaseModel):
+    question_id: str = Field(min_length=1, max_length=100)
+    closer: Literal["a", "b", "dont_know"]
+
+
+class InviteRequest(BaseModel):
+    note: str = Field(default="", max_length=200)
+
+
+# -- helpers ------------------------------------------------------------------------------
+
+class RateLimiter:
+    """Token bucket per key: ``rate`` per second, bursts of ``burst``."""
+
+    def __init__(self, rate: float, burst: int):
+        self.rate, self.burst = rate, burst
+        self.buckets: dict[str, tuple[float, float]] = {}
+        self.lock = threading.Lock()
+
+    def allow(self, key: str) -> bool:
+        now = time.monotonic()
+        with self.lock:
+            tokens, last = self.buckets.get(key, (float(self.burst), now))
+            tokens = min(float(self.burst), tokens + (now - last) * self.rate)
+            if tokens < 1.0:
+                self.buckets[key] = (tokens, now)
+                return False
+            self.buckets[key] = (tokens - 1.0, now)
+            return True
+
+
+class Wakeups:
+    """Wakes the event stream of one annotator (after an answer) or of every hungry one (new questions).
+
+    ``notify*`` may be called from any thread; streams wait on the event loop.
+    """
+
+    def __init__(self):
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.events: dict[str, asyncio.Event] = {}
+        self.hungry: set[str] = set()
+
+    def event(self, annotator_id: str) -> asyncio.Event:
+        self.loop = asyncio.get_running_loop()
+        return self.events.setdefault(annotator_id, asyncio.Event())
+
+    def _set(self, annotator_ids) -> None:
+        for a in list(annotator_ids):
+            if a in self.events:
+                self.events[a].set()
+
+    def notify(self, annotator_id: str) -> None:
+        if self.loop is not None:
+            self.loop.call_soon_threadsafe(self._set, [annotator_id])
+
+    def notify_hungry(self) -> None:
+        if self.loop is not None and self.hungry:
+            self.loop.call_soon_threadsafe(self._set, list(self.hungry))
+
+
+def annotator_identity(params: dict[str, str], client_id: str | None) -> tuple[str, str, bool]:
+    """(annotator id, source, preview) from an invite link's query parameters."""
+    if params.get("assignmentId") == MTURK_PREVIEW:
+        return f"mturk-preview-{client_id or 'anonymous'}", "mturk", True
+    if "PROLIFIC_PID" in params:
+        ident, source = f"prolific-{params['PROLIFIC_PID']}", "prolific"
+    elif "workerId" in params:
+        ident, source = f"mturk-{params['workerId']}", "mturk"
+    elif "annotator" in params:
+        ident, source = f"user-{params['annotator']}", "invite"
+    elif client_id:
+        ident, source = f"anon-{client_id}", "browser"
+    else:
+        raise HTTPException(422, "no annotator id: give PROLIFIC_PID, workerId, annotator or client_id")
+    if not _ID.match(ident):
+        raise HTTPException(422, "annotator ids may use letters, digits, '_', '.' and '-' only (64 at most)")
+    return ident, source, False
+
+
+def create_app(cfg: GatewayConfig, store: LabelStore, admin_token: str, instructions: str,
+               links: BusLinks | None = None, oracle=None, code_secret: str = "",
+               on_answer: Callable[[], None] = lambda: None) -> FastAPI:
+    """The FastAPI app over one store. ``oracle(states, goals)`` enables agreement stats;
+    ``on_answer`` is called after each newly committed answer (it wakes the outbox)."""
+    app = FastAPI(title="FewHug label gateway", version="1", max_body_size=cfg.max_body_bytes)
+    if cfg.cors_origins:  # closed unless the operator names the origins
+        app.add_middleware(CORSMiddleware, allow_origins=list(cfg.cors_origins), allow_methods=["GET", "POST"],
+                           allow_headers=["Authorization", "Content-Type", "Idempotency-Key"])
+    limiter = RateLimiter(cfg.rate_per_s, cfg.rate_burst)
+    wakeups = Wakeups()
+    app.state.wakeups = wakeups
+    app.state.store = store
+    window = 1 + cfg.prefetch
+
+    @app.middleware("http")
+    async def count_requests(request: Request, call_next):
+        start = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        metrics.GATEWAY_REQUESTS.labels(path, str(response.status_code)).inc()
+        if not path.endswith("/events"):
+            metrics.GATEWAY_LATENCY.labels(path).observe(time.perf_counter() - start)
+        return response
+
+    def session_of(request: Request, authorization: str | None) -> tuple[str, bool]:
+        token = None
+        if authorization and authorization.startswith("Bearer "):
+            token = authorization[7:]
+        token = token or request.cookies.get(SESSION_COOKIE)
+        found = store.session(token) if token else None
+        if found is None:
+            raise HTTPException(401, "no valid session: join with your invite link first",
+                                headers={"WWW-Authenticate": "Bearer"})
+        return found
+
+    def annotator(request: Request, authorization: Annotated[str | None, Header()] = None) -> tuple[str, bool]:
+        annotator_id, preview = session_of(request, authorization)
+        if not limiter.allow(annotator_id):
+            raise HTTPException(429, "too many requests; slow down", headers={"Retry-After": "1"})
+        return annotator_id, preview
+
+    def admin(authorization: Annotated[str | None, Header()] = None) -> None:
+        if authorization != f"Bearer {admin_token}":
+            raise HTTPException(401, "admin token required (Authorization: Bearer ...)",
+                                headers={"WWW-Authenticate": "Bearer"})
+
+    def need_links() -> BusLinks:
+        if links is None:
+            raise HTTPException(503, "the gateway is not connected to a bus")
+        return links
+
+    # -- pages ---------------------------------------------------------------------------
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def page() -> FileResponse:
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+
+    @app.get("/admin", include_in_schema=False)
+    def admin_page() -> FileResponse:
+        return FileResponse(STATIC / "admin.html", headers={"Cache-Control": "no-cache"})
+
+    # -- annotators ----------------------------------------------------------------------
+    @app.post("/api/join", responses={401: {"description": "invalid invite"}})
+    def join(body: JoinRequest, request: Request, response: Response) -> JoinReply:
+        client = request.client.host if request.client else "unknown"
+        if not limiter.allow(f"join:{client}"):
+            raise HTTPException(429, "too many join attempts; slow down", headers={"Retry-After": "1"})
+        if not store.valid_invite(body.invite):
+            raise HTTPException(401, "this invite link is not valid")
+        annotator_id, source, preview = annotator_identity(body.params, body.client_id)
+        session = store.join(annotator_id, source, body.params, body.invite, preview)
+        response.set_cookie(SESSION_COOKIE, session, httponly=True, samesite="strict")
+        return JoinReply(session=session, annotator_id=annotator_id, preview=preview,
+                         answered=store.answered_count(annotator_id),
+                         batch_size=cfg.batch_size, timeout_s=cfg.question_timeout_s, instructions=instructions)
+
+    @app.get("/api/events", response_class=EventSourceResponse,
+             responses={401: {"description": "no session"}, 403: {"description": "preview"}})
+    async def events(request: Request, who: Annotated[tuple, Depends(annotator)]) -> AsyncIterable[ServerSentEvent]:
+        annotator_id, preview = who
+        if preview:
+            raise HTTPException(403, "preview mode: accept the task to get questions")
+        wake = wakeups.event(annotator_id)
+        sent: list[str] | None = None
+        n = 0
+        while not await request.is_disconnected():
+            wake.clear()
+            leases = await run_in_threadpool(store.active_leases, annotator_id, window)
+            (wakeups.hungry.add if len(leases) < window else wakeups.hungry.discard)(annotator_id)
+            ids = [lease.id for lease in leases]
+            if ids != sent:  # the current question and the prefetched ones, whenever they change
+                sent, n = ids, n + 1
+                yield ServerSentEvent(event="questions", id=str(n), data={
+                    "leases": [lease.payload(cfg.question_timeout_s) for lease in leases]})
+            try:  # an answer or a new question wakes us; the timeout also catches expired leases
+                await asyncio.wait_for(wake.wait(), timeout=2.0)
+            except TimeoutError:
+                pass
+        wakeups.hungry.discard(annotator_id)
+
+    @app.get("/api/questions/{question_id}/{which}.jpg", response_class=Response,
+             responses={200: {"content": {"image/jpeg": {}}}, 404: {"description": "unknown question"}})
+    def image(question_id: str, which: Literal["a", "b"], who: Annotated[tuple, Depends(annotator)]) -> Response:
+        data = store.image(question_id, which)
+        if data is None:
+            raise HTTPException(404, f"unknown question {question_id!r}")
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=86400, immutable"})
+
+    @app.post("/api/answers", responses={
+        401: {"description": "no session"}, 403: {"description": "preview or someone else's lease"},
+        404: {"description": "unknown question or lease"}, 409: {"description": "already answered"},
+        410: {"description": "lease expired"}, 413: {"description": "body too large"},
+        422: {"description": "invalid body, or key reused with another body"}, 429: {"description": "rate limit"}})
+    def answer(body: AnswerRequest, who: Annotated[tuple, Depends(annotator)],
+               idempotency_key: Annotated[str, Header(min_length=1, max_length=100)]) -> AnswerReply:
+        annotator_id, preview = who
+        if preview:
+            raise HTTPException(403, "preview mode: accept the task before answering")
+        try:
+            result, replayed = store.answer(annotator_id, idempotency_key, body.question_id, body.lease_id,
+                                            body.answer, body.client_latency_ms)
+        except AnswerRejected as e:
+            metrics.GATEWAY_REJECTED.labels(str(e.status)).inc()
+            raise HTTPException(e.status, e.reason) from None
+        if not replayed:
+            metrics.GATEWAY_ANSWERS.labels(body.answer).inc()
+            if result["late"]:
+                metrics.GATEWAY_LATE.inc()
+            on_answer()
+        wakeups.notify(annotator_id)
+        done = body.answer != "timeout" and result["answered"] % cfg.batch_size == 0
+        code = completion_code(code_secret, annotator_id, result["answered"] // cfg.batch_size) if done else None
+        return AnswerReply(**result, replayed=replayed, batch_done=done, completion_code=code,
+                           completion_url=cfg.completion_url.format(code=code) if code and cfg.completion_url
+                           else None)
+
+    # -- operators -----------------------------------------------------------------------
+    @app.get("/admin/api/overview", dependencies=[Depends(admin)])
+    def overview() -> dict:
+        counts = store.counts()
+        stats = annotator_stats(store.rows(), oracle)
+        return {"counts": counts, "annotators": stats, "invites": store.invites(),
+                "selector": links.versions() if links else None,
+                "learning_curve": links.learning_curve() if links else []}
+
+    @app.get("/admin/api/heatmap.png", dependencies=[Depends(admin)], response_class=Response,
+             responses={200: {"content": {"image/png": {}}}, 404: {"description": "no heatmap for this env yet"}})
+    def heatmap() -> Response:
+        png = need_links().heatmap_png()
+        if png is None:
+            raise HTTPException(404, "no heatmap: not a 2-D env, or no selector version yet")
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    @app.post("/admin/api/selector", dependencies=[Depends(admin)])
+    def selector_control(body: ControlRequest) -> dict:
+        bus = need_links()
+        if body.action in ("promote", "pin") and body.version is None:
+            raise HTTPException(422, f"{body.action} needs a version")
+        bus.control(body.action, body.version)
+        return {"sent": body.action, "version": body.version}
+
+    @app.post("/admin/api/annotators/{annotator_id}/weight", dependencies=[Depends(admin)])
+    def set_weight(annotator_id: str, body: WeightRequest) -> dict:
+        if not store.set_weight(annotator_id, body.weight):
+            raise HTTPException(404, f"unknown annotator {annotator_id!r}")
+        if links is not None:
+            links.weight(annotator_id, body.weight)
+        return {"annotator_id": annotator_id, "weight": body.weight}
+
+    @app.post("/admin/api/gold", dependencies=[Depends(admin)])
+    def set_gold(body: GoldRequest) -> dict:
+        if not store.set_gold(body.question_id, body.closer):
+            raise HTTPException(404, f"unknown question {body.question_id!r}")
+        return {"question_id": body.question_id, "gold": body.closer}
+
+    @app.post("/admin/api/invites", dependencies=[Depends(admin)])
+    def new_invite(body: InviteRequest, request: Request) -> dict:
+        token = store.add_invite(note=body.note)
+        return {"invite": token, "url": f"{str(request.base_url).rstrip('/')}/?invite={token}"}
+
+    @app.get("/admin/api/export.{fmt}", dependencies=[Depends(admin)], response_class=Response)
+    def export(fmt: Literal["csv", "jsonl"]) -> Response:
+        rows = store.rows()
+        if fmt == "jsonl":
+            text = "".join(json.dumps(r) + "\n" for r in rows)
+            return Response(text, media_type="application/x-ndjson",
+                            headers={"Content-Disposition": "attachment; filename=answers.jsonl"})
+        buf = io.StringIO()
+        if rows:
+            writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+            writer.writeheader()
+            for r in rows:
+                writer.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
+        return Response(buf.getvalue(), media_type="text/csv",
+                        headers={"Content-Disposition": "attachment; filename=answers.csv"})
+
+    @app.exception_handler(AnswerRejected)
+    def rejected(request: Request, exc: AnswerRejected) -> JSONResponse:
+        return JSONResponse({"detail": exc.reason}, status_code=exc.status)
+
+    return app

@@ -1,0 +1,55 @@
+"""Label requests in, stored questions out: each state is drawn once, with the goal, as a JPEG."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+
+import envs
+from fewhug.bus.codec import LabelRequest
+from labeller_gateway.store import LabelStore
+
+JPEG_QUALITY = 90
+
+
+def encode_jpeg(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+class QuestionIntake:
+    """Renders and stores questions; optionally adds gold copies whose answer the env's oracle knows."""
+
+    def __init__(self, store: LabelStore, image_px: int = 256, gold_fraction: float = 0.0,
+                 rng: np.random.Generator | None = None):
+        self.store = store
+        self.image_px = image_px
+        self.gold_fraction = gold_fraction
+        self.rng = rng or np.random.default_rng()
+        self._envs: dict[str, object] = {}
+
+    def task(self, env: str, env_kwargs: dict):
+        """The env's task object (renderer, oracle), built once per (env, kwargs)."""
+        key = env + json.dumps(env_kwargs, sort_keys=True)
+        if key not in self._envs:
+            self._envs[key] = envs.make(env, **env_kwargs).unwrapped
+        return self._envs[key]
+
+    def add(self, req: LabelRequest) -> bool:
+        """Store one request (False if it was already stored: a resend)."""
+        task = self.task(req.env, req.env_kwargs)
+        image_a = encode_jpeg(task.render_state(req.state_a, req.goal, self.image_px))
+        image_b = encode_jpeg(task.render_state(req.state_b, req.goal, self.image_px))
+        new = self.store.add_question(req.question_id, req.env, req.env_kwargs, req.selector_version, req.goal,
+                                      req.state_a, req.state_b, image_a, image_b)
+        if new and self.gold_fraction > 0 and self.rng.random() < self.gold_fraction:
+            d = task.oracle_distance(np.stack([req.state_a, req.state_b]), np.stack([req.goal, req.goal]))
+            if abs(float(d[0]) - float(d[1])) > 1e-6:  # a tie has no gold answer
+                self.store.add_question(f"gold-{req.question_id}", req.env, req.env_kwargs, req.selector_version,
+                                        req.goal, req.state_a, req.state_b, image_a, image_b,
+                                        gold="a" if d[0] < d[1] else "b", from_selector=False)
+        return new

@@ -1,0 +1,216 @@
+"""``fewhug gateway``: the label gateway process (web app + bus intake + outbox).
+
+Bus in: label requests -> rendered, stored questions; learner status -> the admin learning curve.
+Bus out: committed answers, from the outbox in id order (seq = answer id, so a resend after a
+crash is dropped by the selector's deduplicator); operator selector controls and weights.
+Writes OUT/gateway.json with the URLs to share (invite link, admin page).
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import json
+import logging
+import os
+import secrets
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import uvicorn
+
+from fewhug.bus import metrics
+from fewhug.bus.codec import (
+    DistanceReply,
+    DistanceRequest,
+    LabelAnswer,
+    LabelRequest,
+    LearnerStatus,
+    SelectorControl,
+    SelectorVersions,
+)
+from fewhug.bus.session import bus_from_config
+from fewhug.config import TrainConfig
+from labeller_gateway.app import create_app
+from labeller_gateway.intake import QuestionIntake
+from labeller_gateway.store import LabelStore
+
+log = logging.getLogger("fewhug.gateway")
+
+
+class GatewayBus:
+    """The admin API's view of the bus (see ``app.BusLinks``)."""
+
+    def __init__(self, bus, env_task, goal):
+        self.bus = bus
+        self.keys = bus.keys
+        self.task = env_task
+        self.goal = goal
+        self.curve: collections.deque[dict] = collections.deque(maxlen=2000)
+        bus.subscribe(self.keys.learner_status, self._on_status)
+
+    def _on_status(self, key, msg) -> None:
+        if isinstance(msg, LearnerStatus) and (not self.curve or self.curve[-1]["env_steps"] != msg.env_steps):
+            self.curve.append({"env_steps": msg.env_steps, "success_rate": msg.success_rate,
+                               "policy_version": msg.policy_version})
+
+    def versions(self) -> dict | None:
+        reply = self.bus.query(self.keys.selector_versions, timeout=0.5)
+        if not isinstance(reply, SelectorVersions):
+            return None
+        return {"versions": reply.versions, "active": reply.active, "pinned": reply.pinned}
+
+    def control(self, action: str, version: int | None) -> None:
+        self.bus.publish(self.keys.selector_control, SelectorControl(action, version), block=True)
+
+    def weight(self, annotator_id: str, weight: float) -> None:
+        self.bus.publish(self.keys.selector_control, SelectorControl("weight", labeller_id=annotator_id,
+                                                                     weight=weight), block=True)
+
+    def learning_curve(self) -> list[dict]:
+        # successive statuses repeat the last evaluation; keep the points where it changed
+        points, last = [], None
+        for p in list(self.curve):
+            if p["success_rate"] != last:
+                points.append(p)
+                last = p["success_rate"]
+        if self.curve and (not points or points[-1] is not self.curve[-1]):
+            points.append(self.curve[-1])
+        return points
+
+    def heatmap_png(self) -> bytes | None:
+        from fewhug import plots
+
+        try:
+            self.task.heatmap_grid(2)
+        except (NotImplementedError, AttributeError):
+            return None
+        info = self.versions()
+        if info is None:
+            return None
+        version = info["active"]
+
+        def distance(states, goal):
+            reply = self.bus.query(self.keys.selector_distance(version), DistanceRequest(states=states, goal=goal),
+                                   timeout=2.0)
+            if not isinstance(reply, DistanceReply):
+                raise RuntimeError("the selector did not answer")
+            return reply.distances
+
+        buf = io.BytesIO()
+        try:
+            plots.distance_heatmap(self.task, distance, self.goal, buf, f"selector v{version}", n=40)
+        except RuntimeError:
+            return None
+        return buf.getvalue()
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # restart at once after a crash
+    sock.bind((host, port))
+    sock.listen(1024)
+    sock.set_inheritable(True)
+    return sock
+
+
+def run_outbox(store: LabelStore, publisher, wake: threading.Event, stop: threading.Event) -> None:
+    """Publish committed answers in id order; mark each batch sent only after its puts."""
+    while not stop.is_set():
+        rows = store.unsent()
+        for r in rows:
+            publisher.publish(LabelAnswer(
+                question_id=r["question_id"], labeller_id=r["annotator_id"], seq=r["id"], answer=r["answer"],
+                left_is_a=r["left_is_a"], goal=r["goal"], state_a=r["state_a"], state_b=r["state_b"]))
+        store.mark_sent([r["id"] for r in rows])
+        if not rows:
+            wake.wait(0.5)
+            wake.clear()
+
+
+def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
+    from fewhug.builder import env_info, make_env
+
+    stop_event = stop_event or threading.Event()
+    g = cfg.gateway
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = LabelStore(g.db or out / "labels.sqlite", g.question_timeout_s, g.lease_grace_s)
+    for token in g.invite_tokens:
+        store.add_invite(token, note="config")
+    if not store.invites():
+        store.add_invite(note="generated")
+    admin_token = g.admin_token or store.meta("admin_token", lambda: secrets.token_urlsafe(18))
+    code_secret = store.meta("completion_secret", lambda: secrets.token_hex(16))
+    env = make_env(cfg)
+    task = env.unwrapped
+    info = env_info(env, cfg.seed)
+    intake = QuestionIntake(store, g.image_px, g.gold_fraction, np.random.default_rng(cfg.seed + 11))
+
+    bus = bus_from_config(cfg.bus)
+    keys = bus.keys
+    links = GatewayBus(bus, task, info.goal)
+    requests: collections.deque[LabelRequest] = collections.deque()
+    intake_wake, outbox_wake = threading.Event(), threading.Event()
+
+    def on_request(key, msg) -> None:
+        if isinstance(msg, LabelRequest):
+            requests.append(msg)
+            intake_wake.set()
+
+    bus.subscribe(keys.all_label_requests, on_request, reliable=True)
+    gateway_id = f"gateway-{g.port or 'auto'}"
+    publisher = bus.reliable_publisher(keys.label_answer(gateway_id))
+    app = create_app(g, store, admin_token, task.label_instructions, links=links, oracle=task.oracle_distance,
+                     code_secret=code_secret, on_answer=outbox_wake.set)
+    sock = _bind(g.host, g.port)
+    port = sock.getsockname()[1]
+    base = f"http://{g.host}:{port}"
+    urls = {"url": base, "invite_url": f"{base}/?invite={store.invites()[0]}", "invite": store.invites()[0],
+            "admin_url": f"{base}/admin#token={admin_token}", "db": str(store.path), "pid": os.getpid()}
+    tmp = out / "gateway.json.tmp"
+    tmp.write_text(json.dumps(urls, indent=2))
+    tmp.replace(out / "gateway.json")
+    log.warning("label gateway at %s\n  share: %s\n  admin: %s\n  answers: %s", base, urls["invite_url"],
+                urls["admin_url"], store.path)
+    bus.declare_alive("gateway", gateway_id, metrics.serve_metrics())
+
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off",
+                                           timeout_graceful_shutdown=2))
+    server.install_signal_handlers = lambda: None  # the CLI's signal thread owns SIGTERM/SIGINT
+    web = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="http", daemon=True)
+    outbox = threading.Thread(target=run_outbox, args=(store, publisher, outbox_wake, stop_event), name="outbox",
+                              daemon=True)
+    web.start()
+    outbox.start()
+    last_gauges = 0.0
+    try:
+        while not stop_event.is_set() and web.is_alive():
+            metrics.HEARTBEAT.set(time.time())
+            added = 0
+            while requests:
+                try:
+                    added += intake.add(requests.popleft())
+                except Exception:  # a request for an env or kwargs this gateway cannot draw
+                    log.exception("dropped a label request")
+            if added:
+                app.state.wakeups.notify_hungry()
+            if time.monotonic() - last_gauges > 1.0:
+                c = store.counts()
+                metrics.GATEWAY_QUEUE.set(c["queue_depth"])
+                metrics.GATEWAY_OUTBOX.set(c["outbox_pending"])
+                metrics.GATEWAY_ANNOTATORS.set(c["active_annotators"])
+                last_gauges = time.monotonic()
+            intake_wake.wait(0.2)
+            intake_wake.clear()
+    finally:
+        server.should_exit = True
+        web.join(timeout=5)
+        stop_event.set()
+        outbox_wake.set()
+        outbox.join(timeout=5)
+        bus.close()
+        store.close()

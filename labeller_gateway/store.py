@@ -1,0 +1,364 @@
+"""The gateway's durable state: questions, leases, annotators and answers in one SQLite file.
+
+Nothing here knows about HTTP or the bus. Rules it enforces:
+- an answer is committed (WAL, ``synchronous=FULL``) before the caller may acknowledge it;
+- one answer per (question, annotator); an ``Idempotency-Key`` retry returns the first result,
+  the same key with a different body is refused;
+- a question is leased to one annotator at a time; an expired lease goes back to the queue;
+  an answer inside the grace period is stored and flagged late, after it the lease is gone;
+- the answers table is the outbox: rows are published to the bus in id order and marked sent,
+  so a restart resends exactly what was not yet marked (the selector drops repeats by id).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import secrets
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+ANSWERS = ("left", "right", "dont_know", "timeout")
+LABEL_ANSWERS = ("left", "right", "dont_know")  # what the selector gets; a timeout is not a label
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS invites (token TEXT PRIMARY KEY, created REAL NOT NULL, note TEXT);
+CREATE TABLE IF NOT EXISTS annotators (
+    id TEXT PRIMARY KEY, source TEXT NOT NULL, params TEXT NOT NULL, invite TEXT NOT NULL,
+    created REAL NOT NULL, weight REAL NOT NULL DEFAULT 1.0);
+CREATE TABLE IF NOT EXISTS sessions (
+    token TEXT PRIMARY KEY, annotator_id TEXT NOT NULL REFERENCES annotators(id),
+    preview INTEGER NOT NULL, created REAL NOT NULL);
+CREATE TABLE IF NOT EXISTS questions (
+    id TEXT PRIMARY KEY, env TEXT NOT NULL, env_kwargs TEXT NOT NULL, selector_version INTEGER NOT NULL,
+    goal BLOB NOT NULL, state_a BLOB NOT NULL, state_b BLOB NOT NULL, image_a BLOB NOT NULL,
+    image_b BLOB NOT NULL, created REAL NOT NULL, done INTEGER NOT NULL DEFAULT 0,
+    gold TEXT, from_selector INTEGER NOT NULL);
+CREATE INDEX IF NOT EXISTS questions_open ON questions (done, created);
+CREATE TABLE IF NOT EXISTS leases (
+    id TEXT PRIMARY KEY, question_id TEXT NOT NULL REFERENCES questions(id), annotator_id TEXT NOT NULL,
+    left_is_a INTEGER NOT NULL, leased_at REAL NOT NULL, due REAL NOT NULL, deadline REAL NOT NULL,
+    state TEXT NOT NULL);
+CREATE INDEX IF NOT EXISTS leases_active ON leases (state, annotator_id);
+CREATE INDEX IF NOT EXISTS leases_question ON leases (question_id, annotator_id);
+CREATE TABLE IF NOT EXISTS answers (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, idempotency_key TEXT NOT NULL, body_hash TEXT NOT NULL,
+    question_id TEXT NOT NULL, lease_id TEXT NOT NULL, annotator_id TEXT NOT NULL, answer TEXT NOT NULL,
+    left_is_a INTEGER NOT NULL, served_at REAL NOT NULL, received_at REAL NOT NULL,
+    client_latency_ms REAL, late INTEGER NOT NULL, publish INTEGER NOT NULL, sent_at REAL,
+    UNIQUE (annotator_id, idempotency_key), UNIQUE (question_id, annotator_id));
+CREATE INDEX IF NOT EXISTS answers_outbox ON answers (publish, sent_at, id);
+"""
+
+
+class AnswerRejected(Exception):
+    """An answer that must not be stored; ``status`` is the HTTP status that says why."""
+
+    def __init__(self, status: int, reason: str):
+        super().__init__(reason)
+        self.status = status
+        self.reason = reason
+
+
+def _blob(x: np.ndarray) -> bytes:
+    return np.asarray(x, dtype=np.float32).tobytes()
+
+
+def _array(b: bytes) -> np.ndarray:
+    return np.frombuffer(b, dtype=np.float32).copy()
+
+
+@dataclass
+class Lease:
+    id: str
+    question_id: str
+    left_is_a: bool
+    leased_at: float
+    due: float
+    deadline: float
+    goal: np.ndarray
+    left_state: np.ndarray
+    right_state: np.ndarray
+    env: str
+
+    def payload(self, question_timeout_s: float) -> dict:
+        """What the page needs to show this question (images by immutable per-question URL)."""
+        left, right = ("a", "b") if self.left_is_a else ("b", "a")
+        return {"question_id": self.question_id, "lease_id": self.id, "env": self.env,
+                "left_image": f"/api/questions/{self.question_id}/{left}.jpg",
+                "right_image": f"/api/questions/{self.question_id}/{right}.jpg",
+                "timeout_s": question_timeout_s, "deadline": self.deadline,
+                "goal": self.goal.tolist(), "left_state": self.left_state.tolist(),
+                "right_state": self.right_state.tolist()}
+
+
+class LabelStore:
+    """All gateway state; thread-safe (one connection, one lock: every call is short)."""
+
+    def __init__(self, path: str | Path, question_timeout_s: float = 30.0, lease_grace_s: float = 10.0,
+                 clock: Callable[[], float] = time.time, rng: np.random.Generator | None = None):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.timeout = question_timeout_s
+        self.grace = lease_grace_s
+        self.clock = clock
+        self.rng = rng or np.random.default_rng()
+        self.lock = threading.Lock()
+        self.db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=FULL")  # NORMAL can roll back a committed answer on power loss
+        self.db.execute("PRAGMA foreign_keys=ON")
+        self.db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        with self.lock:
+            self.db.close()
+
+    def _tx(self):
+        return _Transaction(self.db)
+
+    # -- tokens --------------------------------------------------------------------
+    def meta(self, key: str, make: Callable[[], str]) -> str:
+        """A stored value, created once by ``make`` (admin token, code secret)."""
+        with self.lock, self._tx():
+            row = self.db.execute("SELECT value FROM meta WHERE key=?", (key,)).fetchone()
+            if row:
+                return row[0]
+            value = make()
+            self.db.execute("INSERT INTO meta VALUES (?, ?)", (key, value))
+            return value
+
+    def add_invite(self, token: str | None = None, note: str = "") -> str:
+        token = token or secrets.token_urlsafe(12)
+        with self.lock, self._tx():
+            self.db.execute("INSERT OR IGNORE INTO invites VALUES (?, ?, ?)", (token, self.clock(), note))
+        return token
+
+    def invites(self) -> list[str]:
+        with self.lock:
+            return [r[0] for r in self.db.execute("SELECT token FROM invites ORDER BY created")]
+
+    def valid_invite(self, token: str) -> bool:
+        with self.lock:
+            return self.db.execute("SELECT 1 FROM invites WHERE token=?", (token,)).fetchone() is not None
+
+    def join(self, annotator_id: str, source: str, params: dict, invite: str, preview: bool) -> str:
+        """Register (or re-join) an annotator; returns a new session token."""
+        token = secrets.token_urlsafe(24)
+        now = self.clock()
+        with self.lock, self._tx():
+            self.db.execute("INSERT OR IGNORE INTO annotators (id, source, params, invite, created) "
+                            "VALUES (?, ?, ?, ?, ?)", (annotator_id, source, json.dumps(params), invite, now))
+            self.db.execute("INSERT INTO sessions VALUES (?, ?, ?, ?)", (token, annotator_id, int(preview), now))
+        return token
+
+    def session(self, token: str) -> tuple[str, bool] | None:
+        """(annotator id, preview) of a session token, or None."""
+        with self.lock:
+            row = self.db.execute("SELECT annotator_id, preview FROM sessions WHERE token=?", (token,)).fetchone()
+        return (row[0], bool(row[1])) if row else None
+
+    def set_weight(self, annotator_id: str, weight: float) -> bool:
+        with self.lock, self._tx():
+            cur = self.db.execute("UPDATE annotators SET weight=? WHERE id=?", (weight, annotator_id))
+            return cur.rowcount == 1
+
+    # -- questions and leases ----------------------------------------------------------
+    def add_question(self, question_id: str, env: str, env_kwargs: dict, selector_version: int, goal, state_a,
+                     state_b, image_a: bytes, image_b: bytes, gold: str | None = None,
+                     from_selector: bool = True) -> bool:
+        """Store a question with its two images; False if the id is already known (a resend)."""
+        with self.lock, self._tx():
+            cur = self.db.execute(
+                "INSERT OR IGNORE INTO questions (id, env, env_kwargs, selector_version, goal, state_a, state_b, "
+                "image_a, image_b, created, gold, from_selector) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (question_id, env, json.dumps(env_kwargs), int(selector_version), _blob(goal), _blob(state_a),
+                 _blob(state_b), image_a, image_b, self.clock(), gold, int(from_selector)))
+            return cur.rowcount == 1
+
+    def set_gold(self, question_id: str, closer: str) -> bool:
+        """Mark a question's true answer ('a' or 'b' is closer, or 'dont_know')."""
+        with self.lock, self._tx():
+            return self.db.execute("UPDATE questions SET gold=? WHERE id=?", (closer, question_id)).rowcount == 1
+
+    def image(self, question_id: str, which: str) -> bytes | None:
+        column = {"a": "image_a", "b": "image_b"}[which]
+        with self.lock:
+            row = self.db.execute(f"SELECT {column} FROM questions WHERE id=?", (question_id,)).fetchone()
+        return row[0] if row else None
+
+    def _expire(self, now: float) -> None:
+        self.db.execute("UPDATE leases SET state='expired' WHERE state='active' AND deadline < ?", (now,))
+
+    def active_leases(self, annotator_id: str, window: int) -> list[Lease]:
+        """The annotator's current question and up to ``window - 1`` prefetched ones, leasing new ones
+        from the queue (newest first: recent states matter most to the selector)."""
+        now = self.clock()
+        with self.lock, self._tx():
+            self._expire(now)
+            held = self.db.execute("SELECT COUNT(*) FROM leases WHERE state='active' AND annotator_id=?",
+                                   (annotator_id,)).fetchone()[0]
+            for position in range(held + 1, window + 1):
+                row = self.db.execute(
+                    "SELECT q.id FROM questions q WHERE q.done=0 "
+                    "AND NOT EXISTS (SELECT 1 FROM leases l WHERE l.question_id=q.id "
+                    "  AND (l.state='active' OR l.annotator_id=?)) "
+                    "ORDER BY q.created DESC LIMIT 1", (annotator_id,)).fetchone()
+                if row is None:
+                    break
+                # The k-th question in the window is shown at most (k-1) timeouts from now.
+                due = now + position * self.timeout
+                self.db.execute("INSERT INTO leases VALUES (?, ?, ?, ?, ?, ?, ?, 'active')",
+                                (secrets.token_hex(8), row[0], annotator_id, int(self.rng.random() < 0.5), now,
+                                 due, due + self.grace))
+            rows = self.db.execute(
+                "SELECT l.id, l.question_id, l.left_is_a, l.leased_at, l.due, l.deadline, q.goal, q.state_a, "
+                "q.state_b, q.env FROM leases l JOIN questions q ON q.id = l.question_id "
+                "WHERE l.state='active' AND l.annotator_id=? ORDER BY l.due", (annotator_id,)).fetchall()
+        leases = []
+        for lid, qid, left_is_a, leased_at, due, deadline, goal, a, b, env in rows:
+            a, b = _array(a), _array(b)
+            leases.append(Lease(lid, qid, bool(left_is_a), leased_at, due, deadline, _array(goal),
+                                a if left_is_a else b, b if left_is_a else a, env))
+        return leases
+
+    # -- answers -------------------------------------------------------------------------
+    def answer(self, annotator_id: str, idempotency_key: str, question_id: str, lease_id: str, answer: str,
+               client_latency_ms: float | None) -> tuple[dict, bool]:
+        """Commit one answer. Returns (result, replayed); raises AnswerRejected with a status and reason."""
+        if answer not in ANSWERS:
+            raise AnswerRejected(422, f"answer must be one of {', '.join(ANSWERS)}")
+        body_hash = hashlib.sha256(json.dumps([question_id, lease_id, answer, client_latency_ms]).encode()).hexdigest()
+        now = self.clock()
+        with self.lock, self._tx():
+            first = self.db.execute(
+                "SELECT id, body_hash, late FROM answers WHERE annotator_id=? AND idempotency_key=?",
+                (annotator_id, idempotency_key)).fetchone()
+            if first is not None:
+                if first[1] != body_hash:
+                    raise AnswerRejected(422, "this Idempotency-Key was already used with a different body")
+                return self._result(annotator_id, first[0], bool(first[2])), True
+            q = self.db.execute("SELECT from_selector FROM questions WHERE id=?", (question_id,)).fetchone()
+            if q is None:
+                raise AnswerRejected(404, f"unknown question {question_id!r}")
+            lease = self.db.execute(
+                "SELECT annotator_id, question_id, left_is_a, leased_at, due, deadline, state FROM leases "
+                "WHERE id=?", (lease_id,)).fetchone()
+            if lease is None or lease[1] != question_id:
+                raise AnswerRejected(404, f"unknown lease {lease_id!r} for question {question_id!r}")
+            if lease[0] != annotator_id:
+                raise AnswerRejected(403, "this question is leased to another annotator")
+            if self.db.execute("SELECT 1 FROM answers WHERE question_id=? AND annotator_id=?",
+                               (question_id, annotator_id)).fetchone():
+                raise AnswerRejected(409, "you already answered this question")
+            _, _, left_is_a, leased_at, due, deadline, state = lease
+            if now > deadline or state != "active":
+                raise AnswerRejected(410, f"the lease expired {max(now - deadline, 0):.1f} s ago; "
+                                          "the question went back to the queue")
+            late = now > due
+            publish = answer in LABEL_ANSWERS and bool(q[0])
+            cur = self.db.execute(
+                "INSERT INTO answers (idempotency_key, body_hash, question_id, lease_id, annotator_id, answer, "
+                "left_is_a, served_at, received_at, client_latency_ms, late, publish) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (idempotency_key, body_hash, question_id, lease_id, annotator_id, answer, left_is_a, leased_at,
+                 now, client_latency_ms, int(late), int(publish)))
+            self.db.execute("UPDATE leases SET state='answered' WHERE id=?", (lease_id,))
+            if answer != "timeout":  # a timeout sends the question back to the queue for someone else
+                self.db.execute("UPDATE questions SET done=1 WHERE id=?", (question_id,))
+            return self._result(annotator_id, cur.lastrowid, late), False
+
+    def answered_count(self, annotator_id: str) -> int:
+        with self.lock:
+            return self.db.execute("SELECT COUNT(*) FROM answers WHERE annotator_id=? AND answer != 'timeout'",
+                                   (annotator_id,)).fetchone()[0]
+
+    def _result(self, annotator_id: str, answer_id: int, late: bool) -> dict:
+        answered = self.db.execute("SELECT COUNT(*) FROM answers WHERE annotator_id=? AND answer != 'timeout' "
+                                   "AND id <= ?", (annotator_id, answer_id)).fetchone()[0]
+        return {"stored": True, "answer_id": answer_id, "late": late, "answered": answered}
+
+    # -- outbox ----------------------------------------------------------------------------
+    def unsent(self, limit: int = 500) -> list[dict]:
+        """Committed label answers not yet marked sent, oldest first, with what they compared."""
+        with self.lock:
+            rows = self.db.execute(
+                "SELECT a.id, a.question_id, a.annotator_id, a.answer, a.left_is_a, q.goal, q.state_a, q.state_b "
+                "FROM answers a JOIN questions q ON q.id = a.question_id "
+                "WHERE a.publish=1 AND a.sent_at IS NULL ORDER BY a.id LIMIT ?", (limit,)).fetchall()
+        return [{"id": r[0], "question_id": r[1], "annotator_id": r[2], "answer": r[3], "left_is_a": bool(r[4]),
+                 "goal": _array(r[5]), "state_a": _array(r[6]), "state_b": _array(r[7])} for r in rows]
+
+    def mark_sent(self, ids: list[int]) -> None:
+        if ids:
+            with self.lock, self._tx():
+                self.db.executemany("UPDATE answers SET sent_at=? WHERE id=?", [(self.clock(), i) for i in ids])
+
+    # -- operations ------------------------------------------------------------------------
+    def counts(self) -> dict:
+        now = self.clock()
+        with self.lock:
+            q = self.db.execute
+            return {
+                "queue_depth": q("SELECT COUNT(*) FROM questions c WHERE done=0 AND NOT EXISTS (SELECT 1 FROM "
+                                 "leases l WHERE l.question_id=c.id AND l.state='active' AND l.deadline >= ?)",
+                                 (now,)).fetchone()[0],
+                "questions": q("SELECT COUNT(*) FROM questions").fetchone()[0],
+                "answers": q("SELECT COUNT(*) FROM answers WHERE answer != 'timeout'").fetchone()[0],
+                "timeouts": q("SELECT COUNT(*) FROM answers WHERE answer = 'timeout'").fetchone()[0],
+                "outbox_pending": q("SELECT COUNT(*) FROM answers WHERE publish=1 AND sent_at IS NULL").fetchone()[0],
+                "labels_last_minute": q("SELECT COUNT(*) FROM answers WHERE answer != 'timeout' AND received_at > ?",
+                                        (now - 60,)).fetchone()[0],
+                "active_annotators": q("SELECT COUNT(DISTINCT annotator_id) FROM answers WHERE received_at > ?",
+                                       (now - 120,)).fetchone()[0],
+            }
+
+    def rows(self) -> list[dict]:
+        """Every stored answer with the states and goal it compared (for export and stats)."""
+        with self.lock:
+            cur = self.db.execute(
+                "SELECT a.id, a.question_id, a.annotator_id, a.answer, a.left_is_a, a.served_at, a.received_at, "
+                "a.client_latency_ms, a.late, a.sent_at, q.env, q.selector_version, q.gold, q.from_selector, "
+                "q.goal, q.state_a, q.state_b, n.weight FROM answers a JOIN questions q ON q.id = a.question_id "
+                "JOIN annotators n ON n.id = a.annotator_id ORDER BY a.id")
+            names = [d[0] for d in cur.description]
+            out = []
+            for r in cur.fetchall():
+                row = dict(zip(names, r))
+                for k in ("goal", "state_a", "state_b"):
+                    row[k] = _array(row[k]).tolist()
+                row["left_is_a"], row["late"], row["from_selector"] = (
+                    bool(row["left_is_a"]), bool(row["late"]), bool(row["from_selector"]))
+                out.append(row)
+        return out
+
+    def annotator_weights(self) -> dict[str, float]:
+        with self.lock:
+            return dict(self.db.execute("SELECT id, weight FROM annotators"))
+
+
+def completion_code(secret: str, annotator_id: str, batch: int) -> str:
+    """A code the crowd platform can check: the same annotator and batch always get the same code."""
+    return hmac.new(secret.encode(), f"{annotator_id}:{batch}".encode(), hashlib.sha256).hexdigest()[:10].upper()
+
+
+class _Transaction:
+    """BEGIN IMMEDIATE ... COMMIT (ROLLBACK on error): the commit is durable when it returns."""
+
+    def __init__(self, db: sqlite3.Connection):
+        self.db = db
+
+    def __enter__(self):
+        self.db.execute("BEGIN IMMEDIATE")
+
+    def __exit__(self, exc_type, exc, tb):
+        self.db.execute("ROLLBACK" if exc_type else "COMMIT")
+        return False
