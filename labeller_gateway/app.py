@@ -220,6 +220,12 @@ def create_app(cfg: GatewayConfig, store: LabelStore, admin_token: str, instruct
             raise HTTPException(429, "too many requests; slow down", headers={"Retry-After": "1"})
         return annotator_id, preview
 
+    def answering_annotator(who: Annotated[tuple, Depends(annotator)]) -> str:
+        annotator_id, preview = who
+        if preview:
+            raise HTTPException(403, "preview mode: accept the task before answering")
+        return annotator_id
+
     def admin(authorization: Annotated[str | None, Header()] = None) -> None:
         if authorization != f"Bearer {admin_token}":
             raise HTTPException(401, "admin token required (Authorization: Bearer ...)",
@@ -258,10 +264,8 @@ def create_app(cfg: GatewayConfig, store: LabelStore, admin_token: str, instruct
 
     @app.get("/api/events", response_class=EventSourceResponse,
              responses={401: {"description": "no session"}, 403: {"description": "preview"}})
-    async def events(request: Request, who: Annotated[tuple, Depends(annotator)]) -> AsyncIterable[ServerSentEvent]:
-        annotator_id, preview = who
-        if preview:
-            raise HTTPException(403, "preview mode: accept the task to get questions")
+    async def events(request: Request, annotator_id: Annotated[str, Depends(answering_annotator)]
+                     ) -> AsyncIterable[ServerSentEvent]:
         wake = wakeups.event(annotator_id)
         sent: list[str] | None = None
         n = 0
@@ -293,11 +297,8 @@ def create_app(cfg: GatewayConfig, store: LabelStore, admin_token: str, instruct
         404: {"description": "unknown question or lease"}, 409: {"description": "already answered"},
         410: {"description": "lease expired"}, 413: {"description": "body too large"},
         422: {"description": "invalid body, or key reused with another body"}, 429: {"description": "rate limit"}})
-    def answer(body: AnswerRequest, who: Annotated[tuple, Depends(annotator)],
+    def answer(body: AnswerRequest, annotator_id: Annotated[str, Depends(answering_annotator)],
                idempotency_key: Annotated[str, Header(min_length=1, max_length=100)]) -> AnswerReply:
-        annotator_id, preview = who
-        if preview:
-            raise HTTPException(403, "preview mode: accept the task before answering")
         try:
             result, replayed = store.answer(annotator_id, idempotency_key, body.question_id, body.lease_id,
                                             body.answer, body.client_latency_ms)

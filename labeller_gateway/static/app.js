@@ -69,6 +69,15 @@ function onQuestions(event) {
   if (!state.current || !state.leases.some((l) => l.lease_id === state.current.lease_id)) showNext();
 }
 
+// An image that failed to load (offline, gateway restarting) is asked for again until it arrives.
+for (const id of ["left-img", "right-img"]) {
+  const img = $(id);
+  img.addEventListener("error", () => {
+    const url = img.getAttribute("src");
+    if (url) setTimeout(() => { if (img.getAttribute("src") === url) { img.removeAttribute("src"); img.src = url; } }, 1000);
+  });
+}
+
 function showNext() {
   clearInterval(state.timer);
   state.current = state.leases.find((l) => !state.answeredLeases.has(l.lease_id)) || null;

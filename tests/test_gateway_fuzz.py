@@ -1,0 +1,63 @@
+"""Fuzz the gateway's HTTP API from its own OpenAPI schema (schemathesis): whatever the input,
+valid or not, the gateway answers without a server error."""
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import schemathesis
+from hypothesis import HealthCheck, settings
+from schemathesis.checks import not_a_server_error
+
+from fewhug.bus.codec import LabelRequest
+from fewhug.config import GatewayConfig
+from labeller_gateway.app import create_app
+from labeller_gateway.intake import QuestionIntake
+from labeller_gateway.store import LabelStore
+
+_dir = Path(tempfile.mkdtemp(prefix="fewhug-fuzz-"))
+store = LabelStore(_dir / "labels.sqlite")
+store.add_invite("fuzz-invite")
+intake = QuestionIntake(store, image_px=32)
+for i in range(20):
+    intake.add(LabelRequest(f"q{i}", "four_rooms", np.array([0.25, 0.25], np.float32),
+                            np.array([0.4, -0.4], np.float32), np.array([0.4, 0.2], np.float32), selector_version=0))
+
+
+class RecordingLinks:
+    """Stands in for the bus here: the fuzzer targets the HTTP layer (the bus has its own tests)."""
+
+    def __init__(self):
+        self.sent = []
+
+    def versions(self):
+        return {"versions": [0, 1], "active": 1, "pinned": False}
+
+    def control(self, action, version):
+        self.sent.append((action, version))
+
+    def weight(self, annotator_id, weight):
+        self.sent.append(("weight", annotator_id, weight))
+
+    def learning_curve(self):
+        return []
+
+    def heatmap_png(self):
+        return None
+
+
+app = create_app(GatewayConfig(rate_per_s=1e6, rate_burst=10**6), store, "admin-token", "instructions",
+                 links=RecordingLinks())
+SESSION = store.join("user-fuzz", "invite", {}, "fuzz-invite", preview=False)
+HEADERS = {"Authorization": f"Bearer {SESSION}"}
+ADMIN = {"Authorization": "Bearer admin-token"}
+
+# The event stream never ends by design; it has its own tests.
+schema = schemathesis.openapi.from_asgi("/openapi.json", app).exclude(path="/api/events")
+
+
+@schema.parametrize()
+@settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
+def test_no_input_causes_a_server_error(case):
+    headers = ADMIN if case.path.startswith("/admin") else HEADERS
+    case.call_and_validate(headers={**headers, **(case.headers or {})}, checks=[not_a_server_error])
