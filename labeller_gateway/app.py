@@ -129,6 +129,31 @@ class RateLimiter:
             return True
 
 
+class RequestMetrics:
+    """Counts requests by route and status and times them (plain ASGI: no per-request task)."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start, status = time.perf_counter(), [500]
+
+        async def send_and_note(message):
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_and_note)
+        finally:
+            path = getattr(scope.get("route"), "path", "unmatched")
+            metrics.GATEWAY_REQUESTS.labels(path, str(status[0])).inc()
+            if not path.endswith("/events"):  # a stream's duration is not a latency
+                metrics.GATEWAY_LATENCY.labels(path).observe(time.perf_counter() - start)
+
+
 class Wakeups:
     """Wakes the event stream of one annotator (after an answer) or of every hungry one (new questions).
 
@@ -192,16 +217,7 @@ def create_app(cfg: GatewayConfig, store: LabelStore, admin_token: str, instruct
     app.state.store = store
     window = 1 + cfg.prefetch
 
-    @app.middleware("http")
-    async def count_requests(request: Request, call_next):
-        start = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        metrics.GATEWAY_REQUESTS.labels(path, str(response.status_code)).inc()
-        if not path.endswith("/events"):
-            metrics.GATEWAY_LATENCY.labels(path).observe(time.perf_counter() - start)
-        return response
+    app.add_middleware(RequestMetrics)
 
     def session_of(request: Request, authorization: str | None) -> tuple[str, bool]:
         token = None

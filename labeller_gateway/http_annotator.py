@@ -34,7 +34,8 @@ class AnnotatorLog:
 
 class HttpAnnotator:
     def __init__(self, base_url: str, invite: str, name: str, labeller: SyntheticLabeller,
-                 think_s: tuple[float, float] = (0.0, 0.0), rng: np.random.Generator | None = None):
+                 think_s: tuple[float, float] = (0.0, 0.0), rng: np.random.Generator | None = None,
+                 fetch_images: bool = False):
         self.base_url = base_url.rstrip("/")
         self.invite = invite
         self.name = name
@@ -44,6 +45,7 @@ class HttpAnnotator:
         self.log = AnnotatorLog()
         self.headers: dict[str, str] = {}
         self.done: set[str] = set()  # lease ids answered (acknowledged or rejected)
+        self.fetch_images = fetch_images  # load both pictures first, as a browser does (load tests)
 
     async def run(self, stop: asyncio.Event) -> AnnotatorLog:
         timeout = httpx.Timeout(10.0, read=30.0)
@@ -89,6 +91,9 @@ class HttpAnnotator:
     async def _answer(self, client: httpx.AsyncClient, lease: dict, stop: asyncio.Event) -> None:
         lo, hi = self.think_s
         shown = time.monotonic()
+        if self.fetch_images:
+            for url in (lease["left_image"], lease["right_image"]):
+                (await client.get(url, headers=self.headers)).raise_for_status()
         if hi > 0:
             await _sleep_or_stop(stop, float(self.rng.uniform(lo, hi)))
         answer = self.labeller.answer(np.asarray(lease["left_state"], np.float32),

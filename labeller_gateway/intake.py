@@ -41,15 +41,22 @@ class QuestionIntake:
 
     def add(self, req: LabelRequest) -> bool:
         """Store one request (False if it was already stored: a resend)."""
-        task = self.task(req.env, req.env_kwargs)
-        image_a = encode_jpeg(task.render_state(req.state_a, req.goal, self.image_px))
-        image_b = encode_jpeg(task.render_state(req.state_b, req.goal, self.image_px))
-        new = self.store.add_question(req.question_id, req.env, req.env_kwargs, req.selector_version, req.goal,
-                                      req.state_a, req.state_b, image_a, image_b)
-        if new and self.gold_fraction > 0 and self.rng.random() < self.gold_fraction:
-            d = task.oracle_distance(np.stack([req.state_a, req.state_b]), np.stack([req.goal, req.goal]))
-            if abs(float(d[0]) - float(d[1])) > 1e-6:  # a tie has no gold answer
-                self.store.add_question(f"gold-{req.question_id}", req.env, req.env_kwargs, req.selector_version,
-                                        req.goal, req.state_a, req.state_b, image_a, image_b,
-                                        gold="a" if d[0] < d[1] else "b", from_selector=False)
-        return new
+        return self.add_many([req]) == 1
+
+    def add_many(self, requests: list[LabelRequest]) -> int:
+        """Draw and store requests in one commit (gold copies included); returns how many were new."""
+        questions = []
+        for req in requests:
+            task = self.task(req.env, req.env_kwargs)
+            q = {"question_id": req.question_id, "env": req.env, "env_kwargs": req.env_kwargs,
+                 "selector_version": req.selector_version, "goal": req.goal, "state_a": req.state_a,
+                 "state_b": req.state_b, "image_a": encode_jpeg(task.render_state(req.state_a, req.goal, self.image_px)),
+                 "image_b": encode_jpeg(task.render_state(req.state_b, req.goal, self.image_px))}
+            questions.append(q)
+            if self.gold_fraction > 0 and self.rng.random() < self.gold_fraction:
+                d = task.oracle_distance(np.stack([req.state_a, req.state_b]), np.stack([req.goal, req.goal]))
+                if abs(float(d[0]) - float(d[1])) > 1e-6:  # a tie has no gold answer
+                    questions.append({**q, "question_id": f"gold-{req.question_id}", "from_selector": False,
+                                      "gold": "a" if d[0] < d[1] else "b"})
+        n_gold = sum(1 for q in questions if not q.get("from_selector", True))
+        return self.store.add_questions(questions) - n_gold if questions else 0

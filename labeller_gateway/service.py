@@ -190,12 +190,16 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     try:
         while not stop_event.is_set() and web.is_alive():
             metrics.HEARTBEAT.set(time.time())
+            batch = [requests.popleft() for _ in range(len(requests))]
             added = 0
-            while requests:
-                try:
-                    added += intake.add(requests.popleft())
-                except Exception:  # a request for an env or kwargs this gateway cannot draw
-                    log.exception("dropped a label request")
+            try:
+                added = intake.add_many(batch)  # one commit for the batch
+            except Exception:  # a request for an env or kwargs this gateway cannot draw: try one by one
+                for req in batch:
+                    try:
+                        added += intake.add(req)
+                    except Exception:
+                        log.exception("dropped label request %s", req.question_id)
             if added:
                 app.state.wakeups.notify_hungry()
             if time.monotonic() - last_gauges > 1.0:

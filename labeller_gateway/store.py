@@ -101,7 +101,8 @@ class Lease:
 
 
 class LabelStore:
-    """All gateway state; thread-safe (one connection, one lock: every call is short)."""
+    """All gateway state; thread-safe. Writes go through one connection under a lock (SQLite has
+    one writer); reads use a connection per thread, so they never wait behind a commit's fsync."""
 
     def __init__(self, path: str | Path, question_timeout_s: float = 30.0, lease_grace_s: float = 10.0,
                  clock: Callable[[], float] = time.time, rng: np.random.Generator | None = None):
@@ -117,9 +118,24 @@ class LabelStore:
         self.db.execute("PRAGMA synchronous=FULL")  # NORMAL can roll back a committed answer on power loss
         self.db.execute("PRAGMA foreign_keys=ON")
         self.db.executescript(SCHEMA)
+        self._local = threading.local()
+        self._readers: list[sqlite3.Connection] = []
+
+    def _read(self) -> sqlite3.Connection:
+        """This thread's read connection (WAL: readers see the last commit and never block the writer)."""
+        con = getattr(self._local, "con", None)
+        if con is None:
+            con = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+            self._local.con = con
+            with self.lock:
+                self._readers.append(con)
+        return con
 
     def close(self) -> None:
         with self.lock:
+            for con in self._readers:
+                con.close()
+            self._readers.clear()
             self.db.close()
 
     def _tx(self):
@@ -143,12 +159,10 @@ class LabelStore:
         return token
 
     def invites(self) -> list[str]:
-        with self.lock:
-            return [r[0] for r in self.db.execute("SELECT token FROM invites ORDER BY created")]
+        return [r[0] for r in self._read().execute("SELECT token FROM invites ORDER BY created")]
 
     def valid_invite(self, token: str) -> bool:
-        with self.lock:
-            return self.db.execute("SELECT 1 FROM invites WHERE token=?", (token,)).fetchone() is not None
+        return self._read().execute("SELECT 1 FROM invites WHERE token=?", (token,)).fetchone() is not None
 
     def join(self, annotator_id: str, source: str, params: dict, invite: str, preview: bool) -> str:
         """Register (or re-join) an annotator; returns a new session token."""
@@ -162,8 +176,7 @@ class LabelStore:
 
     def session(self, token: str) -> tuple[str, bool] | None:
         """(annotator id, preview) of a session token, or None."""
-        with self.lock:
-            row = self.db.execute("SELECT annotator_id, preview FROM sessions WHERE token=?", (token,)).fetchone()
+        row = self._read().execute("SELECT annotator_id, preview FROM sessions WHERE token=?", (token,)).fetchone()
         return (row[0], bool(row[1])) if row else None
 
     def set_weight(self, annotator_id: str, weight: float) -> bool:
@@ -172,17 +185,22 @@ class LabelStore:
             return cur.rowcount == 1
 
     # -- questions and leases ----------------------------------------------------------
-    def add_question(self, question_id: str, env: str, env_kwargs: dict, selector_version: int, goal, state_a,
-                     state_b, image_a: bytes, image_b: bytes, gold: str | None = None,
-                     from_selector: bool = True) -> bool:
-        """Store a question with its two images; False if the id is already known (a resend)."""
+    def add_questions(self, questions: list[dict]) -> int:
+        """Store questions (keys: question_id, env, env_kwargs, selector_version, goal, state_a, state_b,
+        image_a, image_b, optional gold and from_selector) in one commit; returns how many were new
+        (an id already stored is a resend and is skipped)."""
+        now = self.clock()
         with self.lock, self._tx():
-            cur = self.db.execute(
-                "INSERT OR IGNORE INTO questions (id, env, env_kwargs, selector_version, goal, state_a, state_b, "
-                "image_a, image_b, created, gold, from_selector) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (question_id, env, json.dumps(env_kwargs), int(selector_version), _blob(goal), _blob(state_a),
-                 _blob(state_b), image_a, image_b, self.clock(), gold, int(from_selector)))
-            return cur.rowcount == 1
+            new = 0
+            for q in questions:
+                cur = self.db.execute(
+                    "INSERT OR IGNORE INTO questions (id, env, env_kwargs, selector_version, goal, state_a, state_b, "
+                    "image_a, image_b, created, gold, from_selector) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (q["question_id"], q["env"], json.dumps(q["env_kwargs"]), int(q["selector_version"]),
+                     _blob(q["goal"]), _blob(q["state_a"]), _blob(q["state_b"]), q["image_a"], q["image_b"], now,
+                     q.get("gold"), int(q.get("from_selector", True))))
+                new += cur.rowcount
+            return new
 
     def set_gold(self, question_id: str, closer: str) -> bool:
         """Mark a question's true answer ('a' or 'b' is closer, or 'dont_know')."""
@@ -191,38 +209,38 @@ class LabelStore:
 
     def image(self, question_id: str, which: str) -> bytes | None:
         column = {"a": "image_a", "b": "image_b"}[which]
-        with self.lock:
-            row = self.db.execute(f"SELECT {column} FROM questions WHERE id=?", (question_id,)).fetchone()
+        row = self._read().execute(f"SELECT {column} FROM questions WHERE id=?", (question_id,)).fetchone()
         return row[0] if row else None
 
-    def _expire(self, now: float) -> None:
-        self.db.execute("UPDATE leases SET state='expired' WHERE state='active' AND deadline < ?", (now,))
+    _LEASES = ("SELECT l.id, l.question_id, l.left_is_a, l.leased_at, l.due, l.deadline, q.goal, q.state_a, "
+               "q.state_b, q.env FROM leases l JOIN questions q ON q.id = l.question_id "
+               "WHERE l.state='active' AND l.deadline >= ? AND l.annotator_id=? ORDER BY l.due")
 
     def active_leases(self, annotator_id: str, window: int) -> list[Lease]:
         """The annotator's current question and up to ``window - 1`` prefetched ones, leasing new ones
-        from the queue (newest first: recent states matter most to the selector)."""
+        from the queue (newest first: recent states matter most to the selector). A lease past its
+        deadline is no longer anyone's, whether or not it was swept."""
         now = self.clock()
-        with self.lock, self._tx():
-            self._expire(now)
-            held = self.db.execute("SELECT COUNT(*) FROM leases WHERE state='active' AND annotator_id=?",
-                                   (annotator_id,)).fetchone()[0]
-            for position in range(held + 1, window + 1):
-                row = self.db.execute(
-                    "SELECT q.id FROM questions q WHERE q.done=0 "
-                    "AND NOT EXISTS (SELECT 1 FROM leases l WHERE l.question_id=q.id "
-                    "  AND (l.state='active' OR l.annotator_id=?)) "
-                    "ORDER BY q.created DESC LIMIT 1", (annotator_id,)).fetchone()
-                if row is None:
-                    break
-                # The k-th question in the window is shown at most (k-1) timeouts from now.
-                due = now + position * self.timeout
-                self.db.execute("INSERT INTO leases VALUES (?, ?, ?, ?, ?, ?, ?, 'active')",
-                                (secrets.token_hex(8), row[0], annotator_id, int(self.rng.random() < 0.5), now,
-                                 due, due + self.grace))
-            rows = self.db.execute(
-                "SELECT l.id, l.question_id, l.left_is_a, l.leased_at, l.due, l.deadline, q.goal, q.state_a, "
-                "q.state_b, q.env FROM leases l JOIN questions q ON q.id = l.question_id "
-                "WHERE l.state='active' AND l.annotator_id=? ORDER BY l.due", (annotator_id,)).fetchall()
+        rows = self._read().execute(self._LEASES, (now, annotator_id)).fetchall()
+        if len(rows) < window:  # only then write: a full window is a plain read
+            with self.lock, self._tx():
+                self.db.execute("UPDATE leases SET state='expired' WHERE state='active' AND deadline < ?", (now,))
+                held = self.db.execute("SELECT COUNT(*) FROM leases WHERE state='active' AND annotator_id=?",
+                                       (annotator_id,)).fetchone()[0]
+                for position in range(held + 1, window + 1):
+                    row = self.db.execute(
+                        "SELECT q.id FROM questions q WHERE q.done=0 "
+                        "AND NOT EXISTS (SELECT 1 FROM leases l WHERE l.question_id=q.id "
+                        "  AND (l.state='active' OR l.annotator_id=?)) "
+                        "ORDER BY q.created DESC LIMIT 1", (annotator_id,)).fetchone()
+                    if row is None:
+                        break
+                    # The k-th question in the window is shown at most (k-1) timeouts from now.
+                    due = now + position * self.timeout
+                    self.db.execute("INSERT INTO leases VALUES (?, ?, ?, ?, ?, ?, ?, 'active')",
+                                    (secrets.token_hex(8), row[0], annotator_id, int(self.rng.random() < 0.5), now,
+                                     due, due + self.grace))
+                rows = self.db.execute(self._LEASES, (now, annotator_id)).fetchall()
         leases = []
         for lid, qid, left_is_a, leased_at, due, deadline, goal, a, b, env in rows:
             a, b = _array(a), _array(b)
@@ -277,9 +295,8 @@ class LabelStore:
             return self._result(annotator_id, cur.lastrowid, late), False
 
     def answered_count(self, annotator_id: str) -> int:
-        with self.lock:
-            return self.db.execute("SELECT COUNT(*) FROM answers WHERE annotator_id=? AND answer != 'timeout'",
-                                   (annotator_id,)).fetchone()[0]
+        return self._read().execute("SELECT COUNT(*) FROM answers WHERE annotator_id=? AND answer != 'timeout'",
+                                    (annotator_id,)).fetchone()[0]
 
     def _result(self, annotator_id: str, answer_id: int, late: bool) -> dict:
         answered = self.db.execute("SELECT COUNT(*) FROM answers WHERE annotator_id=? AND answer != 'timeout' "
@@ -289,11 +306,10 @@ class LabelStore:
     # -- outbox ----------------------------------------------------------------------------
     def unsent(self, limit: int = 500) -> list[dict]:
         """Committed label answers not yet marked sent, oldest first, with what they compared."""
-        with self.lock:
-            rows = self.db.execute(
-                "SELECT a.id, a.question_id, a.annotator_id, a.answer, a.left_is_a, q.goal, q.state_a, q.state_b "
-                "FROM answers a JOIN questions q ON q.id = a.question_id "
-                "WHERE a.publish=1 AND a.sent_at IS NULL ORDER BY a.id LIMIT ?", (limit,)).fetchall()
+        rows = self._read().execute(
+            "SELECT a.id, a.question_id, a.annotator_id, a.answer, a.left_is_a, q.goal, q.state_a, q.state_b "
+            "FROM answers a JOIN questions q ON q.id = a.question_id "
+            "WHERE a.publish=1 AND a.sent_at IS NULL ORDER BY a.id LIMIT ?", (limit,)).fetchall()
         return [{"id": r[0], "question_id": r[1], "annotator_id": r[2], "answer": r[3], "left_is_a": bool(r[4]),
                  "goal": _array(r[5]), "state_a": _array(r[6]), "state_b": _array(r[7])} for r in rows]
 
@@ -305,44 +321,41 @@ class LabelStore:
     # -- operations ------------------------------------------------------------------------
     def counts(self) -> dict:
         now = self.clock()
-        with self.lock:
-            q = self.db.execute
-            return {
-                "queue_depth": q("SELECT COUNT(*) FROM questions c WHERE done=0 AND NOT EXISTS (SELECT 1 FROM "
-                                 "leases l WHERE l.question_id=c.id AND l.state='active' AND l.deadline >= ?)",
-                                 (now,)).fetchone()[0],
-                "questions": q("SELECT COUNT(*) FROM questions").fetchone()[0],
-                "answers": q("SELECT COUNT(*) FROM answers WHERE answer != 'timeout'").fetchone()[0],
-                "timeouts": q("SELECT COUNT(*) FROM answers WHERE answer = 'timeout'").fetchone()[0],
-                "outbox_pending": q("SELECT COUNT(*) FROM answers WHERE publish=1 AND sent_at IS NULL").fetchone()[0],
-                "labels_last_minute": q("SELECT COUNT(*) FROM answers WHERE answer != 'timeout' AND received_at > ?",
-                                        (now - 60,)).fetchone()[0],
-                "active_annotators": q("SELECT COUNT(DISTINCT annotator_id) FROM answers WHERE received_at > ?",
-                                       (now - 120,)).fetchone()[0],
-            }
+        q = self._read().execute
+        return {
+            "queue_depth": q("SELECT COUNT(*) FROM questions c WHERE done=0 AND NOT EXISTS (SELECT 1 FROM "
+                             "leases l WHERE l.question_id=c.id AND l.state='active' AND l.deadline >= ?)",
+                             (now,)).fetchone()[0],
+            "questions": q("SELECT COUNT(*) FROM questions").fetchone()[0],
+            "answers": q("SELECT COUNT(*) FROM answers WHERE answer != 'timeout'").fetchone()[0],
+            "timeouts": q("SELECT COUNT(*) FROM answers WHERE answer = 'timeout'").fetchone()[0],
+            "outbox_pending": q("SELECT COUNT(*) FROM answers WHERE publish=1 AND sent_at IS NULL").fetchone()[0],
+            "labels_last_minute": q("SELECT COUNT(*) FROM answers WHERE answer != 'timeout' AND received_at > ?",
+                                    (now - 60,)).fetchone()[0],
+            "active_annotators": q("SELECT COUNT(DISTINCT annotator_id) FROM answers WHERE received_at > ?",
+                                   (now - 120,)).fetchone()[0],
+        }
 
     def rows(self) -> list[dict]:
         """Every stored answer with the states and goal it compared (for export and stats)."""
-        with self.lock:
-            cur = self.db.execute(
-                "SELECT a.id, a.question_id, a.annotator_id, a.answer, a.left_is_a, a.served_at, a.received_at, "
-                "a.client_latency_ms, a.late, a.sent_at, q.env, q.selector_version, q.gold, q.from_selector, "
-                "q.goal, q.state_a, q.state_b, n.weight FROM answers a JOIN questions q ON q.id = a.question_id "
-                "JOIN annotators n ON n.id = a.annotator_id ORDER BY a.id")
-            names = [d[0] for d in cur.description]
-            out = []
-            for r in cur.fetchall():
-                row = dict(zip(names, r))
-                for k in ("goal", "state_a", "state_b"):
-                    row[k] = _array(row[k]).tolist()
-                row["left_is_a"], row["late"], row["from_selector"] = (
-                    bool(row["left_is_a"]), bool(row["late"]), bool(row["from_selector"]))
-                out.append(row)
+        cur = self._read().execute(
+            "SELECT a.id, a.question_id, a.annotator_id, a.answer, a.left_is_a, a.served_at, a.received_at, "
+            "a.client_latency_ms, a.late, a.sent_at, q.env, q.selector_version, q.gold, q.from_selector, "
+            "q.goal, q.state_a, q.state_b, n.weight FROM answers a JOIN questions q ON q.id = a.question_id "
+            "JOIN annotators n ON n.id = a.annotator_id ORDER BY a.id")
+        names = [d[0] for d in cur.description]
+        out = []
+        for r in cur.fetchall():
+            row = dict(zip(names, r))
+            for k in ("goal", "state_a", "state_b"):
+                row[k] = _array(row[k]).tolist()
+            row["left_is_a"], row["late"], row["from_selector"] = (
+                bool(row["left_is_a"]), bool(row["late"]), bool(row["from_selector"]))
+            out.append(row)
         return out
 
     def annotator_weights(self) -> dict[str, float]:
-        with self.lock:
-            return dict(self.db.execute("SELECT id, weight FROM annotators"))
+        return dict(self._read().execute("SELECT id, weight FROM annotators"))
 
 
 def completion_code(secret: str, annotator_id: str, batch: int) -> str:

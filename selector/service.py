@@ -104,6 +104,29 @@ class VersionStore:
             return self.active, self.nets[self.active]
 
 
+class AnswerInbox:
+    """Label answers as they come off the bus: a repeat of (labeller, seq) (a resend after a
+    reconnect or a gateway restart) is dropped; the first answer to a question is the one used."""
+
+    def __init__(self):
+        self.dedup = Deduplicator("label_answer")
+        self.answered: set[str] = set()
+        self.queue: collections.deque[LabelAnswer] = collections.deque()
+        self.later_answers = 0
+
+    def offer(self, msg) -> bool:
+        """True if ``msg`` is a new label to train on."""
+        if not isinstance(msg, LabelAnswer) or not self.dedup.first_time(msg.labeller_id, msg.seq):
+            return False
+        metrics.LABELS_RECEIVED.labels(msg.labeller_id).inc()
+        if msg.question_id in self.answered:
+            self.later_answers += 1
+            return False
+        self.answered.add(msg.question_id)
+        self.queue.append(msg)
+        return True
+
+
 def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
     torch.set_num_threads(1)
     rng = np.random.default_rng(cfg.seed + 7)
@@ -115,9 +138,9 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     versions = VersionStore(selector)
     frontier = TrajectoryBuffer(max(cfg.selector.candidate_trajectories, cfg.queries.last_trajectories))
     frontier_lock = threading.Lock()
-    answers: collections.deque[LabelAnswer] = collections.deque()
-    traj_dedup, label_dedup = Deduplicator("trajectory"), Deduplicator("label_answer")
-    answered: set[str] = set()  # the first answer to a question is used; later ones are only counted
+    inbox = AnswerInbox()
+    answers = inbox.queue
+    traj_dedup = Deduplicator("trajectory")
     episodes = {"n": 0, "asked_at": 0}
     labels_used = 0
     metrics_port = metrics.serve_metrics()
@@ -127,13 +150,6 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
             with frontier_lock:
                 frontier.add(trajectory_from_msg(msg))
                 episodes["n"] += 1
-
-    def on_answer(key, msg) -> None:
-        if isinstance(msg, LabelAnswer) and label_dedup.first_time(msg.labeller_id, msg.seq):
-            metrics.LABELS_RECEIVED.labels(msg.labeller_id).inc()
-            if msg.question_id not in answered:
-                answered.add(msg.question_id)
-                answers.append(msg)
 
     def serve_breadcrumb(request) -> BreadcrumbReply:
         version, net = versions.serving()
@@ -161,7 +177,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     bus = bus_from_config(cfg.bus)
     keys = bus.keys
     bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
-    bus.subscribe(keys.all_label_answers, on_answer, reliable=True)
+    bus.subscribe(keys.all_label_answers, lambda key, msg: inbox.offer(msg), reliable=True)
     def on_control(key, msg) -> None:
         if not isinstance(msg, SelectorControl):
             return

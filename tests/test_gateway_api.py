@@ -155,7 +155,8 @@ def test_bad_answers_get_a_4xx_with_a_reason_and_store_nothing(gw):
 
 
 def test_leases_expire_back_to_the_queue_and_late_answers_are_flagged(gw):
-    alice, bob = gw.join("alice"), gw.join("bob")
+    alice = gw.join("alice")
+    gw.join("bob")
     a1, a2 = gw.store.active_leases("user-alice", 2)
     b_before = {lease.question_id for lease in gw.store.active_leases("user-bob", 2)}
     assert not b_before & {a1.question_id, a2.question_id}  # one annotator per question at a time

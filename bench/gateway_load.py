@@ -1,0 +1,235 @@
+"""Load (and crash) benchmark of the label gateway.
+
+    python -m bench.gateway_load --annotators 100 --seconds 60 --out bench/results/gateway_load.json
+    python -m bench.gateway_load --annotators 100 --seconds 60 --kill-at 20 --out .../gateway_crash.json
+
+Starts a router and a gateway (real processes), feeds label requests on the bus faster than they
+are answered, and runs N simulated annotators (the same HttpAnnotator the launcher uses: event
+stream, POST with Idempotency-Key, resend with the same key on error). What reaches "the
+selector" is measured with the selector's own AnswerInbox on a real subscription.
+``--kill-at S`` SIGKILLs the gateway S seconds in and restarts it on the same database and port.
+
+Reports: acked (2xx replies), stored_once (acked answers found in SQLite once, under the key
+that was acked), lost, duplicated, reached_selector_once, p50/p99 of the answer POSTs (client
+side, ms), answers/s, retries and reconnects, and the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from fewhug.bus.codec import LabelAnswer, LabelRequest
+from fewhug.bus.session import bus_from_config, close_all
+from fewhug.cli import parse_train_args
+from labeller_gateway.http_annotator import HttpAnnotator
+from labeller_gateway.synthetic import SyntheticLabeller
+from selector.service import AnswerInbox
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(cond, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise RuntimeError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think: tuple[float, float],
+        work: Path) -> dict:
+    work.mkdir(parents=True, exist_ok=True)
+    for name in ("labels.sqlite", "labels.sqlite-wal", "labels.sqlite-shm", "gateway.json"):
+        (work / name).unlink(missing_ok=True)
+    endpoint, port = f"tcp/127.0.0.1:{_free_port()}", _free_port()
+    flags = ["--bus.connect", endpoint, "--bus.run-id", "load", "--out", str(work)]
+    gateway_flags = [*flags, "--gateway.port", str(port), "--gateway.invite-tokens", "load-invite",
+                     "--gateway.image-px", "128"]
+    cfg = parse_train_args(flags)
+    procs: dict[str, subprocess.Popen] = {}
+
+    def start(name, args):
+        log = open(work / f"{name}.log", "a")
+        procs[name] = subprocess.Popen([sys.executable, "-m", "fewhug.cli", *args], stdout=log,
+                                       stderr=subprocess.STDOUT)
+
+    start("router", ["router", "--listen", endpoint, *flags])
+    time.sleep(1.0)
+    bus = bus_from_config(cfg.bus)
+    inbox, raw, accepted = AnswerInbox(), Counter(), Counter()
+    lock = threading.Lock()
+
+    def on_answer(key, msg):
+        if isinstance(msg, LabelAnswer):
+            with lock:
+                raw[msg.seq] += 1
+                if inbox.offer(msg):  # what the selector would train on
+                    accepted[msg.seq] += 1
+
+    bus.subscribe(bus.keys.all_label_answers, on_answer, reliable=True)
+    start("gateway", ["gateway", *gateway_flags])
+    _wait(lambda: (work / "gateway.json").exists(), 60, "the gateway")
+    db = work / "labels.sqlite"
+
+    # Questions: more than the annotators can answer, so the queue never runs dry.
+    import envs
+
+    task = envs.make("four_rooms").unwrapped
+    goal = np.array([0.25, 0.25], np.float32)
+    stop_feed = threading.Event()
+    rate = 2.0 * annotators / max(sum(think) / 2, 0.05)
+
+    def feed():
+        rng, i = np.random.default_rng(0), 0
+        while not stop_feed.is_set():
+            for _ in range(max(1, int(rate / 20))):
+                a, b = rng.uniform(-0.5, 0.5, (2, 2)).astype(np.float32)
+                bus.publish(bus.keys.label_request(f"q{i}"), LabelRequest(f"q{i}", "four_rooms", goal, a, b, 0))
+                i += 1
+            stop_feed.wait(0.05)
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    _wait(lambda: sqlite3.connect(db).execute("SELECT COUNT(*) FROM questions").fetchone()[0] >= annotators * 2, 60,
+          "questions in the gateway")
+
+    people = [HttpAnnotator(f"http://127.0.0.1:{port}", "load-invite", f"load-{i}",
+                            SyntheticLabeller("perfect", cfg.labeller_params, task.oracle_distance,
+                                              np.random.default_rng(i)), think, np.random.default_rng(1000 + i), fetch_images=True)
+              for i in range(annotators)]
+    kill_info = {}
+
+    async def main():
+        stop = asyncio.Event()
+        tasks = [asyncio.ensure_future(p.run(stop)) for p in people]
+        t0 = time.monotonic()
+        killed = False
+        while time.monotonic() - t0 < seconds:
+            await asyncio.sleep(0.25)
+            if kill_at is not None and not killed and time.monotonic() - t0 >= kill_at:
+                procs["gateway"].send_signal(signal.SIGKILL)
+                procs["gateway"].wait()
+                killed_at = time.monotonic()
+                start("gateway", ["gateway", *gateway_flags])
+                await asyncio.to_thread(_wait, lambda: _port_open(port), 60, "the restarted gateway")
+                kill_info.update(killed_at_s=round(killed_at - t0, 2),
+                                 restarted_after_s=round(time.monotonic() - killed_at, 2))
+                killed = True
+        stop.set()
+        await asyncio.gather(*tasks)
+        return time.monotonic() - t0
+
+    elapsed = asyncio.run(main())
+    stop_feed.set()
+    feeder.join()
+
+    def db_rows():
+        con = sqlite3.connect(db)
+        try:
+            return con.execute("SELECT id, idempotency_key, annotator_id, question_id, answer, publish, sent_at "
+                               "FROM answers").fetchall()
+        finally:
+            con.close()
+
+    # Drained: every committed label marked sent, and the inbox has them all.
+    _wait(lambda: all(r[6] is not None for r in db_rows() if r[5]), 60, "the outbox to drain")
+    publishable = {r[0] for r in db_rows() if r[5]}
+    end = time.monotonic() + 30
+    while time.monotonic() < end and not publishable <= set(raw):
+        time.sleep(0.1)
+
+    rows = db_rows()
+    by_id = {r[0]: r for r in rows}
+    keys = Counter((r[2], r[1]) for r in rows)
+    per_question = Counter(r[3] for r in rows if r[4] != "timeout")
+    acked = {(p.name, answer_id, key) for p in people for answer_id, key in p.log.acked.items()}
+    label_acked = {answer_id for p in people for answer_id in p.log.label_acked}
+    stored_once = sum(1 for name, answer_id, key in acked
+                      if answer_id in by_id and by_id[answer_id][1] == key and keys[(f"user-{name}", key)] == 1)
+    latencies = np.array([x for p in people for x in p.log.latencies_ms])
+    result = {
+        "annotators": annotators, "seconds": round(elapsed, 1), "think_s": list(think),
+        "acked": len(acked), "stored_once": stored_once, "lost": len(acked) - stored_once,
+        "duplicated": (sum(n - 1 for n in keys.values() if n > 1) + sum(n - 1 for n in per_question.values() if n > 1)
+                       + sum(n - 1 for n in accepted.values() if n > 1)),
+        "label_answers_acked": len(label_acked),
+        "reached_selector_once": sum(1 for i in label_acked if accepted[i] == 1),
+        "not_reached_selector": sum(1 for i in label_acked if accepted[i] == 0),
+        "selector_later_answers": inbox.later_answers,
+        "bus_resends_dropped_by_selector": int(sum(raw.values()) - len(raw)),
+        "p50_ms": round(float(np.percentile(latencies, 50)), 2) if len(latencies) else None,
+        "p99_ms": round(float(np.percentile(latencies, 99)), 2) if len(latencies) else None,
+        "answers_per_s": round(len(acked) / elapsed, 1),
+        "retries": sum(p.log.retries for p in people), "reconnects": sum(p.log.reconnects for p in people),
+        "rejected": dict(sum((Counter(p.log.rejected) for p in people), Counter())),
+        "kill": kill_info or None,
+        "machine": _machine(),
+    }
+    bus.close()
+    for name in ("gateway", "router"):
+        procs[name].terminate()
+        try:
+            procs[name].wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            procs[name].kill()
+    close_all()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def _machine() -> str:
+    import os
+    import platform
+
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else ""
+    return f"{platform.node()}: {model}, {os.cpu_count()} cores"
+
+
+def _port_open(port: int) -> bool:
+    import socket
+
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.gateway_load", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--annotators", type=int, default=100)
+    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--kill-at", type=float, default=None, help="SIGKILL and restart the gateway at this second")
+    parser.add_argument("--think-min", type=float, default=0.5, help="shortest simulated think time, s")
+    parser.add_argument("--think-max", type=float, default=1.5, help="longest simulated think time, s")
+    parser.add_argument("--work", type=Path, default=Path("runs/gateway_load"), help="database and logs")
+    args = parser.parse_args(argv)
+    result = run(args.annotators, args.seconds, args.out, args.kill_at, (args.think_min, args.think_max), args.work)
+    print(json.dumps(result, indent=2))
+    ok = result["lost"] == 0 and result["duplicated"] == 0 and result["not_reached_selector"] == 0
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
