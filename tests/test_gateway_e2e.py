@@ -43,3 +43,53 @@ def test_sigkill_under_load_loses_no_acknowledged_answer(tmp_path):
     assert result["lost"] == 0 and result["duplicated"] == 0
     assert result["stored_once"] == result["acked"]
     assert result["reached_selector_once"] == result["label_answers_acked"] and result["not_reached_selector"] == 0
+
+
+def test_admin_bus_links_reach_a_real_selector(tmp_path):
+    """Versions, pin (the CLI's control), weights and the heatmap, against a selector service on a router."""
+    import threading
+
+    import numpy as np
+    from helpers import wait_until
+
+    import envs
+    from fewhug.bus.codec import LabelAnswer, TrajectoryMsg
+    from fewhug.bus.session import bus_from_config
+    from fewhug.cli import parse_train_args
+    from labeller_gateway.service import GatewayBus
+    from selector.service import run_selector
+
+    endpoint = free_endpoint()
+    cfg = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", "links", "--selector.steps-per-round", "5",
+                            "--out", str(tmp_path), *SMALL])
+    router = bus_from_config(cfg.bus, mode="router", listen=endpoint)
+    stop = threading.Event()
+    service = threading.Thread(target=run_selector, args=(cfg, stop), daemon=True)
+    service.start()
+    client = bus_from_config(cfg.bus)
+    try:
+        goal = np.array([0.25, 0.25], np.float32)
+        links = GatewayBus(client, envs.make("four_rooms").unwrapped, goal)
+        assert wait_until(lambda: links.versions() is not None, 20)
+        xs = np.linspace([0.4, -0.4], [0.1, -0.3], 30).astype(np.float32)
+        client.reliable_publisher(client.keys.trajectory("a0")).publish(
+            TrajectoryMsg("a0", 0, xs, xs, np.zeros(29, np.int64), goal, None, 29, False, 0, 0))
+        answers = client.reliable_publisher(client.keys.label_answer("gateway-test"))
+        for seq in range(2):
+            answers.publish(LabelAnswer(f"q{seq}", "user-a", seq, "left", True, goal, xs[-1], xs[0]))
+            assert wait_until(lambda: links.versions()["active"] == seq + 1, 10)
+        links.control("pin", 1)
+        assert wait_until(lambda: links.versions() == {"versions": [0, 1, 2], "active": 1, "pinned": True}, 5)
+        controls = []
+        client.subscribe(client.keys.selector_control, lambda k, m: controls.append(m))
+        assert wait_until(lambda: links.weight("user-a", 0.0) or any(
+            c.action == "weight" and c.labeller_id == "user-a" and c.weight == 0.0 for c in controls), 5)
+        png = links.heatmap_png()
+        assert png is not None and png[:8] == b"\x89PNG\r\n\x1a\n"
+        links.control("latest", None)
+        assert wait_until(lambda: links.versions()["active"] == 2 and not links.versions()["pinned"], 5)
+    finally:
+        stop.set()
+        service.join(timeout=10)
+        client.close()
+        router.close()
