@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from helpers import free_endpoint, wait_until
 
-from fewhug.bus.codec import LabelAnswer, LabelRequest
+from fewhug.bus.codec import LabelAnswer, LabelRequest, SelectorControl
 from fewhug.bus.session import bus_from_config
 from fewhug.cli import parse_train_args
 
@@ -47,6 +47,8 @@ def test_annotator_page_in_a_real_browser(tmp_path):
     on_bus: list[LabelAnswer] = []
     client.subscribe(client.keys.all_label_answers, lambda k, m: on_bus.append(m) if isinstance(m, LabelAnswer)
                      else None, reliable=True)
+    controls: list[SelectorControl] = []
+    client.subscribe(client.keys.selector_control, lambda k, m: controls.append(m))
     gateway = subprocess.Popen([sys.executable, "-m", "fewhug.cli", "gateway", *flags, "--gateway.port", "0",
                                 "--gateway.invite-tokens", "browser-invite"],
                                stdout=open(tmp_path / "gateway.log", "w"), stderr=subprocess.STDOUT)
@@ -115,6 +117,17 @@ def test_annotator_page_in_a_real_browser(tmp_path):
                                    timeout=20_000)
             ARTIFACTS.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "gateway_page.png"), full_page=True)
+
+            # the operator's page: the annotator's stats, and the same selector control as the CLI
+            admin = context.new_page()
+            admin.goto(info["admin_url"])
+            expect(admin.locator("#annotators")).to_contain_text("user-playwright", timeout=20_000)
+            expect(admin.locator("#cards")).to_contain_text("answers")
+            admin.click("button[data-action='rollback']")
+            assert wait_until(lambda: any(c.action == "rollback" for c in controls), 10)
+            admin.click("button[data-annotator='user-playwright']")  # exclude
+            assert wait_until(lambda: any(c.action == "weight" and c.weight == 0 for c in controls), 10)
+            admin.screenshot(path=str(ARTIFACTS / "gateway_admin.png"), full_page=True)
             browser.close()
 
         stored = rows(db)

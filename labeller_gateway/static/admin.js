@@ -45,6 +45,7 @@ async function refresh() {
     drawCurve(data.learning_curve);
     $("status").textContent = `Updated ${new Date().toLocaleTimeString()}`;
     const png = await fetch("/admin/api/heatmap.png", { headers: auth });
+    $("heatmap").hidden = !png.ok;
     if (png.ok) $("heatmap").src = URL.createObjectURL(await png.blob());
   } catch (err) {
     $("status").textContent = String(err);
