@@ -3,14 +3,24 @@
 Positions are in cell units: x in [0, 10], y in [0, 10], cell (i, j) = [i, i+1] x [j, j+1].
 The layout is generated once, at import, by a recursive backtracker driven by a self-contained
 SplitMix64 generator with ``MAZE_SEED`` (so it depends neither on the reset seed nor on the
-numpy version). Start: centre of the corner cell (0, 0); goal: centre of cell (7, 2), 45 cells
-from the start along the only path (the cell whose BFS distance is closest to 45), with dead-end
-side branches along the way.
+numpy version). Start: (0.25, 0.25), the lower-left quarter point of the corner cell (0, 0);
+goal: centre of cell (7, 2), 45 cells from the start along the only path (the cell whose BFS
+distance is closest to 45), with dead-end side branches along the way.
 
 Walls are 0.1 cell thick (half-thickness ``WALL_HALF``); openings between cells are 0.9 wide.
 Actions: see :mod:`envs.planar` (9 moves of 0.5 cell per axis, index 4 = no-op). T = 250,
 success: L2 < 1 cell *and* the state's cell is the goal cell or opens onto it (L2 alone would
 count a state behind a wall, in a cell far away along the path, as a success).
+
+Why the start is a quarter point: moves are exact multiples of 0.5, so every reachable position
+is the start plus a half-integer lattice (one coordinate is changed only by whole 0.5 moves). From
+a quarter point that lattice is i + 0.25 and i + 0.75 (+- the start jitter, at most 0.1): two
+positions per cell per axis, both at least 0.15 from every wall line, so every move either crosses
+a 0.9-wide opening into the neighbour cell or is blocked as a whole by the wall between. From the
+cell centre the lattice would be i + 0.5 and i + 0.0, i.e. half of all positions would sit *on*
+the wall lines, where whether a move along the line is blocked by a wall end depends on the
+jitter at the 0.05 scale; behaviour cloning from perfect demos then fails (greedy rollouts bump
+wall ends and deadlock), see bench/results/README.md.
 
 Oracle: path length through the midpoints of the cell edges on the BFS path. For a state p in
 cell c != goal cell: |p - m_c| + (length of the midpoint chain from m_c to the entry midpoint e
@@ -32,6 +42,8 @@ MAZE_W = MAZE_H = 10
 MAZE_SEED = 115
 WALL_HALF = 0.05
 START_CELL = (0, 0)
+#: the default start, a quarter point of START_CELL (see the module docstring)
+START = (START_CELL[0] + 0.25, START_CELL[1] + 0.25)
 TARGET_PATH_CELLS = 45
 
 _M64 = (1 << 64) - 1
@@ -153,7 +165,7 @@ class Maze(PlanarWallEnv):
     _tables = None  # built lazily, shared by all instances
 
     def __init__(self, goal=(GOAL_CELL[0] + 0.5, GOAL_CELL[1] + 0.5),
-                 start=(START_CELL[0] + 0.5, START_CELL[1] + 0.5), start_jitter: float = 0.1,
+                 start=START, start_jitter: float = 0.1,
                  render_mode: str | None = None):
         self.adjacency = ADJ
         if Maze._tables is None:

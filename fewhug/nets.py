@@ -1,7 +1,9 @@
 """Networks shared by the policy and the goal selector (paper B.0.1).
 
-Input is concat(state, goal); a learned Fourier layer maps it to 40 x input-dim
-features sin(pi (W x + b)); an MLP trunk follows; a head gives the output.
+Input is concat(state, goal), optionally rescaled to [-1, 1] (``NetworkConfig.input_range``: the
+Fourier layer's initial frequencies are per unit of input, so an arena 10 units wide needs it);
+a learned Fourier layer maps it to 40 x input-dim features sin(pi (W x + b)); an MLP trunk
+follows; a head gives the output.
 """
 
 from __future__ import annotations
@@ -35,10 +37,28 @@ class FourierFeatures(nn.Module):
         return torch.sin(math.pi * self.linear(x))
 
 
+class InputRange(nn.Module):
+    """Fixed affine map of every input coordinate from [lo, hi] to [-1, 1] (no parameters, no state)."""
+
+    def __init__(self, lo: float, hi: float):
+        super().__init__()
+        self.lo, self.hi = float(lo), float(hi)
+        self.centre, self.half = (self.lo + self.hi) / 2, (self.hi - self.lo) / 2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.centre) / self.half
+
+    def extra_repr(self) -> str:
+        return f"lo={self.lo}, hi={self.hi}"
+
+
 def trunk(in_dim: int, cfg: NetworkConfig) -> tuple[nn.Sequential, int]:
-    """Fourier layer (optional) then ReLU MLP; returns the module and its output width."""
+    """Input rescaling (optional), Fourier layer (optional), then ReLU MLP; returns the module and
+    its output width."""
     layers: list[nn.Module] = []
     width = in_dim
+    if cfg.input_range is not None:
+        layers.append(InputRange(*cfg.input_range))
     if cfg.fourier_features:
         layers.append(FourierFeatures(in_dim, cfg.fourier_scale))
         width = 40 * in_dim

@@ -204,3 +204,24 @@ def test_policy_heads():
     assert a.shape == (500, 2) and np.all(a >= box.low) and np.all(a <= box.high)
     lp = cont.log_prob(torch.zeros(3, 2), torch.zeros(3, 2), torch.tensor([[0.0, 1.0]] * 3))
     assert torch.isfinite(lp).all()
+
+
+def test_input_range_rescales_inputs_before_the_first_layer():
+    from fewhug.config import TrainConfig, ConfigError, validate
+    from fewhug.nets import InputRange, trunk
+
+    torch.manual_seed(0)
+    plain, _ = trunk(4, NetworkConfig(hidden_sizes=(8,)))
+    torch.manual_seed(0)
+    ranged, _ = trunk(4, NetworkConfig(hidden_sizes=(8,), input_range=(0.0, 10.0)))
+    assert isinstance(ranged[0], InputRange)
+    # no parameters or buffers of its own: same weights (same init stream), same number of tensors
+    assert len(ranged.state_dict()) == len(plain.state_dict())
+    x = torch.tensor([[0.0, 10.0, 5.0, 2.5]])
+    np.testing.assert_allclose(ranged[0](x).numpy(), [[-1.0, 1.0, 0.0, -0.5]])
+    # the ranged net on [0, 10] inputs is the plain net on the rescaled inputs
+    torch.testing.assert_close(ranged(x), plain((x - 5.0) / 5.0))
+    cfg = TrainConfig()
+    cfg.policy.net.input_range = (1.0, 1.0)
+    with pytest.raises(ConfigError, match="policy.net.input_range"):
+        validate(cfg)

@@ -139,7 +139,7 @@ def test_maze_layout_is_fixed_and_perfect():
     openings = sum(len(v) for v in ADJ.values()) // 2
     assert openings == MAZE_W * MAZE_H - 1           # a tree: one path between any two cells
     env = Maze()
-    assert tuple(env.start) == (0.5, 0.5) and tuple(env.goal) == (7.5, 2.5)
+    assert tuple(env.start) == (0.25, 0.25) and tuple(env.goal) == (7.5, 2.5)
     assert int(env.cell_hops(env.start, env.goal)) == 45
     dead_ends = sum(1 for v in ADJ.values() if len(v) == 1)
     assert dead_ends >= 8
@@ -179,7 +179,8 @@ def test_maze_oracle_continuous_along_path_and_batched():
     goals = np.random.default_rng(4).uniform(0, 10, size=(4, 25, 2))
     d = env.oracle_distance(pts, goals)
     assert d.shape == (4, 25) and np.all(d >= np.linalg.norm(pts - goals, axis=-1) - 1e-9)
-    assert float(env.oracle_distance(env.start, env.goal)) == pytest.approx(35.33, abs=0.01)
+    # start (0.25, 0.25) -> first edge midpoint (1, 0.5) is hypot(0.75, 0.25), then the chain
+    assert float(env.oracle_distance(env.start, env.goal)) == pytest.approx(35.625, abs=0.001)
 
 
 def test_maze_moves_match_the_layout():
@@ -191,6 +192,41 @@ def test_maze_moves_match_the_layout():
                 x, y = env.move(x, y, a)
             open_ = (i + di, j + dj) in ADJ[(i, j)]
             assert (x, y) == ((i + di + 0.5, j + dj + 0.5) if open_ else (i + 0.5, j + 0.5))
+
+
+def test_maze_quarter_lattice_keeps_clear_of_wall_lines():
+    """From the default (jittered) start every reachable position is i + 0.25 or i + 0.75 per axis
+    (+- the jitter), so no position is ever within 0.15 of a wall line, and a move in x or y either
+    enters the neighbour cell through an opening or is blocked as a whole, as the layout says."""
+    env = Maze()
+    rng = np.random.default_rng(6)
+    for episode in range(5):
+        obs, _ = env.reset(seed=episode)
+        p0 = obs["observation"].astype(np.float64)
+        jitter = p0 - env.start
+        for a in rng.integers(0, 9, size=400):
+            x, y = map(float, obs["observation"])
+            obs, *_ = env.step(a)
+            p = obs["observation"].astype(np.float64)
+            # on the lattice: start + multiples of 0.5
+            k = (p - env.start - jitter) / 0.5
+            np.testing.assert_allclose(k, np.round(k), atol=1e-4)
+            frac = p - np.floor(p)
+            assert np.all((frac > 0.15 - 1e-6) & (frac < 0.85 + 1e-6)), p
+            # each axis component either moved a full step or was cancelled, exactly as ADJ says
+            dx, dy = ACTION_DIRECTIONS[a]
+            i, j = int(np.floor(x)), int(np.floor(y))
+            if dx:
+                nx = x + 0.5 * dx
+                ni = int(np.floor(nx))
+                allowed = 0 <= ni < MAZE_W and (ni == i or (ni, j) in ADJ[(i, j)])
+                assert (float(p[0]) == pytest.approx(nx, abs=1e-5)) == allowed
+                x, i = (nx, ni) if allowed else (x, i)
+            if dy:
+                ny = y + 0.5 * dy
+                nj = int(np.floor(ny))
+                allowed = 0 <= nj < MAZE_H and (nj == j or (i, nj) in ADJ[(i, j)])
+                assert (float(p[1]) == pytest.approx(ny, abs=1e-5)) == allowed
 
 
 def test_maze_random_walk_never_crosses_walls():
