@@ -89,38 +89,50 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
     _wait(lambda: (work / "gateway.json").exists(), 60, "the gateway")
     db = work / "labels.sqlite"
 
-    # Questions: more than the annotators can answer, so the queue never runs dry.
+    # Questions: keep a backlog of 3 per annotator, so nobody waits for one and the gateway
+    # does not draw thousands nobody will answer.
     import envs
 
     task = envs.make("four_rooms").unwrapped
     goal = np.array([0.25, 0.25], np.float32)
     stop_feed = threading.Event()
-    rate = 2.0 * annotators / max(sum(think) / 2, 0.05)
+    backlog = 3 * annotators
+
+    def open_questions() -> int:
+        con = sqlite3.connect(db)
+        try:
+            return con.execute("SELECT COUNT(*) FROM questions WHERE done=0").fetchone()[0]
+        finally:
+            con.close()
 
     def feed():
         rng, i = np.random.default_rng(0), 0
         while not stop_feed.is_set():
-            for _ in range(max(1, int(rate / 20))):
+            try:
+                missing = backlog - open_questions()
+            except sqlite3.Error:  # the gateway is restarting
+                missing = 0
+            for _ in range(max(0, missing)):
                 a, b = rng.uniform(-0.5, 0.5, (2, 2)).astype(np.float32)
                 bus.publish(bus.keys.label_request(f"q{i}"), LabelRequest(f"q{i}", "four_rooms", goal, a, b, 0))
                 i += 1
-            stop_feed.wait(0.05)
+            stop_feed.wait(0.25)
 
     feeder = threading.Thread(target=feed, daemon=True)
     feeder.start()
-    _wait(lambda: sqlite3.connect(db).execute("SELECT COUNT(*) FROM questions").fetchone()[0] >= annotators * 2, 60,
+    _wait(lambda: sqlite3.connect(db).execute("SELECT COUNT(*) FROM questions").fetchone()[0] >= backlog, 60,
           "questions in the gateway")
 
     people = [HttpAnnotator(f"http://127.0.0.1:{port}", "load-invite", f"load-{i}",
                             SyntheticLabeller("perfect", cfg.labeller_params, task.oracle_distance,
                                               np.random.default_rng(i)), think, np.random.default_rng(1000 + i), fetch_images=True)
               for i in range(annotators)]
-    kill_info = {}
+    kill_info, started = {}, {}
 
     async def main():
         stop = asyncio.Event()
         tasks = [asyncio.ensure_future(p.run(stop)) for p in people]
-        t0 = time.monotonic()
+        t0 = started["t0"] = time.monotonic()
         killed = False
         while time.monotonic() - t0 < seconds:
             await asyncio.sleep(0.25)
@@ -138,6 +150,8 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
         return time.monotonic() - t0
 
     elapsed = asyncio.run(main())
+    server_hist = _server_histogram(bus)
+    _plot(people, out.with_suffix(".png"), started["t0"], kill_info, annotators, think)
     stop_feed.set()
     feeder.join()
 
@@ -178,7 +192,9 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
         "p50_ms": round(float(np.percentile(latencies, 50)), 2) if len(latencies) else None,
         "p99_ms": round(float(np.percentile(latencies, 99)), 2) if len(latencies) else None,
         "answers_per_s": round(len(acked) / elapsed, 1),
+        "server_answer_seconds_buckets": server_hist,
         "retries": sum(p.log.retries for p in people), "reconnects": sum(p.log.reconnects for p in people),
+        "reconnect_reasons": dict(sum((Counter(p.log.reconnect_reasons) for p in people), Counter())),
         "rejected": dict(sum((Counter(p.log.rejected) for p in people), Counter())),
         "kill": kill_info or None,
         "machine": _machine(),
@@ -194,6 +210,58 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def _plot(people, path: Path, t0: float, kill_info: dict, annotators: int, think) -> None:
+    """Answer POST latency per second of the run (p50, p99) and answers per second."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.concatenate([np.asarray(p.log.sent_at) for p in people] or [np.zeros(0)])
+    lat = np.concatenate([np.asarray(p.log.latencies_ms) for p in people] or [np.zeros(0)])
+    if len(t) == 0:
+        return
+    t = t - t0
+    seconds = np.arange(int(t.max()) + 1)
+    p50 = [np.percentile(lat[(t >= s) & (t < s + 1)], 50) if ((t >= s) & (t < s + 1)).any() else np.nan for s in seconds]
+    p99 = [np.percentile(lat[(t >= s) & (t < s + 1)], 99) if ((t >= s) & (t < s + 1)).any() else np.nan for s in seconds]
+    rate = [int(((t >= s) & (t < s + 1)).sum()) for s in seconds]
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(seconds, p50, "o-", ms=3, label="p50")
+    ax.plot(seconds, p99, "o-", ms=3, label="p99")
+    ax.axhline(50, color="grey", ls=":", label="50 ms target (p99)")
+    ax.set_yscale("log")
+    ax.set_xlabel("second of the run")
+    ax.set_ylabel("answer POST latency, ms (client side)")
+    if kill_info:
+        ax.axvline(kill_info["killed_at_s"], color="red", ls="--", label="gateway SIGKILLed")
+    ax2 = ax.twinx()
+    ax2.bar(seconds, rate, alpha=0.15, color="k", width=1.0, align="edge")
+    ax2.set_ylabel("answers acknowledged per second")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(f"label gateway: {annotators} annotators, think {think[0]}-{think[1]} s")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _server_histogram(bus) -> dict | None:
+    """The gateway's own timing of POST /api/answers (cumulative counts per upper bound, seconds)."""
+    import urllib.request
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    for role, _, port in bus.alive(timeout=0.5):
+        if role == "gateway" and port:
+            text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+            for family in text_string_to_metric_families(text):
+                if family.name == "fewhug_gateway_request_seconds":
+                    return {s.labels["le"]: int(s.value) for s in family.samples
+                            if s.name.endswith("_bucket") and s.labels.get("route") == "/api/answers"}
+    return None
 
 
 def _machine() -> str:
@@ -221,8 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--kill-at", type=float, default=None, help="SIGKILL and restart the gateway at this second")
-    parser.add_argument("--think-min", type=float, default=0.5, help="shortest simulated think time, s")
-    parser.add_argument("--think-max", type=float, default=1.5, help="longest simulated think time, s")
+    # People take seconds per comparison; --think-min 0.5 --think-max 1.5 is a stress test.
+    parser.add_argument("--think-min", type=float, default=2.0, help="shortest simulated think time, s")
+    parser.add_argument("--think-max", type=float, default=6.0, help="longest simulated think time, s")
     parser.add_argument("--work", type=Path, default=Path("runs/gateway_load"), help="database and logs")
     args = parser.parse_args(argv)
     result = run(args.annotators, args.seconds, args.out, args.kill_at, (args.think_min, args.think_max), args.work)

@@ -237,7 +237,7 @@ class GatewayConfig:
     completion_url: str | None = None
     """Where the page sends an annotator after a batch, with {code} filled in (e.g. Prolific's)."""
     rate_per_s: float = 5.0
-    """Per-annotator request rate limit (token bucket refill per second); past it: 429."""
+    """Per-annotator request rate limit (token bucket refill per second; joins: 10x per address); past it: 429."""
     rate_burst: int = 20
     """Per-annotator burst allowance of the rate limit."""
     max_body_bytes: int = 16_384

@@ -49,6 +49,13 @@ class BusLinks(Protocol):
     def heatmap_png(self) -> bytes | None: ...
 
 
+class ImageSource(Protocol):
+    """A question's pictures, state 'a' or 'b' with the goal (``intake.QuestionIntake``)."""
+
+    def cached_image(self, question_id: str, which: str) -> bytes | None: ...
+    def image(self, question_id: str, which: str) -> bytes | None: ...
+
+
 # -- request and reply bodies (they are the OpenAPI schema the fuzz test uses) ---------------
 
 class JoinRequest(BaseModel):
@@ -202,16 +209,19 @@ def annotator_identity(params: dict[str, str], client_id: str | None) -> tuple[s
     return ident, source, False
 
 
-def create_app(cfg: GatewayConfig, store: LabelStore, admin_token: str, instructions: str,
-               links: BusLinks | None = None, oracle=None, code_secret: str = "",
+def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", admin_token: str,
+               instructions: str, links: BusLinks | None = None, oracle=None, code_secret: str = "",
                on_answer: Callable[[], None] = lambda: None) -> FastAPI:
-    """The FastAPI app over one store. ``oracle(states, goals)`` enables agreement stats;
-    ``on_answer`` is called after each newly committed answer (it wakes the outbox)."""
+    """The FastAPI app over one store. ``images`` draws the questions' JPEGs (a ``QuestionIntake``);
+    ``oracle(states, goals)`` enables agreement stats; ``on_answer`` is
+    called after each newly committed answer (it wakes the outbox)."""
     app = FastAPI(title="FewHug label gateway", version="1", max_body_size=cfg.max_body_bytes)
     if cfg.cors_origins:  # closed unless the operator names the origins
         app.add_middleware(CORSMiddleware, allow_origins=list(cfg.cors_origins), allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "Content-Type", "Idempotency-Key"])
     limiter = RateLimiter(cfg.rate_per_s, cfg.rate_burst)
+    # Joins are limited per client address; a classroom behind one NAT shares it, hence 10x.
+    join_limiter = RateLimiter(10 * cfg.rate_per_s, 10 * cfg.rate_burst)
     wakeups = Wakeups()
     app.state.wakeups = wakeups
     app.state.store = store
@@ -230,19 +240,20 @@ def create_app(cfg: GatewayConfig, store: LabelStore, admin_token: str, instruct
                                 headers={"WWW-Authenticate": "Bearer"})
         return found
 
-    def annotator(request: Request, authorization: Annotated[str | None, Header()] = None) -> tuple[str, bool]:
+    # async: after the first request a session is a dict lookup, not worth a thread-pool hop
+    async def annotator(request: Request, authorization: Annotated[str | None, Header()] = None) -> tuple[str, bool]:
         annotator_id, preview = session_of(request, authorization)
         if not limiter.allow(annotator_id):
             raise HTTPException(429, "too many requests; slow down", headers={"Retry-After": "1"})
         return annotator_id, preview
 
-    def answering_annotator(who: Annotated[tuple, Depends(annotator)]) -> str:
+    async def answering_annotator(who: Annotated[tuple, Depends(annotator)]) -> str:
         annotator_id, preview = who
         if preview:
             raise HTTPException(403, "preview mode: accept the task before answering")
         return annotator_id
 
-    def admin(authorization: Annotated[str | None, Header()] = None) -> None:
+    async def admin(authorization: Annotated[str | None, Header()] = None) -> None:
         if authorization != f"Bearer {admin_token}":
             raise HTTPException(401, "admin token required (Authorization: Bearer ...)",
                                 headers={"WWW-Authenticate": "Bearer"})
@@ -267,7 +278,7 @@ def create_app(cfg: GatewayConfig, store: LabelStore, admin_token: str, instruct
     @app.post("/api/join", responses={401: {"description": "invalid invite"}})
     def join(body: JoinRequest, request: Request, response: Response) -> JoinReply:
         client = request.client.host if request.client else "unknown"
-        if not limiter.allow(f"join:{client}"):
+        if not join_limiter.allow(client):
             raise HTTPException(429, "too many join attempts; slow down", headers={"Retry-After": "1"})
         if not store.valid_invite(body.invite):
             raise HTTPException(401, "this invite link is not valid")
@@ -302,8 +313,11 @@ def create_app(cfg: GatewayConfig, store: LabelStore, admin_token: str, instruct
 
     @app.get("/api/questions/{question_id}/{which}.jpg", response_class=Response,
              responses={200: {"content": {"image/jpeg": {}}}, 404: {"description": "unknown question"}})
-    def image(question_id: str, which: Literal["a", "b"], who: Annotated[tuple, Depends(annotator)]) -> Response:
-        data = store.image(question_id, which)
+    async def image(question_id: str, which: Literal["a", "b"], who: Annotated[tuple, Depends(annotator)]
+                    ) -> Response:
+        data = images.cached_image(question_id, which)  # a dict lookup: fine on the event loop
+        if data is None:  # not in memory (after a restart): read the states and draw, off the event loop
+            data = await run_in_threadpool(images.image, question_id, which)
         if data is None:
             raise HTTPException(404, f"unknown question {question_id!r}")
         return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=86400, immutable"})

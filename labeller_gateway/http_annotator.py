@@ -27,9 +27,11 @@ class AnnotatorLog:
     acked: dict[int, str] = field(default_factory=dict)
     label_acked: set[int] = field(default_factory=set)
     latencies_ms: list[float] = field(default_factory=list)
+    sent_at: list[float] = field(default_factory=list)  # monotonic time of each answer POST
     rejected: dict[int, int] = field(default_factory=dict)
     retries: int = 0
     reconnects: int = 0
+    reconnect_reasons: dict[str, int] = field(default_factory=dict)
 
 
 class HttpAnnotator:
@@ -55,9 +57,13 @@ class HttpAnnotator:
                     if not self.headers:
                         await self._join(client)
                     await self._stream(client, stop)
-                except (httpx.TransportError, httpx.HTTPStatusError):
+                except (httpx.TransportError, httpx.HTTPStatusError) as e:
                     self.log.reconnects += 1
-                    await _sleep_or_stop(stop, 0.2)
+                    why = type(e).__name__ + (f" {e.response.status_code}" if isinstance(e, httpx.HTTPStatusError)
+                                              else "")
+                    self.log.reconnect_reasons[why] = self.log.reconnect_reasons.get(why, 0) + 1
+                    limited = isinstance(e, httpx.HTTPStatusError) and e.response.status_code == 429
+                    await _sleep_or_stop(stop, float(e.response.headers.get("Retry-After", 1)) if limited else 0.2)
         return self.log
 
     async def _join(self, client: httpx.AsyncClient) -> None:
@@ -115,7 +121,9 @@ class HttpAnnotator:
                 await asyncio.sleep(0.2)
                 continue
             break
-        self.log.latencies_ms.append((time.perf_counter() - start) * 1000)
+        if not stop.is_set():  # steady state only: the test's own shutdown is not the gateway's latency
+            self.log.latencies_ms.append((time.perf_counter() - start) * 1000)
+            self.log.sent_at.append(time.monotonic())
         self.done.add(lease["lease_id"])
         if r.status_code == 401:  # the session is gone (a new database): join again
             self.headers = {}

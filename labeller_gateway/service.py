@@ -117,8 +117,10 @@ def _bind(host: str, port: int) -> socket.socket:
     return sock
 
 
-def run_outbox(store: LabelStore, publisher, wake: threading.Event, stop: threading.Event) -> None:
-    """Publish committed answers in id order; mark each batch sent only after its puts."""
+def run_outbox(store: LabelStore, publisher, wake: threading.Event, stop: threading.Event,
+               batch_s: float = 0.05) -> None:
+    """Publish committed answers in id order; mark each batch sent only after its puts. Waiting
+    ``batch_s`` between batches costs the selector 50 ms and saves a commit per answer."""
     while not stop.is_set():
         rows = store.unsent()
         for r in rows:
@@ -126,7 +128,9 @@ def run_outbox(store: LabelStore, publisher, wake: threading.Event, stop: thread
                 question_id=r["question_id"], labeller_id=r["annotator_id"], seq=r["id"], answer=r["answer"],
                 left_is_a=r["left_is_a"], goal=r["goal"], state_a=r["state_a"], state_b=r["state_b"]))
         store.mark_sent([r["id"] for r in rows])
-        if not rows:
+        if rows:
+            stop.wait(batch_s)
+        else:
             wake.wait(0.5)
             wake.clear()
 
@@ -164,7 +168,7 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     bus.subscribe(keys.all_label_requests, on_request, reliable=True)
     gateway_id = f"gateway-{g.port or 'auto'}"
     publisher = bus.reliable_publisher(keys.label_answer(gateway_id))
-    app = create_app(g, store, admin_token, task.label_instructions, links=links, oracle=task.oracle_distance,
+    app = create_app(g, store, intake, admin_token, task.label_instructions, links=links, oracle=task.oracle_distance,
                      code_secret=code_secret, on_answer=outbox_wake.set)
     sock = _bind(g.host, g.port)
     port = sock.getsockname()[1]
@@ -186,7 +190,7 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                               daemon=True)
     web.start()
     outbox.start()
-    last_gauges = 0.0
+    last_gauges = last_checkpoint = 0.0
     try:
         while not stop_event.is_set() and web.is_alive():
             metrics.HEARTBEAT.set(time.time())
@@ -208,6 +212,9 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                 metrics.GATEWAY_OUTBOX.set(c["outbox_pending"])
                 metrics.GATEWAY_ANNOTATORS.set(c["active_annotators"])
                 last_gauges = time.monotonic()
+            if time.monotonic() - last_checkpoint > 1.0:  # often, so each one is small
+                store.checkpoint()
+                last_checkpoint = time.monotonic()
             intake_wake.wait(0.2)
             intake_wake.clear()
     finally:

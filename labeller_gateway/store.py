@@ -39,8 +39,8 @@ CREATE TABLE IF NOT EXISTS sessions (
     preview INTEGER NOT NULL, created REAL NOT NULL);
 CREATE TABLE IF NOT EXISTS questions (
     id TEXT PRIMARY KEY, env TEXT NOT NULL, env_kwargs TEXT NOT NULL, selector_version INTEGER NOT NULL,
-    goal BLOB NOT NULL, state_a BLOB NOT NULL, state_b BLOB NOT NULL, image_a BLOB NOT NULL,
-    image_b BLOB NOT NULL, created REAL NOT NULL, done INTEGER NOT NULL DEFAULT 0,
+    goal BLOB NOT NULL, state_a BLOB NOT NULL, state_b BLOB NOT NULL, created REAL NOT NULL,
+    done INTEGER NOT NULL DEFAULT 0,
     gold TEXT, from_selector INTEGER NOT NULL);
 CREATE INDEX IF NOT EXISTS questions_open ON questions (done, created);
 CREATE TABLE IF NOT EXISTS leases (
@@ -56,6 +56,8 @@ CREATE TABLE IF NOT EXISTS answers (
     client_latency_ms REAL, late INTEGER NOT NULL, publish INTEGER NOT NULL, sent_at REAL,
     UNIQUE (annotator_id, idempotency_key), UNIQUE (question_id, annotator_id));
 CREATE INDEX IF NOT EXISTS answers_outbox ON answers (publish, sent_at, id);
+CREATE INDEX IF NOT EXISTS answers_annotator ON answers (annotator_id, id);
+CREATE INDEX IF NOT EXISTS answers_received ON answers (received_at);
 """
 
 
@@ -117,8 +119,10 @@ class LabelStore:
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")  # NORMAL can roll back a committed answer on power loss
         self.db.execute("PRAGMA foreign_keys=ON")
+        self.db.execute("PRAGMA wal_autocheckpoint=0")  # checkpoints run off the request path (checkpoint())
         self.db.executescript(SCHEMA)
         self._local = threading.local()
+        self._sessions: dict[str, tuple[str, bool]] = {}
         self._readers: list[sqlite3.Connection] = []
 
     def _read(self) -> sqlite3.Connection:
@@ -176,8 +180,13 @@ class LabelStore:
 
     def session(self, token: str) -> tuple[str, bool] | None:
         """(annotator id, preview) of a session token, or None."""
-        row = self._read().execute("SELECT annotator_id, preview FROM sessions WHERE token=?", (token,)).fetchone()
-        return (row[0], bool(row[1])) if row else None
+        found = self._sessions.get(token)  # sessions never change once made: a dict is enough
+        if found is None:
+            row = self._read().execute("SELECT annotator_id, preview FROM sessions WHERE token=?", (token,)).fetchone()
+            if row is None:
+                return None
+            found = self._sessions[token] = (row[0], bool(row[1]))
+        return found
 
     def set_weight(self, annotator_id: str, weight: float) -> bool:
         with self.lock, self._tx():
@@ -187,18 +196,18 @@ class LabelStore:
     # -- questions and leases ----------------------------------------------------------
     def add_questions(self, questions: list[dict]) -> int:
         """Store questions (keys: question_id, env, env_kwargs, selector_version, goal, state_a, state_b,
-        image_a, image_b, optional gold and from_selector) in one commit; returns how many were new
-        (an id already stored is a resend and is skipped)."""
+        optional gold and from_selector) in one commit; returns how many were new (an id already
+        stored is a resend and is skipped)."""
         now = self.clock()
         with self.lock, self._tx():
             new = 0
             for q in questions:
                 cur = self.db.execute(
                     "INSERT OR IGNORE INTO questions (id, env, env_kwargs, selector_version, goal, state_a, state_b, "
-                    "image_a, image_b, created, gold, from_selector) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    "created, gold, from_selector) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                     (q["question_id"], q["env"], json.dumps(q["env_kwargs"]), int(q["selector_version"]),
-                     _blob(q["goal"]), _blob(q["state_a"]), _blob(q["state_b"]), q["image_a"], q["image_b"], now,
-                     q.get("gold"), int(q.get("from_selector", True))))
+                     _blob(q["goal"]), _blob(q["state_a"]), _blob(q["state_b"]), now, q.get("gold"),
+                     int(q.get("from_selector", True))))
                 new += cur.rowcount
             return new
 
@@ -207,10 +216,20 @@ class LabelStore:
         with self.lock, self._tx():
             return self.db.execute("UPDATE questions SET gold=? WHERE id=?", (closer, question_id)).rowcount == 1
 
-    def image(self, question_id: str, which: str) -> bytes | None:
-        column = {"a": "image_a", "b": "image_b"}[which]
-        row = self._read().execute(f"SELECT {column} FROM questions WHERE id=?", (question_id,)).fetchone()
-        return row[0] if row else None
+    def question(self, question_id: str) -> dict | None:
+        """What a question compares (env, kwargs, goal and the two states), or None if unknown."""
+        row = self._read().execute("SELECT env, env_kwargs, goal, state_a, state_b FROM questions WHERE id=?",
+                                   (question_id,)).fetchone()
+        if row is None:
+            return None
+        return {"env": row[0], "env_kwargs": json.loads(row[1]), "goal": _array(row[2]), "state_a": _array(row[3]),
+                "state_b": _array(row[4])}
+
+    def checkpoint(self) -> None:
+        """Move the WAL into the database file. Run from a background thread: with the automatic
+        checkpoint off, no answer's commit ever waits for this."""
+        con = self._read()
+        con.execute("PRAGMA wal_checkpoint(PASSIVE)")
 
     _LEASES = ("SELECT l.id, l.question_id, l.left_is_a, l.leased_at, l.due, l.deadline, q.goal, q.state_a, "
                "q.state_b, q.env FROM leases l JOIN questions q ON q.id = l.question_id "
