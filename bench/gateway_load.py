@@ -125,7 +125,8 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
 
     people = [HttpAnnotator(f"http://127.0.0.1:{port}", "load-invite", f"load-{i}",
                             SyntheticLabeller("perfect", cfg.labeller_params, task.oracle_distance,
-                                              np.random.default_rng(i)), think, np.random.default_rng(1000 + i), fetch_images=True)
+                                              np.random.default_rng(i)), think, np.random.default_rng(1000 + i),
+                            fetch_images=True)
               for i in range(annotators)]
     kill_info, started = {}, {}
 
@@ -225,8 +226,9 @@ def _plot(people, path: Path, t0: float, kill_info: dict, annotators: int, think
         return
     t = t - t0
     seconds = np.arange(int(t.max()) + 1)
-    p50 = [np.percentile(lat[(t >= s) & (t < s + 1)], 50) if ((t >= s) & (t < s + 1)).any() else np.nan for s in seconds]
-    p99 = [np.percentile(lat[(t >= s) & (t < s + 1)], 99) if ((t >= s) & (t < s + 1)).any() else np.nan for s in seconds]
+    in_second = [lat[(t >= s) & (t < s + 1)] for s in seconds]
+    p50 = [np.percentile(x, 50) if len(x) else np.nan for x in in_second]
+    p99 = [np.percentile(x, 99) if len(x) else np.nan for x in in_second]
     rate = [int(((t >= s) & (t < s + 1)).sum()) for s in seconds]
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(seconds, p50, "o-", ms=3, label="p50")

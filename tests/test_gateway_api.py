@@ -44,7 +44,7 @@ def gw(tmp_path):
         g.intake.add(LabelRequest(f"q{i}", "four_rooms", GOAL, np.array([0.1 * i, 0.1], np.float32),
                                   np.array([0.5, 0.1 * i], np.float32), selector_version=0))
         g.clock.t += 1  # newer questions are served first
-    g.app = create_app(g.cfg, g.store, "admin-secret", "instructions", code_secret="s3cret")
+    g.app = create_app(g.cfg, g.store, g.intake, "admin-secret", "instructions", code_secret="s3cret")
     g.client = TestClient(g.app)
 
     def join(name, **params):
@@ -100,6 +100,21 @@ def test_every_annotator_endpoint_needs_a_session_and_admin_needs_the_admin_toke
     assert c.get("/admin/api/overview", headers=user).status_code == 401  # a session is not an admin token
     assert c.get("/admin/api/overview", headers=ADMIN).status_code == 200
     assert n_answers(gw) == 0
+
+
+def test_answers_are_durable_before_the_reply(gw):
+    """WAL with synchronous=FULL (2): a committed answer survives power loss; and the reply comes
+    after the commit, so a second connection sees the row as soon as the 2xx is back."""
+    assert gw.store.db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert gw.store.db.execute("PRAGMA synchronous").fetchone()[0] == 2
+    alice = gw.join("alice")
+    lease = gw.store.active_leases("user-alice", 1)[0]
+    assert post_answer(gw, alice, lease).status_code == 200
+    import sqlite3
+
+    other = sqlite3.connect(gw.path)
+    assert other.execute("SELECT COUNT(*) FROM answers").fetchone()[0] == 1
+    other.close()
 
 
 def test_an_answer_is_stored_once_and_a_retry_returns_the_first_result(gw):
@@ -217,7 +232,7 @@ def test_batches_end_with_a_stable_completion_code(gw):
 
 def test_rate_limit_and_closed_cors(gw, tmp_path):
     cfg = GatewayConfig(rate_per_s=0.001, rate_burst=3)
-    app = create_app(cfg, gw.store, "admin-secret", "i")
+    app = create_app(cfg, gw.store, gw.intake, "admin-secret", "i")
     c = TestClient(app)
     session = c.post("/api/join", json={"invite": "good-invite", "params": {"annotator": "eve"}}).json()["session"]
     headers = {"Authorization": f"Bearer {session}"}
@@ -226,7 +241,8 @@ def test_rate_limit_and_closed_cors(gw, tmp_path):
     # CORS: closed by default (no allow-origin header), open only for the configured origins
     origin = {"Origin": "https://evil.example"}
     assert "access-control-allow-origin" not in gw.client.get("/api/questions/q0/a.jpg", headers=origin).headers
-    open_app = TestClient(create_app(GatewayConfig(cors_origins=("https://lab.example",)), gw.store, "a", "i"))
+    open_cfg = GatewayConfig(cors_origins=("https://lab.example",))
+    open_app = TestClient(create_app(open_cfg, gw.store, gw.intake, "a", "i"))
     r = open_app.options("/api/answers", headers={"Origin": "https://lab.example", "Access-Control-Request-Method":
                                                   "POST"})
     assert r.headers.get("access-control-allow-origin") == "https://lab.example"
@@ -259,7 +275,7 @@ def test_gold_questions_and_quality_stats(gw, tmp_path):
     far, near = np.array([0.4, -0.4], np.float32), np.array([0.3, 0.3], np.float32)
     intake.add(LabelRequest("q", "four_rooms", GOAL, far, near, selector_version=0))
     task = intake.task("four_rooms", {})
-    app = create_app(GatewayConfig(rate_burst=1000), store, "admin-secret", "i", oracle=task.oracle_distance)
+    app = create_app(GatewayConfig(rate_burst=1000), store, intake, "admin-secret", "i", oracle=task.oracle_distance)
     c = TestClient(app)
     session = c.post("/api/join", json={"invite": "inv", "params": {"annotator": "gus"}}).json()["session"]
     headers = {"Authorization": f"Bearer {session}"}
