@@ -84,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
                      f"{fmt(s['wall_s_to_target'])} | {s['final_success_rate']:.2f} | "
                      f"{sum(lab['answers_by_annotator'].values())} | {lab['answers_published']} |")
     lines += ["", f"{agg['reached']}/{agg['seeds']} seeds reached 0.9; medians: "
-              f"{fmt(agg['median_env_steps_to_target'])} steps, {fmt(agg['median_labels_to_target'])} labels, {fmt(agg['median_wall_s_to_target'])} s."]
+              f"{fmt(agg['median_env_steps_to_target'])} steps, {fmt(agg['median_labels_to_target'])} labels, "
+              f"{fmt(agg['median_wall_s_to_target'])} s."]
     (args.out / "gateway_e2e.md").write_text("\n".join(lines) + "\n")
 
     fig, ax = plt.subplots(figsize=(6, 4))
