@@ -1,6 +1,8 @@
 """Shared by the tests that start servers: free loopback ports and condition polling."""
 
+import contextlib
 import socket
+import threading
 import time
 
 
@@ -22,3 +24,30 @@ def wait_until(cond, timeout: float) -> bool:
             return True
         time.sleep(0.02)
     return False
+
+
+@contextlib.contextmanager
+def selector_on_a_router(out_dir, run_id: str, *flags: str):
+    """A real router and a selector service (in a thread) on a free port, and a client bus.
+
+    Yields ``(cfg, client)``; stops the service and closes both sessions afterwards.
+    """
+    from fewhug.bus.session import bus_from_config
+    from fewhug.cli import parse_train_args
+    from selector.service import run_selector
+
+    endpoint = free_endpoint()
+    cfg = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", run_id, "--selector.steps-per-round", "5",
+                            "--out", str(out_dir), *flags])
+    router = bus_from_config(cfg.bus, mode="router", listen=endpoint)
+    stop = threading.Event()
+    service = threading.Thread(target=run_selector, args=(cfg, stop), daemon=True)
+    service.start()
+    client = bus_from_config(cfg.bus)
+    try:
+        yield cfg, client
+    finally:
+        stop.set()
+        service.join(timeout=10)
+        client.close()
+        router.close()

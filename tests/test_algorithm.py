@@ -207,7 +207,7 @@ def test_policy_heads():
 
 
 def test_input_range_rescales_inputs_before_the_first_layer():
-    from fewhug.config import TrainConfig, ConfigError, validate
+    from fewhug.config import ConfigError, TrainConfig, validate
     from fewhug.nets import InputRange, trunk
 
     torch.manual_seed(0)

@@ -10,7 +10,7 @@ import threading
 import numpy as np
 import pytest
 import torch
-from helpers import free_endpoint, wait_until
+from helpers import free_endpoint, selector_on_a_router, wait_until
 from mcap.reader import make_reader
 
 from fewhug.bus.codec import SelectorControl, decode
@@ -153,20 +153,9 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
         SelectorVersions,
         TrajectoryMsg,
     )
-    from fewhug.bus.session import bus_from_config
-    from fewhug.cli import parse_train_args
-    from selector.service import run_selector
-
-    endpoint = free_endpoint()
-    cfg = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", "swap", "--selector.steps-per-round", "5",
-                            "--out", str(tmp_path), *SMALL])
-    router = bus_from_config(cfg.bus, mode="router", listen=endpoint)
-    stop = threading.Event()
-    service = threading.Thread(target=run_selector, args=(cfg, stop), daemon=True)
-    service.start()
-    client = bus_from_config(cfg.bus)
-    keys = client.keys
-    try:
+    with selector_on_a_router(tmp_path, "swap", *SMALL) as (cfg, client):
+        endpoint = cfg.bus.connect
+        keys = client.keys
         traj = client.reliable_publisher(keys.trajectory("a0"))
         answers = client.reliable_publisher(keys.label_answer("lab"))
         xs = np.linspace([0.4, -0.4], [0.1, -0.3], 30).astype(np.float32)
@@ -201,8 +190,3 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
         assert dist.distances[-1] < dist.distances[0]  # trained: the later state (answered closer) scores closer
         assert client.query(keys.selector_distance(999), DistanceRequest(xs, xs[0]), timeout=1.0) is None
         assert isinstance(client.query(keys.breadcrumb, request), BreadcrumbReply)  # still serving
-    finally:
-        stop.set()
-        service.join(timeout=10)
-        client.close()
-        router.close()

@@ -47,27 +47,14 @@ def test_sigkill_under_load_loses_no_acknowledged_answer(tmp_path):
 
 def test_admin_bus_links_reach_a_real_selector(tmp_path):
     """Versions, pin (the CLI's control), weights and the heatmap, against a selector service on a router."""
-    import threading
-
     import numpy as np
-    from helpers import wait_until
+    from helpers import selector_on_a_router, wait_until
 
     import envs
     from fewhug.bus.codec import LabelAnswer, TrajectoryMsg
-    from fewhug.bus.session import bus_from_config
-    from fewhug.cli import parse_train_args
     from labeller_gateway.service import GatewayBus
-    from selector.service import run_selector
 
-    endpoint = free_endpoint()
-    cfg = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", "links", "--selector.steps-per-round", "5",
-                            "--out", str(tmp_path), *SMALL])
-    router = bus_from_config(cfg.bus, mode="router", listen=endpoint)
-    stop = threading.Event()
-    service = threading.Thread(target=run_selector, args=(cfg, stop), daemon=True)
-    service.start()
-    client = bus_from_config(cfg.bus)
-    try:
+    with selector_on_a_router(tmp_path, "links", *SMALL) as (cfg, client):
         goal = np.array([0.25, 0.25], np.float32)
         links = GatewayBus(client, envs.make("four_rooms").unwrapped, goal)
         assert wait_until(lambda: links.versions() is not None, 20)
@@ -88,8 +75,3 @@ def test_admin_bus_links_reach_a_real_selector(tmp_path):
         assert png is not None and png[:8] == b"\x89PNG\r\n\x1a\n"
         links.control("latest", None)
         assert wait_until(lambda: links.versions()["active"] == 2 and not links.versions()["pinned"], 5)
-    finally:
-        stop.set()
-        service.join(timeout=10)
-        client.close()
-        router.close()
