@@ -1,0 +1,77 @@
+"""A real Prometheus (Debian's) scrapes FewHug processes found the way deploy/prometheus.yml
+finds them: liveliness tokens -> OUT/prometheus_targets.json (file-based discovery)."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+import pytest
+from helpers import free_endpoint, free_port, wait_until
+
+from fewhug.bus.session import bus_from_config
+from fewhug.cli import parse_train_args
+from fewhug.launcher import Launcher
+
+PROMETHEUS = shutil.which("prometheus")
+if PROMETHEUS is None:
+    if os.environ.get("FEWHUG_REQUIRE_PROMETHEUS"):
+        raise RuntimeError("no prometheus binary; .ci/run installs Debian's prometheus")
+    pytest.skip("Debian's prometheus is not installed (apt-get install prometheus)", allow_module_level=True)
+
+
+def prom_query(port: int, expr: str) -> list:
+    url = f"http://127.0.0.1:{port}/api/v1/query?query={urllib.parse.quote(expr)}"
+    try:
+        with urllib.request.urlopen(url, timeout=2) as r:
+            return json.loads(r.read())["data"]["result"]
+    except OSError:
+        return []
+
+
+def test_prometheus_scrapes_the_gateway_found_by_liveliness(tmp_path):
+    endpoint = free_endpoint()
+    flags = ["--bus.connect", endpoint, "--bus.run-id", "prom", "--out", str(tmp_path)]
+    cfg = parse_train_args(flags)
+    router = bus_from_config(cfg.bus, mode="router", listen=endpoint)
+    client = bus_from_config(cfg.bus)
+    gateway = subprocess.Popen([sys.executable, "-m", "fewhug.cli", "gateway", *flags, "--gateway.port", "0"],
+                               stdout=open(tmp_path / "gateway.log", "w"), stderr=subprocess.STDOUT)
+    prom = None
+    try:
+        launcher = Launcher(cfg)
+        assert wait_until(lambda: launcher.write_scrape_targets(client) or "gateway" in
+                          (tmp_path / "prometheus_targets.json").read_text(), 30)
+        port = free_port()
+        (tmp_path / "prometheus.yml").write_text(
+            "global: {scrape_interval: 1s}\n"
+            "scrape_configs:\n"
+            "  - job_name: fewhug\n"
+            f"    file_sd_configs: [{{files: ['{tmp_path}/prometheus_targets.json'], refresh_interval: 1s}}]\n")
+        prom = subprocess.Popen([PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}",
+                                 f"--web.listen-address=127.0.0.1:{port}", f"--storage.tsdb.path={tmp_path / 'tsdb'}"],
+                                stdout=open(tmp_path / "prometheus.log", "w"), stderr=subprocess.STDOUT)
+        # the gateway's own series, labelled with its role by the discovery file, scraped for real
+        assert wait_until(lambda: prom_query(port, 'fewhug_heartbeat_timestamp_seconds{role="gateway"}'), 60), \
+            Path(tmp_path / "prometheus.log").read_text()[-2000:]
+        up = prom_query(port, 'up{job="fewhug", role="gateway"}')
+        assert up and up[0]["value"][1] == "1" and up[0]["metric"]["run"] == "prom"
+        assert prom_query(port, "fewhug_gateway_queue_depth")  # the gateway's metrics, not only the defaults
+        gateway.kill()  # a dead process shows as down within a few scrapes
+        gateway.wait()
+        assert wait_until(lambda: (prom_query(port, 'up{role="gateway"}') or [{"value": [0, "1"]}])[0]["value"][1]
+                          == "0", 30)
+    finally:
+        for proc in (prom, gateway):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        client.close()
+        router.close()
