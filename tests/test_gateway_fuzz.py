@@ -46,7 +46,7 @@ class RecordingLinks:
         return None
 
 
-app = create_app(GatewayConfig(rate_per_s=1e6, rate_burst=10**6), store, "admin-token", "instructions",
+app = create_app(GatewayConfig(rate_per_s=1e6, rate_burst=10**6), store, intake, "admin-token", "instructions",
                  links=RecordingLinks())
 SESSION = store.join("user-fuzz", "invite", {}, "fuzz-invite", preview=False)
 HEADERS = {"Authorization": f"Bearer {SESSION}"}
