@@ -242,7 +242,12 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
 
     # async: after the first request a session is a dict lookup, not worth a thread-pool hop
     async def annotator(request: Request, authorization: Annotated[str | None, Header()] = None) -> tuple[str, bool]:
-        annotator_id, preview = session_of(request, authorization)
+        try:
+            annotator_id, preview = session_of(request, authorization)
+        except HTTPException:  # a wrong token counts against its address, so guessing is slow
+            if not join_limiter.allow(request.client.host if request.client else "unknown"):
+                raise HTTPException(429, "too many failed attempts; slow down", headers={"Retry-After": "1"}) from None
+            raise
         if not limiter.allow(annotator_id):
             raise HTTPException(429, "too many requests; slow down", headers={"Retry-After": "1"})
         return annotator_id, preview
