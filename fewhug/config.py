@@ -317,6 +317,16 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         },
         "queries": {"every_episodes": 10, "pairs_per_round": 4, "last_steps": 50},
     },
+    "pusher_walls": {
+        "budget_steps": 300_000,
+        "eval_every_steps": 5_000,
+        # positions are metres in [-0.3, 0.3] (finger xy, puck xy): rescale them to [-1, 1]
+        "policy": {"net": {"input_range": (-0.3, 0.3)}},
+        "selector": {"net": {"input_range": (-0.3, 0.3)}},
+        # success looks at the puck only, so a breadcrumb (a full state) is reached by L2 instead
+        "exploration": {"reach_epsilon": 0.04, "explore_steps": 30, "horizon_start": 50,
+                        "horizon_growth": 25, "horizon_every": 100},
+    },
 }
 
 
