@@ -327,6 +327,17 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "exploration": {"reach_epsilon": 0.04, "explore_steps": 30, "horizon_start": 50,
                         "horizon_growth": 25, "horizon_every": 100},
     },
+    "block_stacking": {
+        "budget_steps": 100_000,
+        "eval_every_steps": 1_000,
+        # positions are metres, |x|, |y| <= 0.24, z in [0, 0.2]; the holding bit becomes 4
+        "policy": {"net": {"input_range": (-0.25, 0.25)}},
+        "selector": {"net": {"input_range": (-0.25, 0.25)}},
+        # T = 10 primitives: the go phase is the whole episode unless the breadcrumb is reached;
+        # a sticky random primitive would put a picked cube straight back
+        "exploration": {"sticky_prob": 0.0, "horizon_start": 10},
+        "queries": {"last_steps": 8},  # paper Table B.1: label from the last 8 steps
+    },
 }
 
 

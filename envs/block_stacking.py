@@ -1,0 +1,547 @@
+"""Block stacking (paper, Appendix A): a suction tool stacks three cubes, in PyBullet.
+
+Top view of the table (y away from the camera, metres; the tool reaches the workspace
+[-0.20, 0.20]^2, the table is [-0.40, 0.40]^2)::
+
+     y=+0.20 +---------------------------------+
+             |                                 |     T: the target spot (-0.12, +0.12): the goal is
+             |    T                      b     |        the tower red (bottom), green, blue there
+             |                                 |     r, g, b: the cubes' starts
+             |                                 |        red (+0.10, -0.08), green (-0.12, -0.10),
+             |                o                |        blue (+0.12, +0.12)
+             |                                 |     o: the tool's start (0, 0)
+             |                         r       |
+             |     g                           |
+             |                                 |
+     y=-0.20 +---------------------------------+
+          x=-0.20                           x=+0.20
+
+Cubes have side 0.05 (mass 0.1 kg, friction 0.6) and rest on a static table whose top is z = 0,
+so a cube on the table has its centre at z = 0.025, the second of a tower at 0.075, the third at
+0.125.
+
+The end effector is a kinematic suction tool (no arm): a small body that hovers at a fixed height
+and is teleported to the commanded x, y. Each env step is one primitive at the table point
+``(x, y) = WORKSPACE_HALF * clip(action, -1, 1)``:
+
+* empty-handed, a *pick*: the tool moves above (x, y); the highest cube whose centre lies within
+  ``PICK_REACH`` = 0.04 of (x, y) on both axes (the cup, radius 0.015, overlaps its top face,
+  half-side 0.025) is sucked up. It is taken out of the dynamics (made static), turned upright and
+  carried centred under the cup, its centre at ``CARRY_Z`` = 0.20 (above any tower). Nothing under
+  the cup: the tool just moves there.
+* holding a cube, a *place*: the tool moves above (x, y), the cube is lowered until its bottom is
+  2 mm above the highest thing under its footprint (the table or other cubes' bounding boxes) and
+  released (its dynamics restored, velocity zero).
+
+Then the physics runs a fixed ``n_substeps`` = 80 steps of 1/240 s (1/3 s): a released cube falls
+the last 2 mm and settles, a cube put half over an edge topples, cubes collide and rest on each
+other; nothing is faked. Positions are rounded to 1e-4 m so a settled state reads the same from
+step to step. T = 10 (the reference code; the paper's table says 8): the solution needs 6
+primitives, 10 leaves room for a missed pick or a put-aside.
+
+State (float32, (12,)), also the goal space::
+
+    [tool x, tool y,  red x, y, z,  green x, y, z,  blue x, y, z,  holding]
+
+``holding`` is 1.0 while a cube is held (the held cube is the one at ``CARRY_Z``). The goal is a
+full state of the same layout, so hindsight relabelling, breadcrumbs and the selector work in one
+space. The default goal is the tower at T with the tool above it, empty-handed; ``goal=`` takes 12
+numbers or just (x, y) of the target spot.
+
+Which parts the task functions use: only the cubes' positions of the goal.
+
+* ``blocks_placed(state, goal)``: how many cubes are in place *in order*: red within
+  ``IN_PLACE_TOL`` = 0.02 (3-D) of the goal's red, then green of the goal's green, then blue;
+* ``is_success``: all three in place (the tower is built);
+* ``oracle_distance`` (paper Eq. A.2 with the sign flipped so smaller is closer, and >= 0): with
+  k = ``blocks_placed`` and b the next cube (red, green, blue for k = 0, 1, 2)::
+
+      d = |arm - b| + |b - goal b| + BONUS * (2 - k)      (k < 3),     d = 0  (k = 3)
+
+  distances in 3-D, the arm point being the tool's x, y at ``CARRY_Z`` (where a held cube's
+  centre is). ``BONUS`` = 1.5 exceeds any single stage's distance, so a state with more cubes in
+  place is always closer; picking the next cube never increases d (triangle inequality), placing
+  it drops a stage.
+
+Rendering: PyBullet DIRECT with TinyRenderer (no GL needed, shadows off) from an oblique camera
+in front of the table, in a separate PyBullet client per thread that holds visual-only copies of
+the table, cubes and tool, so that drawing a state never disturbs the simulation (~2.5-3 ms per
+128x128 image on the 2-core dev machine). The tool is a grey cup on a rod with a thin plumb line
+down to a dark dot on the table under it (where it is, whatever the perspective). The goal is a
+yellow square on the table under the goal's red cube and the goal's cubes drawn on top with
+OpenCV as coloured outlines (a wireframe tower at the target spot).
+
+Speed: ~500-700 env steps/s (1.5-2 ms per primitive with 80 physics steps, more when cubes touch)
+on the 2-core dev machine; the reference code's arm primitive took 0.15-0.18 s.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import cv2
+import gymnasium as gym
+import numpy as np
+import pybullet
+
+from .base import GoalEnv
+
+WORKSPACE_HALF = 0.20
+TABLE_HALF = 0.40
+CUBE_HALF = 0.025
+CUBE_MASS = 0.1
+PICK_REACH = 0.04
+CARRY_Z = 0.20
+DROP_GAP = 0.002
+IN_PLACE_TOL = 0.02
+BONUS = 1.5
+TIMESTEP = 1.0 / 240.0
+
+BLOCK_NAMES = ("red", "green", "blue")
+BLOCK_RGB = ((220, 35, 35), (30, 170, 60), (35, 80, 230))
+TOOL = slice(0, 2)
+HOLDING = 11
+STATE_DIM = 12
+
+
+def block_slice(i: int) -> slice:
+    """Where cube i (0 red, 1 green, 2 blue) sits in the state vector: its x, y, z."""
+    return slice(2 + 3 * i, 5 + 3 * i)
+
+
+TARGET_XY = (-0.12, 0.12)
+START_TOOL = (0.0, 0.0)
+START_BLOCKS = ((0.10, -0.08), (-0.12, -0.10), (0.12, 0.12))
+
+
+def tower_state(xy=TARGET_XY) -> np.ndarray:
+    """The goal state: the tower red, green, blue at ``xy``, the tool above it, empty-handed."""
+    x, y = float(xy[0]), float(xy[1])
+    s = np.zeros(STATE_DIM)
+    s[TOOL] = (x, y)
+    for i in range(3):
+        s[block_slice(i)] = (x, y, CUBE_HALF * (2 * i + 1))
+    return s
+
+
+def start_state(tool=START_TOOL, blocks=START_BLOCKS) -> np.ndarray:
+    s = np.zeros(STATE_DIM)
+    s[TOOL] = tool
+    for i, (x, y) in enumerate(blocks):
+        s[block_slice(i)] = (x, y, CUBE_HALF)
+    return s
+
+
+DEFAULT_GOAL = tuple(tower_state().tolist())
+DEFAULT_START = tuple(start_state().tolist())
+
+_TABLE_RGBA = (0.86, 0.80, 0.70, 1.0)
+_TOOL_RGBA = (0.45, 0.45, 0.50, 1.0)
+_MARK_RGBA = (0.98, 0.85, 0.20, 1.0)
+_SPOT_RGBA = (0.30, 0.30, 0.34, 1.0)
+_CUBE_EDGES = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
+_CUBE_CORNERS = np.array([(sx, sy, sz) for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)], np.float64) * CUBE_HALF
+
+
+class _Scene:
+    """One PyBullet client: table, three cubes and the tool. ``visual_only`` for the renderer."""
+
+    def __init__(self, visual_only: bool):
+        self.client = pybullet.connect(pybullet.DIRECT)
+        c = self.client
+        self.visual_only = visual_only
+        pybullet.setGravity(0, 0, -9.81, physicsClientId=c)
+        pybullet.setTimeStep(TIMESTEP, physicsClientId=c)
+
+        def body(half, rgba, pos, mass=0.0, shape=pybullet.GEOM_BOX, collide=True):
+            if shape == pybullet.GEOM_BOX:
+                vis = pybullet.createVisualShape(shape, halfExtents=half, rgbaColor=rgba, physicsClientId=c)
+                col = (pybullet.createCollisionShape(shape, halfExtents=half, physicsClientId=c)
+                       if collide and not visual_only else -1)
+            else:
+                vis = pybullet.createVisualShape(shape, radius=half[0], length=half[1], rgbaColor=rgba,
+                                                 physicsClientId=c)
+                col = -1
+            return pybullet.createMultiBody(mass if col >= 0 else 0.0, col, vis, pos, physicsClientId=c)
+
+        self.table = body((TABLE_HALF, TABLE_HALF, 0.02), _TABLE_RGBA, (0, 0, -0.02))
+        self.cubes = [body((CUBE_HALF,) * 3, tuple(v / 255 for v in rgb) + (1.0,), (0, 0, CUBE_HALF), CUBE_MASS)
+                      for rgb in BLOCK_RGB]
+        if visual_only:
+            self.tool = body((0.015, 0.03), _TOOL_RGBA, (0, 0, 0), shape=pybullet.GEOM_CYLINDER)
+            self.rod = body((0.006, 0.10), _TOOL_RGBA, (0, 0, 0), shape=pybullet.GEOM_CYLINDER)
+            self.spot = body((0.010, 0.001), _SPOT_RGBA, (0, 0, 0), shape=pybullet.GEOM_CYLINDER)
+            self.plumb = body((0.0015, 1.0), _SPOT_RGBA, (0, 0, 0), shape=pybullet.GEOM_CYLINDER)
+            self.mark = body((CUBE_HALF + 0.006, CUBE_HALF + 0.006, 0.0005), _MARK_RGBA, (0, 0, 0.0005),
+                             collide=False)
+        else:
+            for b in (self.table, *self.cubes):
+                pybullet.changeDynamics(b, -1, lateralFriction=0.6, restitution=0.0, physicsClientId=c)
+            self.inertia = [pybullet.getDynamicsInfo(b, -1, physicsClientId=c)[2] for b in self.cubes]
+
+    def close(self) -> None:
+        if self.client is not None and pybullet.isConnected(self.client):
+            pybullet.disconnect(self.client)
+        self.client = None
+
+
+class BlockStacking(GoalEnv):
+    """Three cubes, a kinematic suction tool, one pick-or-place primitive per step.
+
+    Kwargs: ``goal`` (12 numbers, or the target spot x, y), ``start`` (12 numbers; holding must be
+    0), ``start_jitter`` (uniform +- on the tool's and cubes' x, y at reset), ``n_substeps`` (physics
+    steps per primitive), ``render_mode``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+    label_instructions = (
+        "A grey suction tool is building a tower of three cubes. The goal is drawn as coloured outlines "
+        "above the yellow square: red at the bottom, then green, then blue on top. In which picture is "
+        "the robot closer to finishing that tower? More cubes correctly in place (red first, then green "
+        "on red, then blue on green) counts most; otherwise prefer the picture where the next cube is "
+        "held or closer to its place.")
+
+    max_episode_steps = 10
+    goal_dim = STATE_DIM
+    success_radius = None
+
+    def __init__(self, goal=DEFAULT_GOAL, start=DEFAULT_START, start_jitter: float = 0.01,
+                 n_substeps: int = 80, render_mode: str | None = None):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        if isinstance(n_substeps, bool) or not isinstance(n_substeps, (int, np.integer)) or n_substeps < 1:
+            raise ValueError(f"n_substeps must be an integer >= 1, got {n_substeps!r}")
+        self.n_substeps = int(n_substeps)
+        try:
+            start_jitter = float(start_jitter)
+        except (TypeError, ValueError):
+            raise ValueError(f"start_jitter must be a number in [0, 0.02], got {start_jitter!r}") from None
+        if not (math.isfinite(start_jitter) and 0.0 <= start_jitter <= 0.02):
+            raise ValueError(f"start_jitter must be a number in [0, 0.02], got {start_jitter!r}")
+        self.start_jitter = start_jitter
+        self._goal = self._validate_goal(goal)
+        self.start = self._validate_start(start, start_jitter)
+
+        lo = np.array([-WORKSPACE_HALF] * 2 + [-TABLE_HALF, -TABLE_HALF, -0.1] * 3 + [0.0], np.float32)
+        hi = np.array([WORKSPACE_HALF] * 2 + [TABLE_HALF, TABLE_HALF, CARRY_Z + 0.05] * 3 + [1.0], np.float32)
+        box = gym.spaces.Box(lo, hi, dtype=np.float32)
+        self.observation_space = gym.spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+        self._sim = _Scene(visual_only=False)
+        self._held: int | None = None
+        self._tool = np.array(self.start[TOOL], np.float64)
+        self._render_local = threading.local()
+        self._render_scenes: list[_Scene] = []
+        self._render_lock = threading.Lock()
+        self._set_blocks(self.start)
+        self._settle()
+        self._initial_state = pybullet.saveState(physicsClientId=self._sim.client)
+
+    # -- validation -----------------------------------------------------------------------
+    @staticmethod
+    def _as_state(name: str, value, sizes=(STATE_DIM,)) -> np.ndarray:
+        try:
+            s = np.asarray(value, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            s = None
+        if s is None or s.shape[0] not in sizes or not np.all(np.isfinite(s)):
+            raise ValueError(f"{name} must be {' or '.join(map(str, sizes))} finite numbers "
+                             "(tool x, y, red x, y, z, green x, y, z, blue x, y, z, holding), got {value!r}")
+        return s
+
+    @classmethod
+    def _validate_goal(cls, value) -> np.ndarray:
+        s = cls._as_state("goal", value, sizes=(STATE_DIM, 2))
+        if s.shape[0] == 2:
+            if np.any(np.abs(s) > WORKSPACE_HALF):
+                raise ValueError(f"goal: the target spot {tuple(s.tolist())} is outside the workspace "
+                                 f"[-{WORKSPACE_HALF}, {WORKSPACE_HALF}]^2")
+            return tower_state(s)
+        for i in range(3):
+            b = s[block_slice(i)]
+            if np.any(np.abs(b[:2]) > WORKSPACE_HALF + PICK_REACH) or not (0.0 <= b[2] <= CARRY_Z):
+                raise ValueError(f"goal: the {BLOCK_NAMES[i]} cube at {tuple(b.tolist())} is out of reach")
+        return s
+
+    @classmethod
+    def _validate_start(cls, value, jitter: float) -> np.ndarray:
+        s = cls._as_state("start", value)
+        if np.any(np.abs(s[TOOL]) > WORKSPACE_HALF - jitter):
+            raise ValueError(f"start: the tool at {tuple(s[TOOL].tolist())} (with start_jitter={jitter}) is "
+                             f"outside the workspace [-{WORKSPACE_HALF}, {WORKSPACE_HALF}]^2")
+        if s[HOLDING] != 0.0:
+            raise ValueError("start: the tool must start empty-handed (holding = 0)")
+        blocks = np.stack([s[block_slice(i)] for i in range(3)])
+        if np.any(np.abs(blocks[:, :2]) > WORKSPACE_HALF - jitter):
+            raise ValueError(f"start: every cube must lie in the workspace [-{WORKSPACE_HALF}, {WORKSPACE_HALF}]^2 "
+                             f"(with start_jitter={jitter})")
+        if np.any(blocks[:, 2] < CUBE_HALF - 1e-3) or np.any(blocks[:, 2] > 5 * CUBE_HALF + 1e-3):
+            raise ValueError("start: cube heights must be 0.025 (on the table), 0.075 or 0.125 (stacked)")
+        for i in range(3):
+            for j in range(i + 1, 3):
+                gap = np.max(np.abs(blocks[i] - blocks[j]))
+                if gap < 2 * CUBE_HALF + 2 * jitter - 1e-9 and abs(blocks[i, 2] - blocks[j, 2]) < 2 * CUBE_HALF - 1e-3:
+                    raise ValueError(f"start: the {BLOCK_NAMES[i]} and {BLOCK_NAMES[j]} cubes overlap "
+                                     f"(with start_jitter={jitter})")
+        return s
+
+    # -- simulation -----------------------------------------------------------------------
+    def _set_blocks(self, s: np.ndarray) -> None:
+        c = self._sim.client
+        for i, b in enumerate(self._sim.cubes):
+            x, y, z = s[block_slice(i)]
+            pybullet.resetBasePositionAndOrientation(b, (x, y, z + 5e-4), (0, 0, 0, 1), physicsClientId=c)
+            pybullet.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
+
+    def _settle(self) -> None:
+        for _ in range(self.n_substeps):
+            pybullet.stepSimulation(physicsClientId=self._sim.client)
+
+    def _cube_pos(self, i: int) -> np.ndarray:
+        return np.array(pybullet.getBasePositionAndOrientation(self._sim.cubes[i], physicsClientId=self._sim.client)[0])
+
+    def _pick(self, x: float, y: float) -> int | None:
+        c = self._sim.client
+        best, best_top = None, -math.inf
+        for i, b in enumerate(self._sim.cubes):
+            p = self._cube_pos(i)
+            if abs(p[0] - x) < PICK_REACH and abs(p[1] - y) < PICK_REACH:
+                top = pybullet.getAABB(b, physicsClientId=c)[1][2]
+                if top > best_top:
+                    best, best_top = i, top
+        if best is not None:
+            b = self._sim.cubes[best]
+            pybullet.changeDynamics(b, -1, mass=0.0, physicsClientId=c)  # static while carried
+            pybullet.resetBasePositionAndOrientation(b, (x, y, CARRY_Z), (0, 0, 0, 1), physicsClientId=c)
+            pybullet.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
+        return best
+
+    def _place(self, x: float, y: float) -> None:
+        c = self._sim.client
+        k = self._held
+        support = 0.0
+        for i, b in enumerate(self._sim.cubes):
+            if i == k:
+                continue
+            (x0, y0, _), (x1, y1, z1) = pybullet.getAABB(b, physicsClientId=c)
+            if x0 < x + CUBE_HALF - 1e-3 and x1 > x - CUBE_HALF + 1e-3 and y0 < y + CUBE_HALF - 1e-3 \
+                    and y1 > y - CUBE_HALF + 1e-3:
+                support = max(support, z1)
+        b = self._sim.cubes[k]
+        pybullet.resetBasePositionAndOrientation(b, (x, y, support + DROP_GAP + CUBE_HALF), (0, 0, 0, 1),
+                                                 physicsClientId=c)
+        pybullet.changeDynamics(b, -1, mass=CUBE_MASS, localInertiaDiagonal=self._sim.inertia[k],
+                                physicsClientId=c)
+        pybullet.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
+
+    def _achieved(self) -> np.ndarray:
+        s = np.zeros(STATE_DIM)
+        s[TOOL] = self._tool
+        for i in range(3):
+            s[block_slice(i)] = self._cube_pos(i)
+        s[HOLDING] = 0.0 if self._held is None else 1.0
+        return np.round(s, 4) + 0.0  # + 0.0 turns -0.0 into 0.0
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        s = self._achieved().astype(np.float32)
+        return {"observation": s, "achieved_goal": s.copy(), "desired_goal": self._goal.astype(np.float32)}
+
+    def _info(self, obs, **extra) -> dict:
+        a = obs["achieved_goal"]
+        return {"is_success": bool(self.is_success(a, self._goal)),
+                "blocks_placed": int(self.blocks_placed(a, self._goal)), **extra}
+
+    # -- gymnasium API --------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset to the (jittered) start. ``options`` may set ``goal`` and/or ``start`` for this and
+        later episodes (validated like the constructor kwargs)."""
+        super().reset(seed=seed)
+        if options:
+            unknown = set(options) - {"goal", "start"}
+            if unknown:
+                raise ValueError(f"unknown reset options {sorted(unknown)}; known: ['goal', 'start']")
+            if "goal" in options:
+                self._goal = self._validate_goal(options["goal"])
+            if "start" in options:
+                self.start = self._validate_start(options["start"], self.start_jitter)
+        c = self._sim.client
+        # the saved state restores bodies, velocities and contact caches: the same start replays exactly
+        pybullet.restoreState(self._initial_state, physicsClientId=c)
+        if self._held is not None:
+            pybullet.changeDynamics(self._sim.cubes[self._held], -1, mass=CUBE_MASS,
+                                    localInertiaDiagonal=self._sim.inertia[self._held], physicsClientId=c)
+            self._held = None
+        s = self.start.copy()
+        if self.start_jitter > 0:
+            j = self.np_random.uniform(-self.start_jitter, self.start_jitter, size=(4, 2))
+            s[TOOL] += j[0]
+            for i in range(3):
+                s[block_slice(i)][:2] += j[1 + i]
+        self._tool = s[TOOL].copy()
+        self._set_blocks(s)
+        self._settle()
+        obs = self._obs()
+        return obs, self._info(obs)
+
+    def action_to_xy(self, action) -> np.ndarray:
+        """The table point (x, y) an action in [-1, 1]^2 commands."""
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be 2 finite numbers in [-1, 1], got {action!r}")
+        return np.clip(a, -1.0, 1.0) * WORKSPACE_HALF
+
+    @staticmethod
+    def xy_to_action(xy) -> np.ndarray:
+        """The action that commands the table point ``xy`` (inverse of ``action_to_xy``)."""
+        return np.clip(np.asarray(xy, dtype=np.float64) / WORKSPACE_HALF, -1.0, 1.0).astype(np.float32)
+
+    def step(self, action):
+        x, y = self.action_to_xy(action)
+        self._tool = np.array([x, y])
+        if self._held is None:
+            self._held = self._pick(x, y)
+            primitive = "pick"
+        else:
+            self._place(x, y)
+            self._held = None
+            primitive = "place"
+        self._settle()
+        obs = self._obs()
+        info = self._info(obs, primitive=primitive, holding=self._held is not None)
+        return obs, float(info["is_success"]), False, False, info
+
+    def close(self):
+        if getattr(self, "_sim", None) is not None:
+            self._sim.close()
+        with self._render_lock:
+            for scene in self._render_scenes:
+                scene.close()
+            self._render_scenes.clear()
+        super().close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+    # -- batched task functions ----------------------------------------------------------------------
+    @staticmethod
+    def _in_place(a: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """(..., 3) booleans: cube i within IN_PLACE_TOL of the goal's cube i (3-D)."""
+        return np.stack([np.linalg.norm(a[..., block_slice(i)] - g[..., block_slice(i)], axis=-1) < IN_PLACE_TOL
+                         for i in range(3)], axis=-1)
+
+    def blocks_placed(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """How many cubes are in place in order (red, then green on it, then blue): 0..3, batched."""
+        a = np.asarray(achieved, dtype=np.float64)
+        g = np.asarray(goal, dtype=np.float64)
+        return np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
+
+    def is_success(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """All three cubes within 0.02 of the goal's cubes (the tool and holding parts are ignored)."""
+        a = np.asarray(achieved, dtype=np.float64)
+        g = np.asarray(goal, dtype=np.float64)
+        return self._in_place(a, g).all(-1)
+
+    def oracle_distance(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Paper Eq. A.2 as a distance: |arm - next| + |next - its goal| + BONUS * (cubes still to place - 1)."""
+        a = np.asarray(achieved, dtype=np.float64)
+        g = np.asarray(goal, dtype=np.float64)
+        a, g = np.broadcast_arrays(a, g)
+        k = np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
+        arm = np.concatenate([a[..., TOOL], np.full(a.shape[:-1] + (1,), CARRY_Z)], axis=-1)
+        d = np.zeros(a.shape[:-1])
+        for i in range(3):
+            stage = (np.linalg.norm(arm - a[..., block_slice(i)], axis=-1)
+                     + np.linalg.norm(a[..., block_slice(i)] - g[..., block_slice(i)], axis=-1)
+                     + BONUS * (2 - i))
+            d = np.where(k == i, stage, d)
+        return d
+
+    # -- demonstrations ------------------------------------------------------------------------
+    def scripted_demo(self, rng: np.random.Generator, noise: float = 0.003) -> list[np.ndarray]:
+        """Pick red, place it on its goal spot, pick green, place it there, pick blue, place it.
+
+        Planned open-loop from the current state: a cube already in place (in order) is skipped, a
+        held cube is first put down (on its goal spot if it is next, else aside). ``noise`` is the std
+        (metres) of Gaussian noise on each commanded point; well inside the pick reach and the
+        in-place tolerance at the default 0.003.
+        """
+        s = self._achieved()
+        g = self._goal
+        k = int(self.blocks_placed(s, g))
+        pos = [s[block_slice(i)][:2].copy() for i in range(3)]
+        actions = []
+
+        def go(xy):
+            xy = np.asarray(xy, np.float64) + (rng.normal(0.0, noise, 2) if noise > 0 else 0.0)
+            actions.append(self.xy_to_action(xy))
+
+        if self._held is not None:
+            if self._held == k:
+                go(g[block_slice(k)][:2])
+                k += 1
+            else:  # put it aside in the free workspace corner farthest from the goal and the cubes
+                corners = [np.array(c) * (WORKSPACE_HALF - 0.03) for c in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+                others = [pos[i] for i in range(3) if i != self._held] + [g[block_slice(0)][:2]]
+                aside = max(corners, key=lambda c: min(np.linalg.norm(c - o) for o in others))
+                go(aside)
+                pos[self._held] = aside
+        for i in range(k, 3):
+            go(pos[i])
+            go(g[block_slice(i)][:2])
+        return actions
+
+    # -- rendering -----------------------------------------------------------------------------
+    _VIEW = pybullet.computeViewMatrix((0.0, -0.62, 0.70), (0.0, 0.0, 0.08), (0.0, 0.0, 1.0))
+    _PROJ = pybullet.computeProjectionMatrixFOV(34.0, 1.0, 0.05, 3.0)
+    _VP = np.array(_PROJ).reshape(4, 4).T @ np.array(_VIEW).reshape(4, 4).T
+
+    def _render_scene(self) -> _Scene:
+        scene = getattr(self._render_local, "scene", None)
+        if scene is None:
+            scene = _Scene(visual_only=True)
+            self._render_local.scene = scene
+            with self._render_lock:
+                self._render_scenes.append(scene)
+        return scene
+
+    @classmethod
+    def project(cls, points: np.ndarray, size: int) -> np.ndarray:
+        """Pixel coordinates (..., 2) (column, row) of world points (..., 3) in a size x size render."""
+        p = np.asarray(points, np.float64)
+        h = np.concatenate([p, np.ones(p.shape[:-1] + (1,))], axis=-1) @ cls._VP.T
+        ndc = h[..., :2] / h[..., 3:4]
+        return np.stack([(ndc[..., 0] + 1.0) * 0.5 * size, (1.0 - ndc[..., 1]) * 0.5 * size], axis=-1)
+
+    def render_state(self, achieved: np.ndarray, goal: np.ndarray, size: int = 128) -> np.ndarray:
+        """The state (cubes, tool) rendered by TinyRenderer; the goal's cubes drawn as outlines."""
+        s = np.asarray(achieved, dtype=np.float64).reshape(-1)
+        g = np.asarray(goal, dtype=np.float64).reshape(-1)
+        scene = self._render_scene()
+        c = scene.client
+        for i, b in enumerate(scene.cubes):
+            pybullet.resetBasePositionAndOrientation(b, s[block_slice(i)], (0, 0, 0, 1), physicsClientId=c)
+        tx, ty = s[TOOL]
+        cup_z = CARRY_Z + CUBE_HALF + 0.03
+        pybullet.resetBasePositionAndOrientation(scene.tool, (tx, ty, cup_z), (0, 0, 0, 1), physicsClientId=c)
+        pybullet.resetBasePositionAndOrientation(scene.rod, (tx, ty, cup_z + 0.065), (0, 0, 0, 1), physicsClientId=c)
+        pybullet.resetBasePositionAndOrientation(scene.spot, (tx, ty, 0.001), (0, 0, 0, 1), physicsClientId=c)
+        # a thin plumb line from the cup to the table: where the tool is, whatever the perspective
+        pybullet.resetBasePositionAndOrientation(scene.plumb, (tx, ty, cup_z - 0.5), (0, 0, 0, 1), physicsClientId=c)
+        gx, gy, _ = g[block_slice(0)]
+        pybullet.resetBasePositionAndOrientation(scene.mark, (gx, gy, 0.0005), (0, 0, 0, 1), physicsClientId=c)
+        _, _, rgba, _, _ = pybullet.getCameraImage(size, size, self._VIEW, self._PROJ, shadow=0,
+                                                   renderer=pybullet.ER_TINY_RENDERER, physicsClientId=c)
+        img = np.ascontiguousarray(np.asarray(rgba, np.uint8).reshape(size, size, 4)[..., :3])
+        corners = np.stack([g[block_slice(i)] + _CUBE_CORNERS for i in range(3)])  # (3, 8, 3)
+        px = np.round(self.project(corners, size) * 4).astype(np.int32)  # 2 fractional bits
+        width = 1 if size <= 160 else 2
+        for i in range(3):
+            for u, v in _CUBE_EDGES:
+                cv2.line(img, tuple(px[i, u]), tuple(px[i, v]), BLOCK_RGB[i], width, cv2.LINE_AA, 2)
+        return img
