@@ -29,7 +29,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
-BUDGETS = {"four_rooms": 100_000, "maze": 3_000_000}
+BUDGETS = {"four_rooms": 100_000, "maze": 3_000_000, "block_stacking": 30_000}
 
 
 @dataclass
@@ -177,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("bench/results"))
     parser.add_argument("--runs-dir", type=Path, default=Path("runs/bench"))
     parser.add_argument("--rerun", action="store_true", help="ignore finished runs in --runs-dir")
+    parser.add_argument("--name", default=None, help="results file name (default: the suite's name)")
     parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="flags passed to every run")
     args = parser.parse_args(argv)
 
@@ -210,11 +211,12 @@ def main(argv: list[str] | None = None) -> int:
     payload = {"suite": args.suite, "machine": machine, "target_success": 0.9, "rows": by_row,
                "command": " ".join(["python -m bench.run", *(argv if argv is not None else sys.argv[1:])]),
                "total_wall_s": round(time.perf_counter() - t0, 1)}
-    (args.out / f"{args.suite}.json").write_text(json.dumps(payload, indent=2))
-    (args.out / f"{args.suite}.md").write_text(markdown(args.suite, by_row, machine, 0.9))
+    name = args.name or args.suite
+    (args.out / f"{name}.json").write_text(json.dumps(payload, indent=2))
+    (args.out / f"{name}.md").write_text(markdown(args.suite, by_row, machine, 0.9))
     for env in sorted({r.env for r in rows}):
-        plot_curves(by_row, args.runs_dir, args.out / f"{args.suite}_{env}.png", env, 0.9)
-    print((args.out / f"{args.suite}.md").read_text())
+        plot_curves(by_row, args.runs_dir, args.out / f"{name}_{env}.png", env, 0.9)
+    print((args.out / f"{name}.md").read_text())
     return 0
 
 
