@@ -21,10 +21,46 @@ Optional extras (2-D envs implement them; others may raise ``NotImplementedError
 
 from __future__ import annotations
 
+import math
 from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
+
+# -- checks of constructor and reset arguments, shared by the envs (errors name the argument) ----
+
+def check_render_mode(render_mode: str | None) -> str | None:
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+    return render_mode
+
+
+def check_positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def check_jitter(value, at_most: float = math.inf) -> float:
+    """A start jitter: a finite number in [0, at_most]."""
+    why = f"start_jitter must be a number in [0, {at_most}]" if math.isfinite(at_most) else \
+        "start_jitter must be a number >= 0"
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{why}, got {value!r}") from None
+    if not (math.isfinite(value) and 0.0 <= value <= at_most):
+        raise ValueError(f"{why}, got {value!r}")
+    return value
+
+
+def check_reset_options(options: dict | None) -> dict:
+    """``reset(options=...)`` may set ``goal`` and/or ``start``; anything else is an error."""
+    options = options or {}
+    unknown = set(options) - {"goal", "start"}
+    if unknown:
+        raise ValueError(f"unknown reset options {sorted(unknown)}; known: ['goal', 'start']")
+    return options
 
 
 class GoalEnv(gym.Env):

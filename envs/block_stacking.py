@@ -85,7 +85,7 @@ import gymnasium as gym
 import numpy as np
 import pybullet
 
-from .base import GoalEnv
+from .base import GoalEnv, check_jitter, check_positive_int, check_render_mode, check_reset_options
 
 WORKSPACE_HALF = 0.20
 TABLE_HALF = 0.40
@@ -208,19 +208,9 @@ class BlockStacking(GoalEnv):
 
     def __init__(self, goal=DEFAULT_GOAL, start=DEFAULT_START, start_jitter: float = 0.01,
                  n_substeps: int = 80, render_mode: str | None = None):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.render_mode = render_mode
-        if isinstance(n_substeps, bool) or not isinstance(n_substeps, (int, np.integer)) or n_substeps < 1:
-            raise ValueError(f"n_substeps must be an integer >= 1, got {n_substeps!r}")
-        self.n_substeps = int(n_substeps)
-        try:
-            start_jitter = float(start_jitter)
-        except (TypeError, ValueError):
-            raise ValueError(f"start_jitter must be a number in [0, 0.02], got {start_jitter!r}") from None
-        if not (math.isfinite(start_jitter) and 0.0 <= start_jitter <= 0.02):
-            raise ValueError(f"start_jitter must be a number in [0, 0.02], got {start_jitter!r}")
-        self.start_jitter = start_jitter
+        self.render_mode = check_render_mode(render_mode)
+        self.n_substeps = check_positive_int("n_substeps", n_substeps)
+        self.start_jitter = start_jitter = check_jitter(start_jitter, at_most=0.02)
         self._goal = self._validate_goal(goal)
         self.start = self._validate_start(start, start_jitter)
 
@@ -359,10 +349,8 @@ class BlockStacking(GoalEnv):
         """Reset to the (jittered) start. ``options`` may set ``goal`` and/or ``start`` for this and
         later episodes (validated like the constructor kwargs)."""
         super().reset(seed=seed)
+        options = check_reset_options(options)
         if options:
-            unknown = set(options) - {"goal", "start"}
-            if unknown:
-                raise ValueError(f"unknown reset options {sorted(unknown)}; known: ['goal', 'start']")
             if "goal" in options:
                 self._goal = self._validate_goal(options["goal"])
             if "start" in options:

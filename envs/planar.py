@@ -21,7 +21,7 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
-from .base import GoalEnv
+from .base import GoalEnv, check_jitter, check_render_mode, check_reset_options
 
 #: (dx, dy) of each action index, see the module docstring.
 ACTION_DIRECTIONS = np.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=np.int64)
@@ -55,17 +55,10 @@ class PlanarWallEnv(GoalEnv):
         self.bounds = tuple(float(b) for b in bounds)  # (x_lo, y_lo, x_hi, y_hi)
         self.walls = np.asarray(walls, dtype=np.float64).reshape(-1, 4)
         self._build_buckets(bucket_size)
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode)
         self._goal = self._validate_point("goal", goal)
         self.start = self._validate_point("start", start)
-        try:
-            start_jitter = float(start_jitter)
-        except (TypeError, ValueError):
-            raise ValueError(f"start_jitter must be a number >= 0, got {start_jitter!r}") from None
-        if not (math.isfinite(start_jitter) and start_jitter >= 0.0):
-            raise ValueError(f"start_jitter must be a number >= 0, got {start_jitter!r}")
+        start_jitter = check_jitter(start_jitter)
         if start_jitter > 0 and not self._box_free(self.start, start_jitter):
             raise ValueError(f"start_jitter={start_jitter} lets the start {tuple(self.start)} land in a wall "
                              "or outside the arena; use a smaller jitter or move the start")
@@ -193,10 +186,8 @@ class PlanarWallEnv(GoalEnv):
         """Reset to the (jittered) start. ``options`` may set ``goal`` and/or ``start`` for this
         and later episodes (validated like the constructor kwargs)."""
         super().reset(seed=seed)
+        options = check_reset_options(options)
         if options:
-            unknown = set(options) - {"goal", "start"}
-            if unknown:
-                raise ValueError(f"unknown reset options {sorted(unknown)}; known: ['goal', 'start']")
             if "goal" in options:
                 self._goal = self._validate_point("goal", options["goal"])
             if "start" in options:
