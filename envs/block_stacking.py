@@ -71,32 +71,30 @@ down to a dark dot on the table under it (where it is, whatever the perspective)
 yellow square on the table under the goal's red cube and the goal's cubes drawn on top with
 OpenCV as coloured outlines (a wireframe tower at the target spot).
 
+The table, the tool, the primitives, reset/step and the render plumbing are ``envs/suction.py``
+(shared with ``bandu``); this module is the cubes, the goal and the task functions.
+
 Speed: ~500-700 env steps/s (1.5-2 ms per primitive with 80 physics steps, more when cubes touch)
 on the 2-core dev machine; the reference code's arm primitive took 0.15-0.18 s.
 """
 
 from __future__ import annotations
 
-import math
-import threading
-
 import cv2
 import gymnasium as gym
 import numpy as np
 import pybullet
 
-from .base import GoalEnv, check_jitter, check_positive_int, check_render_mode, check_reset_options
+from .base import check_jitter, check_positive_int, check_render_mode
+from .suction import DROP_GAP, TABLE_HALF, TIMESTEP, ObjectSpec, Scene, SuctionEnv  # noqa: F401 (re-exported)
 
 WORKSPACE_HALF = 0.20
-TABLE_HALF = 0.40
 CUBE_HALF = 0.025
 CUBE_MASS = 0.1
 PICK_REACH = 0.04
 CARRY_Z = 0.20
-DROP_GAP = 0.002
 IN_PLACE_TOL = 0.02
 BONUS = 1.5
-TIMESTEP = 1.0 / 240.0
 
 BLOCK_NAMES = ("red", "green", "blue")
 BLOCK_RGB = ((220, 35, 35), (30, 170, 60), (35, 80, 230))
@@ -136,57 +134,14 @@ def start_state(tool=START_TOOL, blocks=START_BLOCKS) -> np.ndarray:
 DEFAULT_GOAL = tuple(tower_state().tolist())
 DEFAULT_START = tuple(start_state().tolist())
 
-_TABLE_RGBA = (0.86, 0.80, 0.70, 1.0)
-_TOOL_RGBA = (0.45, 0.45, 0.50, 1.0)
 _MARK_RGBA = (0.98, 0.85, 0.20, 1.0)
-_SPOT_RGBA = (0.30, 0.30, 0.34, 1.0)
 _CUBE_EDGES = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
 _CUBE_CORNERS = np.array([(sx, sy, sz) for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)], np.float64) * CUBE_HALF
+_CUBES = tuple(ObjectSpec(name, rgb, half=(CUBE_HALF, CUBE_HALF), bottom=CUBE_HALF, reach=(PICK_REACH, PICK_REACH))
+               for name, rgb in zip(BLOCK_NAMES, BLOCK_RGB))
 
 
-class _Scene:
-    """One PyBullet client: table, three cubes and the tool. ``visual_only`` for the renderer."""
-
-    def __init__(self, visual_only: bool):
-        self.client = pybullet.connect(pybullet.DIRECT)
-        c = self.client
-        self.visual_only = visual_only
-        pybullet.setGravity(0, 0, -9.81, physicsClientId=c)
-        pybullet.setTimeStep(TIMESTEP, physicsClientId=c)
-
-        def body(half, rgba, pos, mass=0.0, shape=pybullet.GEOM_BOX, collide=True):
-            if shape == pybullet.GEOM_BOX:
-                vis = pybullet.createVisualShape(shape, halfExtents=half, rgbaColor=rgba, physicsClientId=c)
-                col = (pybullet.createCollisionShape(shape, halfExtents=half, physicsClientId=c)
-                       if collide and not visual_only else -1)
-            else:
-                vis = pybullet.createVisualShape(shape, radius=half[0], length=half[1], rgbaColor=rgba,
-                                                 physicsClientId=c)
-                col = -1
-            return pybullet.createMultiBody(mass if col >= 0 else 0.0, col, vis, pos, physicsClientId=c)
-
-        self.table = body((TABLE_HALF, TABLE_HALF, 0.02), _TABLE_RGBA, (0, 0, -0.02))
-        self.cubes = [body((CUBE_HALF,) * 3, tuple(v / 255 for v in rgb) + (1.0,), (0, 0, CUBE_HALF), CUBE_MASS)
-                      for rgb in BLOCK_RGB]
-        if visual_only:
-            self.tool = body((0.015, 0.03), _TOOL_RGBA, (0, 0, 0), shape=pybullet.GEOM_CYLINDER)
-            self.rod = body((0.006, 0.10), _TOOL_RGBA, (0, 0, 0), shape=pybullet.GEOM_CYLINDER)
-            self.spot = body((0.010, 0.001), _SPOT_RGBA, (0, 0, 0), shape=pybullet.GEOM_CYLINDER)
-            self.plumb = body((0.0015, 1.0), _SPOT_RGBA, (0, 0, 0), shape=pybullet.GEOM_CYLINDER)
-            self.mark = body((CUBE_HALF + 0.006, CUBE_HALF + 0.006, 0.0005), _MARK_RGBA, (0, 0, 0.0005),
-                             collide=False)
-        else:
-            for b in (self.table, *self.cubes):
-                pybullet.changeDynamics(b, -1, lateralFriction=0.6, restitution=0.0, physicsClientId=c)
-            self.inertia = [pybullet.getDynamicsInfo(b, -1, physicsClientId=c)[2] for b in self.cubes]
-
-    def close(self) -> None:
-        if self.client is not None and pybullet.isConnected(self.client):
-            pybullet.disconnect(self.client)
-        self.client = None
-
-
-class BlockStacking(GoalEnv):
+class BlockStacking(SuctionEnv):
     """Three cubes, a kinematic suction tool, one pick-or-place primitive per step.
 
     Kwargs: ``goal`` (12 numbers, or the target spot x, y), ``start`` (12 numbers; holding must be
@@ -205,6 +160,10 @@ class BlockStacking(GoalEnv):
     max_episode_steps = 10
     goal_dim = STATE_DIM
     success_radius = None
+    OBJECTS = _CUBES
+    workspace_half = WORKSPACE_HALF
+    carry_z = CARRY_Z
+    cup_z = CARRY_Z + CUBE_HALF + 0.03
 
     def __init__(self, goal=DEFAULT_GOAL, start=DEFAULT_START, start_jitter: float = 0.01,
                  n_substeps: int = 80, render_mode: str | None = None):
@@ -219,16 +178,14 @@ class BlockStacking(GoalEnv):
         box = gym.spaces.Box(lo, hi, dtype=np.float32)
         self.observation_space = gym.spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self._init_sim()
 
-        self._sim = _Scene(visual_only=False)
-        self._held: int | None = None
-        self._tool = np.array(self.start[TOOL], np.float64)
-        self._render_local = threading.local()
-        self._render_scenes: list[_Scene] = []
-        self._render_lock = threading.Lock()
-        self._set_blocks(self.start)
-        self._settle()
-        self._initial_state = pybullet.saveState(physicsClientId=self._sim.client)
+    def _make_objects(self, scene: Scene) -> None:
+        for rgb in BLOCK_RGB:
+            scene.add(scene.box((CUBE_HALF,) * 3, tuple(v / 255 for v in rgb) + (1.0,), (0, 0, CUBE_HALF), CUBE_MASS))
+        if scene.visual_only:
+            scene.mark = scene.box((CUBE_HALF + 0.006, CUBE_HALF + 0.006, 0.0005), _MARK_RGBA, (0, 0, 0.0005),
+                                   collide=False)
 
     # -- validation -----------------------------------------------------------------------
     @staticmethod
@@ -278,143 +235,10 @@ class BlockStacking(GoalEnv):
                                      f"(with start_jitter={jitter})")
         return s
 
-    # -- simulation -----------------------------------------------------------------------
-    def _set_blocks(self, s: np.ndarray) -> None:
-        c = self._sim.client
-        for i, b in enumerate(self._sim.cubes):
-            x, y, z = s[block_slice(i)]
-            pybullet.resetBasePositionAndOrientation(b, (x, y, z + 5e-4), (0, 0, 0, 1), physicsClientId=c)
-            pybullet.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
-
-    def _settle(self) -> None:
-        for _ in range(self.n_substeps):
-            pybullet.stepSimulation(physicsClientId=self._sim.client)
-
-    def _cube_pos(self, i: int) -> np.ndarray:
-        return np.array(pybullet.getBasePositionAndOrientation(self._sim.cubes[i], physicsClientId=self._sim.client)[0])
-
-    def _pick(self, x: float, y: float) -> int | None:
-        c = self._sim.client
-        best, best_top = None, -math.inf
-        for i, b in enumerate(self._sim.cubes):
-            p = self._cube_pos(i)
-            if abs(p[0] - x) < PICK_REACH and abs(p[1] - y) < PICK_REACH:
-                top = pybullet.getAABB(b, physicsClientId=c)[1][2]
-                if top > best_top:
-                    best, best_top = i, top
-        if best is not None:
-            b = self._sim.cubes[best]
-            pybullet.changeDynamics(b, -1, mass=0.0, physicsClientId=c)  # static while carried
-            pybullet.resetBasePositionAndOrientation(b, (x, y, CARRY_Z), (0, 0, 0, 1), physicsClientId=c)
-            pybullet.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
-        return best
-
-    def _place(self, x: float, y: float) -> None:
-        c = self._sim.client
-        k = self._held
-        support = 0.0
-        for i, b in enumerate(self._sim.cubes):
-            if i == k:
-                continue
-            (x0, y0, _), (x1, y1, z1) = pybullet.getAABB(b, physicsClientId=c)
-            if x0 < x + CUBE_HALF - 1e-3 and x1 > x - CUBE_HALF + 1e-3 and y0 < y + CUBE_HALF - 1e-3 \
-                    and y1 > y - CUBE_HALF + 1e-3:
-                support = max(support, z1)
-        b = self._sim.cubes[k]
-        pybullet.resetBasePositionAndOrientation(b, (x, y, support + DROP_GAP + CUBE_HALF), (0, 0, 0, 1),
-                                                 physicsClientId=c)
-        pybullet.changeDynamics(b, -1, mass=CUBE_MASS, localInertiaDiagonal=self._sim.inertia[k],
-                                physicsClientId=c)
-        pybullet.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
-
-    def _achieved(self) -> np.ndarray:
-        s = np.zeros(STATE_DIM)
-        s[TOOL] = self._tool
-        for i in range(3):
-            s[block_slice(i)] = self._cube_pos(i)
-        s[HOLDING] = 0.0 if self._held is None else 1.0
-        return np.round(s, 4) + 0.0  # + 0.0 turns -0.0 into 0.0
-
-    def _obs(self) -> dict[str, np.ndarray]:
-        s = self._achieved().astype(np.float32)
-        return {"observation": s, "achieved_goal": s.copy(), "desired_goal": self._goal.astype(np.float32)}
-
     def _info(self, obs, **extra) -> dict:
         a = obs["achieved_goal"]
         return {"is_success": bool(self.is_success(a, self._goal)),
                 "blocks_placed": int(self.blocks_placed(a, self._goal)), **extra}
-
-    # -- gymnasium API --------------------------------------------------------------------------
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Reset to the (jittered) start. ``options`` may set ``goal`` and/or ``start`` for this and
-        later episodes (validated like the constructor kwargs)."""
-        super().reset(seed=seed)
-        options = check_reset_options(options)
-        if options:
-            if "goal" in options:
-                self._goal = self._validate_goal(options["goal"])
-            if "start" in options:
-                self.start = self._validate_start(options["start"], self.start_jitter)
-        c = self._sim.client
-        # the saved state restores bodies, velocities and contact caches: the same start replays exactly
-        pybullet.restoreState(self._initial_state, physicsClientId=c)
-        if self._held is not None:
-            pybullet.changeDynamics(self._sim.cubes[self._held], -1, mass=CUBE_MASS,
-                                    localInertiaDiagonal=self._sim.inertia[self._held], physicsClientId=c)
-            self._held = None
-        s = self.start.copy()
-        if self.start_jitter > 0:
-            j = self.np_random.uniform(-self.start_jitter, self.start_jitter, size=(4, 2))
-            s[TOOL] += j[0]
-            for i in range(3):
-                s[block_slice(i)][:2] += j[1 + i]
-        self._tool = s[TOOL].copy()
-        self._set_blocks(s)
-        self._settle()
-        obs = self._obs()
-        return obs, self._info(obs)
-
-    def action_to_xy(self, action) -> np.ndarray:
-        """The table point (x, y) an action in [-1, 1]^2 commands."""
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (2,) or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be 2 finite numbers in [-1, 1], got {action!r}")
-        return np.clip(a, -1.0, 1.0) * WORKSPACE_HALF
-
-    @staticmethod
-    def xy_to_action(xy) -> np.ndarray:
-        """The action that commands the table point ``xy`` (inverse of ``action_to_xy``)."""
-        return np.clip(np.asarray(xy, dtype=np.float64) / WORKSPACE_HALF, -1.0, 1.0).astype(np.float32)
-
-    def step(self, action):
-        x, y = self.action_to_xy(action)
-        self._tool = np.array([x, y])
-        if self._held is None:
-            self._held = self._pick(x, y)
-            primitive = "pick"
-        else:
-            self._place(x, y)
-            self._held = None
-            primitive = "place"
-        self._settle()
-        obs = self._obs()
-        info = self._info(obs, primitive=primitive, holding=self._held is not None)
-        return obs, float(info["is_success"]), False, False, info
-
-    def close(self):
-        if getattr(self, "_sim", None) is not None:
-            self._sim.close()
-        with self._render_lock:
-            for scene in self._render_scenes:
-                scene.close()
-            self._render_scenes.clear()
-        super().close()
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 - interpreter shutdown
-            pass
 
     # -- batched task functions ----------------------------------------------------------------------
     @staticmethod
@@ -485,47 +309,14 @@ class BlockStacking(GoalEnv):
         return actions
 
     # -- rendering -----------------------------------------------------------------------------
-    _VIEW = pybullet.computeViewMatrix((0.0, -0.62, 0.70), (0.0, 0.0, 0.08), (0.0, 0.0, 1.0))
-    _PROJ = pybullet.computeProjectionMatrixFOV(34.0, 1.0, 0.05, 3.0)
-    _VP = np.array(_PROJ).reshape(4, 4).T @ np.array(_VIEW).reshape(4, 4).T
-
-    def _render_scene(self) -> _Scene:
-        scene = getattr(self._render_local, "scene", None)
-        if scene is None:
-            scene = _Scene(visual_only=True)
-            self._render_local.scene = scene
-            with self._render_lock:
-                self._render_scenes.append(scene)
-        return scene
-
-    @classmethod
-    def project(cls, points: np.ndarray, size: int) -> np.ndarray:
-        """Pixel coordinates (..., 2) (column, row) of world points (..., 3) in a size x size render."""
-        p = np.asarray(points, np.float64)
-        h = np.concatenate([p, np.ones(p.shape[:-1] + (1,))], axis=-1) @ cls._VP.T
-        ndc = h[..., :2] / h[..., 3:4]
-        return np.stack([(ndc[..., 0] + 1.0) * 0.5 * size, (1.0 - ndc[..., 1]) * 0.5 * size], axis=-1)
-
     def render_state(self, achieved: np.ndarray, goal: np.ndarray, size: int = 128) -> np.ndarray:
         """The state (cubes, tool) rendered by TinyRenderer; the goal's cubes drawn as outlines."""
-        s = np.asarray(achieved, dtype=np.float64).reshape(-1)
         g = np.asarray(goal, dtype=np.float64).reshape(-1)
-        scene = self._render_scene()
-        c = scene.client
-        for i, b in enumerate(scene.cubes):
-            pybullet.resetBasePositionAndOrientation(b, s[block_slice(i)], (0, 0, 0, 1), physicsClientId=c)
-        tx, ty = s[TOOL]
-        cup_z = CARRY_Z + CUBE_HALF + 0.03
-        pybullet.resetBasePositionAndOrientation(scene.tool, (tx, ty, cup_z), (0, 0, 0, 1), physicsClientId=c)
-        pybullet.resetBasePositionAndOrientation(scene.rod, (tx, ty, cup_z + 0.065), (0, 0, 0, 1), physicsClientId=c)
-        pybullet.resetBasePositionAndOrientation(scene.spot, (tx, ty, 0.001), (0, 0, 0, 1), physicsClientId=c)
-        # a thin plumb line from the cup to the table: where the tool is, whatever the perspective
-        pybullet.resetBasePositionAndOrientation(scene.plumb, (tx, ty, cup_z - 0.5), (0, 0, 0, 1), physicsClientId=c)
+        scene = self._render_objects(achieved)  # cubes and tool (a plumb line marks where it is)
         gx, gy, _ = g[block_slice(0)]
-        pybullet.resetBasePositionAndOrientation(scene.mark, (gx, gy, 0.0005), (0, 0, 0, 1), physicsClientId=c)
-        _, _, rgba, _, _ = pybullet.getCameraImage(size, size, self._VIEW, self._PROJ, shadow=0,
-                                                   renderer=pybullet.ER_TINY_RENDERER, physicsClientId=c)
-        img = np.ascontiguousarray(np.asarray(rgba, np.uint8).reshape(size, size, 4)[..., :3])
+        pybullet.resetBasePositionAndOrientation(scene.mark, (gx, gy, 0.0005), (0, 0, 0, 1),
+                                                 physicsClientId=scene.client)
+        img = scene.image(size)
         corners = np.stack([g[block_slice(i)] + _CUBE_CORNERS for i in range(3)])  # (3, 8, 3)
         px = np.round(self.project(corners, size) * 4).astype(np.int32)  # 2 fractional bits
         width = 1 if size <= 160 else 2

@@ -338,6 +338,16 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "exploration": {"sticky_prob": 0.0, "horizon_start": 10},
         "queries": {"last_steps": 8},  # paper Table B.1: label from the last 8 steps
     },
+    "bandu": {
+        "budget_steps": 150_000,
+        "eval_every_steps": 1_000,
+        # as block_stacking: metres (|x|, |y| <= 0.4 if knocked off, z in [0, 0.2]), 15-D states
+        "policy": {"net": {"input_range": (-0.25, 0.25)}},
+        "selector": {"net": {"input_range": (-0.25, 0.25)}},
+        # T = 12 primitives (8 solve it); no sticky random primitive (it would put a picked object straight back)
+        "exploration": {"sticky_prob": 0.0, "horizon_start": 12},
+        "queries": {"last_steps": 8},
+    },
 }
 
 
