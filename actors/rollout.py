@@ -5,6 +5,15 @@ reached (the env's own success test, or within ``reach_epsilon``), the state is
 stuck (unchanged for ``stuck_steps`` steps: truly blocked, not merely slow), or the
 go-phase cap runs out; then take ``explore_steps`` sticky random actions. Steps
 that changed nothing (bumping a wall, no-op) are cut from the stored trajectory.
+
+With image observations (``four_rooms_image``) the breadcrumb is a visited image and "reached"
+is tested in image space, never through the true state: the mean absolute pixel difference
+between the current image and the breadcrumb image (``image_distance``, on a 0-1 scale) is
+below ``exploration.reach_pixel_threshold``. It is exactly 0 for the same state; on four rooms
+0.003 corresponds to a displacement of about 0.04 (one move of 0.05 gives >= 0.0034; states
+further apart than the agent's disc give 0.005-0.01), so it plays the role of the 0.05 success
+radius. (The paper trains a contrastive classifier for this; for rendered states the pixel
+difference suffices.)
 """
 
 from __future__ import annotations
@@ -39,6 +48,17 @@ class RandomActions:
         return self.last
 
 
+def image_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Mean absolute pixel difference of uint8 images (..., H, W, C) on a 0-1 scale: 0 when equal."""
+    diff = np.abs(np.asarray(a, dtype=np.int16) - np.asarray(b, dtype=np.int16))
+    return diff.mean(axis=(-3, -2, -1)) / 255.0
+
+
+def is_image(x: np.ndarray) -> bool:
+    """Whether a state/goal is an image (H, W, C) rather than a vector."""
+    return np.ndim(x) == 3
+
+
 def cut_unchanged(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarray):
     """Drop transitions whose next observation equals the current one (paper D.5, 'redundant steps')."""
     moved = np.any(observations[1:] != observations[:-1], axis=tuple(range(1, observations.ndim)))
@@ -58,6 +78,8 @@ class ExplorationActor:
         self._next_seed: int | None = seed  # seed only the first reset; later resets continue the stream
 
     def reached(self, achieved: np.ndarray, target: np.ndarray) -> bool:
+        if is_image(achieved):
+            return bool(image_distance(achieved, target) < self.cfg.reach_pixel_threshold)
         if self.cfg.reach_epsilon is not None:
             return float(np.linalg.norm(achieved - target)) < self.cfg.reach_epsilon
         return bool(self.task.is_success(achieved, target))

@@ -79,7 +79,9 @@ _FIRST, _LAST, _CHAIN_LEN = _room_tables()
 
 
 class FourRooms(PlanarWallEnv):
-    """The four-rooms point env. Kwargs: ``goal``, ``start``, ``start_jitter``, ``render_mode``."""
+    """The four-rooms point env. Kwargs: ``goal``, ``start``, ``start_jitter``, ``render_mode``,
+    ``image_obs`` (observations, achieved and desired goals become (64, 64, 3) uint8 images; see
+    ``PlanarWallEnv.render_observation``; registered as ``four_rooms_image``)."""
 
     max_episode_steps = 70
     step_size = 0.05
@@ -87,9 +89,9 @@ class FourRooms(PlanarWallEnv):
     goal_dim = 2
 
     def __init__(self, goal=(0.25, 0.25), start=(0.4, -0.4), start_jitter: float = 0.03,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, image_obs: bool = False):
         super().__init__(bounds=(-ARENA, -ARENA, ARENA, ARENA), walls=_walls(), goal=goal, start=start,
-                         start_jitter=start_jitter, render_mode=render_mode, bucket_size=0.3)
+                         start_jitter=start_jitter, render_mode=render_mode, bucket_size=0.3, image_obs=image_obs)
 
     # -- rooms and the oracle -------------------------------------------------------------
     @staticmethod
@@ -111,6 +113,7 @@ class FourRooms(PlanarWallEnv):
         return r1, r2
 
     def _same_side(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        achieved, goal = self.as_state(achieved), self.as_state(goal)
         ra1, ra2 = self.rooms(achieved)
         rg1, rg2 = self.rooms(goal)
         return (ra1 == rg1) | (ra1 == rg2) | (ra2 == rg1) | (ra2 == rg2)
@@ -120,9 +123,10 @@ class FourRooms(PlanarWallEnv):
 
         Same room: L2. Otherwise |a - first door| + door-to-door legs + |last door - g| along the
         (unique) room chain. A point in a door gap belongs to both rooms; the shorter is used.
+        Image observations (``image_obs``) are read back to states first (``state_of``).
         """
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
+        a = self.as_state(achieved)
+        g = self.as_state(goal)
         a, g = np.broadcast_arrays(a, g)
         ra1, ra2 = self.rooms(a)
         rg1, rg2 = self.rooms(g)
@@ -137,3 +141,11 @@ class FourRooms(PlanarWallEnv):
                 d = np.where(ra == rg, direct, via)
                 best = d if best is None else np.minimum(best, d)
         return best
+
+
+# The image-observation variant has its own name so that it gets its own config preset
+# (fewhug/config.py ENV_PRESETS: a conv encoder and a CPU-sized replay ratio). Registered here,
+# next to the class, rather than in registry.py; ``make("four_rooms", image_obs=True)`` is the same env.
+from .registry import register_env  # noqa: E402
+
+register_env("four_rooms_image", "envs.four_rooms:FourRooms", max_episode_steps=70, image_obs=True)

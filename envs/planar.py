@@ -32,6 +32,11 @@ WALL_RGB = (45, 45, 50)
 GOAL_RGB = (220, 30, 30)
 STATE_RGB = (25, 80, 225)
 
+#: Side of the image observations of ``image_obs=True`` (see ``PlanarWallEnv.render_observation``).
+OBS_IMAGE_PX = 64
+#: Blank border (px) around the arena in image observations, so the agent's disc is never clipped.
+OBS_IMAGE_MARGIN = 5
+
 
 def action_index(dx: int, dy: int) -> int:
     """The action index of the move direction (dx, dy), each in {-1, 0, 1}."""
@@ -51,7 +56,11 @@ class PlanarWallEnv(GoalEnv):
     success_radius: float = 0.05
 
     def __init__(self, *, bounds: tuple[float, float, float, float], walls: Sequence[Sequence[float]],
-                 goal, start, start_jitter: float, render_mode: str | None, bucket_size: float):
+                 goal, start, start_jitter: float, render_mode: str | None, bucket_size: float,
+                 image_obs: bool = False):
+        if not isinstance(image_obs, (bool, np.bool_)):
+            raise ValueError(f"image_obs must be true or false, got {image_obs!r}")
+        self.image_obs = bool(image_obs)
         self.bounds = tuple(float(b) for b in bounds)  # (x_lo, y_lo, x_hi, y_hi)
         self.walls = np.asarray(walls, dtype=np.float64).reshape(-1, 4)
         self._build_buckets(bucket_size)
@@ -67,12 +76,15 @@ class PlanarWallEnv(GoalEnv):
         lo = np.array(self.bounds[:2], dtype=np.float32)
         hi = np.array(self.bounds[2:], dtype=np.float32)
         box = gym.spaces.Box(lo, hi, dtype=np.float32)
+        if self.image_obs:
+            box = gym.spaces.Box(0, 255, (OBS_IMAGE_PX, OBS_IMAGE_PX, 3), dtype=np.uint8)
         self.observation_space = gym.spaces.Dict(
             {"observation": box, "achieved_goal": box, "desired_goal": box})
         self.action_space = gym.spaces.Discrete(9)
         self._dirs = [(int(dx), int(dy)) for dx, dy in ACTION_DIRECTIONS]
         self._x, self._y = float(self.start[0]), float(self.start[1])
-        self._render_cache: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        self._render_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, float]] = {}
+        self._goal_image: tuple[tuple[float, float], np.ndarray] | None = None
 
     # -- validation -----------------------------------------------------------------
     def _validate_point(self, name: str, value) -> np.ndarray:
@@ -167,7 +179,16 @@ class PlanarWallEnv(GoalEnv):
 
     def _obs(self) -> dict[str, np.ndarray]:
         pos = np.array((self._x, self._y), dtype=np.float32)
+        if self.image_obs:
+            img = self.render_observation(pos)
+            return {"observation": img, "achieved_goal": img.copy(), "desired_goal": self.goal_image()}
         return {"observation": pos, "achieved_goal": pos.copy(), "desired_goal": self._goal.astype(np.float32)}
+
+    def _info(self, success: bool) -> dict:
+        info = {"is_success": success}
+        if self.image_obs:  # the true state, for evaluation and debugging only (never for learning)
+            info["state"] = np.array((self._x, self._y), dtype=np.float32)
+        return info
 
     def _success_xy(self, x: float, y: float) -> bool:
         if math.hypot(x - self._goal[0], y - self._goal[1]) >= self.success_radius:
@@ -200,7 +221,7 @@ class PlanarWallEnv(GoalEnv):
             jx, jy = self.np_random.uniform(-self.start_jitter, self.start_jitter, size=2)
             x, y = x + float(jx), y + float(jy)
         self._x, self._y = x, y
-        return self._obs(), {"is_success": self._success_xy(x, y)}
+        return self._obs(), self._info(self._success_xy(x, y))
 
     def step(self, action):
         a = int(action)
@@ -208,13 +229,12 @@ class PlanarWallEnv(GoalEnv):
             raise ValueError(f"action must be an integer in [0, 8], got {action!r}")
         self._x, self._y = self.move(self._x, self._y, a)
         success = self._success_xy(self._x, self._y)
-        return self._obs(), float(success), False, False, {"is_success": success}
+        return self._obs(), float(success), False, False, self._info(success)
 
     # -- batched task functions ----------------------------------------------------------
     def is_success(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """L2 < ``success_radius`` and no wall between (a state behind a thin wall is not there)."""
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
+        a, g = self.as_state(achieved), self.as_state(goal)
         return (np.linalg.norm(a - g, axis=-1) < self.success_radius) & self._same_side(a, g)
 
     def heatmap_grid(self, n: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -255,23 +275,25 @@ class PlanarWallEnv(GoalEnv):
         raise RuntimeError(f"{type(self).__name__}: scripted demo did not reach the goal in {budget} steps")
 
     # -- rendering ----------------------------------------------------------------------
-    def _to_px(self, scale: float, x: float, y: float) -> tuple[float, float]:
+    def _to_px(self, scale: float, x: float, y: float, margin: int = 0) -> tuple[float, float]:
         x_lo, _, _, y_hi = self.bounds
-        return (x - x_lo) * scale, (y_hi - y) * scale
+        return (x - x_lo) * scale + margin, (y_hi - y) * scale + margin
 
-    def _background(self, size: int) -> tuple[np.ndarray, np.ndarray, float]:
-        cached = self._render_cache.get(size)
+    def _background(self, size: int, margin: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
+        """The map without agent or goal, the wall mask and the px-per-unit scale (cached per size,
+        margin). ``margin`` px of blank border are left around the arena."""
+        cached = self._render_cache.get((size, margin))
         if cached is not None:
             return cached
         x_lo, y_lo, x_hi, y_hi = self.bounds
-        scale = size / max(x_hi - x_lo, y_hi - y_lo)
+        scale = (size - 2 * margin) / max(x_hi - x_lo, y_hi - y_lo)
         img = np.empty((size, size, 3), dtype=np.uint8)
         img[:] = BACKGROUND_RGB
         frame = max(1, round(size / 128))
         wall_mask = np.zeros((size, size), dtype=np.uint8)
         for x0, y0, x1, y1 in self.walls.tolist():
-            u0, v1 = self._to_px(scale, x0, y0)
-            u1, v0 = self._to_px(scale, x1, y1)
+            u0, v1 = self._to_px(scale, x0, y0, margin)
+            u1, v0 = self._to_px(scale, x1, y1, margin)
             # at least 2 px thick so thin walls stay visible
             cu, cv = (u0 + u1) / 2, (v0 + v1) / 2
             hu, hv = max((u1 - u0) / 2, 1.0), max((v1 - v0) / 2, 1.0)
@@ -281,18 +303,22 @@ class PlanarWallEnv(GoalEnv):
         # arena border
         w_px = round((x_hi - x_lo) * scale)
         h_px = round((y_hi - y_lo) * scale)
-        cv2.rectangle(wall_mask, (0, 0), (w_px - 1, h_px - 1), 255, frame)
+        cv2.rectangle(wall_mask, (margin, margin), (margin + w_px - 1, margin + h_px - 1), 255, frame)
         mask = wall_mask > 0
         img[mask] = WALL_RGB
-        self._render_cache[size] = (img, mask, scale)
+        img.flags.writeable = False  # shared by every render: copy before drawing on it
+        self._render_cache[(size, margin)] = (img, mask, scale)
         return img, mask, scale
 
     def render_state(self, achieved: np.ndarray, goal: np.ndarray, size: int = 128) -> np.ndarray:
-        """One state (blue disc) and the goal (red disc of the success radius) on the map."""
+        """One state (blue disc) and the goal (red disc of the success radius) on the map.
+
+        ``achieved`` and ``goal`` are states, or (with ``image_obs``) image observations, read
+        back with ``state_of``."""
         bg, wall_mask, scale = self._background(int(size))
         img = bg.copy()
-        a = np.asarray(achieved, dtype=np.float64).reshape(-1)
-        g = np.asarray(goal, dtype=np.float64).reshape(-1)
+        a = self.as_state(achieved).reshape(-1)
+        g = self.as_state(goal).reshape(-1)
         shift = 4
         k = 1 << shift
         gu, gv = self._to_px(scale, g[0], g[1])
@@ -316,3 +342,84 @@ class PlanarWallEnv(GoalEnv):
         cv2.circle(img, (round(au * k), round(av * k)), round(r_state * k), STATE_RGB, -1,
                    cv2.LINE_AA, shift)
         return img
+
+    # -- image observations (``image_obs=True``) ----------------------------------------------
+    #
+    # ``observation``, ``achieved_goal`` and ``desired_goal`` are (64, 64, 3) uint8 pictures of the
+    # map with the agent's blue disc and *no goal marker*; the goal image is the goal state drawn
+    # the same way, so states and goals live in one image space (a breadcrumb is a visited image).
+    # The learner, the selector and the rollout see only these images. The task functions
+    # (``oracle_distance``, ``is_success``, ``render_state``) accept images as well as states: they
+    # read the agent's position back from the picture (``state_of``), the way a person looking at
+    # it would, so evaluation and synthetic labels work on images in any process. The exact state
+    # is also in ``info["state"]``.
+
+    def render_observation(self, state, size: int = OBS_IMAGE_PX) -> np.ndarray:
+        """A (size, size, 3) uint8 image of the map with the agent's disc at ``state`` (x, y), no goal."""
+        bg, _, scale = self._background(int(size), OBS_IMAGE_MARGIN)
+        img = bg.copy()
+        s = np.asarray(state, dtype=np.float64).reshape(-1)
+        k = 1 << 4
+        u, v = self._to_px(scale, s[0], s[1], OBS_IMAGE_MARGIN)
+        cv2.circle(img, (round(u * k), round(v * k)), round(self._obs_radius_px(size) * k), STATE_RGB, -1,
+                   cv2.LINE_AA, 4)
+        return img
+
+    def render_observations(self, states: np.ndarray, size: int = OBS_IMAGE_PX) -> np.ndarray:
+        """``render_observation`` of a batch of states (..., 2): images (..., size, size, 3)."""
+        s = np.asarray(states, dtype=np.float64)
+        flat = s.reshape(-1, 2)
+        out = np.stack([self.render_observation(p, size) for p in flat]) if len(flat) else \
+            np.zeros((0, size, size, 3), np.uint8)
+        return out.reshape(*s.shape[:-1], size, size, 3)
+
+    @staticmethod
+    def _obs_radius_px(size: int) -> float:
+        return max(3.0, size / 36)
+
+    def goal_image(self) -> np.ndarray:
+        """The current goal as an image observation (cached until the goal changes)."""
+        key = (float(self._goal[0]), float(self._goal[1]))
+        if self._goal_image is None or self._goal_image[0] != key:
+            self._goal_image = (key, self.render_observation(self._goal))
+        return self._goal_image[1].copy()
+
+    def is_image(self, x) -> bool:
+        """Whether ``x`` is an image observation or a batch of them (..., H, W, 3)."""
+        shape = np.shape(x)
+        return len(shape) >= 3 and shape[-1] == 3 and shape[-2] == shape[-3] and shape[-2] >= 16
+
+    def state_of(self, images: np.ndarray) -> np.ndarray:
+        """The agent position (..., 2) shown in image observations (..., H, W, 3).
+
+        Each pixel's share of the agent colour is measured against the known empty map
+        (``alpha`` in [0, 1], anti-aliased edges included) and the position is the
+        alpha-weighted centroid; accurate to ~1e-3 (a twentieth of a pixel; tested).
+        Raises ValueError for an image with no agent in it.
+        """
+        imgs = np.asarray(images)
+        size = imgs.shape[-2]
+        bg, _, scale = self._background(size, OBS_IMAGE_MARGIN)
+        bg = bg.astype(np.float32)
+        direction = np.asarray(STATE_RGB, np.float32) - bg  # (H, W, 3)
+        norm2 = (direction * direction).sum(-1)
+        flat = imgs.reshape(-1, size, size, 3)
+        out = np.empty((len(flat), 2), np.float64)
+        cols = np.arange(size, dtype=np.float64)
+        for start in range(0, len(flat), 256):
+            chunk = flat[start:start + 256].astype(np.float32) - bg
+            alpha = np.clip((chunk * direction).sum(-1) / norm2, 0.0, 1.0)
+            alpha[alpha < 0.02] = 0.0  # uint8 rounding noise
+            mass = alpha.sum((1, 2))
+            if np.any(mass < 1.0):
+                raise ValueError("state_of: an image without the agent in it (not an image observation?)")
+            u = (alpha.sum(1) * cols).sum(-1) / mass
+            v = (alpha.sum(2) * cols).sum(-1) / mass
+            x_lo, _, _, y_hi = self.bounds
+            out[start:start + len(chunk), 0] = (u - OBS_IMAGE_MARGIN) / scale + x_lo
+            out[start:start + len(chunk), 1] = y_hi - (v - OBS_IMAGE_MARGIN) / scale
+        return out.reshape(*imgs.shape[:-3], 2)
+
+    def as_state(self, x) -> np.ndarray:
+        """States as float64 (..., 2): image observations are read back with ``state_of``."""
+        return self.state_of(x) if self.is_image(x) else np.asarray(x, dtype=np.float64)

@@ -34,6 +34,7 @@ class EnvInfo:
     """What the networks and loops need to know about an env, read off one reset."""
 
     obs_dim: int
+    """Size of the observation's last axis (the width of a vector observation)."""
     goal_dim: int
     goal: np.ndarray
     """The task's (true) goal."""
@@ -42,17 +43,36 @@ class EnvInfo:
     action_space: gym.Space
     horizon: int
     """T, the episode length."""
+    obs_shape: tuple[int, ...] = ()
+    """Full shape of one observation: (d,) for vectors, (H, W, C) for image observations."""
+    goal_shape: tuple[int, ...] = ()
+    """Full shape of one (achieved or desired) goal."""
+
+    @property
+    def images(self) -> bool:
+        """Whether states and goals are images (``obs_shape`` is (H, W, C))."""
+        return len(self.obs_shape) == 3
+
+    @property
+    def net_obs(self) -> int | tuple[int, ...]:
+        """What the network constructors take: the width of a vector, the shape of an image."""
+        return self.obs_shape if self.images else self.obs_dim
+
+    @property
+    def net_goal(self) -> int | tuple[int, ...]:
+        return self.goal_shape if len(self.goal_shape) == 3 else self.goal_dim
 
 
 def env_info(env: gym.Env, seed: int) -> EnvInfo:
     obs, _ = env.reset(seed=seed)
     T = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else env.unwrapped.max_episode_steps
     return EnvInfo(obs["observation"].shape[-1], obs["achieved_goal"].shape[-1], obs["desired_goal"].copy(),
-                   obs["achieved_goal"].copy(), env.action_space, T)
+                   obs["achieved_goal"].copy(), env.action_space, T, tuple(obs["observation"].shape),
+                   tuple(obs["achieved_goal"].shape))
 
 
 def make_policy(cfg: TrainConfig, info: EnvInfo, device: torch.device | str = "cpu") -> GoalConditionedPolicy:
-    return GoalConditionedPolicy(info.obs_dim, info.goal_dim, info.action_space, cfg.policy.net).to(device)
+    return GoalConditionedPolicy(info.net_obs, info.net_goal, info.action_space, cfg.policy.net).to(device)
 
 
 def make_sampler(cfg: TrainConfig, distance_fn, task):
@@ -82,3 +102,20 @@ def go_steps(cfg: TrainConfig, episodes: int, horizon: int) -> int:
     """The growing go-phase cap after ``episodes`` episodes (the episode frontier)."""
     e = cfg.exploration
     return min(horizon, e.horizon_start + e.horizon_growth * (episodes // e.horizon_every))
+
+
+def plot_inputs(task, info: EnvInfo, goal: np.ndarray, visited: np.ndarray | None, selector_distance=None):
+    """What the 2-D heatmaps need: states. For image envs the visited images and the goal image are
+    read back to states (``task.state_of``) and the selector is asked about each grid point's
+    rendered image (``task.render_observations``) against the goal image.
+
+    Returns ``(goal, visited, selector_distance)`` for ``RunReport.finish``."""
+    if not info.images:
+        return goal, visited, selector_distance
+    goal_image = goal
+    states = None if visited is None else task.state_of(visited)
+    fn = None
+    if selector_distance is not None:
+        def fn(points, _goal):
+            return selector_distance(task.render_observations(points), goal_image)
+    return task.state_of(goal_image), states, fn

@@ -66,6 +66,10 @@ class NetworkConfig:
     """Variance of the Fourier layer's initial weights is fourier_scale / input_dim."""
     input_range: tuple[float, float] | None = None
     """Rescale every input coordinate from [lo, hi] to [-1, 1] before the first layer (None: as is)."""
+    conv_channels: tuple[int, ...] = (16, 32, 32)
+    """Image inputs only: channels of the conv encoder's layers (first stride 4, then stride 2)."""
+    image_features: int = 64
+    """Image inputs only: the conv encoder's output features per image (state and goal each)."""
 
 
 @dataclass
@@ -120,6 +124,8 @@ class ExplorationConfig:
 
     reach_epsilon: float | None = None
     """Breadcrumb counts as reached within this oracle-free L2 distance (default: env's success radius)."""
+    reach_pixel_threshold: float = 0.003
+    """Image observations: breadcrumb reached when the mean absolute pixel difference (0-1 scale) is below this."""
     stuck_steps: int = 8
     """Go phase ends when the state has not changed at all for this many steps."""
     explore_steps: int = 20
@@ -317,6 +323,17 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         },
         "queries": {"every_episodes": 10, "pairs_per_round": 4, "last_steps": 50},
     },
+    # four rooms seen through 64x64 images (envs/four_rooms.py): a conv encoder in both networks,
+    # no Fourier layer on the image features, and a replay ratio a CPU can afford
+    "four_rooms_image": {
+        "budget_steps": 60_000,
+        "policy": {"replay_ratio": 40.0, "buffer_trajectories": 1500,
+                   "net": {"hidden_sizes": (256, 256), "fourier_features": False}},
+        "selector": {"steps_per_round": 50,
+                     "net": {"hidden_sizes": (128, 128), "fourier_features": False}},
+        # mean |pixel difference| 0.003 is a displacement of about 0.04 (one step, 0.05, is > 0.0034)
+        "exploration": {"reach_pixel_threshold": 0.003},
+    },
     "pusher_walls": {
         "budget_steps": 300_000,
         "eval_every_steps": 5_000,
@@ -370,6 +387,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         _check(len(net.hidden_sizes) >= 1 and all(h > 0 for h in net.hidden_sizes),
                f"{prefix}.hidden_sizes", "needs at least one positive width")
         _check(net.fourier_scale > 0, f"{prefix}.fourier_scale", "must be > 0")
+        _check(len(net.conv_channels) >= 1 and all(c > 0 for c in net.conv_channels),
+               f"{prefix}.conv_channels", "needs at least one positive channel count")
+        _check(net.image_features >= 1, f"{prefix}.image_features", "must be >= 1")
         _check(net.input_range is None or (len(net.input_range) == 2 and net.input_range[0] < net.input_range[1]),
                f"{prefix}.input_range", "must be two numbers lo < hi")
     p = cfg.policy
@@ -389,6 +409,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
            "must be >= 0")
     e = cfg.exploration
     _check(e.reach_epsilon is None or e.reach_epsilon > 0, "exploration.reach_epsilon", "must be > 0")
+    _check(e.reach_pixel_threshold > 0, "exploration.reach_pixel_threshold", "must be > 0")
     _check(e.stuck_steps >= 1, "exploration.stuck_steps", "must be >= 1")
     _check(e.explore_steps >= 0, "exploration.explore_steps", "must be >= 0")
     _check(0.0 <= e.sticky_prob <= 1.0, "exploration.sticky_prob", "must be in [0, 1]")

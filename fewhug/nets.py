@@ -4,6 +4,12 @@ Input is concat(state, goal), optionally rescaled to [-1, 1] (``NetworkConfig.in
 Fourier layer's initial frequencies are per unit of input, so an arena 10 units wide needs it);
 a learned Fourier layer maps it to 40 x input-dim features sin(pi (W x + b)); an MLP trunk
 follows; a head gives the output.
+
+Image inputs ((H, W, C) uint8, e.g. the 64x64 observations of ``four_rooms_image``) first go
+through a small conv encoder (``ConvEncoder``: strided convs -> flat -> linear -> LayerNorm);
+state and goal images share one encoder inside a network (they live in one image space), and the
+features of both are concatenated and fed to the same trunk as above. The policy and the
+selector each build their own encoder of this class (same architecture, separate weights).
 """
 
 from __future__ import annotations
@@ -68,8 +74,62 @@ def trunk(in_dim: int, cfg: NetworkConfig) -> tuple[nn.Sequential, int]:
     return nn.Sequential(*layers), width
 
 
+def input_shape(dim: int | tuple[int, ...]) -> tuple[int, ...]:
+    """A network input's shape: an int (or a 1-tuple) is a vector, (H, W, C) an image."""
+    return (int(dim),) if isinstance(dim, (int, np.integer)) else tuple(int(d) for d in dim)
+
+
+def is_image_shape(shape: tuple[int, ...]) -> bool:
+    return len(shape) == 3
+
+
+class ConvEncoder(nn.Module):
+    """uint8 images (B, H, W, C) -> features (B, out_dim).
+
+    Converted to float in [0, 1] per batch (the replay keeps uint8). A first conv with stride 4
+    (a 4x4 patchify) and then stride-2 3x3 convs, ReLU, flatten, linear, LayerNorm. On 64x64
+    inputs with ``channels=(16, 32, 32)``: 16x16 -> 8x8 -> 4x4, 512 flat, ~40k parameters.
+    """
+
+    def __init__(self, shape: tuple[int, int, int], channels: tuple[int, ...] = (16, 32, 32), out_dim: int = 64):
+        super().__init__()
+        h, w, c = shape
+        layers: list[nn.Module] = []
+        for i, ch in enumerate(channels):
+            layers += [nn.Conv2d(c, ch, 4, 4) if i == 0 else nn.Conv2d(c, ch, 3, 2, 1), nn.ReLU()]
+            c = ch
+        self.convs = nn.Sequential(*layers, nn.Flatten())
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(1, shape[2], h, w)).shape[-1]
+        self.out = nn.Sequential(nn.Linear(flat, out_dim), nn.LayerNorm(out_dim))
+        self.out_dim = out_dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """uint8 input is scaled to [0, 1]; a float input is taken as already scaled."""
+        x = x.permute(0, 3, 1, 2)
+        x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        return self.out(self.convs(x))
+
+
+def make_encoder(shape: tuple[int, ...], cfg: NetworkConfig) -> ConvEncoder | None:
+    """The conv encoder for image inputs, None for vectors."""
+    return ConvEncoder(shape, tuple(cfg.conv_channels), cfg.image_features) if is_image_shape(shape) else None
+
+
+def encode_pair(encoder: nn.Module, a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both inputs through one encoder in one batched call; a single ``b`` is broadcast over ``a``."""
+    if len(b) == 1 and len(a) > 1:
+        f = encoder(torch.cat([a, b]))
+        return f[:-1], f[-1:].expand(len(a), -1)
+    f = encoder(torch.cat([a, b]))
+    return f[:len(a)], f[len(a):]
+
+
 def as_tensor(x: np.ndarray, device: torch.device) -> torch.Tensor:
-    arr = np.asarray(x, dtype=np.float32)
+    """float32 tensor on ``device``; uint8 arrays (images) stay uint8 until a network converts them."""
+    arr = np.asarray(x)
+    if arr.dtype != np.uint8:
+        arr = arr.astype(np.float32, copy=False)
     if not arr.flags.writeable:  # arrays decoded from the bus are read-only views
         arr = arr.copy()
     return torch.as_tensor(arr, device=device)

@@ -14,7 +14,7 @@ import torch
 from tqdm import tqdm
 
 from actors.rollout import ExplorationActor, cut_unchanged
-from fewhug.builder import breadcrumb_candidates, env_info, go_steps, make_env, make_policy, make_sampler
+from fewhug.builder import breadcrumb_candidates, env_info, go_steps, make_env, make_policy, make_sampler, plot_inputs
 from fewhug.config import TrainConfig, validate
 from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
@@ -58,7 +58,7 @@ def train(cfg: TrainConfig) -> dict:
     policy = make_policy(cfg, info, device)
     learner = GCSLLearner(policy, cfg.policy, seed=cfg.seed)
     buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
-    selector = GoalSelector(info.goal_dim, cfg.selector, device, seed=cfg.seed)
+    selector = GoalSelector(info.net_goal, cfg.selector, device, seed=cfg.seed)
     sampler = make_sampler(cfg, selector.distance, task)
     labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance, rng,
                                  default_wrong_goal=info.start)
@@ -141,6 +141,7 @@ def train(cfg: TrainConfig) -> dict:
     bar.close()
     counters = {"env_steps": env_steps, "episodes": episodes, "labels_used": labels_used}
     visited = buffer.sample_states(3000, rng) if len(buffer) else None
-    return report.finish(counters, task, goal, visited,
-                         selector.distance if cfg.method == "fewhug" else None, selector.version,
+    plot_goal, visited, plot_distance = plot_inputs(task, info, goal, visited,
+                                                    selector.distance if cfg.method == "fewhug" else None)
+    return report.finish(counters, task, plot_goal, visited, plot_distance, selector.version,
                          extra={"demo_env_steps": demo_steps})

@@ -11,20 +11,30 @@ from torch import nn
 from torch.distributions import Categorical, Normal
 
 from fewhug.config import NetworkConfig
-from fewhug.nets import as_tensor, trunk
+from fewhug.nets import as_tensor, encode_pair, input_shape, make_encoder, trunk
 
 
 class GoalConditionedPolicy(nn.Module):
     """Maps (observation, goal) to an action distribution.
 
     Discrete action spaces get a categorical head; Box spaces a tanh-squashed
-    Gaussian rescaled to the space's bounds.
+    Gaussian rescaled to the space's bounds. ``obs_dim`` / ``goal_dim`` are ints for vectors or
+    (H, W, C) shapes for images: images go through one conv encoder (``fewhug.nets.ConvEncoder``,
+    shared by observation and goal) and the trunk sees the two feature vectors.
     """
 
-    def __init__(self, obs_dim: int, goal_dim: int, action_space: gym.Space, cfg: NetworkConfig):
+    def __init__(self, obs_dim: int | tuple[int, ...], goal_dim: int | tuple[int, ...], action_space: gym.Space,
+                 cfg: NetworkConfig):
         super().__init__()
         self.discrete = isinstance(action_space, gym.spaces.Discrete)
-        self.body, width = trunk(obs_dim + goal_dim, cfg)
+        obs_shape, goal_shape = input_shape(obs_dim), input_shape(goal_dim)
+        self.encoder = make_encoder(obs_shape, cfg)
+        if self.encoder is not None:
+            if goal_shape != obs_shape:
+                raise ValueError(f"image observations {obs_shape} and goals {goal_shape} must have one shape")
+            self.body, width = trunk(2 * self.encoder.out_dim, cfg)
+        else:
+            self.body, width = trunk(obs_shape[-1] + goal_shape[-1], cfg)
         if self.discrete:
             self.head = nn.Linear(width, int(action_space.n))
         else:
@@ -34,6 +44,8 @@ class GoalConditionedPolicy(nn.Module):
             self.register_buffer("high", torch.as_tensor(action_space.high, dtype=torch.float32))
 
     def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        if self.encoder is not None:
+            obs, goal = encode_pair(self.encoder, obs, goal)
         return self.head(self.body(torch.cat([obs, goal], dim=-1)))
 
     # -- continuous head helpers ------------------------------------------------------

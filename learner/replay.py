@@ -10,7 +10,13 @@ from fewhug.types import Trajectory
 
 
 class TrajectoryBuffer:
-    """Keeps the last ``capacity`` trajectories; samples relabelled (s, g, a) tuples."""
+    """Keeps the last ``capacity`` trajectories; samples relabelled (s, g, a) tuples.
+
+    Vector states are sampled from one flat array rebuilt once per add. Image states (uint8,
+    12 KB each at 64x64x3) are kept as they came, per trajectory, and a batch is gathered row by
+    row, so nothing big is ever copied or converted to float here (the network converts each
+    batch); a trajectory whose achieved goals equal its observations keeps one array for both.
+    """
 
     def __init__(self, capacity: int):
         self.trajectories: deque[Trajectory] = deque(maxlen=capacity)
@@ -21,6 +27,9 @@ class TrajectoryBuffer:
     def add(self, traj: Trajectory) -> None:
         if len(traj) == 0:
             return  # nothing moved: no transition to learn from
+        if (traj.observations.ndim > 2 and traj.achieved_goals is not traj.observations
+                and np.array_equal(traj.achieved_goals, traj.observations)):
+            traj.achieved_goals = traj.observations  # image obs == achieved goal: store the pixels once
         self.trajectories.append(traj)
         self._lengths = np.array([len(t) for t in self.trajectories], dtype=np.int64)
         self._flat = None  # rebuilt lazily, once per add, so sampling is vectorised
@@ -45,6 +54,10 @@ class TrajectoryBuffer:
         return len(self.trajectories)
 
     @property
+    def _images(self) -> bool:
+        return bool(self.trajectories) and self.trajectories[0].observations.ndim > 2
+
+    @property
     def num_states(self) -> int:
         return int((self._lengths + 1).sum())
 
@@ -58,12 +71,23 @@ class TrajectoryBuffer:
         lengths = self._lengths[idx]
         t1 = (rng.random(batch_size) * lengths).astype(np.int64)
         t2 = t1 + 1 + (rng.random(batch_size) * (lengths - t1)).astype(np.int64)
+        if self._images:
+            trajs = self.trajectories
+            return (np.stack([trajs[i].observations[t] for i, t in zip(idx, t1)]),
+                    np.stack([trajs[i].achieved_goals[t] for i, t in zip(idx, t2)]),
+                    np.stack([trajs[i].actions[t] for i, t in zip(idx, t1)]))
         obs, ag, acts, starts = self._flatten()
         row1, row2 = starts[idx] + t1, starts[idx] + t2
         return obs[row1], ag[row2], acts[row1]
 
     def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Up to ``n`` visited achieved goals, uniformly over all stored states (breadcrumb candidates)."""
+        if self._images:
+            rows = rng.choice(self.num_states, size=min(n, self.num_states), replace=False)
+            starts = np.concatenate([[0], np.cumsum(self._lengths + 1)])
+            traj = np.searchsorted(starts, rows, side="right") - 1
+            trajs = self.trajectories
+            return np.stack([trajs[i].achieved_goals[r - starts[i]] for i, r in zip(traj, rows)])
         ag = self._flatten()[1]
         return ag[rng.choice(len(ag), size=min(n, len(ag)), replace=False)]
 

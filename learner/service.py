@@ -15,7 +15,7 @@ import time
 import numpy as np
 import torch
 
-from fewhug.builder import env_info, make_env, make_policy
+from fewhug.builder import env_info, make_env, make_policy, plot_inputs
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     LearnerStatus,
@@ -148,14 +148,16 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         # 4. Summary and plots, with the latest selector version for the heatmap.
         selector_distance = None
         if latest_selector["weights"] is not None:
-            net = GoalSelectorNet(info.goal_dim, cfg.selector.net)
+            net = GoalSelectorNet(info.net_goal, cfg.selector.net)
             net.load_state_dict(numpy_to_state_dict(latest_selector["weights"]))
 
             def selector_distance(states, g):
                 return net_distance(net, states, g)
         visited = buffer.sample_states(3000, rng) if len(buffer) else None
+        plot_goal, visited, selector_distance = plot_inputs(task, info, goal, visited, selector_distance)
         return report.finish({"env_steps": env_steps, "episodes": episodes,
-                              "labels_used": latest_selector["labels_used"]}, task, goal, visited, selector_distance,
+                              "labels_used": latest_selector["labels_used"]}, task, plot_goal, visited,
+                             selector_distance,
                              latest_selector["version"], extra={"actors": cfg.bus.actors,
                                                                "envs_per_actor": cfg.bus.envs_per_actor})
     finally:

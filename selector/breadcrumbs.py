@@ -73,6 +73,8 @@ class LowDensitySampler:
         n = len(candidates)
         if n <= self.k:
             return int(rng.integers(n))
+        if np.ndim(candidates) > 2:  # images: density in pixel space
+            candidates = np.asarray(candidates, dtype=np.float32).reshape(n, -1)
         sq = (candidates * candidates).sum(-1)
         d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * candidates @ candidates.T, 0.0)
         kth = np.partition(d2, self.k, axis=1)[:, self.k]  # column 0 is the point itself

@@ -14,17 +14,24 @@ import torch
 from torch import nn
 
 from fewhug.config import NetworkConfig, SelectorConfig
-from fewhug.nets import as_tensor, trunk
+from fewhug.nets import as_tensor, encode_pair, input_shape, make_encoder, trunk
 from fewhug.types import Comparison
 
 
 class GoalSelectorNet(nn.Module):
-    def __init__(self, goal_dim: int, cfg: NetworkConfig):
+    """f(s, g). ``goal_dim``: an int for vector states, an (H, W, C) shape for images (then both go
+    through one conv encoder of the policy's class, with the selector's own weights)."""
+
+    def __init__(self, goal_dim: int | tuple[int, ...], cfg: NetworkConfig):
         super().__init__()
-        self.body, width = trunk(2 * goal_dim, cfg)
+        shape = input_shape(goal_dim)
+        self.encoder = make_encoder(shape, cfg)
+        self.body, width = trunk(2 * (self.encoder.out_dim if self.encoder is not None else shape[-1]), cfg)
         self.head = nn.Linear(width, 1)
 
     def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        if self.encoder is not None:
+            states, goals = encode_pair(self.encoder, states, goals)
         return self.head(self.body(torch.cat([states, goals], dim=-1))).squeeze(-1)
 
 
@@ -41,7 +48,10 @@ def net_distance(net: nn.Module, states: np.ndarray, goal: np.ndarray) -> np.nda
     """f(s, g) of a selector net for a batch of states and one goal (or a batch of goals)."""
     device = next(net.parameters()).device
     s = as_tensor(states, device)
-    g = as_tensor(np.ascontiguousarray(np.broadcast_to(goal, np.shape(states))), device)
+    if getattr(net, "encoder", None) is not None and np.shape(goal) == np.shape(states)[1:]:
+        g = as_tensor(np.asarray(goal)[None], device)  # one goal image: encoded once, broadcast
+    else:
+        g = as_tensor(np.ascontiguousarray(np.broadcast_to(goal, np.shape(states))), device)
     return net(s, g).cpu().numpy()
 
 
@@ -69,7 +79,7 @@ class LabelBuffer:
 class GoalSelector:
     """Trains f on a label buffer in rounds; each round is a new immutable version."""
 
-    def __init__(self, goal_dim: int, cfg: SelectorConfig, device: torch.device, seed: int = 0):
+    def __init__(self, goal_dim: int | tuple[int, ...], cfg: SelectorConfig, device: torch.device, seed: int = 0):
         self.cfg = cfg
         self.device = device
         self.net = GoalSelectorNet(goal_dim, cfg.net).to(device)

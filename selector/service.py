@@ -134,7 +134,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     env = make_env(cfg)
     task = env.unwrapped
     info = env_info(env, cfg.seed)
-    selector = GoalSelector(info.goal_dim, cfg.selector, device, seed=cfg.seed)
+    selector = GoalSelector(info.net_goal, cfg.selector, device, seed=cfg.seed)
     versions = VersionStore(selector)
     frontier = TrajectoryBuffer(max(cfg.selector.candidate_trajectories, cfg.queries.last_trajectories))
     frontier_lock = threading.Lock()
