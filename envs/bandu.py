@@ -235,6 +235,8 @@ class Bandu(SuctionEnv):
     OBJECTS = OBJECTS
     workspace_half = WORKSPACE_HALF
     carry_z = CARRY_Z
+    in_place_tol = IN_PLACE_TOL
+    stage_bonus = BONUS
     cup_z = CARRY_Z + max(HEIGHT) + 0.02
     rebuild_on_reset = True   # the star is a multibody: restoreState would not make episodes replay exactly
 
@@ -337,39 +339,9 @@ class Bandu(SuctionEnv):
         return {"is_success": bool(self.is_success(a, self._goal)),
                 "objects_placed": int(self.objects_placed(a, self._goal)), **extra}
 
-    # -- batched task functions ----------------------------------------------------------------------
-    @staticmethod
-    def _in_place(a: np.ndarray, g: np.ndarray) -> np.ndarray:
-        """(..., 4) booleans: object i within IN_PLACE_TOL of the goal's object i (3-D)."""
-        return np.stack([np.linalg.norm(a[..., object_slice(i)] - g[..., object_slice(i)], axis=-1) < IN_PLACE_TOL
-                         for i in range(N_OBJECTS)], axis=-1)
-
     def objects_placed(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """How many objects are in place in order (cylinder, prism, block, star): 0..4, batched."""
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
-        return np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
-
-    def is_success(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """All four objects within 0.02 of the goal's (the tool and holding parts are ignored)."""
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
-        return self._in_place(a, g).all(-1)
-
-    def oracle_distance(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """Paper Eq. A.3 as a distance: |arm - next| + |next - its goal| + BONUS * (objects still to place - 1)."""
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
-        a, g = np.broadcast_arrays(a, g)
-        k = np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
-        arm = np.concatenate([a[..., TOOL], np.full(a.shape[:-1] + (1,), CARRY_Z)], axis=-1)
-        d = np.zeros(a.shape[:-1])
-        for i in range(N_OBJECTS):
-            stage = (np.linalg.norm(arm - a[..., object_slice(i)], axis=-1)
-                     + np.linalg.norm(a[..., object_slice(i)] - g[..., object_slice(i)], axis=-1)
-                     + BONUS * (N_OBJECTS - 1 - i))
-            d = np.where(k == i, stage, d)
-        return d
+        return self.placed(achieved, goal)
 
     # -- demonstrations ------------------------------------------------------------------------
     def scripted_demo(self, rng: np.random.Generator, noise: float = 0.003) -> list[np.ndarray]:

@@ -163,6 +163,8 @@ class BlockStacking(SuctionEnv):
     OBJECTS = _CUBES
     workspace_half = WORKSPACE_HALF
     carry_z = CARRY_Z
+    in_place_tol = IN_PLACE_TOL
+    stage_bonus = BONUS
     cup_z = CARRY_Z + CUBE_HALF + 0.03
 
     def __init__(self, goal=DEFAULT_GOAL, start=DEFAULT_START, start_jitter: float = 0.01,
@@ -240,39 +242,9 @@ class BlockStacking(SuctionEnv):
         return {"is_success": bool(self.is_success(a, self._goal)),
                 "blocks_placed": int(self.blocks_placed(a, self._goal)), **extra}
 
-    # -- batched task functions ----------------------------------------------------------------------
-    @staticmethod
-    def _in_place(a: np.ndarray, g: np.ndarray) -> np.ndarray:
-        """(..., 3) booleans: cube i within IN_PLACE_TOL of the goal's cube i (3-D)."""
-        return np.stack([np.linalg.norm(a[..., block_slice(i)] - g[..., block_slice(i)], axis=-1) < IN_PLACE_TOL
-                         for i in range(3)], axis=-1)
-
     def blocks_placed(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """How many cubes are in place in order (red, then green on it, then blue): 0..3, batched."""
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
-        return np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
-
-    def is_success(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """All three cubes within 0.02 of the goal's cubes (the tool and holding parts are ignored)."""
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
-        return self._in_place(a, g).all(-1)
-
-    def oracle_distance(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """Paper Eq. A.2 as a distance: |arm - next| + |next - its goal| + BONUS * (cubes still to place - 1)."""
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
-        a, g = np.broadcast_arrays(a, g)
-        k = np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
-        arm = np.concatenate([a[..., TOOL], np.full(a.shape[:-1] + (1,), CARRY_Z)], axis=-1)
-        d = np.zeros(a.shape[:-1])
-        for i in range(3):
-            stage = (np.linalg.norm(arm - a[..., block_slice(i)], axis=-1)
-                     + np.linalg.norm(a[..., block_slice(i)] - g[..., block_slice(i)], axis=-1)
-                     + BONUS * (2 - i))
-            d = np.where(k == i, stage, d)
-        return d
+        return self.placed(achieved, goal)
 
     # -- demonstrations ------------------------------------------------------------------------
     def scripted_demo(self, rng: np.random.Generator, noise: float = 0.003) -> list[np.ndarray]:

@@ -249,6 +249,8 @@ class SuctionEnv(GoalEnv):
     #: reset by rebuilding the world instead of ``restoreState`` (which does not restore the contact
     #: caches of multibodies, so an episode with a multibody object would depend on the ones before)
     rebuild_on_reset: bool = False
+    in_place_tol: float = 0.02    # an object is in place within this of its goal position (3-D)
+    stage_bonus: float = 1.5      # per object still to place: more than any one stage's distance
 
     # -- layout ----------------------------------------------------------------------------------
     @classmethod
@@ -271,6 +273,40 @@ class SuctionEnv(GoalEnv):
 
     def _info(self, obs, **extra) -> dict:
         return {"is_success": bool(self.is_success(obs["achieved_goal"], self._goal)), **extra}
+
+    # -- batched task functions (the paper's staged distance, Eq. A.2 / A.3) ----------------------
+    def _in_place(self, a: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """(..., n) booleans: object i within ``in_place_tol`` of the goal's object i (3-D)."""
+        return np.stack([np.linalg.norm(a[..., self.object_slice(i)] - g[..., self.object_slice(i)], axis=-1)
+                         < self.in_place_tol for i in range(len(self.OBJECTS))], axis=-1)
+
+    def placed(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """How many objects are in place in state order (each on the ones before): 0..n, batched."""
+        a = np.asarray(achieved, dtype=np.float64)
+        g = np.asarray(goal, dtype=np.float64)
+        return np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
+
+    def is_success(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """All objects within ``in_place_tol`` of the goal's (the tool and holding parts are ignored)."""
+        a = np.asarray(achieved, dtype=np.float64)
+        g = np.asarray(goal, dtype=np.float64)
+        return self._in_place(a, g).all(-1)
+
+    def oracle_distance(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """|arm - next| + |next - its goal| + stage_bonus * (objects still to place - 1); 0 when all are placed."""
+        a = np.asarray(achieved, dtype=np.float64)
+        g = np.asarray(goal, dtype=np.float64)
+        a, g = np.broadcast_arrays(a, g)
+        n = len(self.OBJECTS)
+        k = np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
+        arm = np.concatenate([a[..., :2], np.full(a.shape[:-1] + (1,), self.carry_z)], axis=-1)
+        d = np.zeros(a.shape[:-1])
+        for i in range(n):
+            o = self.object_slice(i)
+            stage = (np.linalg.norm(arm - a[..., o], axis=-1) + np.linalg.norm(a[..., o] - g[..., o], axis=-1)
+                     + self.stage_bonus * (n - 1 - i))
+            d = np.where(k == i, stage, d)
+        return d
 
     # -- simulation ------------------------------------------------------------------------------
     def _init_sim(self) -> None:
