@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.run import machine_info
 from fewhug.bus.codec import LabelAnswer, LabelRequest
 from fewhug.bus.session import bus_from_config, close_all
 from fewhug.cli import parse_train_args
@@ -198,7 +199,7 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
         "reconnect_reasons": dict(sum((Counter(p.log.reconnect_reasons) for p in people), Counter())),
         "rejected": dict(sum((Counter(p.log.rejected) for p in people), Counter())),
         "kill": kill_info or None,
-        "machine": _machine(),
+        "machine": machine_info(),
     }
     bus.close()
     for name in ("gateway", "router"):
@@ -264,15 +265,6 @@ def _server_histogram(bus) -> dict | None:
                     return {s.labels["le"]: int(s.value) for s in family.samples
                             if s.name.endswith("_bucket") and s.labels.get("route") == "/api/answers"}
     return None
-
-
-def _machine() -> str:
-    import os
-    import platform
-
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else ""
-    return f"{platform.node()}: {model}, {os.cpu_count()} cores"
 
 
 def _port_open(port: int) -> bool:
