@@ -56,17 +56,14 @@ is ``MUJOCO_GL`` (set before mujoco is imported if unset: ``egl`` where libEGL i
 ``osmesa`` where libOSMesa is, else ``disable``); if the backend does not load or no GL context
 can be made, the same picture is drawn with OpenCV instead, with one warning
 (``render_backend="cv2"`` forces that, ``"mujoco"`` makes it an error).
-Renderers are created lazily, one per image size and thread, and reused.
+Renderers are created lazily, one per image size and thread, and reused. The backend choice and
+the renderer cache live in :mod:`envs.mujoco_render`, shared with the kitchen env.
 """
 
 from __future__ import annotations
 
 import copy
-import ctypes.util
 import math
-import os
-import sys
-import threading
 import warnings
 
 import cv2
@@ -74,35 +71,8 @@ import gymnasium as gym
 import numpy as np
 
 from .base import GoalEnv, check_jitter, check_positive_int, check_render_mode, check_reset_options
+from .mujoco_render import RendererCache, mujoco
 from .planar import ACTION_DIRECTIONS, NOOP_ACTION
-
-
-def _import_mujoco():
-    """Import mujoco with a working offscreen GL backend, or with GL disabled (then ``render_state``
-    draws with OpenCV). ``MUJOCO_GL`` is read by mujoco at import, so it is chosen first: the
-    user's value if set, else ``egl`` where libEGL exists, else ``osmesa`` where libOSMesa exists."""
-    if "MUJOCO_GL" not in os.environ:
-        if ctypes.util.find_library("EGL") is None and ctypes.util.find_library("OSMesa") is not None:
-            os.environ["MUJOCO_GL"] = "osmesa"
-        elif ctypes.util.find_library("EGL") is None:
-            os.environ["MUJOCO_GL"] = "disable"
-        os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
-        import mujoco
-    except (AttributeError, ImportError, OSError) as e:  # the backend's library would not load
-        if os.environ.get("MUJOCO_GL") == "disable":
-            raise
-        warnings.warn(f"pusher_walls: MUJOCO_GL={os.environ['MUJOCO_GL']} failed to load ({e}); "
-                      "rendering falls back to OpenCV", RuntimeWarning, stacklevel=2)
-        for name in [m for m in sys.modules if m == "mujoco" or m.startswith(("mujoco.", "OpenGL"))]:
-            del sys.modules[name]
-        os.environ["MUJOCO_GL"] = "disable"
-        import mujoco
-    return mujoco
-
-
-mujoco = _import_mujoco()
-
 
 # -- geometry (metres) -------------------------------------------------------------------------
 ARENA_X, ARENA_Y = 0.30, 0.20          # inner half-extents of the arena (inside the border walls)
@@ -233,8 +203,7 @@ class PusherWalls(GoalEnv):
         self.observation_space = gym.spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
         self.action_space = gym.spaces.Discrete(9)
 
-        self._render_lock = threading.Lock()
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._render_cache = RendererCache(self.model, max_geom=64)
         self._render_data: mujoco.MjData | None = None
         self._scene_option: mujoco.MjvOption | None = None
         self._gl_failed: str | None = None
@@ -432,14 +401,8 @@ class PusherWalls(GoalEnv):
         return self._render_cv2(s, g, size)
 
     def _render_mujoco(self, s: np.ndarray, g: np.ndarray, size: int) -> np.ndarray:
-        with self._render_lock:
-            key = (threading.get_ident(), size)
-            renderer = self._renderers.get(key)
-            if renderer is None:
-                if size > self.model.vis.global_.offwidth:
-                    self.model.vis.global_.offwidth = self.model.vis.global_.offheight = size
-                renderer = mujoco.Renderer(self.model, size, size, max_geom=64)
-                self._renderers[key] = renderer
+        with self._render_cache.lock:
+            renderer = self._render_cache.get(size)
             if self._render_data is None:
                 self._render_data = mujoco.MjData(self.model)
                 opt = mujoco.MjvOption()
@@ -478,20 +441,9 @@ class PusherWalls(GoalEnv):
         return img
 
     def close(self):
-        """Free this thread's renderers. A GL context can only be freed by the thread it is current
-        in, so renderers made by other threads are parked until the process exits."""
-        with self._render_lock:
-            me = threading.get_ident()
-            for (tid, _), r in self._renderers.items():
-                if tid == me:
-                    r.close()
-                else:
-                    _OTHER_THREADS_RENDERERS.append(r)
-            self._renderers.clear()
+        """Free this thread's renderers (``RendererCache.close``)."""
+        self._render_cache.close()
         super().close()
-
-
-_OTHER_THREADS_RENDERERS: list = []
 
 
 def wall_rects() -> list[tuple[float, float, float, float]]:

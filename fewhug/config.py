@@ -365,6 +365,19 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "exploration": {"sticky_prob": 0.0, "horizon_start": 12},
         "queries": {"last_steps": 8},
     },
+    "kitchen": {
+        "budget_steps": 1_000_000,
+        "eval_every_steps": 10_000,
+        # states are kitchen-frame metres and radians (hand x, y, z, yaw, gripper, three door joints),
+        # all within about [-1.6, 1.6] (the microwave down to -2.1 if flung wide open): rescale to [-1, 1]
+        "policy": {"net": {"input_range": (-1.6, 1.6)}},
+        "selector": {"net": {"input_range": (-1.6, 1.6)}},
+        # success looks at the doors only, so a breadcrumb (a full state) is reached by L2 instead;
+        # reference code: sticky random actions with probability 0.2; T = 200 (~165 scripted steps)
+        "exploration": {"reach_epsilon": 0.06, "sticky_prob": 0.2, "explore_steps": 30, "horizon_start": 50,
+                        "horizon_growth": 25, "horizon_every": 100},
+        "queries": {"last_steps": 20},  # reference: label from the last 20 steps
+    },
 }
 
 
