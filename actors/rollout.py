@@ -4,7 +4,9 @@ One episode: command the breadcrumb with the stochastic policy until it is
 reached (the env's own success test, or within ``reach_epsilon``), the state is
 stuck (unchanged for ``stuck_steps`` steps: truly blocked, not merely slow), or the
 go-phase cap runs out; then take ``explore_steps`` sticky random actions. Steps
-that changed nothing (bumping a wall, no-op) are cut from the stored trajectory.
+that changed nothing (bumping a wall, no-op) are cut from the stored trajectory (the paper's
+"redundant steps"), and so are detours that came back to a state already visited
+(``exploration.cut_loops``, on by default; see ``cut_loops`` for why).
 
 With image observations (``four_rooms_image``) the breadcrumb is a visited image and "reached"
 is tested in image space, never through the true state: the mean absolute pixel difference
@@ -66,6 +68,40 @@ def cut_unchanged(observations: np.ndarray, achieved: np.ndarray, actions: np.nd
     return observations[keep_states], achieved[keep_states], actions[moved]
 
 
+def _state_key(observation: np.ndarray) -> bytes:
+    # vectors are compared at 1e-5 so that x + 0.5 - 0.5 (float round-off) counts as a return
+    if np.issubdtype(observation.dtype, np.floating):
+        observation = np.round(observation.astype(np.float64), 5) + 0.0  # + 0.0: -0.0 -> 0.0
+    return observation.tobytes()
+
+
+def cut_loops(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarray):
+    """Loop erasure: when the trajectory comes back to a state it visited, drop the detour.
+
+    What is left is a real path (every kept action was taken from that very state and led to the
+    next kept state), usually much shorter than the wandering one, so hindsight relabelling pairs
+    a state with the action that actually made progress towards a later state instead of a coin
+    flip of back-and-forth moves. A step that changed nothing is a loop of length one, so this
+    also does what ``cut_unchanged`` does. States repeat exactly on lattice-like envs (the point
+    envs, a settled pusher); elsewhere it rarely fires.
+    """
+    kept: list[int] = [0]                        # time index of each kept state
+    where = {_state_key(observations[0]): 0}     # state key -> position in ``kept``
+    for t in range(1, len(observations)):
+        key = _state_key(observations[t])
+        p = where.get(key)
+        if p is None:
+            where[key] = len(kept)
+            kept.append(t)
+            continue
+        for i in kept[p + 1:]:
+            del where[_state_key(observations[i])]
+        del kept[p + 1:]
+        kept[p] = t                              # same state, later: its next action is the one taken
+    idx = np.asarray(kept)
+    return observations[idx], achieved[idx], actions[idx[:-1]]
+
+
 class ExplorationActor:
     """Steps one env: go to a breadcrumb, then explore; returns the stored Trajectory."""
 
@@ -123,7 +159,8 @@ class ExplorationActor:
             done = step(self.random_actions())
 
         env_steps = len(actions)
-        o, ag, a = cut_unchanged(np.asarray(observations), np.asarray(achieved), np.asarray(actions))
+        cut = cut_loops if self.cfg.cut_loops else cut_unchanged
+        o, ag, a = cut(np.asarray(observations), np.asarray(achieved), np.asarray(actions))
         return Trajectory(observations=o, achieved_goals=ag, actions=a, commanded_goal=goal,
                           breadcrumb=None if breadcrumb is None else target.copy(),
                           env_steps=env_steps, reached_breadcrumb=reached)

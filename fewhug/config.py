@@ -132,6 +132,8 @@ class ExplorationConfig:
     """Random steps after the breadcrumb is reached or the go phase ends."""
     sticky_prob: float = 0.25
     """Probability that a random exploration step repeats the previous random action."""
+    cut_loops: bool = True
+    """Cut detours from stored trajectories (loop erasure); off: cut only the steps that changed nothing."""
     horizon_start: int = 20
     """Initial cap on go-phase steps (the growing episode frontier)."""
     horizon_growth: int = 10

@@ -6,7 +6,7 @@ import pytest
 import torch
 from scipy import stats
 
-from actors.rollout import ExplorationActor, cut_unchanged
+from actors.rollout import ExplorationActor, cut_loops, cut_unchanged
 from fewhug.config import ExplorationConfig, LabellerConfig, NetworkConfig, SelectorConfig
 from fewhug.types import Comparison, Trajectory
 from labeller_gateway.synthetic import SyntheticLabeller
@@ -153,6 +153,41 @@ def test_cut_unchanged_keeps_chain_consistent():
     obs = np.array([[0.0], [0.0], [1.0], [1.0], [2.0]])
     o, ag, a = cut_unchanged(obs, obs, np.array([7, 8, 9, 10]))
     assert o[:, 0].tolist() == [0.0, 1.0, 2.0] and a.tolist() == [8, 10]
+
+
+def test_cut_loops_drops_detours_and_unchanged_steps():
+    obs = np.array([[0.0], [1.0], [2.0], [1.0], [3.0], [3.0], [4.0], [0.0], [5.0]])
+    o, _, a = cut_loops(obs, obs, np.arange(8))
+    # 0 -> ... -> back to 0 at t=7: everything in between was a detour; action 7 left 0 for 5
+    assert o[:, 0].tolist() == [0.0, 5.0] and a.tolist() == [7]
+    o, _, a = cut_loops(obs[:7], obs[:7], np.arange(6))
+    assert o[:, 0].tolist() == [0.0, 1.0, 3.0, 4.0] and a.tolist() == [0, 3, 5]
+    # float round-off (x + 0.5 - 0.5 != x) still closes the loop
+    x = np.float32(0.1 + 0.2)
+    wobble = np.array([[x], [x + np.float32(0.5)], [x + np.float32(0.5) - np.float32(0.5) + np.float32(1e-7)]])
+    o, _, a = cut_loops(wobble, wobble, np.array([1, 2]))
+    assert len(o) == 1 and len(a) == 0
+
+
+def test_cut_loops_leaves_a_real_path():
+    """Replaying the kept actions in a fresh env visits exactly the kept states, with no repeats."""
+    import envs.registry as registry
+
+    env = registry.make("four_rooms").unwrapped  # no time limit: a long walk
+    rng = np.random.default_rng(3)
+    obs, _ = env.reset(seed=5)
+    states, actions = [obs["observation"]], []
+    for _ in range(300):                          # a random walk revisits states a lot
+        actions.append(int(rng.integers(9)))
+        obs, *_ = env.step(actions[-1])
+        states.append(obs["observation"])
+    o, ag, a = cut_loops(np.asarray(states), np.asarray(states), np.asarray(actions))
+    assert len(o) < len(states) / 2 and len(a) == len(o) - 1
+    assert len({tuple(np.round(s, 5)) for s in o}) == len(o), "a state is still visited twice"
+    obs, _ = env.reset(seed=5)
+    for state, action in zip(o[1:], a):
+        obs, *_ = env.step(int(action))
+        np.testing.assert_allclose(obs["observation"], state, atol=1e-5)
 
 
 def oracle_1d(states, goal):
