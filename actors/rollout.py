@@ -102,6 +102,11 @@ def cut_loops(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarra
     return observations[idx], achieved[idx], actions[idx[:-1]]
 
 
+def cut_redundant(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarray, loops: bool):
+    """What every stored trajectory (rollouts and demos) goes through: ``cut_loops`` or ``cut_unchanged``."""
+    return (cut_loops if loops else cut_unchanged)(observations, achieved, actions)
+
+
 class ExplorationActor:
     """Steps one env: go to a breadcrumb, then explore; returns the stored Trajectory."""
 
@@ -159,8 +164,8 @@ class ExplorationActor:
             done = step(self.random_actions())
 
         env_steps = len(actions)
-        cut = cut_loops if self.cfg.cut_loops else cut_unchanged
-        o, ag, a = cut(np.asarray(observations), np.asarray(achieved), np.asarray(actions))
+        o, ag, a = cut_redundant(np.asarray(observations), np.asarray(achieved), np.asarray(actions),
+                                 self.cfg.cut_loops)
         return Trajectory(observations=o, achieved_goals=ag, actions=a, commanded_goal=goal,
                           breadcrumb=None if breadcrumb is None else target.copy(),
                           env_steps=env_steps, reached_breadcrumb=reached)

@@ -2,6 +2,7 @@
 
     python -m bench.run --suite main --envs four_rooms --seeds 0 1 2
     python -m bench.run --suite robustness --seeds 0 1 2
+    python -m bench.run --suite demos --envs four_rooms maze --seeds 0 1 2
 
 Each run is its own ``fewhug train`` process (one torch thread each, ``--jobs`` at
 a time). Results go to ``--out``: ``<suite>.json`` (every run's summary plus the
@@ -30,6 +31,8 @@ import numpy as np
 
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
 BUDGETS = {"four_rooms": 100_000, "maze": 3_000_000, "block_stacking": 30_000}
+DEMOS = 20
+"""Scripted demonstrations per run in the ``demos`` suite."""
 
 
 @dataclass
@@ -62,7 +65,13 @@ def suite_rows(suite: str, envs: list[str], methods: list[str]) -> list[Row]:
             Row("four_rooms", "fewhug", "perfect", ["--selector.freeze-after-labels", "30"], "fewhug-frozen-after-30",
                 budget=60_000),
         ]
-    raise SystemExit(f"unknown suite {suite!r} (main, robustness)")
+    if suite == "demos":
+        # paper D.1: behaviour cloning on scripted demos alone (pretrain, evaluate at 0 env steps), beside
+        # the same demos followed by fewhug (BC pretraining, selector warm start, then exploration)
+        demos = ["--demos.num-demos", str(DEMOS)]
+        return [r for env in envs for r in (Row(env, "gcsl", flags=demos, name="bc", budget=0),
+                                            Row(env, "fewhug", flags=demos, name="bc+fewhug"))]
+    raise SystemExit(f"unknown suite {suite!r} (main, robustness, demos)")
 
 
 def machine_info() -> dict:
@@ -168,7 +177,7 @@ def plot_curves(rows: list[dict], runs_dir: Path, path: Path, env: str, target: 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--suite", default="main", choices=["main", "robustness"])
+    parser.add_argument("--suite", default="main", choices=["main", "robustness", "demos"])
     parser.add_argument("--envs", nargs="+", default=["four_rooms"])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
@@ -184,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = suite_rows(args.suite, args.envs, args.methods)
 
     def row_budget(row: Row) -> int:
-        return row.budget or args.budget or BUDGETS.get(row.env, 100_000)
+        return row.budget if row.budget is not None else args.budget or BUDGETS.get(row.env, 100_000)
 
     jobs = [(row, seed) for row in rows for seed in args.seeds]
     t0 = time.perf_counter()

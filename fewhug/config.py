@@ -269,7 +269,7 @@ class TrainConfig:
     seed: int = 0
     """Seeds the env, torch and every sampler."""
     budget_steps: int = 100_000
-    """Training env steps (evaluation steps are not counted)."""
+    """Training env steps (evaluation steps are not counted); 0 with demos: behaviour cloning alone."""
     labeller: Literal["perfect", "noisy", "dont_know", "flip", "left_bias", "adversarial", "silent"] = "perfect"
     """Synthetic labeller profile (its parameters are under labeller-params)."""
     env_kwargs: JsonDict = field(default_factory=dict)
@@ -392,7 +392,8 @@ def _check(cond: bool, name: str, why: str) -> None:
 
 def validate(cfg: TrainConfig) -> TrainConfig:
     """Raise ConfigError naming the first invalid field; return cfg unchanged otherwise."""
-    _check(cfg.budget_steps > 0, "budget_steps", "must be > 0")
+    _check(cfg.budget_steps > 0 or (cfg.budget_steps == 0 and cfg.demos.num_demos > 0), "budget_steps",
+           "must be > 0 (0 only with demos.num_demos > 0: behaviour cloning alone, evaluated at 0 env steps)")
     _check(0.0 < cfg.target_success <= 1.0, "target_success", "must be in (0, 1]")
     _check(cfg.eval_every_steps > 0, "eval_every_steps", "must be > 0")
     _check(cfg.eval_episodes >= 1, "eval_episodes", "must be >= 1")

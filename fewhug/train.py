@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from actors.rollout import ExplorationActor, cut_unchanged
+from actors.rollout import ExplorationActor, cut_redundant
 from fewhug.builder import breadcrumb_candidates, env_info, go_steps, make_env, make_policy, make_sampler, plot_inputs
 from fewhug.config import TrainConfig, validate
 from fewhug.nets import pick_device
@@ -27,7 +27,7 @@ from selector.queries import choose_pairs
 
 
 def demo_trajectories(cfg: TrainConfig, rng: np.random.Generator) -> list[Trajectory]:
-    """Scripted demonstrations from jittered starts, with no-change steps cut like any rollout."""
+    """Scripted demonstrations from jittered starts, cut like any rollout."""
     env = make_env(cfg)
     demos = []
     for i in range(cfg.demos.num_demos):
@@ -38,7 +38,8 @@ def demo_trajectories(cfg: TrainConfig, rng: np.random.Generator) -> list[Trajec
             observations.append(obs["observation"])
             achieved.append(obs["achieved_goal"])
             actions.append(a)
-        o, ag, act = cut_unchanged(np.asarray(observations), np.asarray(achieved), np.asarray(actions))
+        o, ag, act = cut_redundant(np.asarray(observations), np.asarray(achieved), np.asarray(actions),
+                                   cfg.exploration.cut_loops)
         demos.append(Trajectory(o, ag, act, commanded_goal=obs["desired_goal"], env_steps=len(actions)))
     return demos
 

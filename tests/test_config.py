@@ -46,12 +46,19 @@ def test_file_errors_name_the_field(data, field):
     (lambda c: setattr(c.exploration, "sticky_prob", 1.5), "exploration.sticky_prob"),
     (lambda c: setattr(c.policy.net, "hidden_sizes", ()), "policy.net.hidden_sizes"),
     (lambda c: setattr(c, "budget_steps", -5), "budget_steps"),
+    (lambda c: setattr(c, "budget_steps", 0), "budget_steps"),  # 0 is behaviour cloning alone: needs demos
 ])
 def test_invalid_values_name_the_field(mutate, field):
     cfg = TrainConfig()
     mutate(cfg)
     with pytest.raises(ConfigError, match=field):
         validate(cfg)
+
+
+def test_zero_budget_is_behaviour_cloning_alone():
+    cfg = TrainConfig(budget_steps=0)
+    cfg.demos.num_demos = 5
+    assert validate(cfg) is cfg
 
 
 @pytest.mark.parametrize("kwargs,field", [({"goal": [5.0, 5.0]}, "goal"), ({"gaol": [0.1, 0.1]}, "gaol"),
