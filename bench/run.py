@@ -110,6 +110,7 @@ def median_or_none(values: list) -> float | None:
 
 def aggregate(row: Row, runs: list[dict], budget: int) -> dict:
     dist = [r["final_distance"] for r in runs if r["final_distance"] is not None]
+    stages = [r.get("final_subtask_fraction") for r in runs]  # staged envs only (blocks placed, doors open)
     return {
         "env": row.env, "method": row.method, "labeller": row.labeller, "name": row.name, "flags": row.flags,
         "budget_steps": budget, "seeds": [r["seed"] for r in runs],
@@ -118,6 +119,7 @@ def aggregate(row: Row, runs: list[dict], budget: int) -> dict:
         "median_labels_to_target": median_or_none([r["labels_to_target"] for r in runs]),
         "median_wall_s_to_target": median_or_none([r["wall_s_to_target"] for r in runs]),
         "median_final_success": statistics.median(r["final_success_rate"] for r in runs),
+        "median_final_subtask_fraction": (statistics.median(stages) if stages and None not in stages else None),
         "final_distance_mean": float(np.mean(dist)) if dist else None,
         "final_distance_std": float(np.std(dist)) if dist else None,
         "median_wall_s": statistics.median(r["wall_s"] for r in runs),
@@ -136,16 +138,18 @@ def markdown(suite: str, rows: list[dict], machine: dict, target: float) -> str:
              "Medians over seeds; a seed that never reached the target counts as never. "
              "Env steps are true training steps (evaluation steps are not counted).", "",
              "| env | row | seeds at target | median env steps to target | steps per seed | median labels to target "
-             "| labels per seed | final success (median) | final distance (mean ± std) | median wall s to target "
-             "| median wall s | budget |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| labels per seed | final success (median) | final sub-tasks done (median) | final distance (mean ± std) "
+             "| median wall s to target | median wall s | budget |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for a in rows:
         per_seed = ", ".join(fmt(r["env_steps_to_target"]) for r in a["runs"])
         labels = ", ".join(fmt(r["labels_to_target"]) for r in a["runs"])
+        stages = "-" if a.get("median_final_subtask_fraction") is None else f"{a['median_final_subtask_fraction']:.2f}"
         dist = "n/a" if a["final_distance_mean"] is None else f"{a['final_distance_mean']:.3f} ± {a['final_distance_std']:.3f}"
         lines.append(f"| {a['env']} | {a['name']} | {a['reached']}/{len(a['runs'])} | "
                      f"{fmt(a['median_env_steps_to_target'])} | {per_seed} | {fmt(a['median_labels_to_target'])} | "
-                     f"{labels} | {a['median_final_success']:.2f} | {dist} | {fmt(a['median_wall_s_to_target'])} | "
+                     f"{labels} | {a['median_final_success']:.2f} | {stages} | {dist} | "
+                     f"{fmt(a['median_wall_s_to_target'])} | "
                      f"{a['median_wall_s']:.0f} | {a['budget_steps']} |")
     return "\n".join(lines) + "\n"
 

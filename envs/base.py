@@ -83,6 +83,11 @@ class GoalEnv(gym.Env):
     def is_success(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
+    def subtask_fraction(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
+        """Fraction of the task's stages done in order (blocks placed, doors opened), batched;
+        None for a task without stages. Reported beside success, which needs every stage."""
+        return None
+
     def render_state(self, achieved: np.ndarray, goal: np.ndarray, size: int = 128) -> np.ndarray:
         """Return a (size, size, 3) uint8 image of one state with the goal drawn on it."""
         raise NotImplementedError

@@ -286,6 +286,10 @@ class SuctionEnv(GoalEnv):
         g = np.asarray(goal, dtype=np.float64)
         return np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
 
+    def subtask_fraction(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """``placed`` / the number of objects."""
+        return self.placed(achieved, goal) / len(self.OBJECTS)
+
     def is_success(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """All objects within ``in_place_tol`` of the goal's (the tool and holding parts are ignored)."""
         a = np.asarray(achieved, dtype=np.float64)

@@ -17,6 +17,8 @@ class EvalResult:
     env_steps: int
     """Env steps spent evaluating (never counted as training steps)."""
     final_states: np.ndarray
+    mean_subtask_fraction: float | None = None
+    """Staged tasks: mean fraction of the stages done at the end of each episode (None otherwise)."""
 
 
 def evaluate(policy, envs: list[gym.Env], seed: int) -> EvalResult:
@@ -41,5 +43,8 @@ def evaluate(policy, envs: list[gym.Env], seed: int) -> EvalResult:
                 active[i] = False
     task = envs[0].unwrapped
     final = np.stack([o["achieved_goal"] for o in obs])
-    dist = task.oracle_distance(final, np.stack([o["desired_goal"] for o in obs]))
-    return EvalResult(float(success.mean()), float(np.mean(dist)), steps, final)
+    goals = np.stack([o["desired_goal"] for o in obs])
+    dist = task.oracle_distance(final, goals)
+    stages = task.subtask_fraction(final, goals)
+    return EvalResult(float(success.mean()), float(np.mean(dist)), steps, final,
+                      None if stages is None else float(np.mean(stages)))

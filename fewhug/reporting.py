@@ -63,6 +63,8 @@ class RunReport:
                "grad_samples": counters["grad_samples"], "wall_s": round(wall, 2),
                "steps_per_s": round(counters["env_steps"] / wall, 1),
                "grad_samples_per_s": round(counters["grad_samples"] / wall, 1)}
+        if result.mean_subtask_fraction is not None:
+            row["subtask_fraction"] = round(result.mean_subtask_fraction, 4)
         row.update({k: v for k, v in counters.items() if k not in row and k != "frontier_distance"})
         self.rows.append(row)
         self._metrics.write(json.dumps(row) + "\n")
@@ -95,6 +97,7 @@ class RunReport:
             "final_success_rate": rows[-1]["success_rate"] if rows else 0.0,
             "best_success_rate": max((r["success_rate"] for r in rows), default=0.0),
             "final_distance": rows[-1]["mean_final_distance"] if rows else None,
+            "final_subtask_fraction": rows[-1].get("subtask_fraction") if rows else None,
             "frontier_distance": rows[-1]["frontier_distance"] if rows else None,
             "env_steps_to_target": hit["env_steps"] if hit else None,
             "labels_to_target": hit["labels_used"] if hit else None,
