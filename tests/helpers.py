@@ -1,4 +1,4 @@
-"""Shared by the tests that start servers: free loopback ports and condition polling."""
+"""Shared by the tests: free loopback ports and condition polling (servers), stepping envs."""
 
 import contextlib
 import socket
@@ -51,3 +51,14 @@ def selector_on_a_router(out_dir, run_id: str, *flags: str):
         service.join(timeout=10)
         client.close()
         router.close()
+
+
+def run_actions(env, actions):
+    """Step ``env`` through ``actions``; the states before and after each step, (len + 1, state dim)."""
+    import numpy as np
+
+    states = [env.unwrapped._achieved()]
+    for a in actions:
+        env.step(a)
+        states.append(env.unwrapped._achieved())
+    return np.array(states)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from helpers import run_actions
 
 import envs
 from envs.kitchen import (
@@ -31,14 +32,6 @@ def env():
     e = envs.make("kitchen")
     yield e
     e.close()
-
-
-def run(env, actions):
-    states = [env.unwrapped._achieved()]
-    for a in actions:
-        env.step(a)
-        states.append(env.unwrapped._achieved())
-    return np.array(states)
 
 
 def drive_to(env, point, max_steps=60):
@@ -134,7 +127,7 @@ def test_scripted_demo_opens_the_three_doors_and_descends_the_oracle():
         actions = task.scripted_demo(np.random.default_rng(seed), noise=noise)
         np.testing.assert_array_equal(task._achieved(), start)      # planning does not move the env
         assert 0 < len(actions) <= task.max_episode_steps
-        states = run(env, actions)
+        states = run_actions(env, actions)
         d = task.oracle_distance(states, task.goal)
         success = task.is_success(states, task.goal)
         assert success[-1] and not success[:-1].any()                # success at the end, and only there
@@ -157,7 +150,7 @@ def test_closed_doors_hold_against_the_hand_and_a_settled_state_reads_the_same()
         env.reset(seed=0)
         env.step(CLOSE)
         drive_to(env, point)
-        states = run(env, [FORWARD] * 25)
+        states = run_actions(env, [FORWARD] * 25)
         assert abs(states[-1, 5 + door]) < 0.03                       # the door stayed closed
         touching = [d.contact[i].dist for i in range(d.ncon)
                     if face in (m.body(m.geom_bodyid[d.contact[i].geom[0]]).name,
@@ -166,7 +159,7 @@ def test_closed_doors_hold_against_the_hand_and_a_settled_state_reads_the_same()
         assert np.ptp(states[-10:, 1]) < 0.01                         # and stopped there
     # untouched doors stay exactly closed; the hand comes to rest, and then reads exactly the same
     env.reset(seed=0)
-    states = run(env, [move_index(1, 0, 0)] * 3 + [NOOP] * 12)
+    states = run_actions(env, [move_index(1, 0, 0)] * 3 + [NOOP] * 12)
     np.testing.assert_array_equal(states[-1], states[-2])
     np.testing.assert_array_equal(states[:, 5:], 0.0)
     env.close()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from helpers import run_actions
 
 import envs
 from envs.planar import NOOP_ACTION, action_index
@@ -30,14 +31,6 @@ def env():
     e = envs.make("pusher_walls")
     yield e
     e.close()
-
-
-def run(env, actions):
-    states = [env.unwrapped._achieved()]
-    for a in actions:
-        env.step(a)
-        states.append(env.unwrapped._achieved())
-    return np.array(states)
 
 
 def test_registration_and_spaces(env):
@@ -95,7 +88,7 @@ def test_scripted_demo_solves_the_task_and_descends_the_oracle():
         actions = task.scripted_demo(rng, noise=noise)
         np.testing.assert_array_equal(task._achieved(), start)  # planning does not move the env
         assert 0 < len(actions) <= task.max_episode_steps
-        states = run(env, actions)
+        states = run_actions(env, actions)
         d = task.oracle_distance(states, task.goal)
         success = task.is_success(states, task.goal)
         assert success[-1] and not success[:-1].any()          # success at the end, and only there
@@ -109,7 +102,7 @@ def test_the_puck_cannot_pass_a_wall_and_the_finger_pushes_it():
     env = envs.make("pusher_walls", start_jitter=0.0)
     task = env.unwrapped
     env.reset(seed=0, options={"start": (-0.283, -0.10, -0.225, -0.10)})  # finger just left of the puck
-    states = run(env, [RIGHT] * 40)
+    states = run_actions(env, [RIGHT] * 40)
     fx, px = states[:, 0], states[:, 2]
     assert px[3] > px[0] + 0.04                                 # pushed
     wall_face = WALL_A[0] - WALL_HALF
@@ -118,17 +111,17 @@ def test_the_puck_cannot_pass_a_wall_and_the_finger_pushes_it():
     assert np.all(np.abs(states[:, 3] - states[0, 3]) < 0.01)   # a straight push stays straight
     # the finger alone cannot cross a wall either (straight at wall B from the middle corridor)
     env.reset(seed=0, options={"start": (0.0, 0.1, -0.2, -0.1)})
-    states = run(env, [RIGHT] * 20)
+    states = run_actions(env, [RIGHT] * 20)
     assert states[:, 0].max() < WALL_B[0] - WALL_HALF - FINGER_RADIUS + 0.005
     np.testing.assert_array_equal(states[:, 2:], states[:1, 2:].repeat(len(states), 0))  # puck untouched
     # not pushed, the puck stays where it is; a settled state reads exactly the same
     env.reset(seed=0, options={"start": DEFAULT_START})
-    states = run(env, [LEFT] * 2 + [NOOP_ACTION] * 10)   # the finger moves away from the puck
+    states = run_actions(env, [LEFT] * 2 + [NOOP_ACTION] * 10)   # the finger moves away from the puck
     np.testing.assert_array_equal(states[-1], states[-2])
     np.testing.assert_array_equal(states[:, 2:], states[:1, 2:].repeat(len(states), 0))
     # the border holds the finger
     env.reset(seed=0)
-    states = run(env, [LEFT] * 10 + [DOWN] * 10)
+    states = run_actions(env, [LEFT] * 10 + [DOWN] * 10)
     assert states[:, 0].min() >= -0.3 + FINGER_RADIUS - 0.005 and states[:, 1].min() >= -0.2 + FINGER_RADIUS - 0.005
     task.reset(seed=0, options={"start": DEFAULT_START})
 
