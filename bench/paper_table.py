@@ -25,16 +25,22 @@ PAPER_ROWS = (*METHOD_ORDER, "bc", "bc+fewhug")
 
 
 def collect(results: Path) -> dict[tuple[str, str], dict]:
-    """(env, row name) -> the aggregated row; a later file wins for the same (env, row name)."""
+    """(env, row name) -> the aggregated row with the most seeds (ties: the first file by name).
+
+    Files whose command passed ``--extra`` flags to every run (a variant, e.g. another temperature)
+    are not the method's default configuration and are skipped.
+    """
     cells: dict[tuple[str, str], dict] = {}
     for path in sorted(results.glob("*.json")):
         data = json.loads(path.read_text())
-        if not isinstance(data, dict) or "rows" not in data:
-            continue  # not a bench.run result (gateway benchmarks, ...)
+        if not isinstance(data, dict) or "rows" not in data or "--extra" in data.get("command", ""):
+            continue  # not a bench.run result (gateway benchmarks, ...), or a variant
         for row in data["rows"]:
             if row.get("final_distance_mean") is None or row["name"] not in PAPER_ROWS:
                 continue
-            cells[(row["env"], row["name"])] = {**row, "source": path.name}
+            key = (row["env"], row["name"])
+            if key not in cells or len(row["seeds"]) > len(cells[key]["seeds"]):
+                cells[key] = {**row, "source": path.name}
     return cells
 
 

@@ -1,0 +1,26 @@
+"""bench.paper_table: which committed result stands for each (env, method)."""
+
+import json
+
+from bench.paper_table import collect, table
+
+
+def result(path, command, rows):
+    path.write_text(json.dumps({"suite": "main", "command": command, "rows": rows}))
+
+
+def row(env, name, seeds, mean):
+    return {"env": env, "name": name, "seeds": seeds, "final_distance_mean": mean, "final_distance_std": 0.1}
+
+
+def test_most_seeds_wins_variants_and_other_benchmarks_are_skipped(tmp_path):
+    result(tmp_path / "a.json", "python -m bench.run", [row("maze", "fewhug", [0, 1, 2], 1.0),
+                                                        row("maze", "fewhug-noisy", [0, 1, 2], 9.0)])
+    result(tmp_path / "b.json", "python -m bench.run --seeds 0 1 2 3 4", [row("maze", "fewhug", [0, 1, 2, 3, 4], 2.0)])
+    result(tmp_path / "c.json", "python -m bench.run --extra --selector.temperature 0.3",
+           [row("maze", "fewhug", list(range(9)), 3.0)])
+    (tmp_path / "gateway_load.json").write_text(json.dumps({"acked": 10}))
+    cells = collect(tmp_path)
+    assert set(cells) == {("maze", "fewhug")}
+    assert cells[("maze", "fewhug")]["final_distance_mean"] == 2.0 and cells[("maze", "fewhug")]["source"] == "b.json"
+    assert "| maze | 2.000 ± 0.100 | 5 | b.json |" in table(cells)
