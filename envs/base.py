@@ -125,3 +125,12 @@ class GoalEnv(gym.Env):
 
     def _achieved(self) -> np.ndarray:
         raise NotImplementedError
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        """The goal-env dict of an env whose goals live in its state space (all but the image envs)."""
+        return self._state_obs(self._achieved())
+
+    def _state_obs(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """``observation`` and ``achieved_goal`` are the state, ``desired_goal`` the goal (float32)."""
+        s = np.asarray(state, dtype=np.float32)
+        return {"observation": s, "achieved_goal": s.copy(), "desired_goal": self._goal.astype(np.float32)}

@@ -476,8 +476,7 @@ class Kitchen(GoalEnv):
         return self._read(self.data)
 
     def _obs(self) -> dict[str, np.ndarray]:
-        s = np.clip(self._achieved().astype(np.float32), self._obs_lo, self._obs_hi)
-        return {"observation": s, "achieved_goal": s.copy(), "desired_goal": self._goal.astype(np.float32)}
+        return self._state_obs(np.clip(self._achieved().astype(np.float32), self._obs_lo, self._obs_hi))
 
     def _info(self, obs) -> dict:
         a = obs["achieved_goal"]

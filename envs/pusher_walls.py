@@ -247,10 +247,6 @@ class PusherWalls(GoalEnv):
     def _achieved(self) -> np.ndarray:
         return self._read(self.data)
 
-    def _obs(self) -> dict[str, np.ndarray]:
-        s = self._achieved().astype(np.float32)
-        return {"observation": s, "achieved_goal": s.copy(), "desired_goal": self._goal.astype(np.float32)}
-
     # -- gymnasium API --------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Reset to the (jittered) start. ``options`` may set ``goal`` and/or ``start`` for this and

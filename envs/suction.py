@@ -378,10 +378,6 @@ class SuctionEnv(GoalEnv):
         s[-1] = 0.0 if self._held is None else 1.0
         return np.round(s, 4) + 0.0  # + 0.0 turns -0.0 into 0.0
 
-    def _obs(self) -> dict[str, np.ndarray]:
-        s = self._achieved().astype(np.float32)
-        return {"observation": s, "achieved_goal": s.copy(), "desired_goal": self._goal.astype(np.float32)}
-
     # -- gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Reset to the (jittered) start. ``options`` may set ``goal`` and/or ``start`` for this and
