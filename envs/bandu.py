@@ -233,6 +233,7 @@ class Bandu(SuctionEnv):
     goal_dim = STATE_DIM
     success_radius = None
     OBJECTS = OBJECTS
+    placed_info_key = "objects_placed"
     workspace_half = WORKSPACE_HALF
     carry_z = CARRY_Z
     in_place_tol = IN_PLACE_TOL
@@ -333,11 +334,6 @@ class Bandu(SuctionEnv):
                     raise ValueError(f"start: the {OBJECT_NAMES[i]} and the {OBJECT_NAMES[j]} overlap "
                                      f"(with start_jitter={jitter})")
         return s
-
-    def _info(self, obs, **extra) -> dict:
-        a = obs["achieved_goal"]
-        return {"is_success": bool(self.is_success(a, self._goal)),
-                "objects_placed": int(self.objects_placed(a, self._goal)), **extra}
 
     def objects_placed(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """How many objects are in place in order (cylinder, prism, block, star): 0..4, batched."""

@@ -161,6 +161,7 @@ class BlockStacking(SuctionEnv):
     goal_dim = STATE_DIM
     success_radius = None
     OBJECTS = _CUBES
+    placed_info_key = "blocks_placed"
     workspace_half = WORKSPACE_HALF
     carry_z = CARRY_Z
     in_place_tol = IN_PLACE_TOL
@@ -236,11 +237,6 @@ class BlockStacking(SuctionEnv):
                     raise ValueError(f"start: the {BLOCK_NAMES[i]} and {BLOCK_NAMES[j]} cubes overlap "
                                      f"(with start_jitter={jitter})")
         return s
-
-    def _info(self, obs, **extra) -> dict:
-        a = obs["achieved_goal"]
-        return {"is_success": bool(self.is_success(a, self._goal)),
-                "blocks_placed": int(self.blocks_placed(a, self._goal)), **extra}
 
     def blocks_placed(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """How many cubes are in place in order (red, then green on it, then blue): 0..3, batched."""

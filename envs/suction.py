@@ -243,6 +243,8 @@ class SuctionEnv(GoalEnv):
     """
 
     OBJECTS: tuple[ObjectSpec, ...] = ()
+    #: the ``info`` key of ``placed`` (how many objects are in place in order)
+    placed_info_key: str = "placed"
     workspace_half: float = 0.20
     carry_z: float = 0.20
     cup_z: float = 0.255          # the rendered cup's centre: above the top of any carried object
@@ -272,7 +274,9 @@ class SuctionEnv(GoalEnv):
         raise NotImplementedError
 
     def _info(self, obs, **extra) -> dict:
-        return {"is_success": bool(self.is_success(obs["achieved_goal"], self._goal)), **extra}
+        a = obs["achieved_goal"]
+        return {"is_success": bool(self.is_success(a, self._goal)),
+                self.placed_info_key: int(self.placed(a, self._goal)), **extra}
 
     # -- batched task functions (the paper's staged distance, Eq. A.2 / A.3) ----------------------
     def _in_place(self, a: np.ndarray, g: np.ndarray) -> np.ndarray:
