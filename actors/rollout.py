@@ -85,17 +85,17 @@ def cut_loops(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarra
     also does what ``cut_unchanged`` does. States repeat exactly on lattice-like envs (the point
     envs, a settled pusher); elsewhere it rarely fires.
     """
+    keys = [_state_key(o) for o in observations]
     kept: list[int] = [0]                        # time index of each kept state
-    where = {_state_key(observations[0]): 0}     # state key -> position in ``kept``
+    where = {keys[0]: 0}                         # state key -> position in ``kept``
     for t in range(1, len(observations)):
-        key = _state_key(observations[t])
-        p = where.get(key)
+        p = where.get(keys[t])
         if p is None:
-            where[key] = len(kept)
+            where[keys[t]] = len(kept)
             kept.append(t)
             continue
         for i in kept[p + 1:]:
-            del where[_state_key(observations[i])]
+            del where[keys[i]]
         del kept[p + 1:]
         kept[p] = t                              # same state, later: its next action is the one taken
     idx = np.asarray(kept)
