@@ -1,9 +1,10 @@
 """Distributed vs single process on the same machine, one run at a time.
 
     python -m bench.distributed --env four_rooms --seeds 0 1 2 --actors 2
+    python -m bench.distributed --name distributed_no_loops --extra --exploration.no-cut-loops
 
 For each seed: ``fewhug train`` alone, then ``fewhug run --actors K`` alone (never
-both at once, so wall clocks compare). Writes ``distributed.json``, ``.md`` and
+both at once, so wall clocks compare). Writes ``NAME.json``, ``.md`` and
 ``.png`` (success vs env steps and vs wall clock) to ``--out``.
 """
 
@@ -53,14 +54,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("bench/results"))
     p.add_argument("--runs-dir", type=Path, default=Path("runs/bench_distributed"))
     p.add_argument("--rerun", action="store_true")
+    p.add_argument("--name", default="distributed", help="results file name and runs sub-folder")
+    p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="flags passed to both runs of every seed")
     args = p.parse_args(argv)
+    runs_dir = args.runs_dir / args.name if args.name != "distributed" else args.runs_dir
 
     rows = []
     for seed in args.seeds:
         common = ["--env", args.env, "--method", "fewhug", "--seed", str(seed), "--budget-steps", str(args.budget),
-                  "--no-progress"]
-        single_out = args.runs_dir / args.env / "single" / f"seed{seed}"
-        dist_out = args.runs_dir / args.env / f"distributed-{args.actors}" / f"seed{seed}"
+                  "--no-progress", *args.extra]
+        single_out = runs_dir / args.env / "single" / f"seed{seed}"
+        dist_out = runs_dir / args.env / f"distributed-{args.actors}" / f"seed{seed}"
         t = time.perf_counter()
         single = run([sys.executable, "-m", "fewhug.cli", "train", *common, "--out", str(single_out)], single_out,
                      args.rerun)
@@ -88,28 +92,29 @@ def main(argv: list[str] | None = None) -> int:
     payload = {"env": args.env, "actors": args.actors, "machine": machine, "aggregate": agg, "rows": rows,
                "command": " ".join(["python -m bench.distributed", *(argv if argv is not None else sys.argv[1:])])}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "distributed.json").write_text(json.dumps(payload, indent=2))
+    (args.out / f"{args.name}.json").write_text(json.dumps(payload, indent=2))
 
     lines = [f"# Distributed (`fewhug run --actors {args.actors}`) vs single process (`fewhug train`): {args.env}", "",
              f"Machine: {machine['cpu']}, {machine['cores']} cores. One run at a time. fewhug method, perfect "
-             "synthetic labeller, target success 0.9.", "",
+             "synthetic labeller, target success 0.9."
+             + (f" Extra flags on both: `{' '.join(args.extra)}`." if args.extra else ""), "",
              "| seed | single: steps to 0.9 | labels | wall s to 0.9 | distributed: steps to 0.9 | labels "
              "| wall s to 0.9 | mean policy lag (grad steps) |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         s, d = r["single"], r["distributed"]
-        lag = _last_metric(args.runs_dir / args.env / f"distributed-{args.actors}" / f"seed{r['seed']}", "mean_policy_lag")
+        lag = _last_metric(runs_dir / args.env / f"distributed-{args.actors}" / f"seed{r['seed']}", "mean_policy_lag")
         lines.append(f"| {r['seed']} | {fmt(s['env_steps_to_target'])} | {fmt(s['labels_to_target'])} | "
                      f"{fmt(s['wall_s_to_target'])} | {fmt(d['env_steps_to_target'])} | {fmt(d['labels_to_target'])} | "
                      f"{fmt(d['wall_s_to_target'])} | {fmt(lag, '{:.1f}')} |")
     lines += ["", f"Medians: single {fmt(s_steps)} steps / {fmt(s_wall)} s; distributed {fmt(d_steps)} steps / "
               f"{fmt(d_wall)} s; steps ratio {fmt(agg['steps_ratio'], '{:.2f}')}, wall ratio "
               f"{fmt(agg['wall_ratio'], '{:.2f}')}."]
-    (args.out / "distributed.md").write_text("\n".join(lines) + "\n")
+    (args.out / f"{args.name}.md").write_text("\n".join(lines) + "\n")
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for kind, color in (("single", "tab:blue"), ("distributed", "tab:orange")):
         for j, r in enumerate(rows):
-            d = args.runs_dir / args.env / (kind if kind == "single" else f"distributed-{args.actors}") / f"seed{r['seed']}"
+            d = runs_dir / args.env / (kind if kind == "single" else f"distributed-{args.actors}") / f"seed{r['seed']}"
             data = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
             kw = {"color": color, "alpha": 0.8, "label": kind if j == 0 else None}
             axes[0].plot([x["env_steps"] for x in data], [x["success_rate"] for x in data], **kw)
@@ -122,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         ax.legend()
     fig.suptitle(f"{args.env}: fewhug, single process vs {args.actors} actors on the bus (one line per seed)")
     fig.tight_layout()
-    fig.savefig(args.out / "distributed.png", dpi=110)
-    print((args.out / "distributed.md").read_text())
+    fig.savefig(args.out / f"{args.name}.png", dpi=110)
+    print((args.out / f"{args.name}.md").read_text())
     return 0
 
 

@@ -96,6 +96,18 @@ class GoalEnv(gym.Env):
         """Actions of one scripted demonstration from the current state to the goal (optional)."""
         raise NotImplementedError(f"{type(self).__name__} has no scripted demonstrations")
 
+    def _demo_or_noise_free(self, attempt, noise: float, max_steps: int | None) -> list[int]:
+        """The scripted demos' retry rule: ``attempt(eps, budget) -> (actions, succeeded)`` runs once
+        with a random action at probability ``noise`` per step; if that misses the step budget
+        (default T), once more noise-free. Raises RuntimeError if even that fails (a bug in the
+        env or its controller, never a reason to hand out a failed demo)."""
+        budget = self.max_episode_steps if max_steps is None else int(max_steps)
+        for eps in ((noise, 0.0) if noise > 0 else (0.0,)):
+            actions, succeeded = attempt(eps, budget)
+            if succeeded:
+                return actions
+        raise RuntimeError(f"{type(self).__name__}: scripted demo did not reach the goal in {budget} steps")
+
     def heatmap_grid(self, n: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A regular grid over a 2-D map, for heatmaps (optional, 2-D envs only).
 

@@ -653,8 +653,7 @@ class Kitchen(GoalEnv):
         ``noise`` a step is a random action instead; if a noisy demo misses the step budget (default
         T) a noise-free one is returned. Raises RuntimeError if even that fails.
         """
-        budget = self.max_episode_steps if max_steps is None else int(max_steps)
-        for eps in ((noise, 0.0) if noise > 0 else (0.0,)):
+        def attempt(eps: float, budget: int) -> tuple[list[int], bool]:
             data = copy.copy(self.data)
             actions: list[int] = []
             s = self._read(data)
@@ -668,9 +667,9 @@ class Kitchen(GoalEnv):
                 actions.append(a)
                 self._advance(data, a)
                 s = self._read(data)
-            if self.is_success(s, self._goal):
-                return actions
-        raise RuntimeError(f"{type(self).__name__}: scripted demo did not reach the goal in {budget} steps")
+            return actions, bool(self.is_success(s, self._goal))
+
+        return self._demo_or_noise_free(attempt, noise, max_steps)
 
     # -- rendering --------------------------------------------------------------------------------
     def _prepare_render(self) -> None:

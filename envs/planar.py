@@ -254,9 +254,9 @@ class PlanarWallEnv(GoalEnv):
         misses the step budget (default ``max_episode_steps``) a noise-free one is returned.
         Raises RuntimeError if even that fails (a bug in the layout or the oracle).
         """
-        budget = self.max_episode_steps if max_steps is None else int(max_steps)
         goal = self._goal
-        for eps in ((noise, 0.0) if noise > 0 else (0.0,)):
+
+        def attempt(eps: float, budget: int) -> tuple[list[int], bool]:
             x, y = self._x, self._y
             actions: list[int] = []
             d_now = float(self.oracle_distance(np.array([x, y]), goal))
@@ -270,9 +270,9 @@ class PlanarWallEnv(GoalEnv):
                 actions.append(a)
                 x, y = cands[a]
                 d_now = float(d[a])
-            if self._success_xy(x, y):
-                return actions
-        raise RuntimeError(f"{type(self).__name__}: scripted demo did not reach the goal in {budget} steps")
+            return actions, self._success_xy(x, y)
+
+        return self._demo_or_noise_free(attempt, noise, max_steps)
 
     # -- rendering ----------------------------------------------------------------------
     def _to_px(self, scale: float, x: float, y: float, margin: int = 0) -> tuple[float, float]:

@@ -345,10 +345,10 @@ class PusherWalls(GoalEnv):
         random action instead; if a noisy demo misses the step budget (default T) a noise-free one
         is returned. Raises RuntimeError if even that fails.
         """
-        budget = self.max_episode_steps if max_steps is None else int(max_steps)
         goal_puck = self._goal[2:]
         route = [np.array(w) for w in self.DEMO_ROUTE] + [goal_puck]
-        for eps in ((noise, 0.0) if noise > 0 else (0.0,)):
+
+        def attempt(eps: float, budget: int) -> tuple[list[int], bool]:
             data = copy.copy(self.data)
             actions: list[int] = []
             k = 0
@@ -364,9 +364,9 @@ class PusherWalls(GoalEnv):
                 actions.append(a)
                 self._advance(data, a)
                 s = self._read(data)
-            if self.is_success(s, self._goal):
-                return actions
-        raise RuntimeError(f"{type(self).__name__}: scripted demo did not reach the goal in {budget} steps")
+            return actions, bool(self.is_success(s, self._goal))
+
+        return self._demo_or_noise_free(attempt, noise, max_steps)
 
     @staticmethod
     def _passed(k: int, p: np.ndarray) -> bool:

@@ -44,6 +44,13 @@ def demo_trajectories(cfg: TrainConfig, rng: np.random.Generator) -> list[Trajec
     return demos
 
 
+def oracle_rank(distances: np.ndarray, chosen: int) -> float:
+    """Fraction of the candidates the oracle says are closer than the chosen one (0 = the best choice).
+
+    A diagnostic for synthetic runs: how far the breadcrumbs are from the oracle method's."""
+    return float(np.mean(distances < distances[chosen]))
+
+
 def train(cfg: TrainConfig) -> dict:
     validate(cfg)
     torch.set_num_threads(1)  # one core per process; the runner scales by processes
@@ -84,6 +91,7 @@ def train(cfg: TrainConfig) -> dict:
     report = RunReport(cfg, eval_envs, device)
     env_steps = episodes = labels_used = 0
     frontier_distance = float("inf")  # closest any visited state got to the goal (oracle units)
+    breadcrumb_ranks: list[float] = []  # how good each breadcrumb was by the oracle, since the last evaluation
     next_eval = cfg.eval_every_steps
     bar = tqdm(total=cfg.budget_steps, unit="step", dynamic_ncols=True, disable=not cfg.progress,
                desc=f"{cfg.env}/{cfg.method}/s{cfg.seed}", mininterval=1.0)
@@ -93,7 +101,9 @@ def train(cfg: TrainConfig) -> dict:
         stop = report.evaluate(policy, {
             "env_steps": env_steps, "episodes": episodes, "labels_used": labels_used,
             "frontier_distance": frontier_distance, "policy_version": learner.version,
-            "selector_version": selector.version, "grad_samples": learner.samples_trained})
+            "selector_version": selector.version, "grad_samples": learner.samples_trained,
+            "breadcrumb_oracle_rank": round(float(np.mean(breadcrumb_ranks)), 4) if breadcrumb_ranks else None})
+        breadcrumb_ranks.clear()
         bar.set_postfix_str(report.progress_text())
         report.checkpoint({"learner": learner.state_dict(), "selector": selector.state_dict()})
         return stop
@@ -108,6 +118,8 @@ def train(cfg: TrainConfig) -> dict:
             candidates = breadcrumb_candidates(buffer, cfg.selector, rng)
             idx = sampler.choose(candidates, goal, rng)
             breadcrumb = None if idx is None else candidates[idx]
+            if idx is not None and candidates.ndim == 2:
+                breadcrumb_ranks.append(oracle_rank(task.oracle_distance(candidates, goal), idx))
         traj = actor.run_episode(None if warmup else policy.act, breadcrumb, go_steps(cfg, episodes, info.horizon))
         traj.policy_version, traj.selector_version = learner.version, selector.version
         episodes += 1

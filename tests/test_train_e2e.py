@@ -12,7 +12,7 @@ import pytest
 import envs
 from actors.rollout import RandomActions
 from fewhug.cli import parse_train_args
-from fewhug.train import train
+from fewhug.train import oracle_rank, train
 
 BUDGET = 10_000
 
@@ -60,6 +60,13 @@ def test_fewhug_explores_beyond_random_actions(fewhug_run):
     assert 0 < summary["labels_used"] <= 100
 
 
+def test_oracle_rank_is_the_fraction_of_candidates_closer_than_the_chosen_one():
+    d = np.array([3.0, 1.0, 2.0, 1.0])
+    assert oracle_rank(d, 1) == 0.0
+    assert oracle_rank(d, 2) == 0.5
+    assert oracle_rank(d, 0) == 0.75
+
+
 def test_run_writes_metrics_summary_checkpoint_and_plots(fewhug_run):
     out, summary = fewhug_run
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
@@ -68,6 +75,8 @@ def test_run_writes_metrics_summary_checkpoint_and_plots(fewhug_run):
     assert last["env_steps"] == summary["env_steps"] >= BUDGET
     assert last["eval_env_steps"] > 0 and last["labels_used"] == summary["labels_used"]
     assert 0.0 <= last["success_rate"] <= 1.0 and last["policy_version"] > 0 and last["selector_version"] > 0
+    # the learned selector's breadcrumbs, ranked by the oracle among their candidates: better than chance (0.5)
+    assert all(0.0 <= r["breadcrumb_oracle_rank"] < 0.5 for r in rows), [r["breadcrumb_oracle_rank"] for r in rows]
     for key in ("env", "method", "seed", "env_steps", "labels_used", "final_success_rate", "best_success_rate",
                 "env_steps_to_target", "labels_to_target", "wall_s"):
         assert key in summary
