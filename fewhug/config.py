@@ -156,6 +156,8 @@ class QueryConfig:
     """K: pairs are drawn from the last K trajectories ..."""
     last_steps: int = 20
     """... from their last k states (mostly the exploration tails)."""
+    pair_choice: Literal["uniform", "breadcrumb"] = "uniform"
+    """'uniform': both states at random from that pool (the paper); 'breadcrumb': one drawn as a breadcrumb would be."""
 
 
 @dataclass

@@ -136,7 +136,7 @@ def train(cfg: TrainConfig) -> dict:
         frozen = cfg.selector.freeze_after_labels is not None and labels_used >= cfg.selector.freeze_after_labels
         if cfg.method == "fewhug" and episodes % cfg.queries.every_episodes == 0 and not frozen:
             new = 0
-            for left, right in choose_pairs(buffer, cfg.queries, rng):
+            for left, right in choose_pairs(buffer, cfg.queries, rng, lambda pool: sampler.probs(pool, goal)):
                 answer = labeller.answer(left, right, goal)
                 if answer is None:
                     continue  # the annotator is silent: nothing to store, nothing counted

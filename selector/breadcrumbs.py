@@ -37,9 +37,12 @@ class SelectorSampler:
         self.distance_fn = distance_fn
         self.temperature = temperature
 
+    def probs(self, candidates: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Each candidate's probability of being the breadcrumb."""
+        return softmax_probs(self.distance_fn(candidates, goal), self.temperature)
+
     def choose(self, candidates, goal, rng):
-        p = softmax_probs(self.distance_fn(candidates, goal), self.temperature)
-        return int(rng.choice(len(candidates), p=p))
+        return int(rng.choice(len(candidates), p=self.probs(candidates, goal)))
 
 
 class OracleSampler:

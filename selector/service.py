@@ -39,6 +39,7 @@ from fewhug.config import TrainConfig
 from fewhug.nets import pick_device
 from fewhug.types import Comparison
 from learner.replay import TrajectoryBuffer
+from selector.breadcrumbs import SelectorSampler
 from selector.model import GoalSelector, net_distance
 from selector.queries import choose_pairs
 
@@ -206,8 +207,10 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
             # Ask questions every N episodes (fewhug only: the other methods use no labels).
             if cfg.method == "fewhug" and not frozen and episodes["n"] - episodes["asked_at"] >= cfg.queries.every_episodes:
                 episodes["asked_at"] = episodes["n"]
+                _, serving_net = versions.serving()
+                focus = SelectorSampler(lambda s, g: net_distance(serving_net, s, g), cfg.selector.temperature)
                 with frontier_lock:
-                    pairs = choose_pairs(frontier, cfg.queries, rng)
+                    pairs = choose_pairs(frontier, cfg.queries, rng, lambda pool: focus.probs(pool, goal))
                 for a, b in pairs:
                     qid = uuid.uuid4().hex[:12]
                     bus.publish(keys.label_request(qid), LabelRequest(

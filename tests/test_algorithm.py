@@ -7,13 +7,14 @@ import torch
 from scipy import stats
 
 from actors.rollout import ExplorationActor, cut_loops, cut_unchanged
-from fewhug.config import ExplorationConfig, LabellerConfig, NetworkConfig, SelectorConfig
+from fewhug.config import ExplorationConfig, LabellerConfig, NetworkConfig, QueryConfig, SelectorConfig
 from fewhug.types import Comparison, Trajectory
 from labeller_gateway.synthetic import SyntheticLabeller
 from learner.policy import GoalConditionedPolicy
 from learner.replay import TrajectoryBuffer
 from selector.breadcrumbs import LowDensitySampler, OracleSampler, SelectorSampler, softmax_probs
 from selector.model import GoalSelector, bradley_terry_loss
+from selector.queries import choose_pairs
 
 torch.set_num_threads(1)
 
@@ -36,6 +37,30 @@ def test_relabelling_yields_only_future_goals():
     assert np.array_equal(actions, t1.astype(int)), "target is not the action at t1"
     # every future offset occurs, including the last state
     assert set(np.unique(t2 - t1)) >= {1.0, 2.0, 3.0}
+
+
+def test_query_pairs_come_from_the_recent_tails_and_can_focus_on_breadcrumbs():
+    buffer = TrajectoryBuffer(capacity=10)
+    for k in range(5):
+        buffer.add(line_trajectory(9, offset=1000.0 * k))
+    cfg = QueryConfig(pairs_per_round=400, last_trajectories=3, last_steps=4)
+    pool = {float(x) for k in (2, 3, 4) for x in 1000.0 * k + np.arange(6, 10)}
+    favourite = 3007.0  # the one state the breadcrumb sampler would pick
+
+    def probs(states):
+        return (states[:, 0] == favourite).astype(float)
+
+    uniform = choose_pairs(buffer, cfg, np.random.default_rng(0), probs)  # pair_choice "uniform": probs unused
+    assert {float(s[0]) for pair in uniform for s in pair} == pool
+    assert all(a[0] != b[0] for a, b in uniform)
+    assert np.mean([favourite in (a[0], b[0]) for a, b in uniform]) < 0.3  # 2 of 12 states: about 1/6
+
+    cfg.pair_choice = "breadcrumb"
+    focused = choose_pairs(buffer, cfg, np.random.default_rng(0), probs)
+    assert all(favourite in (a[0], b[0]) and a[0] != b[0] for a, b in focused)
+    assert {float(s[0]) for pair in focused for s in pair} == pool  # the other side ranges over the pool
+    left = np.mean([a[0] == favourite for a, _ in focused])
+    assert 0.4 < left < 0.6, left  # shown on either side (position bias must not tell the answer)
 
 
 def test_buffer_capacity_drops_oldest_and_ignores_empty():
