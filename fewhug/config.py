@@ -316,7 +316,9 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "eval_every_steps": 20_000,
         # positions are in cell units, [0, 10]: rescale them to [-1, 1] for both networks
         "policy": {"replay_ratio": 20.0, "buffer_trajectories": 3000, "net": {"input_range": (0.0, 10.0)}},
-        "selector": {"net": {"input_range": (0.0, 10.0)}},
+        # a sharper breadcrumb softmax: the frontier has dead-end branches, and T=1 spread the
+        # breadcrumbs over them (median 660k env steps to 0.9 at T=1, 260k at 0.3; bench/results)
+        "selector": {"temperature": 0.3, "net": {"input_range": (0.0, 10.0)}},
         "exploration": {
             "explore_steps": 50,
             "sticky_prob": 0.9,
