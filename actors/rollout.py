@@ -14,8 +14,9 @@ between the current image and the breadcrumb image (``image_distance``, on a 0-1
 below ``exploration.reach_pixel_threshold``. It is exactly 0 for the same state; on four rooms
 0.003 corresponds to a displacement of about 0.04 (one move of 0.05 gives >= 0.0034; states
 further apart than the agent's disc give 0.005-0.01), so it plays the role of the 0.05 success
-radius. (The paper trains a contrastive classifier for this; for rendered states the pixel
-difference suffices.)
+radius. Block stacking's synthetic views (``block_stacking_image``) use 4e-4: one cube moved 1 cm
+gives >= 6.1e-4. (The paper trains a contrastive classifier for this; for rendered states the
+pixel difference suffices.)
 """
 
 from __future__ import annotations

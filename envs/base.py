@@ -54,6 +54,21 @@ def check_jitter(value, at_most: float = math.inf) -> float:
     return value
 
 
+def check_image_obs(value) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"image_obs must be true or false, got {value!r}")
+    return bool(value)
+
+
+#: Side of the image observations of the envs' ``image_obs=True`` (four_rooms_image, block_stacking_image).
+OBS_IMAGE_PX = 64
+
+
+def image_space(size: int = OBS_IMAGE_PX) -> gym.spaces.Box:
+    """The space of one (size, size, 3) uint8 image observation."""
+    return gym.spaces.Box(0, 255, (size, size, 3), dtype=np.uint8)
+
+
 def check_reset_options(options: dict | None) -> dict:
     """``reset(options=...)`` may set ``goal`` and/or ``start``; anything else is an error."""
     options = options or {}
@@ -143,6 +158,45 @@ class GoalEnv(gym.Env):
         return self._state_obs(self._achieved())
 
     def _state_obs(self, state: np.ndarray) -> dict[str, np.ndarray]:
-        """``observation`` and ``achieved_goal`` are the state, ``desired_goal`` the goal (float32)."""
+        """``observation`` and ``achieved_goal`` are the state, ``desired_goal`` the goal (float32);
+        with ``image_obs`` all three are images of states (the goal image: the goal state drawn)."""
+        if self.image_obs:
+            img = self.render_observation(state)
+            return {"observation": img, "achieved_goal": img.copy(), "desired_goal": self.goal_image()}
         s = np.asarray(state, dtype=np.float32)
         return {"observation": s, "achieved_goal": s.copy(), "desired_goal": self._goal.astype(np.float32)}
+
+    # -- image observations (``image_obs=True``) ----------------------------------------------------
+    #
+    # An env that offers them implements ``render_observation`` (a state -> one uint8 image, no goal
+    # marker, so states and goals are one image space) and ``state_of`` (images -> the states they
+    # show, read from the pixels alone). The task functions call ``as_state`` on their inputs, so
+    # they take images as well as states, in any process; the learner only ever sees the images.
+
+    image_obs: bool = False
+
+    def render_observation(self, state) -> np.ndarray:
+        """The (H, W, 3) uint8 image observation of one state."""
+        raise NotImplementedError(f"{type(self).__name__} has no image observations")
+
+    def state_of(self, images: np.ndarray) -> np.ndarray:
+        """The states (..., goal_dim) shown in image observations (..., H, W, 3)."""
+        raise NotImplementedError(f"{type(self).__name__} has no image observations")
+
+    def goal_image(self) -> np.ndarray:
+        """The current goal as an image observation (cached until the goal changes)."""
+        key = np.asarray(self._goal, dtype=np.float64).tobytes()
+        cached = getattr(self, "_goal_image_cache", None)
+        if cached is None or cached[0] != key:
+            cached = self._goal_image_cache = (key, self.render_observation(self._goal))
+        return cached[1].copy()
+
+    @staticmethod
+    def is_image(x) -> bool:
+        """Whether ``x`` is an image observation or a batch of them (..., H, W, 3)."""
+        shape = np.shape(x)
+        return len(shape) >= 3 and shape[-1] == 3 and shape[-2] == shape[-3] and shape[-2] >= 16
+
+    def as_state(self, x) -> np.ndarray:
+        """States as float64 (..., goal_dim): image observations are read back with ``state_of``."""
+        return self.state_of(x) if self.is_image(x) else np.asarray(x, dtype=np.float64)

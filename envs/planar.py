@@ -21,7 +21,15 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
-from .base import GoalEnv, check_jitter, check_render_mode, check_reset_options
+from .base import (
+    OBS_IMAGE_PX,
+    GoalEnv,
+    check_image_obs,
+    check_jitter,
+    check_render_mode,
+    check_reset_options,
+    image_space,
+)
 
 #: (dx, dy) of each action index, see the module docstring.
 ACTION_DIRECTIONS = np.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=np.int64)
@@ -32,8 +40,6 @@ WALL_RGB = (45, 45, 50)
 GOAL_RGB = (220, 30, 30)
 STATE_RGB = (25, 80, 225)
 
-#: Side of the image observations of ``image_obs=True`` (see ``PlanarWallEnv.render_observation``).
-OBS_IMAGE_PX = 64
 #: Blank border (px) around the arena in image observations, so the agent's disc is never clipped.
 OBS_IMAGE_MARGIN = 5
 
@@ -58,9 +64,7 @@ class PlanarWallEnv(GoalEnv):
     def __init__(self, *, bounds: tuple[float, float, float, float], walls: Sequence[Sequence[float]],
                  goal, start, start_jitter: float, render_mode: str | None, bucket_size: float,
                  image_obs: bool = False):
-        if not isinstance(image_obs, (bool, np.bool_)):
-            raise ValueError(f"image_obs must be true or false, got {image_obs!r}")
-        self.image_obs = bool(image_obs)
+        self.image_obs = check_image_obs(image_obs)
         self.bounds = tuple(float(b) for b in bounds)  # (x_lo, y_lo, x_hi, y_hi)
         self.walls = np.asarray(walls, dtype=np.float64).reshape(-1, 4)
         self._build_buckets(bucket_size)
@@ -77,14 +81,13 @@ class PlanarWallEnv(GoalEnv):
         hi = np.array(self.bounds[2:], dtype=np.float32)
         box = gym.spaces.Box(lo, hi, dtype=np.float32)
         if self.image_obs:
-            box = gym.spaces.Box(0, 255, (OBS_IMAGE_PX, OBS_IMAGE_PX, 3), dtype=np.uint8)
+            box = image_space()
         self.observation_space = gym.spaces.Dict(
             {"observation": box, "achieved_goal": box, "desired_goal": box})
         self.action_space = gym.spaces.Discrete(9)
         self._dirs = [(int(dx), int(dy)) for dx, dy in ACTION_DIRECTIONS]
         self._x, self._y = float(self.start[0]), float(self.start[1])
         self._render_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, float]] = {}
-        self._goal_image: tuple[tuple[float, float], np.ndarray] | None = None
 
     # -- validation -----------------------------------------------------------------
     def _validate_point(self, name: str, value) -> np.ndarray:
@@ -176,13 +179,6 @@ class PlanarWallEnv(GoalEnv):
     # -- gymnasium API ----------------------------------------------------------------
     def _achieved(self) -> np.ndarray:
         return np.array((self._x, self._y), dtype=np.float64)
-
-    def _obs(self) -> dict[str, np.ndarray]:
-        pos = np.array((self._x, self._y), dtype=np.float32)
-        if self.image_obs:
-            img = self.render_observation(pos)
-            return {"observation": img, "achieved_goal": img.copy(), "desired_goal": self.goal_image()}
-        return {"observation": pos, "achieved_goal": pos.copy(), "desired_goal": self._goal.astype(np.float32)}
 
     def _info(self, success: bool) -> dict:
         info = {"is_success": success}
@@ -377,18 +373,6 @@ class PlanarWallEnv(GoalEnv):
     def _obs_radius_px(size: int) -> float:
         return max(3.0, size / 36)
 
-    def goal_image(self) -> np.ndarray:
-        """The current goal as an image observation (cached until the goal changes)."""
-        key = (float(self._goal[0]), float(self._goal[1]))
-        if self._goal_image is None or self._goal_image[0] != key:
-            self._goal_image = (key, self.render_observation(self._goal))
-        return self._goal_image[1].copy()
-
-    def is_image(self, x) -> bool:
-        """Whether ``x`` is an image observation or a batch of them (..., H, W, 3)."""
-        shape = np.shape(x)
-        return len(shape) >= 3 and shape[-1] == 3 and shape[-2] == shape[-3] and shape[-2] >= 16
-
     def state_of(self, images: np.ndarray) -> np.ndarray:
         """The agent position (..., 2) shown in image observations (..., H, W, 3).
 
@@ -419,7 +403,3 @@ class PlanarWallEnv(GoalEnv):
             out[start:start + len(chunk), 0] = (u - OBS_IMAGE_MARGIN) / scale + x_lo
             out[start:start + len(chunk), 1] = y_hi - (v - OBS_IMAGE_MARGIN) / scale
         return out.reshape(*imgs.shape[:-3], 2)
-
-    def as_state(self, x) -> np.ndarray:
-        """States as float64 (..., 2): image observations are read back with ``state_of``."""
-        return self.state_of(x) if self.is_image(x) else np.asarray(x, dtype=np.float64)

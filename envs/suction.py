@@ -273,10 +273,13 @@ class SuctionEnv(GoalEnv):
     def _validate_start(self, value, jitter: float) -> np.ndarray:
         raise NotImplementedError
 
-    def _info(self, obs, **extra) -> dict:
-        a = obs["achieved_goal"]
-        return {"is_success": bool(self.is_success(a, self._goal)),
-                self.placed_info_key: int(self.placed(a, self._goal)), **extra}
+    def _info(self, state: np.ndarray, **extra) -> dict:
+        """From the true state (never read back from an image observation)."""
+        info = {"is_success": bool(self.is_success(state, self._goal)),
+                self.placed_info_key: int(self.placed(state, self._goal)), **extra}
+        if self.image_obs:  # the true state, for evaluation and debugging only (never for learning)
+            info["state"] = np.asarray(state, dtype=np.float32)
+        return info
 
     # -- batched task functions (the paper's staged distance, Eq. A.2 / A.3) ----------------------
     def _in_place(self, a: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -284,10 +287,10 @@ class SuctionEnv(GoalEnv):
         return np.stack([np.linalg.norm(a[..., self.object_slice(i)] - g[..., self.object_slice(i)], axis=-1)
                          < self.in_place_tol for i in range(len(self.OBJECTS))], axis=-1)
 
+    # Each takes states or (``image_obs``) image observations, read back with ``state_of``.
     def placed(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """How many objects are in place in state order (each on the ones before): 0..n, batched."""
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
+        a, g = self.as_state(achieved), self.as_state(goal)
         return np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
 
     def subtask_fraction(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -296,15 +299,12 @@ class SuctionEnv(GoalEnv):
 
     def is_success(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """All objects within ``in_place_tol`` of the goal's (the tool and holding parts are ignored)."""
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
+        a, g = self.as_state(achieved), self.as_state(goal)
         return self._in_place(a, g).all(-1)
 
     def oracle_distance(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """|arm - next| + |next - its goal| + stage_bonus * (objects still to place - 1); 0 when all are placed."""
-        a = np.asarray(achieved, dtype=np.float64)
-        g = np.asarray(goal, dtype=np.float64)
-        a, g = np.broadcast_arrays(a, g)
+        a, g = np.broadcast_arrays(self.as_state(achieved), self.as_state(goal))
         n = len(self.OBJECTS)
         k = np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
         arm = np.concatenate([a[..., :2], np.full(a.shape[:-1] + (1,), self.carry_z)], axis=-1)
@@ -412,8 +412,8 @@ class SuctionEnv(GoalEnv):
         self._tool = s[:2].copy()
         self._set_objects(s)
         self._settle()
-        obs = self._obs()
-        return obs, self._info(obs)
+        state = self._achieved().astype(np.float32)  # as observed
+        return self._state_obs(state), self._info(state)
 
     def action_to_xy(self, action) -> np.ndarray:
         """The table point (x, y) an action in [-1, 1]^2 commands."""
@@ -435,9 +435,9 @@ class SuctionEnv(GoalEnv):
             self._held = None
             primitive = "place"
         self._settle()
-        obs = self._obs()
-        info = self._info(obs, primitive=primitive, holding=self._held is not None)
-        return obs, float(info["is_success"]), False, False, info
+        state = self._achieved().astype(np.float32)  # as observed
+        info = self._info(state, primitive=primitive, holding=self._held is not None)
+        return self._state_obs(state), float(info["is_success"]), False, False, info
 
     def close(self):
         if getattr(self, "_sim", None) is not None:

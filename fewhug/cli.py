@@ -80,7 +80,7 @@ def cmd_envs(argv: list[str]) -> int:
     import envs
 
     for name, gid in sorted(envs.ENVS.items()):
-        print(f"{name:16s} {gid:28s} T={gym.spec(gid).max_episode_steps}")
+        print(f"{name:20s} {gid:32s} T={gym.spec(gid).max_episode_steps}")
     return 0
 
 

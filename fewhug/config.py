@@ -361,6 +361,21 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "exploration": {"sticky_prob": 0.0, "horizon_start": 10},
         "queries": {"last_steps": 8},  # paper Table B.1: label from the last 8 steps
     },
+    # block stacking seen through 64x64 synthetic views (envs/block_stacking.py): as four_rooms_image, a
+    # conv encoder in both networks, no Fourier layer and a CPU-sized replay ratio (no input_range: the
+    # networks see image features, not metres); the rest as block_stacking
+    "block_stacking_image": {
+        "budget_steps": 100_000,
+        "eval_every_steps": 1_000,
+        # ~11 images of 12 KB per trajectory: 4000 trajectories are ~0.5 GB of pixels
+        "policy": {"replay_ratio": 40.0, "buffer_trajectories": 4000,
+                   "net": {"hidden_sizes": (256, 256), "fourier_features": False}},
+        "selector": {"steps_per_round": 50,
+                     "net": {"hidden_sizes": (128, 128), "fourier_features": False}},
+        # mean |pixel difference| 4e-4 is one cube moved ~6.5 mm (1 cm gives >= 6.1e-4) or the tool ~8 mm
+        "exploration": {"sticky_prob": 0.0, "horizon_start": 10, "reach_pixel_threshold": 4e-4},
+        "queries": {"last_steps": 8},
+    },
     "bandu": {
         "budget_steps": 150_000,
         "eval_every_steps": 1_000,
