@@ -92,6 +92,7 @@ def train(cfg: TrainConfig) -> dict:
     env_steps = episodes = labels_used = 0
     frontier_distance = float("inf")  # closest any visited state got to the goal (oracle units)
     breadcrumb_ranks: list[float] = []  # how good each breadcrumb was by the oracle, since the last evaluation
+    reached: list[bool] = []  # whether each commanded breadcrumb was reached, since the last evaluation
     next_eval = cfg.eval_every_steps
     bar = tqdm(total=cfg.budget_steps, unit="step", dynamic_ncols=True, disable=not cfg.progress,
                desc=f"{cfg.env}/{cfg.method}/s{cfg.seed}", mininterval=1.0)
@@ -102,8 +103,10 @@ def train(cfg: TrainConfig) -> dict:
             "env_steps": env_steps, "episodes": episodes, "labels_used": labels_used,
             "frontier_distance": frontier_distance, "policy_version": learner.version,
             "selector_version": selector.version, "grad_samples": learner.samples_trained,
-            "breadcrumb_oracle_rank": round(float(np.mean(breadcrumb_ranks)), 4) if breadcrumb_ranks else None})
+            "breadcrumb_oracle_rank": round(float(np.mean(breadcrumb_ranks)), 4) if breadcrumb_ranks else None,
+            "breadcrumb_reached_fraction": round(float(np.mean(reached)), 4) if reached else None})
         breadcrumb_ranks.clear()
+        reached.clear()
         bar.set_postfix_str(report.progress_text())
         report.checkpoint({"learner": learner.state_dict(), "selector": selector.state_dict()})
         return stop
@@ -122,6 +125,8 @@ def train(cfg: TrainConfig) -> dict:
                 breadcrumb_ranks.append(oracle_rank(task.oracle_distance(candidates, goal), idx))
         traj = actor.run_episode(None if warmup else policy.act, breadcrumb, go_steps(cfg, episodes, info.horizon))
         traj.policy_version, traj.selector_version = learner.version, selector.version
+        if breadcrumb is not None:
+            reached.append(traj.reached_breadcrumb)
         episodes += 1
         env_steps += traj.env_steps
         bar.update(traj.env_steps)
