@@ -18,7 +18,8 @@ from fewhug.config import NetworkConfig, SelectorConfig
 from selector.model import GoalSelector
 from selector.service import VersionStore
 
-SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64"]
+# These tests check the plumbing, not learning: small networks and a low replay ratio keep them short.
+SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64", "--policy.replay-ratio", "20"]
 
 
 def alive(pid: int) -> bool:

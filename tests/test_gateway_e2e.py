@@ -39,7 +39,10 @@ def test_sigkill_under_load_loses_no_acknowledged_answer(tmp_path):
     result = gateway_load(annotators=8, seconds=8, out=tmp_path / "crash.json", kill_at=3.0, think=(0.05, 0.2),
                           work=tmp_path / "work")
     assert result["kill"] is not None  # the gateway really was killed and restarted mid-run
-    assert result["acked"] > 50
+    # no throughput target here (that is the benchmark's job: a loaded machine acks fewer): the kill cut
+    # every annotator's event stream, and answers were acknowledged
+    assert result["reconnects"] >= 8
+    assert result["acked"] >= 8
     assert result["lost"] == 0 and result["duplicated"] == 0
     assert result["stored_once"] == result["acked"]
     assert result["reached_selector_once"] == result["label_answers_acked"] and result["not_reached_selector"] == 0
