@@ -26,17 +26,20 @@ from collections.abc import Callable
 import gymnasium as gym
 import numpy as np
 
-from fewhug.config import ExplorationConfig
+from envs.base import GoalEnv
+from fewhug.config import ConfigError, ExplorationConfig
 from fewhug.types import Trajectory
 
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (obs[None], goal[None]) -> action[None]
 
 
 class RandomActions:
-    """Sticky uniform random actions: repeat the previous one with probability ``sticky_prob``."""
+    """Sticky random actions: repeat the previous one with probability ``sticky_prob``; otherwise a
+    uniform draw from ``space``, or ``draw(rng)`` when given (an env's ``explore_action``)."""
 
-    def __init__(self, space: gym.Space, sticky_prob: float, rng: np.random.Generator):
-        self.space, self.sticky_prob, self.rng = space, sticky_prob, rng
+    def __init__(self, space: gym.Space, sticky_prob: float, rng: np.random.Generator,
+                 draw: Callable[[np.random.Generator], np.ndarray] | None = None):
+        self.space, self.sticky_prob, self.rng, self.draw = space, sticky_prob, rng, draw
         self.last = None
 
     def reset(self) -> None:
@@ -44,7 +47,9 @@ class RandomActions:
 
     def __call__(self):
         if self.last is None or self.rng.random() >= self.sticky_prob:
-            if isinstance(self.space, gym.spaces.Discrete):
+            if self.draw is not None:
+                self.last = self.draw(self.rng)
+            elif isinstance(self.space, gym.spaces.Discrete):
                 self.last = int(self.rng.integers(self.space.n))
             else:
                 self.last = self.rng.uniform(self.space.low, self.space.high).astype(self.space.dtype)
@@ -116,7 +121,13 @@ class ExplorationActor:
         self.task = env.unwrapped
         self.cfg = cfg
         self.rng = rng
-        self.random_actions = RandomActions(env.action_space, cfg.sticky_prob, rng)
+        draw = None
+        if cfg.random_actions == "env":
+            if type(self.task).explore_action is GoalEnv.explore_action:
+                raise ConfigError(f"exploration.random_actions: env {type(self.task).__name__} has no explore_action; "
+                                  "use uniform")
+            draw = self.task.explore_action
+        self.random_actions = RandomActions(env.action_space, cfg.sticky_prob, rng, draw)
         self._next_seed: int | None = seed  # seed only the first reset; later resets continue the stream
 
     def reached(self, achieved: np.ndarray, target: np.ndarray) -> bool:

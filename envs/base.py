@@ -16,6 +16,8 @@ A goal lives in the ``achieved_goal`` space; breadcrumbs are visited achieved go
 Optional extras (2-D envs implement them; others may raise ``NotImplementedError``):
 
 * ``scripted_demo(rng)``: actions of one demonstration from the current state;
+* ``explore_action(rng)``: one random action for the exploration phase drawn the env's own way
+  (``exploration.random_actions env``; the suction envs aim random primitives at the objects);
 * ``heatmap_grid(n)`` / ``free_space_mask(points)``: a grid over the map for plots.
 """
 
@@ -110,6 +112,10 @@ class GoalEnv(gym.Env):
     def scripted_demo(self, rng: np.random.Generator) -> list[int]:
         """Actions of one scripted demonstration from the current state to the goal (optional)."""
         raise NotImplementedError(f"{type(self).__name__} has no scripted demonstrations")
+
+    def explore_action(self, rng: np.random.Generator):
+        """One random exploration action from the current state, drawn the env's own way (optional)."""
+        raise NotImplementedError(f"{type(self).__name__} has no explore_action: use exploration.random_actions uniform")
 
     def _demo_or_noise_free(self, attempt, noise: float, max_steps: int | None) -> list[int]:
         """The scripted demos' retry rule: ``attempt(eps, budget) -> (actions, succeeded)`` runs once

@@ -382,6 +382,29 @@ class SuctionEnv(GoalEnv):
         s[-1] = 0.0 if self._held is None else 1.0
         return np.round(s, 4) + 0.0  # + 0.0 turns -0.0 into 0.0
 
+    def explore_action(self, rng: np.random.Generator) -> np.ndarray:
+        """A random primitive aimed at the objects (``exploration.random_actions env``).
+
+        Uniform table points almost never touch an object (a pick must land within ~4 cm of one: ~4 %
+        per cube, and a place on another object within 2 cm: ~1 %), so uniform exploration after a
+        breadcrumb hardly ever stacks anything. Here, empty-handed: a pick at a random object, within
+        half its pick reach (it always succeeds while the object is in the workspace); holding: a place
+        on a random other object (within 1 cm of its centre) or, as often as on any one object, at a
+        uniform table point (a put-aside). Read from the simulation, as a robot's object detector would.
+        """
+        n = len(self.OBJECTS)
+        if self._held is None:
+            i = int(rng.integers(n))
+            xy = self._sim.pos(i)[:2] + rng.uniform(-0.5, 0.5, 2) * np.asarray(self.OBJECTS[i].reach)
+        else:
+            others = [i for i in range(n) if i != self._held]
+            k = int(rng.integers(len(others) + 1))
+            if k == len(others):
+                xy = rng.uniform(-self.workspace_half, self.workspace_half, 2)
+            else:
+                xy = self._sim.pos(others[k])[:2] + rng.uniform(-0.01, 0.01, 2)
+        return np.clip(self.xy_to_action(xy), -1.0, 1.0).astype(np.float32)
+
     # -- gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Reset to the (jittered) start. ``options`` may set ``goal`` and/or ``start`` for this and

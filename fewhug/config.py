@@ -132,6 +132,8 @@ class ExplorationConfig:
     """Random steps after the breadcrumb is reached or the go phase ends."""
     sticky_prob: float = 0.25
     """Probability that a random exploration step repeats the previous random action."""
+    random_actions: str = "uniform"
+    """Random steps drawn uniformly from the action space, or 'env': the env's explore_action (suction envs: at objects)."""
     cut_loops: bool = True
     """Cut detours from stored trajectories (loop erasure); off: cut only the steps that changed nothing."""
     horizon_start: int = 20
@@ -448,6 +450,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(e.stuck_steps >= 1, "exploration.stuck_steps", "must be >= 1")
     _check(e.explore_steps >= 0, "exploration.explore_steps", "must be >= 0")
     _check(0.0 <= e.sticky_prob <= 1.0, "exploration.sticky_prob", "must be in [0, 1]")
+    _check(e.random_actions in ("uniform", "env"), "exploration.random_actions", "must be uniform or env")
     _check(e.horizon_start >= 1, "exploration.horizon_start", "must be >= 1")
     _check(e.horizon_growth >= 0, "exploration.horizon_growth", "must be >= 0")
     _check(e.horizon_every >= 1, "exploration.horizon_every", "must be >= 1")

@@ -247,3 +247,54 @@ def test_env_checker_and_continuous_rollout():
     assert traj.env_steps == 10 and traj.actions.shape[1:] == (2,) and traj.actions.dtype == np.float32
     assert np.all(np.abs(traj.actions) <= 1.0)
     e.close()
+
+
+def test_explore_action_aims_random_primitives_at_the_cubes():
+    """exploration.random_actions env: every random pick takes a cube; a random place lands on another
+    cube (within 1 cm) or at a table point, about as often as on each cube; uniform actions rarely pick."""
+    e = envs.make("block_stacking")
+    t = e.unwrapped
+    rng = np.random.default_rng(0)
+    picks = on_cube = aside = 0
+    for ep in range(40):
+        e.reset(seed=ep)
+        for _ in range(10):
+            holding, before = t._held, e.unwrapped._achieved()
+            a = t.explore_action(rng)
+            assert e.action_space.contains(a)
+            obs, *_, info = e.step(a)
+            s = obs["observation"].astype(np.float64)
+            if holding is None:
+                picks += 1
+                assert info["holding"]  # never a miss
+            else:
+                xy = t.action_to_xy(a)
+                others = [cube(before, i) for i in range(3) if i != holding]
+                if any(np.all(np.abs(c[:2] - xy) <= 0.01 + 1e-6) for c in others):
+                    on_cube += 1
+                    assert cube(s, holding)[2] > CUBE_HALF + 0.02  # it rests on that cube, not on the table
+                else:
+                    aside += 1
+    assert picks >= 150 and on_cube > 0 and aside > 0
+    assert 1.2 < on_cube / aside < 2.8  # two other cubes, each as likely as a table point
+    misses = 0
+    e.action_space.seed(0)
+    for ep in range(20):
+        e.reset(seed=ep)
+        misses += not e.step(e.action_space.sample())[-1]["holding"]
+    assert misses >= 15
+    e.close()
+
+
+def test_random_actions_env_needs_an_env_that_draws_them():
+    import re
+
+    from actors.rollout import ExplorationActor
+    from fewhug.config import ConfigError, ExplorationConfig
+
+    with pytest.raises(ConfigError, match=re.escape("exploration.random_actions")):
+        ExplorationActor(envs.make("four_rooms"), ExplorationConfig(random_actions="env"), np.random.default_rng(0))
+    actor = ExplorationActor(envs.make("block_stacking"), ExplorationConfig(random_actions="env", sticky_prob=0.0),
+                             np.random.default_rng(0))
+    traj = actor.run_episode(None, None, 10)  # warm-up episode: random actions only
+    assert traj.env_steps == 10 and traj.observations[:, 2:11].std(axis=0).max() > 0.01  # cubes moved
