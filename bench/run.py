@@ -145,7 +145,8 @@ def markdown(suite: str, rows: list[dict], machine: dict, target: float) -> str:
         per_seed = ", ".join(fmt(r["env_steps_to_target"]) for r in a["runs"])
         labels = ", ".join(fmt(r["labels_to_target"]) for r in a["runs"])
         stages = "-" if a.get("median_final_subtask_fraction") is None else f"{a['median_final_subtask_fraction']:.2f}"
-        dist = "n/a" if a["final_distance_mean"] is None else f"{a['final_distance_mean']:.3f} ± {a['final_distance_std']:.3f}"
+        dist = ("n/a" if a["final_distance_mean"] is None
+                else f"{a['final_distance_mean']:.3f} ± {a['final_distance_std']:.3f}")
         lines.append(f"| {a['env']} | {a['name']} | {a['reached']}/{len(a['runs'])} | "
                      f"{fmt(a['median_env_steps_to_target'])} | {per_seed} | {fmt(a['median_labels_to_target'])} | "
                      f"{labels} | {a['median_final_success']:.2f} | {stages} | {dist} | "

@@ -115,7 +115,8 @@ class GoalEnv(gym.Env):
 
     def explore_action(self, rng: np.random.Generator):
         """One random exploration action from the current state, drawn the env's own way (optional)."""
-        raise NotImplementedError(f"{type(self).__name__} has no explore_action: use exploration.random_actions uniform")
+        raise NotImplementedError(f"{type(self).__name__} has no explore_action "
+                                  "(use exploration.random_actions uniform)")
 
     def _demo_or_noise_free(self, attempt, noise: float, max_steps: int | None) -> list[int]:
         """The scripted demos' retry rule: ``attempt(eps, budget) -> (actions, succeeded)`` runs once

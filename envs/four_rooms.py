@@ -12,8 +12,8 @@ Layout (y up)::
 
 Walls are 0.02 thick (half-thickness ``WALL_HALF``), doors are ``2 * DOOR_HALF`` = 0.16 wide.
 Actions: see :mod:`envs.planar` (9 moves of 0.05 per axis, index 4 = no-op). T = 70,
-success: L2 < 0.05 and in the goal's room (or a door gap of it). The oracle is the geodesic through the door centres (about 1.52 from the
-start to the goal).
+success: L2 < 0.05 and in the goal's room (or a door gap of it). The oracle is the geodesic through
+the door centres (about 1.52 from the start to the goal).
 """
 
 from __future__ import annotations

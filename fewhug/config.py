@@ -133,7 +133,7 @@ class ExplorationConfig:
     sticky_prob: float = 0.25
     """Probability that a random exploration step repeats the previous random action."""
     random_actions: str = "uniform"
-    """Random steps drawn uniformly from the action space, or 'env': the env's explore_action (suction envs: at objects)."""
+    """Random steps: 'uniform' over the action space, or 'env': the env's explore_action (suction envs: at objects)."""
     cut_loops: bool = True
     """Cut detours from stored trajectories (loop erasure); off: cut only the steps that changed nothing."""
     horizon_start: int = 20

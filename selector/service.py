@@ -205,7 +205,8 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
                 last_census = time.monotonic()
             frozen = cfg.selector.freeze_after_labels is not None and labels_used >= cfg.selector.freeze_after_labels
             # Ask questions every N episodes (fewhug only: the other methods use no labels).
-            if cfg.method == "fewhug" and not frozen and episodes["n"] - episodes["asked_at"] >= cfg.queries.every_episodes:
+            due = episodes["n"] - episodes["asked_at"] >= cfg.queries.every_episodes
+            if cfg.method == "fewhug" and not frozen and due:
                 episodes["asked_at"] = episodes["n"]
                 _, serving_net = versions.serving()
                 focus = SelectorSampler(lambda s, g: net_distance(serving_net, s, g), cfg.selector.temperature)

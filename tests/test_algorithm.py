@@ -138,7 +138,8 @@ class Corridor(gym.Env):
         return self._obs(), 0.0, False, False, {}
 
     def _obs(self):
-        return {"observation": self.x.copy(), "achieved_goal": self.x.copy(), "desired_goal": np.array([0.9], np.float32)}
+        x = self.x
+        return {"observation": x.copy(), "achieved_goal": x.copy(), "desired_goal": np.array([0.9], np.float32)}
 
     def is_success(self, achieved, goal):
         return np.abs(np.asarray(achieved) - goal)[..., 0] < 0.05
@@ -148,7 +149,10 @@ def test_stuck_detection_ends_the_go_phase_and_cuts_unchanged_steps():
     env = Corridor()
     cfg = ExplorationConfig(stuck_steps=3, explore_steps=4, sticky_prob=1.0)
     actor = ExplorationActor(env, cfg, np.random.default_rng(0))
-    always_right = lambda obs, goal: np.array([2])
+
+    def always_right(obs, goal):
+        return np.array([2])
+
     traj = actor.run_episode(always_right, np.array([0.9], np.float32), go_steps=50)
     # 0.1 -> 0.4 in 3 moves, then 3 blocked steps trigger "stuck", then 4 exploration steps
     assert traj.env_steps == 3 + 3 + 4

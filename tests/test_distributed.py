@@ -19,7 +19,8 @@ from selector.model import GoalSelector
 from selector.service import VersionStore
 
 # These tests check the plumbing, not learning: small networks and a low replay ratio keep them short.
-SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64", "--policy.replay-ratio", "20"]
+SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64",
+         "--policy.replay-ratio", "20"]
 
 
 def alive(pid: int) -> bool:

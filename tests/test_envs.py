@@ -147,7 +147,10 @@ def test_maze_layout_is_fixed_and_perfect():
 
 def test_maze_bfs_hand_checked():
     env = Maze()
-    c = lambda i, j: (i + 0.5, j + 0.5)
+
+    def c(i, j):
+        return (i + 0.5, j + 0.5)
+
     # (0,0) and (0,1) share a wall; the way round is 9 cells
     assert int(env.cell_hops(c(0, 0), c(0, 1))) == 9
     assert float(env.oracle_distance(c(0, 0), c(0, 1))) > 5.0
@@ -168,10 +171,10 @@ def test_maze_oracle_continuous_along_path_and_batched():
     env = Maze()
     # at every edge midpoint the two cells agree
     for (i, j), nbrs in ADJ.items():
-        for (k, l) in nbrs:
-            m = np.array([(i + k + 1) / 2, (j + l + 1) / 2])
+        for (k, kj) in nbrs:
+            m = np.array([(i + k + 1) / 2, (j + kj + 1) / 2])
             inside_a = m + 1e-9 * (np.array([i + 0.5, j + 0.5]) - m)
-            inside_b = m + 1e-9 * (np.array([k + 0.5, l + 0.5]) - m)
+            inside_b = m + 1e-9 * (np.array([k + 0.5, kj + 0.5]) - m)
             assert float(env.oracle_distance(inside_a, env.goal)) == pytest.approx(
                 float(env.oracle_distance(inside_b, env.goal)), abs=1e-6)
     pts = np.random.default_rng(3).uniform(0, 10, size=(4, 25, 2))

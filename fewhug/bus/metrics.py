@@ -28,7 +28,8 @@ SELECTOR_VERSION = Gauge("fewhug_selector_version", "Selector version in use")
 LABELS_RECEIVED = Counter("fewhug_labels_received_total", "Label answers received", ["labeller"])
 LABELS_USED = Gauge("fewhug_labels_used", "Answered comparisons in the selector's buffer (don't know included)")
 BREADCRUMB_LATENCY = Histogram("fewhug_breadcrumb_latency_seconds", "Breadcrumb request round trip",
-                               buckets=(1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5, 1.0))
+                               buckets=(1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5,
+                                        1.0))
 BREADCRUMB_FALLBACKS = Counter("fewhug_breadcrumb_fallbacks_total", "Breadcrumb requests that fell back", ["why"])
 GATEWAY_REQUESTS = Counter("fewhug_gateway_requests_total", "Gateway HTTP requests", ["route", "status"])
 GATEWAY_LATENCY = Histogram("fewhug_gateway_request_seconds", "Gateway HTTP request handling time", ["route"],
