@@ -358,9 +358,12 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         # positions are metres, |x|, |y| <= 0.24, z in [0, 0.2]; the holding bit becomes 4
         "policy": {"net": {"input_range": (-0.25, 0.25)}},
         "selector": {"net": {"input_range": (-0.25, 0.25)}},
-        # T = 10 primitives: the go phase is the whole episode unless the breadcrumb is reached;
-        # a sticky random primitive would put a picked cube straight back
-        "exploration": {"sticky_prob": 0.0, "horizon_start": 10},
+        # T = 10 primitives, 6 solve it: the go phase is capped at 7 so that every episode ends with at
+        # least 3 random primitives aimed at the cubes (uniform table points almost never touch one; the
+        # go phase rarely reaches its breadcrumb exactly); a sticky random primitive would put a picked
+        # cube straight back. Measured (seed 2, oracle): 0.9 at 6k env steps, against never in 30k with
+        # uniform random primitives and a go phase of the whole episode (bench/results/README.md)
+        "exploration": {"sticky_prob": 0.0, "horizon_start": 7, "horizon_growth": 0, "random_actions": "env"},
         "queries": {"last_steps": 8},  # paper Table B.1: label from the last 8 steps
     },
     # block stacking seen through 64x64 synthetic views (envs/block_stacking.py): as four_rooms_image, a
@@ -375,7 +378,8 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "selector": {"steps_per_round": 50,
                      "net": {"hidden_sizes": (128, 128), "fourier_features": False}},
         # mean |pixel difference| 4e-4 is one cube moved ~6.5 mm (1 cm gives >= 6.1e-4) or the tool ~8 mm
-        "exploration": {"sticky_prob": 0.0, "horizon_start": 10, "reach_pixel_threshold": 4e-4},
+        "exploration": {"sticky_prob": 0.0, "horizon_start": 7, "horizon_growth": 0, "random_actions": "env",
+                        "reach_pixel_threshold": 4e-4},
         "queries": {"last_steps": 8},
     },
     "bandu": {
