@@ -28,13 +28,16 @@ def collect(results: Path) -> dict[tuple[str, str], dict]:
     """(env, row name) -> the aggregated row with the most seeds (ties: the first file by name).
 
     Files whose command passed ``--extra`` flags to every run (a variant, e.g. another temperature)
-    are not the method's default configuration and are skipped.
+    are not the method's default configuration and are skipped, and so are files marked
+    ``superseded_by`` (runs of an env preset that has changed since; kept for their history).
     """
     cells: dict[tuple[str, str], dict] = {}
     for path in sorted(results.glob("*.json")):
         data = json.loads(path.read_text())
         if not isinstance(data, dict) or "rows" not in data or "--extra" in data.get("command", ""):
             continue  # not a bench.run result (gateway benchmarks, ...), or a variant
+        if data.get("superseded_by"):
+            continue
         for row in data["rows"]:
             if row.get("final_distance_mean") is None or row["name"] not in PAPER_ROWS:
                 continue

@@ -24,3 +24,12 @@ def test_most_seeds_wins_variants_and_other_benchmarks_are_skipped(tmp_path):
     assert set(cells) == {("maze", "fewhug")}
     assert cells[("maze", "fewhug")]["final_distance_mean"] == 2.0 and cells[("maze", "fewhug")]["source"] == "b.json"
     assert "| maze | 2.000 ± 0.100 | 5 | b.json |" in table(cells)
+
+
+def test_superseded_results_are_skipped(tmp_path):
+    result(tmp_path / "a.json", "python -m bench.run", [row("block_stacking", "oracle", [0, 1, 2], 0.1)])
+    old = {"suite": "main", "command": "python -m bench.run", "superseded_by": "a.json (the preset changed)",
+           "rows": [row("block_stacking", "oracle", [0, 1, 2, 3], 2.0), row("block_stacking", "fewhug", [0], 3.0)]}
+    (tmp_path / "a_old.json").write_text(json.dumps(old))
+    cells = collect(tmp_path)
+    assert set(cells) == {("block_stacking", "oracle")} and cells[("block_stacking", "oracle")]["source"] == "a.json"
