@@ -88,6 +88,8 @@ class PolicyConfig:
     """Relabelled gradient samples per collected env step (paper's code: ~150 for four rooms)."""
     buffer_trajectories: int = 5000
     """Replay buffer capacity in trajectories (oldest dropped first)."""
+    action_bins: int = 0
+    """Box actions: 0 = tanh-Gaussian head; N > 0 = categorical over an N^d grid of cells (d <= 2; multimodal)."""
 
 
 @dataclass
@@ -427,6 +429,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(0.0 < cfg.target_success <= 1.0, "target_success", "must be in (0, 1]")
     _check(cfg.eval_every_steps > 0, "eval_every_steps", "must be > 0")
     _check(cfg.eval_episodes >= 1, "eval_episodes", "must be >= 1")
+    _check(0 <= cfg.policy.action_bins <= 100, "policy.action_bins", "must be in [0, 100] (0: the Gaussian head)")
     _check(cfg.device in ("auto", "cpu", "cuda") or cfg.device.startswith("cuda:"), "device",
            "must be auto, cpu, cuda or cuda:N")
     for prefix, net in (("policy.net", cfg.policy.net), ("selector.net", cfg.selector.net)):

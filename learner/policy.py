@@ -18,15 +18,20 @@ class GoalConditionedPolicy(nn.Module):
     """Maps (observation, goal) to an action distribution.
 
     Discrete action spaces get a categorical head; Box spaces a tanh-squashed
-    Gaussian rescaled to the space's bounds. ``obs_dim`` / ``goal_dim`` are ints for vectors or
+    Gaussian rescaled to the space's bounds, or with ``action_bins`` = N > 0 a categorical over the
+    N^d cells of a grid over the box (``policy.action_bins``): a Gaussian fitted to two modes (pick
+    this cube or that one) puts its mean between them, where there is nothing; the argmax of a
+    categorical picks one. Log-probabilities are of the cell an action falls in; sampled actions are
+    uniform within their cell, greedy ones its centre. ``obs_dim`` / ``goal_dim`` are ints for vectors or
     (H, W, C) shapes for images: images go through one conv encoder (``fewhug.nets.ConvEncoder``,
     shared by observation and goal) and the trunk sees the two feature vectors.
     """
 
     def __init__(self, obs_dim: int | tuple[int, ...], goal_dim: int | tuple[int, ...], action_space: gym.Space,
-                 cfg: NetworkConfig):
+                 cfg: NetworkConfig, action_bins: int = 0):
         super().__init__()
         self.discrete = isinstance(action_space, gym.spaces.Discrete)
+        self.bins = 0 if self.discrete else int(action_bins)
         obs_shape, goal_shape = input_shape(obs_dim), input_shape(goal_dim)
         self.encoder = make_encoder(obs_shape, cfg)
         if self.encoder is not None:
@@ -39,7 +44,9 @@ class GoalConditionedPolicy(nn.Module):
             self.head = nn.Linear(width, int(action_space.n))
         else:
             dim = int(np.prod(action_space.shape))
-            self.head = nn.Linear(width, 2 * dim)
+            if self.bins and dim > 2:
+                raise ValueError(f"policy.action_bins: a grid head needs at most 2 action dimensions, got {dim}")
+            self.head = nn.Linear(width, self.bins ** dim if self.bins else 2 * dim)
             self.register_buffer("low", torch.as_tensor(action_space.low, dtype=torch.float32))
             self.register_buffer("high", torch.as_tensor(action_space.high, dtype=torch.float32))
 
@@ -56,6 +63,22 @@ class GoalConditionedPolicy(nn.Module):
     def _to_env(self, u: torch.Tensor) -> torch.Tensor:
         return self.low + (torch.tanh(u) + 1.0) * 0.5 * (self.high - self.low)
 
+    # -- grid head helpers -------------------------------------------------------------
+    def _cell(self, a: torch.Tensor) -> torch.Tensor:
+        """Flat index of the grid cell each action (batch, d) falls in."""
+        per_dim = ((a - self.low) / (self.high - self.low) * self.bins).long().clamp(0, self.bins - 1)
+        flat = torch.zeros(per_dim.shape[:-1], dtype=torch.long, device=a.device)
+        for i in range(per_dim.shape[-1]):
+            flat = flat * self.bins + per_dim[..., i]
+        return flat
+
+    def _cell_action(self, flat: torch.Tensor, jitter: bool) -> torch.Tensor:
+        """Actions in cells ``flat``: the centres, or uniform within each cell when ``jitter``."""
+        d = self.low.shape[0]
+        idx = torch.stack([(flat // self.bins ** (d - 1 - i)) % self.bins for i in range(d)], dim=-1).float()
+        frac = torch.rand_like(idx) if jitter else torch.full_like(idx, 0.5)
+        return self.low + (idx + frac) / self.bins * (self.high - self.low)
+
     def _from_env(self, a: torch.Tensor) -> torch.Tensor:
         y = 2.0 * (a - self.low) / (self.high - self.low) - 1.0
         return torch.atanh(y.clamp(-0.999, 0.999))
@@ -66,6 +89,8 @@ class GoalConditionedPolicy(nn.Module):
         out = self(obs, goal)
         if self.discrete:
             return Categorical(logits=out).log_prob(action.long())
+        if self.bins:
+            return Categorical(logits=out).log_prob(self._cell(action))
         u = self._from_env(action)
         # Change of variables for the tanh squash (constant rescale terms dropped).
         return (self._gaussian(out).log_prob(u) - 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))).sum(-1)
@@ -78,6 +103,9 @@ class GoalConditionedPolicy(nn.Module):
         if self.discrete:
             a = out.argmax(-1) if greedy else Categorical(logits=out).sample()
             return a.cpu().numpy()
+        if self.bins:
+            cell = out.argmax(-1) if greedy else Categorical(logits=out).sample()
+            return self._cell_action(cell, jitter=not greedy).cpu().numpy()
         dist = self._gaussian(out)
         u = dist.mean if greedy else dist.sample()
         return self._to_env(u).cpu().numpy()
