@@ -312,6 +312,20 @@ class TrainConfig:
     """Label gateway (web page for people; used by ``fewhug run`` and ``fewhug gateway``)."""
 
 
+# Block stacking's schedule, shared by its state and image presets.
+# The staged distance (A.2) needs many comparisons and a sharp choice: breadcrumb softmax at T = 0.3 (as the
+# maze), 50 selector steps after each round of 4 pairs every 5 episodes of 10 steps. At the global defaults
+# (T = 1, every 20 episodes) the breadcrumbs ranked 0.26-0.33 by the oracle (0.5 = chance) and the frontier
+# was one cube at 7k env steps (bench/results/README.md).
+_STACKING_SELECTOR = {"temperature": 0.3, "steps_per_round": 50}
+_STACKING_QUERIES = {"last_steps": 8, "every_episodes": 5}  # paper Table B.1: label from the last 8 steps
+# T = 10 primitives, 6 solve it: the go phase is capped at 7 so that every episode ends with at least 3
+# random primitives aimed at the cubes (uniform table points almost never touch one; the go phase rarely
+# reaches its breadcrumb exactly); a sticky random primitive would put a picked cube straight back.
+# Measured (seed 2, oracle): 0.9 at 6k env steps, against never in 30k with uniform random primitives and a
+# go phase of the whole episode (bench/results/README.md).
+_STACKING_EXPLORATION = {"sticky_prob": 0.0, "horizon_start": 7, "horizon_growth": 0, "random_actions": "env"}
+
 # Env-specific defaults (paper Table B.1 and the reference code's schedule).
 ENV_PRESETS: dict[str, dict[str, Any]] = {
     "four_rooms": {},
@@ -359,18 +373,9 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "eval_every_steps": 1_000,
         # positions are metres, |x|, |y| <= 0.24, z in [0, 0.2]; the holding bit becomes 4
         "policy": {"net": {"input_range": (-0.25, 0.25)}},
-        # the staged distance (A.2) needs many comparisons and a sharp choice: breadcrumb softmax at T = 0.3
-        # (as the maze), 50 selector steps after each round of 4 pairs every 5 episodes of 10 steps (below).
-        # At the global defaults (T = 1, every 20 episodes) the breadcrumbs ranked 0.26-0.33 by the oracle
-        # (0.5 = chance) and the frontier was one cube at 7k env steps (bench/results/README.md)
-        "selector": {"temperature": 0.3, "steps_per_round": 50, "net": {"input_range": (-0.25, 0.25)}},
-        # T = 10 primitives, 6 solve it: the go phase is capped at 7 so that every episode ends with at
-        # least 3 random primitives aimed at the cubes (uniform table points almost never touch one; the
-        # go phase rarely reaches its breadcrumb exactly); a sticky random primitive would put a picked
-        # cube straight back. Measured (seed 2, oracle): 0.9 at 6k env steps, against never in 30k with
-        # uniform random primitives and a go phase of the whole episode (bench/results/README.md)
-        "exploration": {"sticky_prob": 0.0, "horizon_start": 7, "horizon_growth": 0, "random_actions": "env"},
-        "queries": {"last_steps": 8, "every_episodes": 5},  # paper Table B.1: label from the last 8 steps
+        "selector": {**_STACKING_SELECTOR, "net": {"input_range": (-0.25, 0.25)}},
+        "exploration": _STACKING_EXPLORATION,
+        "queries": _STACKING_QUERIES,
     },
     # block stacking seen through 64x64 synthetic views (envs/block_stacking.py): as four_rooms_image, a
     # conv encoder in both networks, no Fourier layer and a CPU-sized replay ratio (no input_range: the
@@ -382,12 +387,10 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         # ~11 images of 12 KB per trajectory: 4000 trajectories are ~0.5 GB of pixels
         "policy": {"replay_ratio": 40.0, "buffer_trajectories": 4000,
                    "net": {"hidden_sizes": (256, 256), "fourier_features": False}},
-        "selector": {"steps_per_round": 50, "temperature": 0.3,
-                     "net": {"hidden_sizes": (128, 128), "fourier_features": False}},
+        "selector": {**_STACKING_SELECTOR, "net": {"hidden_sizes": (128, 128), "fourier_features": False}},
         # mean |pixel difference| 4e-4 is one cube moved ~6.5 mm (1 cm gives >= 6.1e-4) or the tool ~8 mm
-        "exploration": {"sticky_prob": 0.0, "horizon_start": 7, "horizon_growth": 0, "random_actions": "env",
-                        "reach_pixel_threshold": 4e-4},
-        "queries": {"last_steps": 8, "every_episodes": 5},
+        "exploration": {**_STACKING_EXPLORATION, "reach_pixel_threshold": 4e-4},
+        "queries": _STACKING_QUERIES,
     },
     "bandu": {
         "budget_steps": 150_000,

@@ -259,7 +259,7 @@ def test_explore_action_aims_random_primitives_at_the_cubes():
     for ep in range(40):
         e.reset(seed=ep)
         for _ in range(10):
-            holding, before = t._held, e.unwrapped._achieved()
+            holding, before = t._held, t._achieved()
             a = t.explore_action(rng)
             assert e.action_space.contains(a)
             obs, *_, info = e.step(a)
