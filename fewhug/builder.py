@@ -73,7 +73,7 @@ def env_info(env: gym.Env, seed: int) -> EnvInfo:
 
 def make_policy(cfg: TrainConfig, info: EnvInfo, device: torch.device | str = "cpu") -> GoalConditionedPolicy:
     return GoalConditionedPolicy(info.net_obs, info.net_goal, info.action_space, cfg.policy.net,
-                                 cfg.policy.action_bins).to(device)
+                                 cfg.policy.action_bins, cfg.policy.mixture_components).to(device)
 
 
 def make_sampler(cfg: TrainConfig, distance_fn, task):

@@ -90,6 +90,8 @@ class PolicyConfig:
     """Replay buffer capacity in trajectories (oldest dropped first)."""
     action_bins: int = 0
     """Box actions: 0 = tanh-Gaussian head; N > 0 = categorical over an N^d grid of cells (d <= 2; multimodal)."""
+    mixture_components: int = 1
+    """Box actions: K > 1 = a mixture of K tanh-Gaussians (multimodal; greedy = mean of the likeliest)."""
 
 
 @dataclass
@@ -432,6 +434,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(0.0 < cfg.target_success <= 1.0, "target_success", "must be in (0, 1]")
     _check(cfg.eval_every_steps > 0, "eval_every_steps", "must be > 0")
     _check(cfg.eval_episodes >= 1, "eval_episodes", "must be >= 1")
+    _check(1 <= cfg.policy.mixture_components <= 32, "policy.mixture_components", "must be in [1, 32]")
+    _check(cfg.policy.mixture_components == 1 or cfg.policy.action_bins == 0, "policy.mixture_components",
+           "a mixture and a grid head (policy.action_bins) exclude each other")
     _check(0 <= cfg.policy.action_bins <= 100, "policy.action_bins", "must be in [0, 100] (0: the Gaussian head)")
     _check(cfg.device in ("auto", "cpu", "cuda") or cfg.device.startswith("cuda:"), "device",
            "must be auto, cpu, cuda or cuda:N")

@@ -87,7 +87,7 @@ def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
         torch.save({"selector": selector.state_dict()}, out / "replayed_selector.pt")
     if what in ("policy", "both") and trajs:
         policy = GoalConditionedPolicy(obs["observation"].shape[-1], goal_dim, env.action_space, cfg.policy.net,
-                                       cfg.policy.action_bins)
+                                       cfg.policy.action_bins, cfg.policy.mixture_components)
         learner = GCSLLearner(policy, cfg.policy, seed=cfg.seed)
         buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
         for m in trajs:

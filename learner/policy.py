@@ -28,10 +28,13 @@ class GoalConditionedPolicy(nn.Module):
     """
 
     def __init__(self, obs_dim: int | tuple[int, ...], goal_dim: int | tuple[int, ...], action_space: gym.Space,
-                 cfg: NetworkConfig, action_bins: int = 0):
+                 cfg: NetworkConfig, action_bins: int = 0, mixture_components: int = 1):
         super().__init__()
         self.discrete = isinstance(action_space, gym.spaces.Discrete)
         self.bins = 0 if self.discrete else int(action_bins)
+        self.components = 1 if self.discrete or self.bins else int(mixture_components)
+        if self.components < 1:
+            raise ValueError(f"policy.mixture_components must be >= 1, got {mixture_components}")
         obs_shape, goal_shape = input_shape(obs_dim), input_shape(goal_dim)
         self.encoder = make_encoder(obs_shape, cfg)
         if self.encoder is not None:
@@ -46,7 +49,12 @@ class GoalConditionedPolicy(nn.Module):
             dim = int(np.prod(action_space.shape))
             if self.bins and dim > 2:
                 raise ValueError(f"policy.action_bins: a grid head needs at most 2 action dimensions, got {dim}")
-            self.head = nn.Linear(width, self.bins ** dim if self.bins else 2 * dim)
+            if self.bins:
+                self.head = nn.Linear(width, self.bins ** dim)
+            elif self.components > 1:  # per component: a weight logit, a mean and a log-std per dimension
+                self.head = nn.Linear(width, self.components * (1 + 2 * dim))
+            else:
+                self.head = nn.Linear(width, 2 * dim)
             self.register_buffer("low", torch.as_tensor(action_space.low, dtype=torch.float32))
             self.register_buffer("high", torch.as_tensor(action_space.high, dtype=torch.float32))
 
@@ -59,6 +67,13 @@ class GoalConditionedPolicy(nn.Module):
     def _gaussian(self, out: torch.Tensor) -> Normal:
         mean, log_std = out.chunk(2, dim=-1)
         return Normal(mean, log_std.clamp(-5.0, 2.0).exp())
+
+    def _mixture(self, out: torch.Tensor) -> tuple[torch.Tensor, Normal]:
+        """Component log-weights (batch, K) and the K Gaussians (batch, K, d) of a mixture head."""
+        k = self.components
+        logits, rest = out[..., :k], out[..., k:]
+        mean, log_std = rest.reshape(*rest.shape[:-1], k, -1).chunk(2, dim=-1)
+        return torch.log_softmax(logits, -1), Normal(mean, log_std.clamp(-5.0, 2.0).exp())
 
     def _to_env(self, u: torch.Tensor) -> torch.Tensor:
         return self.low + (torch.tanh(u) + 1.0) * 0.5 * (self.high - self.low)
@@ -93,7 +108,11 @@ class GoalConditionedPolicy(nn.Module):
             return Categorical(logits=out).log_prob(self._cell(action))
         u = self._from_env(action)
         # Change of variables for the tanh squash (constant rescale terms dropped).
-        return (self._gaussian(out).log_prob(u) - 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))).sum(-1)
+        squash = 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u)).sum(-1)
+        if self.components > 1:
+            log_w, comp = self._mixture(out)
+            return torch.logsumexp(log_w + comp.log_prob(u.unsqueeze(-2)).sum(-1), -1) - squash
+        return self._gaussian(out).log_prob(u).sum(-1) - squash
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, goal: np.ndarray, greedy: bool = False) -> np.ndarray:
@@ -106,6 +125,13 @@ class GoalConditionedPolicy(nn.Module):
         if self.bins:
             cell = out.argmax(-1) if greedy else Categorical(logits=out).sample()
             return self._cell_action(cell, jitter=not greedy).cpu().numpy()
+        if self.components > 1:
+            log_w, comp = self._mixture(out)
+            # greedy: the mean of the most likely component (not the mixture's mean, which may lie between modes)
+            k = log_w.argmax(-1) if greedy else Categorical(logits=log_w).sample()
+            pick = k[..., None, None].expand(*k.shape, 1, comp.mean.shape[-1])
+            u = (comp.mean if greedy else comp.sample()).gather(-2, pick).squeeze(-2)
+            return self._to_env(u).cpu().numpy()
         dist = self._gaussian(out)
         u = dist.mean if greedy else dist.sample()
         return self._to_env(u).cpu().numpy()

@@ -270,35 +270,40 @@ def test_policy_heads():
     assert torch.isfinite(lp).all()
 
 
-def test_grid_head_picks_one_mode_where_the_gaussian_averages_them():
+def test_grid_and_mixture_heads_pick_one_mode_where_the_gaussian_averages_them():
     """Two equally likely targets for one input (pick this cube or that one): the Gaussian's mean lands
-    between them, the grid head's argmax on one of them (within a cell)."""
+    between them, the grid head's argmax on one of them (within a cell), the mixture's likeliest
+    component's mean on one of them."""
     torch.manual_seed(0)
     box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
     modes = torch.tensor([[-0.6, -0.5], [0.6, 0.5]])
     obs, goal = torch.zeros(200, 2), torch.zeros(200, 2)
     actions = modes[torch.arange(200) % 2]
-    greedy = {}
-    for bins in (0, 20):
-        pol = GoalConditionedPolicy(2, 2, box, NetworkConfig(hidden_sizes=(32,)), action_bins=bins)
+    greedy, sampled, pols = {}, {}, {}
+    for head, kwargs in {"gaussian": {}, "grid": {"action_bins": 20}, "mixture": {"mixture_components": 3}}.items():
+        pol = GoalConditionedPolicy(2, 2, box, NetworkConfig(hidden_sizes=(32,)), **kwargs)
         opt = torch.optim.Adam(pol.parameters(), lr=1e-2)
         for _ in range(300):
             loss = -pol.log_prob(obs, goal, actions).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
-        greedy[bins] = pol.act(np.zeros((1, 2)), np.zeros((1, 2)), greedy=True)[0]
-        sampled = pol.act(np.zeros((400, 2)), np.zeros((400, 2)))
-        assert box.contains(greedy[bins]) and all(box.contains(a) for a in sampled)
-    assert np.abs(greedy[0]).max() < 0.3  # the Gaussian: between the modes, near neither
-    assert min(np.abs(greedy[20] - m.numpy()).max() for m in modes) <= 0.05 + 1e-6  # a cell is 0.1 wide
-    # sampled grid actions come from both modes, each within its cell
-    near = [np.abs(sampled - m.numpy()).max(axis=1) <= 0.1 for m in modes]
-    assert near[0].mean() > 0.3 and near[1].mean() > 0.3
+        greedy[head] = pol.act(np.zeros((1, 2)), np.zeros((1, 2)), greedy=True)[0]
+        sampled[head] = pol.act(np.zeros((400, 2)), np.zeros((400, 2)))
+        pols[head] = pol
+        assert box.contains(greedy[head]) and all(box.contains(a) for a in sampled[head])
+    assert np.abs(greedy["gaussian"]).max() < 0.3  # the Gaussian: between the modes, near neither
+    assert min(np.abs(greedy["grid"] - m.numpy()).max() for m in modes) <= 0.05 + 1e-6  # a cell is 0.1 wide
+    assert min(np.abs(greedy["mixture"] - m.numpy()).max() for m in modes) <= 0.05  # the modes are 1.2 apart
+    # sampled grid actions come from both modes, each within its cell; mixture samples from both, near each
+    for head, tol in (("grid", 0.1), ("mixture", 0.1)):
+        near = [np.abs(sampled[head] - m.numpy()).max(axis=1) <= tol for m in modes]
+        assert near[0].mean() > 0.3 and near[1].mean() > 0.3, head
     # cells round trip: every cell centre falls back in its own cell
     cells = torch.arange(400)
-    assert torch.equal(pol._cell(pol._cell_action(cells, jitter=False)), cells)
-    assert torch.equal(pol._cell(pol._cell_action(cells, jitter=True)), cells)
+    grid = pols["grid"]
+    assert torch.equal(grid._cell(grid._cell_action(cells, jitter=False)), cells)
+    assert torch.equal(grid._cell(grid._cell_action(cells, jitter=True)), cells)
 
 
 def test_grid_head_refuses_more_than_two_dimensions():
