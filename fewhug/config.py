@@ -326,6 +326,10 @@ _STACKING_QUERIES = {"last_steps": 8, "every_episodes": 5}  # paper Table B.1: l
 # reaches its breadcrumb exactly); a sticky random primitive would put a picked cube straight back.
 # Measured (seed 2, oracle): 0.9 at 6k env steps, against never in 30k with uniform random primitives and a
 # go phase of the whole episode (bench/results/README.md).
+# Greedy Gaussian actions averaged two modes ("pick green next" or "pick blue next"): a point between two
+# cubes, where there is nothing. A mixture's likeliest component picks one (gcsl seed 1: 0.9 at 2k env steps
+# with 5 components, never in 30k with one Gaussian; bench/results/README.md).
+_STACKING_POLICY = {"mixture_components": 5}
 _STACKING_EXPLORATION = {"sticky_prob": 0.0, "horizon_start": 7, "horizon_growth": 0, "random_actions": "env"}
 
 # Env-specific defaults (paper Table B.1 and the reference code's schedule).
@@ -374,7 +378,7 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "budget_steps": 100_000,
         "eval_every_steps": 1_000,
         # positions are metres, |x|, |y| <= 0.24, z in [0, 0.2]; the holding bit becomes 4
-        "policy": {"net": {"input_range": (-0.25, 0.25)}},
+        "policy": {**_STACKING_POLICY, "net": {"input_range": (-0.25, 0.25)}},
         "selector": {**_STACKING_SELECTOR, "net": {"input_range": (-0.25, 0.25)}},
         "exploration": _STACKING_EXPLORATION,
         "queries": _STACKING_QUERIES,
@@ -387,7 +391,7 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "budget_steps": 100_000,
         "eval_every_steps": 1_000,
         # ~11 images of 12 KB per trajectory: 4000 trajectories are ~0.5 GB of pixels
-        "policy": {"replay_ratio": 40.0, "buffer_trajectories": 4000,
+        "policy": {**_STACKING_POLICY, "replay_ratio": 40.0, "buffer_trajectories": 4000,
                    "net": {"hidden_sizes": (256, 256), "fourier_features": False}},
         "selector": {**_STACKING_SELECTOR, "net": {"hidden_sizes": (128, 128), "fourier_features": False}},
         # mean |pixel difference| 4e-4 is one cube moved ~6.5 mm (1 cm gives >= 6.1e-4) or the tool ~8 mm
