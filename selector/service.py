@@ -130,7 +130,9 @@ class AnswerInbox:
 
 def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
     torch.set_num_threads(1)
-    rng = np.random.default_rng(cfg.seed + 7)
+    rng = np.random.default_rng(cfg.seed + 7)  # the main loop's (query pairs)
+    # breadcrumbs are served on Zenoh's callback threads: their own seeded generator, one request at a time
+    breadcrumb_rng, breadcrumb_lock = np.random.default_rng(cfg.seed + 11), threading.Lock()
     device = pick_device(cfg.device)
     env = make_env(cfg)
     task = env.unwrapped
@@ -156,12 +158,13 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
         version, net = versions.serving()
         if not isinstance(request, BreadcrumbRequest):
             raise ValueError("expected a breadcrumb_request")
-        with frontier_lock:
-            candidates = breadcrumb_candidates(frontier, cfg.selector, rng)
-        if len(candidates) == 0:
-            return BreadcrumbReply(breadcrumb=None, selector_version=version)
-        sampler = make_sampler(cfg, lambda s, g: net_distance(net, s, g), task)
-        idx = sampler.choose(candidates, request.goal, np.random.default_rng())
+        with breadcrumb_lock:
+            with frontier_lock:
+                candidates = breadcrumb_candidates(frontier, cfg.selector, breadcrumb_rng)
+            if len(candidates) == 0:
+                return BreadcrumbReply(breadcrumb=None, selector_version=version)
+            sampler = make_sampler(cfg, lambda s, g: net_distance(net, s, g), task)
+            idx = sampler.choose(candidates, request.goal, breadcrumb_rng)
         return BreadcrumbReply(breadcrumb=None if idx is None else candidates[idx], selector_version=version)
 
     def serve_distances(query_key: str, request) -> DistanceReply:
