@@ -31,6 +31,11 @@ import numpy as np
 
 # -- checks of constructor and reset arguments, shared by the envs (errors name the argument) ----
 
+def done_in_order(done: np.ndarray) -> np.ndarray:
+    """How many leading stages are done, (..., n) booleans to (...) counts: a stage counts only after all before it."""
+    return np.cumprod(done, axis=-1).sum(-1)
+
+
 def check_render_mode(render_mode: str | None) -> str | None:
     if render_mode not in (None, "rgb_array"):
         raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")

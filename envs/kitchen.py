@@ -124,7 +124,7 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
-from .base import GoalEnv, check_jitter, check_positive_int, check_render_mode, check_reset_options
+from .base import GoalEnv, check_jitter, check_positive_int, check_render_mode, check_reset_options, done_in_order
 from .mujoco_render import RendererCache, mujoco
 
 
@@ -521,7 +521,7 @@ class Kitchen(GoalEnv):
         """How many doors are done in order (slide, microwave, hinge): 0..3, batched."""
         a = np.asarray(achieved, dtype=np.float64)
         g = np.asarray(goal, dtype=np.float64)
-        return np.cumprod(self._done(a, g), axis=-1).sum(-1)
+        return done_in_order(self._done(a, g))
 
     def subtask_fraction(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """``subtasks_done`` / 3: the fraction of the sequence done, batched."""
@@ -538,7 +538,7 @@ class Kitchen(GoalEnv):
         a = np.asarray(achieved, dtype=np.float64)
         g = np.asarray(goal, dtype=np.float64)
         a, g = np.broadcast_arrays(a, g)
-        stage = np.minimum(np.cumprod(self._done(a, g), axis=-1).sum(-1), 2)
+        stage = np.minimum(done_in_order(self._done(a, g)), 2)
         handles = self.handle_positions(a)
         d = np.zeros(a.shape[:-1])
         for i in range(3):

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet
 
-from .base import GoalEnv, check_reset_options
+from .base import GoalEnv, check_reset_options, done_in_order
 
 TABLE_HALF = 0.40
 TIMESTEP = 1.0 / 240.0
@@ -291,7 +291,7 @@ class SuctionEnv(GoalEnv):
     def placed(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """How many objects are in place in state order (each on the ones before): 0..n, batched."""
         a, g = self.as_state(achieved), self.as_state(goal)
-        return np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
+        return done_in_order(self._in_place(a, g))
 
     def subtask_fraction(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """``placed`` / the number of objects."""
@@ -306,7 +306,7 @@ class SuctionEnv(GoalEnv):
         """|arm - next| + |next - its goal| + stage_bonus * (objects still to place - 1); 0 when all are placed."""
         a, g = np.broadcast_arrays(self.as_state(achieved), self.as_state(goal))
         n = len(self.OBJECTS)
-        k = np.cumprod(self._in_place(a, g), axis=-1).sum(-1)
+        k = done_in_order(self._in_place(a, g))
         arm = np.concatenate([a[..., :2], np.full(a.shape[:-1] + (1,), self.carry_z)], axis=-1)
         d = np.zeros(a.shape[:-1])
         for i in range(n):
