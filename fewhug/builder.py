@@ -16,7 +16,7 @@ import envs
 from fewhug.config import ConfigError, TrainConfig
 from learner.policy import GoalConditionedPolicy
 from learner.replay import TrajectoryBuffer
-from selector.breadcrumbs import LowDensitySampler, OracleSampler, SelectorSampler, TrueGoalSampler
+from selector.breadcrumbs import LowDensitySampler, OracleSampler, SelectorSampler, SometimesTrueGoal, TrueGoalSampler
 
 
 def make_env(cfg: TrainConfig) -> gym.Env:
@@ -78,13 +78,16 @@ def make_policy(cfg: TrainConfig, info: EnvInfo, device: torch.device | str = "c
 
 def make_sampler(cfg: TrainConfig, distance_fn, task):
     """The breadcrumb sampler of ``cfg.method``; ``distance_fn`` is the learned selector's f."""
-    if cfg.method == "fewhug":
-        return SelectorSampler(distance_fn, cfg.selector.temperature)
-    if cfg.method == "oracle":
-        return OracleSampler(task.oracle_distance)
     if cfg.method == "gcsl":
         return TrueGoalSampler()
-    return LowDensitySampler()
+    if cfg.method == "fewhug":
+        sampler = SelectorSampler(distance_fn, cfg.selector.temperature)
+    elif cfg.method == "oracle":
+        sampler = OracleSampler(task.oracle_distance)
+    else:
+        sampler = LowDensitySampler()
+    # p = 0 draws nothing, so runs without it stay as they were
+    return SometimesTrueGoal(sampler, cfg.selector.true_goal_prob) if cfg.selector.true_goal_prob else sampler
 
 
 def breadcrumb_candidates(buffer: TrajectoryBuffer, cfg, rng: np.random.Generator) -> np.ndarray:

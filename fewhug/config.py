@@ -110,6 +110,8 @@ class SelectorConfig:
     """Comparisons kept (FIFO); 'don't know' answers are kept but not trained on."""
     temperature: float = 1.0
     """Softmax temperature over z-scored selector distances when sampling breadcrumbs."""
+    true_goal_prob: float = 0.0
+    """Probability of commanding the true goal instead of a breadcrumb (every method; paper section 3)."""
     num_candidates: int = 1000
     """Visited states scored per breadcrumb draw."""
     candidates: Literal["all", "recent"] = "recent"
@@ -465,6 +467,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(s.steps_per_round >= 0, "selector.steps_per_round", "must be >= 0")
     _check(s.label_buffer_size >= 1, "selector.label_buffer_size", "must be >= 1")
     _check(s.temperature > 0, "selector.temperature", "must be > 0")
+    _check(0.0 <= s.true_goal_prob <= 1.0, "selector.true_goal_prob", "must be in [0, 1]")
     _check(s.num_candidates >= 1, "selector.num_candidates", "must be >= 1")
     _check(s.freeze_after_labels is None or s.freeze_after_labels >= 0, "selector.freeze_after_labels",
            "must be >= 0")

@@ -62,6 +62,19 @@ class TrueGoalSampler:
         return None
 
 
+class SometimesTrueGoal:
+    """Commands the true goal with probability ``p``, else asks ``inner`` (the paper, section 3: "a small
+    probability of sampling the final goal"): the policy then also gathers data where it is evaluated."""
+
+    def __init__(self, inner: BreadcrumbSampler, p: float):
+        self.inner, self.p = inner, p
+
+    def choose(self, candidates, goal, rng):
+        if rng.random() < self.p:
+            return None
+        return self.inner.choose(candidates, goal, rng)
+
+
 class LowDensitySampler:
     """uniform (Go-Explore/LEXA-like): the candidate in the least-visited region.
 

@@ -12,7 +12,7 @@ from fewhug.types import Comparison, Trajectory
 from labeller_gateway.synthetic import SyntheticLabeller
 from learner.policy import GoalConditionedPolicy
 from learner.replay import TrajectoryBuffer
-from selector.breadcrumbs import LowDensitySampler, OracleSampler, SelectorSampler, softmax_probs
+from selector.breadcrumbs import LowDensitySampler, OracleSampler, SelectorSampler, SometimesTrueGoal, softmax_probs
 from selector.model import GoalSelector, bradley_terry_loss
 from selector.queries import choose_pairs
 
@@ -116,6 +116,28 @@ def test_oracle_and_density_samplers():
     cluster = rng.normal(0.0, 0.05, size=(200, 2))
     lonely = np.array([[3.0, 3.0]])
     assert LowDensitySampler(k=5).choose(np.concatenate([cluster, lonely]), None, rng) == 200
+
+
+def test_sometimes_true_goal_commands_the_goal_at_its_rate_and_otherwise_asks_the_inner_sampler():
+    rng = np.random.default_rng(5)
+    cands = np.array([[0.0, 0.0], [1.0, 1.0]], dtype=np.float32)
+    sampler = SometimesTrueGoal(OracleSampler(lambda c, g: np.linalg.norm(c - g, axis=-1)), p=0.2)
+    picks = [sampler.choose(cands, np.array([0.9, 0.9]), rng) for _ in range(5000)]
+    n_goal = sum(p is None for p in picks)
+    assert stats.binomtest(n_goal, 5000, 0.2).pvalue > 0.001, n_goal
+    assert {p for p in picks if p is not None} == {1}  # the rest is the oracle's choice
+
+
+def test_true_goal_prob_zero_leaves_the_sampler_unwrapped_and_is_validated():
+    from fewhug.builder import make_sampler
+    from fewhug.config import ConfigError, TrainConfig, validate
+    assert isinstance(make_sampler(TrainConfig(method="fewhug"), None, None), SelectorSampler)
+    cfg = TrainConfig(method="fewhug")
+    cfg.selector.true_goal_prob = 0.1
+    assert isinstance(make_sampler(cfg, None, None), SometimesTrueGoal)
+    cfg.selector.true_goal_prob = 1.5
+    with pytest.raises(ConfigError, match="selector.true_goal_prob"):
+        validate(cfg)
 
 
 class Corridor(gym.Env):
