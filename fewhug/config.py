@@ -321,7 +321,9 @@ class TrainConfig:
 # maze), 50 selector steps after each round of 4 pairs every 5 episodes of 10 steps. At the global defaults
 # (T = 1, every 20 episodes) the breadcrumbs ranked 0.26-0.33 by the oracle (0.5 = chance) and the frontier
 # was one cube at 7k env steps (bench/results/README.md).
-_STACKING_SELECTOR = {"temperature": 0.3, "steps_per_round": 50}
+# The true goal commanded in 1 of 5 episodes: the policy then gathers data where it is evaluated (fewhug seed 0
+# with the mixture head: 0.9 at 4k env steps; without: a full tower visited at 14k, never consolidated in 17k).
+_STACKING_SELECTOR = {"temperature": 0.3, "steps_per_round": 50, "true_goal_prob": 0.2}
 _STACKING_QUERIES = {"last_steps": 8, "every_episodes": 5}  # paper Table B.1: label from the last 8 steps
 # T = 10 primitives, 6 solve it: the go phase is capped at 7 so that every episode ends with at least 3
 # random primitives aimed at the cubes (uniform table points almost never touch one; the go phase rarely
