@@ -22,9 +22,10 @@ class GoalConditionedPolicy(nn.Module):
     N^d cells of a grid over the box (``policy.action_bins``): a Gaussian fitted to two modes (pick
     this cube or that one) puts its mean between them, where there is nothing; the argmax of a
     categorical picks one. Log-probabilities are of the cell an action falls in; sampled actions are
-    uniform within their cell, greedy ones its centre. With ``mixture_components`` = K > 1 the head is a mixture of K
-    tanh-Gaussians (``policy.mixture_components``): greedy actions are the likeliest component's mean, one
-    mode again, at full precision and with 1 + 2d outputs per component instead of N^d. ``obs_dim`` / ``goal_dim`` are ints for vectors or
+    uniform within their cell, greedy ones its centre. With ``mixture_components`` = K > 1 the head
+    is a mixture of K tanh-Gaussians (``policy.mixture_components``): greedy actions are the likeliest
+    component's mean, one mode again, at full precision and with 1 + 2d outputs per component instead
+    of N^d. ``obs_dim`` / ``goal_dim`` are ints for vectors or
     (H, W, C) shapes for images: images go through one conv encoder (``fewhug.nets.ConvEncoder``,
     shared by observation and goal) and the trunk sees the two feature vectors.
     """
