@@ -59,9 +59,8 @@ def _payloads(path: Path):
 
 
 def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
-    from fewhug.builder import make_env
+    from fewhug.builder import env_info, make_env, make_policy
     from learner.gcsl import GCSLLearner
-    from learner.policy import GoalConditionedPolicy
     from learner.replay import TrajectoryBuffer
     from selector.model import GoalSelector
 
@@ -69,13 +68,12 @@ def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
     torch.manual_seed(cfg.seed)
     trajs, answers, bad = read_recording(paths)
     env = make_env(cfg)
-    obs, _ = env.reset(seed=cfg.seed)
-    goal_dim = obs["achieved_goal"].shape[-1]
+    info = env_info(env, cfg.seed)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {"trajectories": len(trajs), "answers": len(answers), "undecodable_records": bad}
     if what in ("selector", "both") and answers:
-        selector = GoalSelector(goal_dim, cfg.selector, torch.device("cpu"), seed=cfg.seed)
+        selector = GoalSelector(info.net_goal, cfg.selector, torch.device("cpu"), seed=cfg.seed)
         for m in answers:
             left, right = (m.state_a, m.state_b) if m.left_is_a else (m.state_b, m.state_a)
             selector.labels.add(Comparison(left, right, m.goal, m.answer, m.labeller_id))
@@ -86,8 +84,7 @@ def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
         result["selector_label_agreement"] = float(np.mean(agree)) if agree else None
         torch.save({"selector": selector.state_dict()}, out / "replayed_selector.pt")
     if what in ("policy", "both") and trajs:
-        policy = GoalConditionedPolicy(obs["observation"].shape[-1], goal_dim, env.action_space, cfg.policy.net,
-                                       cfg.policy.action_bins, cfg.policy.mixture_components)
+        policy = make_policy(cfg, info)
         learner = GCSLLearner(policy, cfg.policy, seed=cfg.seed)
         buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
         for m in trajs:
