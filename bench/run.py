@@ -31,8 +31,9 @@ import numpy as np
 
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
 BUDGETS = {"four_rooms": 100_000, "maze": 3_000_000, "block_stacking": 30_000}
-DEMOS = 20
-"""Scripted demonstrations per run in the ``demos`` suite."""
+DEMOS = {"kitchen": 50}
+"""Scripted demonstrations per run in the ``demos`` suite, per env (default 20): BC on 20 kitchen demos
+reached 0.7 success even with 40000 pretraining steps, on 50 it reached 1.0 (bench/results/README.md)."""
 
 
 @dataclass
@@ -51,9 +52,9 @@ class Row:
         self.name = self.name or f"{self.method}" + ("" if self.labeller == "perfect" else f"-{self.labeller}")
 
 
-def suite_rows(suite: str, envs: list[str], methods: list[str]) -> list[Row]:
+def suite_rows(suite: str, envs: list[str], methods: list[str] | None) -> list[Row]:
     if suite == "main":
-        return [Row(env, m) for env in envs for m in methods]
+        return [Row(env, m) for env in envs for m in methods or METHODS]
     if suite == "robustness":
         return [
             Row("four_rooms", "fewhug", "noisy", ["--labeller-params.sigma", "0.5"], "fewhug-noisy-sigma0.5"),
@@ -68,9 +69,13 @@ def suite_rows(suite: str, envs: list[str], methods: list[str]) -> list[Row]:
     if suite == "demos":
         # paper D.1: behaviour cloning on scripted demos alone (pretrain, evaluate at 0 env steps), beside
         # the same demos followed by fewhug (BC pretraining, selector warm start, then exploration)
-        demos = ["--demos.num-demos", str(DEMOS)]
-        return [r for env in envs for r in (Row(env, "gcsl", flags=demos, name="bc", budget=0),
-                                            Row(env, "fewhug", flags=demos, name="bc+fewhug"))]
+        # (--methods picks the "bc+" rows; fewhug alone if none are named)
+        rows = []
+        for env in envs:
+            demos = ["--demos.num-demos", str(DEMOS.get(env, 20))]
+            rows.append(Row(env, "gcsl", flags=demos, name="bc", budget=0))
+            rows += [Row(env, m, flags=demos, name=f"bc+{m}") for m in methods or ["fewhug"]]
+        return rows
     raise SystemExit(f"unknown suite {suite!r} (main, robustness, demos)")
 
 
@@ -184,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", default="main", choices=["main", "robustness", "demos"])
     parser.add_argument("--envs", nargs="+", default=["four_rooms"])
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--methods", nargs="+", default=None, choices=METHODS,
+                        help="main suite: the rows (default: all); demos suite: the bc+ rows (default: fewhug)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--budget", type=int, default=None, help="env steps per run (default: per env)")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one core each)")

@@ -298,7 +298,6 @@ class Kitchen(GoalEnv):
         self.data = mujoco.MjData(m)
         self._ee = m.site("end_effector").id
         self._door_qadr = np.array([m.joint(n).qposadr[0] for n in DOOR_JOINTS])
-        self._door_dofadr = np.array([m.joint(n).dofadr[0] for n in DOOR_JOINTS])
         self._finger_qadr = np.array([m.joint(f"robot:panda0_finger_joint{i}").qposadr[0] for i in (1, 2)])
         self._arm_dofs = np.array([m.joint(f"robot:panda0_joint{i}").dofadr[0] for i in range(1, 8)])
         self._arm_qadr = np.array([m.joint(f"robot:panda0_joint{i}").qposadr[0] for i in range(1, 8)])
@@ -596,9 +595,9 @@ class Kitchen(GoalEnv):
                     return self._toward(hand, handles[j] + (max(float(v @ n), 0.0) + self.step_size) * n)
                 return self._toward(hand, hand + self.step_size * (n + np.array([0.0, 0.0, 1.0])))
         h = handles[i]
-        speed = abs(float(data.qvel[self._door_dofadr[i]]))
-        if abs(err[i]) < 2.5 * self.DEMO_TOL[i] and speed > 0.15:
-            return NOOP                               # close to the goal and still moving: let it coast
+        # never a no-op to let a door coast: the state has no velocities, so a policy cloned from it
+        # cannot tell coasting from settled and repeats the no-op forever (behaviour cloning measured
+        # 0.0 success with one, bench/results/README.md)
         return self._demo_door(i, hand, h, q[i], float(err[i]), closed, float(s[YAW]), yaw_cmd)
 
     def _demo_rotate(self, yaw_cmd: float, want: float) -> int | None:

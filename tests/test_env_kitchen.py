@@ -138,6 +138,10 @@ def test_scripted_demo_opens_the_three_doors_and_descends_the_oracle():
         assert np.all(d <= np.minimum.accumulate(d) + 0.15)          # never far above the best so far
         # the arm really moved the doors there (the joints are physics, not set)
         np.testing.assert_array_less(np.abs(states[-1, 5:] - np.array(DOOR_TARGETS)), SUBTASK_TOL)
+        if noise == 0.0:
+            # no no-op (letting a door coast, say): the state has no velocities, so a policy cloned
+            # from the demo would take it where nothing moves and repeat it to the end
+            assert NOOP not in actions
     env.close()
 
 
