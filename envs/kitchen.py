@@ -81,7 +81,7 @@ anchor) by the hinge angle. The closed positions, axes and anchors are read from
 
 T = 200 (the reference code's), not the 100 of the paper's Table B.1: with moves of 0.03 m (with
 coarser ones the fingers miss the 4 cm handle bars too often) the three doors take the scripted
-controller ~160-170 steps (~175 with 5% random actions), so 100 could not be solved at all.
+controller ~155-170 steps (~160-185 with 5% random actions), so 100 could not be solved at all.
 
 Scripted demonstrations (``scripted_demo``, for behaviour cloning): a closed-loop controller. For
 the first door (in task order) not yet near its goal it goes to a point 0.11 m in front of the
@@ -90,9 +90,13 @@ cabinet's handle is at the arm's reach), opens the gripper, comes in until the b
 fingers, closes them and carries the bar along the door's path (the arc about the hinge, turning
 the hand loosely with the door; a line for the slide cabinet) to the goal value; then lets go,
 backs out along the hand's axis and up, and goes to the next door. It runs on a copy of the
-simulation, so the actions replay exactly. Over 60 seeds (default start jitter) the noise-free
-controller succeeded 60/60 in 156-171 steps; with 5% random actions 19 of 20 noisy demos
-succeeded within T (``scripted_demo`` falls back to a noise-free one if a noisy one misses).
+simulation, so the actions replay exactly. It does not no-op to let a door coast to its goal
+(it did until session 7): the state has no velocities, so a policy cloned from the demos took the
+no-op where nothing moved and repeated it to the end of the episode; the one no-op left waits for
+opening fingers, which the state shows (none in the 60 noise-free demos below). Over 60 seeds
+(default start jitter) the noise-free controller succeeded 60/60 in 154-168 steps; with 5% random
+actions 20 of 20 noisy demos succeeded within T, in 160-186 steps (``scripted_demo`` falls back to
+a noise-free one if a noisy one misses).
 
 Rendering. ``render_state`` draws the state with MuJoCo's offscreen renderer (backend chosen as in
 ``pusher_walls``, see :mod:`envs.mujoco_render`) from behind the robot's right shoulder. The state
