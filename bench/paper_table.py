@@ -21,7 +21,7 @@ from pathlib import Path
 
 METHOD_ORDER = ("fewhug", "oracle", "gcsl", "uniform")
 #: the paper's rows (its methods, and behaviour cloning with and without fewhug); variants stay in their own tables
-PAPER_ROWS = (*METHOD_ORDER, "bc", "bc+fewhug")
+PAPER_ROWS = (*METHOD_ORDER, "bc", "bc+fewhug", "bc+oracle", "bc+gcsl")
 
 
 def collect(results: Path) -> dict[tuple[str, str], dict]:
