@@ -71,6 +71,7 @@ def train(cfg: TrainConfig) -> dict:
     labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance, rng,
                                  default_wrong_goal=info.start)
     actor = ExplorationActor(env, cfg.exploration, rng, seed=cfg.seed)
+    report = RunReport(cfg, eval_envs, device)  # its wall clock starts here: demos and BC are part of the run
 
     # -- demonstrations (paper D.1): BC pretraining and selector warm start -----------
     demo_steps = 0
@@ -88,7 +89,6 @@ def train(cfg: TrainConfig) -> dict:
         selector.train_round()
 
     # -- the loop ------------------------------------------------------------------------
-    report = RunReport(cfg, eval_envs, device)
     env_steps = episodes = labels_used = 0
     frontier_distance = float("inf")  # closest any visited state got to the goal (oracle units)
     breadcrumb_ranks: list[float] = []  # how good each breadcrumb was by the oracle, since the last evaluation
