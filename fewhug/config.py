@@ -424,8 +424,9 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "exploration": {"reach_epsilon": 0.06, "sticky_prob": 0.2, "explore_steps": 30, "horizon_start": 50,
                         "horizon_growth": 25, "horizon_every": 100},
         "queries": {"last_steps": 20},  # reference: label from the last 20 steps
-        # behaviour cloning (when demos are asked for) must resolve centimetres over ~165 steps: with
-        # 50 demos, 2000 steps gave 0.0 success and 20000 gave 1.0 (seed 0; bench/results/README.md)
+        # behaviour cloning (when demos are asked for) must resolve centimetres over ~165 steps: on 20
+        # demos, 2000 steps gave 0.0 success, 20000 gave 0.4; on 50 demos 20000 gave 1.0 (seed 0;
+        # bench/results/README.md)
         "demos": {"pretrain_steps": 20_000},
     },
 }
