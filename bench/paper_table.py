@@ -20,7 +20,7 @@ import json
 from pathlib import Path
 
 METHOD_ORDER = ("fewhug", "oracle", "gcsl", "uniform")
-#: the paper's rows (its methods, and behaviour cloning with and without fewhug); variants stay in their own tables
+#: the paper's rows (its methods, and behaviour cloning alone and followed by each); variants stay in their own tables
 PAPER_ROWS = (*METHOD_ORDER, "bc", "bc+fewhug", "bc+oracle", "bc+gcsl")
 
 

@@ -32,8 +32,10 @@ import numpy as np
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
 BUDGETS = {"four_rooms": 100_000, "maze": 3_000_000, "block_stacking": 30_000}
 DEMOS = {"kitchen": 50}
-"""Scripted demonstrations per run in the ``demos`` suite, per env (default 20): BC on 20 kitchen demos
-reached 0.7 success even with 40000 pretraining steps, on 50 it reached 1.0 (bench/results/README.md)."""
+"""Scripted demonstrations per run in the ``demos`` suite, per env (``DEFAULT_DEMOS`` elsewhere): BC on 20
+kitchen demos reached 0.7 success even with 40000 pretraining steps, on 50 it reached 1.0
+(bench/results/README.md)."""
+DEFAULT_DEMOS = 20
 
 
 @dataclass
@@ -68,11 +70,11 @@ def suite_rows(suite: str, envs: list[str], methods: list[str] | None) -> list[R
         ]
     if suite == "demos":
         # paper D.1: behaviour cloning on scripted demos alone (pretrain, evaluate at 0 env steps), beside
-        # the same demos followed by fewhug (BC pretraining, selector warm start, then exploration)
-        # (--methods picks the "bc+" rows; fewhug alone if none are named)
+        # the same demos followed by each method of --methods, fewhug if none are named (BC pretraining,
+        # selector warm start, then exploration)
         rows = []
         for env in envs:
-            demos = ["--demos.num-demos", str(DEMOS.get(env, 20))]
+            demos = ["--demos.num-demos", str(DEMOS.get(env, DEFAULT_DEMOS))]
             rows.append(Row(env, "gcsl", flags=demos, name="bc", budget=0))
             rows += [Row(env, m, flags=demos, name=f"bc+{m}") for m in methods or ["fewhug"]]
         return rows

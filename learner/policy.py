@@ -25,9 +25,9 @@ class GoalConditionedPolicy(nn.Module):
     uniform within their cell, greedy ones its centre. With ``mixture_components`` = K > 1 the head
     is a mixture of K tanh-Gaussians (``policy.mixture_components``): greedy actions are the likeliest
     component's mean, one mode again, at full precision and with 1 + 2d outputs per component instead
-    of N^d. ``obs_dim`` / ``goal_dim`` are ints for vectors or
-    (H, W, C) shapes for images: images go through one conv encoder (``fewhug.nets.ConvEncoder``,
-    shared by observation and goal) and the trunk sees the two feature vectors.
+    of N^d. ``obs_dim`` / ``goal_dim`` are ints for vectors or (H, W, C) shapes for images: images go
+    through one conv encoder (``fewhug.nets.ConvEncoder``, shared by observation and goal) and the
+    trunk sees the two feature vectors.
     """
 
     def __init__(self, obs_dim: int | tuple[int, ...], goal_dim: int | tuple[int, ...], action_space: gym.Space,
