@@ -81,7 +81,7 @@ def _state_key(observation: np.ndarray) -> bytes:
     return observation.tobytes()
 
 
-def cut_loops(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarray):
+def cut_loops(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarray, tolerance: float = 0.0):
     """Loop erasure: when the trajectory comes back to a state it visited, drop the detour.
 
     What is left is a real path (every kept action was taken from that very state and led to the
@@ -89,8 +89,14 @@ def cut_loops(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarra
     a state with the action that actually made progress towards a later state instead of a coin
     flip of back-and-forth moves. A step that changed nothing is a loop of length one, so this
     also does what ``cut_unchanged`` does. States repeat exactly on lattice-like envs (the point
-    envs, a settled pusher); elsewhere it rarely fires.
+    envs); elsewhere it rarely fires unless ``tolerance`` > 0: then a state within ``tolerance``
+    (largest absolute difference over the observation's entries) of a kept one counts as a return,
+    and the path goes on from the later state. The pusher needs that: its position-controlled
+    finger lands a little off each commanded cell, so a random walk of 150 steps repeats almost no
+    state exactly (146-150 kept) while ~60-90 distinct cells are visited.
     """
+    if tolerance > 0:
+        return _cut_near_loops(observations, achieved, actions, tolerance)
     keys = [_state_key(o) for o in observations]
     kept: list[int] = [0]                        # time index of each kept state
     where = {keys[0]: 0}                         # state key -> position in ``kept``
@@ -108,9 +114,28 @@ def cut_loops(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarra
     return observations[idx], achieved[idx], actions[idx[:-1]]
 
 
-def cut_redundant(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarray, loops: bool):
+def _cut_near_loops(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarray, tolerance: float):
+    """``cut_loops`` where "the same state" means within ``tolerance`` (max-abs) of a kept one."""
+    flat = np.asarray(observations, dtype=np.float64).reshape(len(observations), -1)
+    kept: list[int] = [0]
+    for t in range(1, len(flat)):
+        near = np.flatnonzero(np.abs(flat[kept] - flat[t]).max(axis=1) <= tolerance)
+        if len(near) == 0:
+            kept.append(t)
+            continue
+        p = int(near[0])                         # the earliest: the longest detour goes
+        del kept[p + 1:]
+        kept[p] = t
+    idx = np.asarray(kept)
+    return observations[idx], achieved[idx], actions[idx[:-1]]
+
+
+def cut_redundant(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarray, loops: bool,
+                  tolerance: float = 0.0):
     """What every stored trajectory (rollouts and demos) goes through: ``cut_loops`` or ``cut_unchanged``."""
-    return (cut_loops if loops else cut_unchanged)(observations, achieved, actions)
+    if loops:
+        return cut_loops(observations, achieved, actions, tolerance)
+    return cut_unchanged(observations, achieved, actions)
 
 
 class ExplorationActor:
@@ -177,7 +202,7 @@ class ExplorationActor:
 
         env_steps = len(actions)
         o, ag, a = cut_redundant(np.asarray(observations), np.asarray(achieved), np.asarray(actions),
-                                 self.cfg.cut_loops)
+                                 self.cfg.cut_loops, self.cfg.loop_tolerance)
         return Trajectory(observations=o, achieved_goals=ag, actions=a, commanded_goal=goal,
                           breadcrumb=None if breadcrumb is None else target.copy(),
                           env_steps=env_steps, reached_breadcrumb=reached)

@@ -142,6 +142,8 @@ class ExplorationConfig:
     """Random steps: 'uniform' over the action space, or 'env': the env's explore_action (suction envs: at objects)."""
     cut_loops: bool = True
     """Cut detours from stored trajectories (loop erasure); off: cut only the steps that changed nothing."""
+    loop_tolerance: float = 0.0
+    """Loop erasure: states within this largest absolute difference count as one (0: equal to 1e-5)."""
     horizon_start: int = 20
     """Initial cap on go-phase steps (the growing episode frontier)."""
     horizon_growth: int = 10
@@ -375,8 +377,10 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "policy": {"net": {"input_range": (-0.3, 0.3)}},
         "selector": {"net": {"input_range": (-0.3, 0.3)}},
         # success looks at the puck only, so a breadcrumb (a full state) is reached by L2 instead
+        # loop_tolerance: the position-controlled finger lands up to ~2 mm off each commanded cell, so exact
+        # loop erasure kept 146-150 of 151 random-walk states; within a quarter of a step (5 mm), 30-54
         "exploration": {"reach_epsilon": 0.04, "explore_steps": 30, "horizon_start": 50,
-                        "horizon_growth": 25, "horizon_every": 100},
+                        "horizon_growth": 25, "horizon_every": 100, "loop_tolerance": 0.005},
     },
     "block_stacking": {
         "budget_steps": 100_000,
@@ -484,6 +488,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(e.explore_steps >= 0, "exploration.explore_steps", "must be >= 0")
     _check(0.0 <= e.sticky_prob <= 1.0, "exploration.sticky_prob", "must be in [0, 1]")
     _check(e.random_actions in ("uniform", "env"), "exploration.random_actions", "must be uniform or env")
+    _check(e.loop_tolerance >= 0, "exploration.loop_tolerance", "must be >= 0")
     _check(e.horizon_start >= 1, "exploration.horizon_start", "must be >= 1")
     _check(e.horizon_growth >= 0, "exploration.horizon_growth", "must be >= 0")
     _check(e.horizon_every >= 1, "exploration.horizon_every", "must be >= 1")

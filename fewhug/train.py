@@ -39,7 +39,7 @@ def demo_trajectories(cfg: TrainConfig, rng: np.random.Generator) -> list[Trajec
             achieved.append(obs["achieved_goal"])
             actions.append(a)
         o, ag, act = cut_redundant(np.asarray(observations), np.asarray(achieved), np.asarray(actions),
-                                   cfg.exploration.cut_loops)
+                                   cfg.exploration.cut_loops, cfg.exploration.loop_tolerance)
         demos.append(Trajectory(o, ag, act, commanded_goal=obs["desired_goal"], env_steps=len(actions)))
     return demos
 

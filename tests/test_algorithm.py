@@ -220,6 +220,18 @@ def test_cut_loops_drops_detours_and_unchanged_steps():
     assert len(o) == 1 and len(a) == 0
 
 
+def test_cut_loops_with_a_tolerance_closes_near_returns():
+    # a finger that lands 1 mm off each time it comes back (the pusher's position control)
+    obs = np.array([[0.0, 0.0], [0.02, 0.0], [0.001, 0.0], [0.021, 0.001], [0.04, 0.0]])
+    o, _, a = cut_loops(obs, obs, np.arange(4))
+    assert len(o) == 5, "exact erasure sees no loop"
+    o, _, a = cut_loops(obs, obs, np.arange(4), tolerance=0.005)
+    # 0 -> 0.02 -> back near 0 (t=2) -> near 0.02 again (t=3) -> 0.04: the path from t=2 on is kept
+    assert o[:, 0].tolist() == [0.001, 0.021, 0.04] and a.tolist() == [2, 3]
+    gaps = np.abs(o[:, None] - o[None]).max(-1)[np.triu_indices(len(o), 1)]
+    assert np.all(gaps > 0.005), "two kept states are still within the tolerance"
+
+
 def test_cut_loops_leaves_a_real_path():
     """Replaying the kept actions in a fresh env visits exactly the kept states, with no repeats."""
     import envs.registry as registry
