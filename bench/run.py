@@ -144,17 +144,19 @@ def markdown(suite: str, rows: list[dict], machine: dict, target: float) -> str:
              f"Target: success >= {target} (fraction of 10 greedy episodes commanding the true goal). "
              "Medians over seeds; a seed that never reached the target counts as never. "
              "Env steps are true training steps (evaluation steps are not counted).", "",
-             "| env | row | seeds at target | median env steps to target | steps per seed | median labels to target "
+             "| env | row | seeds at target | seeds at target at the end | median env steps to target | steps per seed | median labels to target "
              "| labels per seed | final success (median) | final sub-tasks done (median) | final distance (mean ± std) "
              "| median wall s to target | median wall s | budget |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for a in rows:
         per_seed = ", ".join(fmt(r["env_steps_to_target"]) for r in a["runs"])
         labels = ", ".join(fmt(r["labels_to_target"]) for r in a["runs"])
         stages = "-" if a.get("median_final_subtask_fraction") is None else f"{a['median_final_subtask_fraction']:.2f}"
         dist = ("n/a" if a["final_distance_mean"] is None
                 else f"{a['final_distance_mean']:.3f} ± {a['final_distance_std']:.3f}")
-        lines.append(f"| {a['env']} | {a['name']} | {a['reached']}/{len(a['runs'])} | "
+        # "at target" counts a seed once any evaluation reached it; "at the end" only if its last one still does
+        held = sum(r["final_success_rate"] >= target for r in a["runs"])
+        lines.append(f"| {a['env']} | {a['name']} | {a['reached']}/{len(a['runs'])} | {held}/{len(a['runs'])} | "
                      f"{fmt(a['median_env_steps_to_target'])} | {per_seed} | {fmt(a['median_labels_to_target'])} | "
                      f"{labels} | {a['median_final_success']:.2f} | {stages} | {dist} | "
                      f"{fmt(a['median_wall_s_to_target'])} | "
@@ -200,8 +202,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs-dir", type=Path, default=Path("runs/bench"))
     parser.add_argument("--rerun", action="store_true", help="ignore finished runs in --runs-dir")
     parser.add_argument("--name", default=None, help="results file name (default: the suite's name)")
+    parser.add_argument("--render", nargs="+", type=Path, metavar="JSON",
+                        help="only rewrite each results JSON's markdown table (after a table format change)")
     parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="flags passed to every run")
     args = parser.parse_args(argv)
+    if args.render:
+        for path in args.render:
+            d = json.loads(path.read_text())
+            path.with_suffix(".md").write_text(markdown(d["suite"], d["rows"], d["machine"], d["target_success"]))
+        return 0
 
     rows = suite_rows(args.suite, args.envs, args.methods)
 

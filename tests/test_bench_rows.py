@@ -25,3 +25,23 @@ def test_demos_suite_is_bc_alone_then_bc_plus_each_method():
 def test_unknown_suite_is_an_error():
     with pytest.raises(SystemExit, match="unknown suite"):
         suite_rows("nope", ["maze"], None)
+
+
+def test_table_counts_seeds_that_fell_below_the_target_apart(tmp_path):
+    """A seed that touched 0.9 and ended at 0.6 is "at target" but not "at target at the end"."""
+    import json
+
+    from bench.run import Row, aggregate, main
+
+    def run(seed, hit, final):
+        return {"seed": seed, "env_steps_to_target": hit, "labels_to_target": None, "wall_s_to_target": None,
+                "final_success_rate": final, "final_distance": 0.1, "wall_s": 10.0}
+
+    row = Row(env="kitchen", name="bc+oracle", method="oracle")
+    agg = aggregate(row, [run(0, 0, 0.6), run(1, 0, 1.0), run(2, None, 0.0)], 30000)
+    path = tmp_path / "x.json"
+    path.write_text(json.dumps({"suite": "demos", "machine": {"cpu": "cpu", "cores": 2}, "target_success": 0.9,
+                                "rows": [agg]}))
+    assert main(["--render", str(path)]) == 0
+    line = next(x for x in path.with_suffix(".md").read_text().splitlines() if x.startswith("| kitchen"))
+    assert line.startswith("| kitchen | bc+oracle | 2/3 | 1/3 | ")
