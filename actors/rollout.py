@@ -130,6 +130,25 @@ def _cut_near_loops(observations: np.ndarray, achieved: np.ndarray, actions: np.
     return observations[idx], achieved[idx], actions[idx[:-1]]
 
 
+def blocked_steps(observations: np.ndarray, actions: np.ndarray):
+    """The distinct (state, action) pairs whose action left the state exactly as it was (a finger
+    pushing into a wall): ``(observations, actions)``, or ``(None, None)`` when there are none.
+
+    Cutting these steps keeps them out of hindsight relabelling, but then nothing tells the policy
+    that the action goes nowhere, and a greedy policy whose likeliest action is blocked repeats it to
+    the end of the episode (the pusher, session 8). ``policy.blocked_weight`` trains on them.
+    """
+    keys = [_state_key(o) for o in observations]
+    seen: dict[tuple[bytes, bytes], int] = {}
+    for t in range(len(actions)):
+        if keys[t + 1] == keys[t]:
+            seen.setdefault((keys[t], np.asarray(actions[t]).tobytes()), t)
+    if not seen:
+        return None, None
+    idx = np.asarray(sorted(seen.values()))
+    return np.asarray(observations)[idx], np.asarray(actions)[idx]
+
+
 def cut_redundant(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarray, loops: bool,
                   tolerance: float = 0.0):
     """What every stored trajectory (rollouts and demos) goes through: ``cut_loops`` or ``cut_unchanged``."""
@@ -201,11 +220,13 @@ class ExplorationActor:
             done = step(self.random_actions())
 
         env_steps = len(actions)
-        o, ag, a = cut_redundant(np.asarray(observations), np.asarray(achieved), np.asarray(actions),
-                                 self.cfg.cut_loops, self.cfg.loop_tolerance)
+        observations, achieved, actions = np.asarray(observations), np.asarray(achieved), np.asarray(actions)
+        o, ag, a = cut_redundant(observations, achieved, actions, self.cfg.cut_loops, self.cfg.loop_tolerance)
+        blocked_obs, blocked_act = blocked_steps(observations, actions)
         return Trajectory(observations=o, achieved_goals=ag, actions=a, commanded_goal=goal,
                           breadcrumb=None if breadcrumb is None else target.copy(),
-                          env_steps=env_steps, reached_breadcrumb=reached)
+                          env_steps=env_steps, reached_breadcrumb=reached,
+                          blocked_observations=blocked_obs, blocked_actions=blocked_act)
 
     def run_episode(self, policy: PolicyFn | None, breadcrumb: np.ndarray | None, go_steps: int) -> Trajectory:
         """One episode in this env. ``policy=None`` means random actions throughout (warm-up)."""

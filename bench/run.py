@@ -144,7 +144,8 @@ def markdown(suite: str, rows: list[dict], machine: dict, target: float) -> str:
              f"Target: success >= {target} (fraction of 10 greedy episodes commanding the true goal). "
              "Medians over seeds; a seed that never reached the target counts as never. "
              "Env steps are true training steps (evaluation steps are not counted).", "",
-             "| env | row | seeds at target | seeds at target at the end | median env steps to target | steps per seed | median labels to target "
+             "| env | row | seeds at target | seeds at target at the end | median env steps to target | steps per seed "
+             "| median labels to target "
              "| labels per seed | final success (median) | final sub-tasks done (median) | final distance (mean ± std) "
              "| median wall s to target | median wall s | budget |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -92,6 +92,8 @@ class PolicyConfig:
     """Box actions: 0 = tanh-Gaussian head; N > 0 = categorical over an N^d grid of cells (d <= 2; multimodal)."""
     mixture_components: int = 1
     """Box actions: K > 1 = a mixture of K tanh-Gaussians (multimodal; greedy = mean of the likeliest)."""
+    blocked_weight: float = 0.0
+    """Discrete actions: weight of a loss -log(1 - pi(a | s, g)) on actions that changed nothing at s (0: off)."""
 
 
 @dataclass
@@ -373,8 +375,9 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     "pusher_walls": {
         "budget_steps": 300_000,
         "eval_every_steps": 5_000,
-        # positions are metres in [-0.3, 0.3] (finger xy, puck xy): rescale them to [-1, 1]
-        "policy": {"net": {"input_range": (-0.3, 0.3)}},
+        # positions are metres in [-0.3, 0.3] (finger xy, puck xy): rescale them to [-1, 1]. blocked_weight: greedy
+        # rollouts (oracle, 55k env steps, tolerance loop erasure) pushed the finger into a wall for 100+ steps, 5/5
+        "policy": {"blocked_weight": 1.0, "net": {"input_range": (-0.3, 0.3)}},
         "selector": {"net": {"input_range": (-0.3, 0.3)}},
         # success looks at the puck only, so a breadcrumb (a full state) is reached by L2 instead
         # loop_tolerance: the position-controlled finger lands up to ~2 mm off each commanded cell, so exact
@@ -471,6 +474,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(p.max_grad_norm > 0, "policy.max_grad_norm", "must be > 0")
     _check(p.replay_ratio >= 0, "policy.replay_ratio", "must be >= 0")
     _check(p.buffer_trajectories >= 1, "policy.buffer_trajectories", "must be >= 1")
+    _check(p.blocked_weight >= 0, "policy.blocked_weight", "must be >= 0")
     s = cfg.selector
     _check(s.lr > 0, "selector.lr", "must be > 0")
     _check(s.batch_size >= 1, "selector.batch_size", "must be >= 1")

@@ -29,6 +29,10 @@ class Trajectory:
     reached_breadcrumb: bool = False
     policy_version: int = 0
     selector_version: int = 0
+    blocked_observations: np.ndarray | None = None
+    """States where an action changed nothing (cut from the path), one row per distinct (state, action) ..."""
+    blocked_actions: np.ndarray | None = None
+    """... and that action: the learner may lower its probability there (``policy.blocked_weight``)."""
 
     def __len__(self) -> int:
         return len(self.actions)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from fewhug.config import PolicyConfig
+from fewhug.config import ConfigError, PolicyConfig
 from fewhug.nets import as_tensor
 from learner.policy import GoalConditionedPolicy
 from learner.replay import TrajectoryBuffer
@@ -19,6 +19,9 @@ class GCSLLearner:
     """
 
     def __init__(self, policy: GoalConditionedPolicy, cfg: PolicyConfig, seed: int = 0):
+        if cfg.blocked_weight > 0 and not policy.discrete:
+            raise ConfigError("policy.blocked_weight: needs a discrete action space (it lowers the probability "
+                              "of one action; a continuous action has a density, not a probability)")
         self.policy = policy
         self.cfg = cfg
         self.device = next(policy.parameters()).device
@@ -29,11 +32,20 @@ class GCSLLearner:
         self.sample_credit = 0.0
         self.samples_trained = 0
 
-    def step(self, obs: np.ndarray, goals: np.ndarray, actions: np.ndarray) -> float:
-        """One Adam step on a batch of relabelled tuples; returns the NLL loss."""
+    def step(self, obs: np.ndarray, goals: np.ndarray, actions: np.ndarray, blocked=None) -> float:
+        """One Adam step on a batch of relabelled tuples; returns the loss.
+
+        ``blocked``: (states, goals, actions) of actions that changed nothing; with
+        ``blocked_weight`` > 0 the loss adds ``-log(1 - pi(a | s, g))`` for them (unlikelihood:
+        the action is pushed down at that state, for any goal, and nothing else is asked)."""
         d = self.device
         act = torch.as_tensor(actions, device=d) if self.policy.discrete else as_tensor(actions, d)
         loss = -self.policy.log_prob(as_tensor(obs, d), as_tensor(goals, d), act).mean()
+        if blocked is not None and self.cfg.blocked_weight > 0:
+            b_obs, b_goals, b_act = blocked
+            p = self.policy.log_prob(as_tensor(b_obs, d), as_tensor(b_goals, d),
+                                     torch.as_tensor(b_act, device=d)).exp()
+            loss = loss - self.cfg.blocked_weight * torch.log1p(-p.clamp(max=1 - 1e-6)).mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.max_grad_norm)
@@ -54,7 +66,10 @@ class GCSLLearner:
         if len(buffer) == 0:
             return 0
         for _ in range(steps):
-            self.step(*buffer.sample_relabelled(self.cfg.batch_size, self.rng))
+            blocked = None
+            if self.cfg.blocked_weight > 0:  # a quarter batch: blocked pairs are few and the term is cheap
+                blocked = buffer.sample_blocked(max(1, self.cfg.batch_size // 4), self.rng)
+            self.step(*buffer.sample_relabelled(self.cfg.batch_size, self.rng), blocked=blocked)
         self.sample_credit -= steps * self.cfg.batch_size
         return steps
 

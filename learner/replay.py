@@ -23,8 +23,14 @@ class TrajectoryBuffer:
         self._lengths = np.zeros(0, dtype=np.int64)  # transitions per stored trajectory
         self.total_added = 0
         self._flat = None
+        # (states, actions) of the actions that changed nothing, per episode, kept as long as its trajectory
+        self.blocked: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=capacity)
+        self._blocked_flat = None
 
     def add(self, traj: Trajectory) -> None:
+        if traj.blocked_actions is not None and len(traj.blocked_actions):
+            self.blocked.append((traj.blocked_observations, np.asarray(traj.blocked_actions)))
+            self._blocked_flat = None
         if len(traj) == 0:
             return  # nothing moved: no transition to learn from
         if (traj.observations.ndim > 2 and traj.achieved_goals is not traj.observations
@@ -90,6 +96,19 @@ class TrajectoryBuffer:
             return np.stack([trajs[i].achieved_goals[r - starts[i]] for i, r in zip(traj, rows)])
         ag = self._flatten()[1]
         return ag[rng.choice(len(ag), size=min(n, len(ag)), replace=False)]
+
+    def sample_blocked(self, n: int, rng: np.random.Generator):
+        """Up to ``n`` (state, goal, action) triples of actions that changed nothing, each goal a stored
+        state drawn uniformly (a blocked action leads to no other state); None when there are none."""
+        if not self.blocked or not self.trajectories:
+            return None
+        if self._blocked_flat is None:
+            self._blocked_flat = (np.concatenate([o for o, _ in self.blocked]),
+                                  np.concatenate([a for _, a in self.blocked]))
+        obs, actions = self._blocked_flat
+        goals = self.sample_states(n, rng)
+        rows = rng.integers(len(obs), size=len(goals))
+        return obs[rows], goals, actions[rows]
 
     def recent_states(self, last_trajectories: int, last_steps: int) -> np.ndarray:
         """The last ``last_steps`` states of each of the last ``last_trajectories`` trajectories."""

@@ -6,7 +6,7 @@ import pytest
 import torch
 from scipy import stats
 
-from actors.rollout import ExplorationActor, cut_loops, cut_unchanged
+from actors.rollout import ExplorationActor, blocked_steps, cut_loops, cut_unchanged
 from fewhug.config import ExplorationConfig, LabellerConfig, NetworkConfig, QueryConfig, SelectorConfig
 from fewhug.types import Comparison, Trajectory
 from labeller_gateway.synthetic import SyntheticLabeller
@@ -182,6 +182,8 @@ def test_stuck_detection_ends_the_go_phase_and_cuts_unchanged_steps():
     # stored trajectory has no transition that left the state unchanged
     assert np.all(np.abs(np.diff(traj.observations[:, 0])) > 1e-6)
     assert len(traj.actions) == len(traj.observations) - 1
+    # ... but the blocked move is kept apart, once: "right" at the wall changed nothing
+    assert traj.blocked_observations[:, 0].tolist() == pytest.approx([0.4]) and traj.blocked_actions.tolist() == [2]
 
 
 def test_reaching_the_breadcrumb_ends_the_go_phase():
@@ -230,6 +232,48 @@ def test_cut_loops_with_a_tolerance_closes_near_returns():
     assert o[:, 0].tolist() == [0.001, 0.021, 0.04] and a.tolist() == [2, 3]
     gaps = np.abs(o[:, None] - o[None]).max(-1)[np.triu_indices(len(o), 1)]
     assert np.all(gaps > 0.005), "two kept states are still within the tolerance"
+
+
+def test_blocked_steps_are_the_distinct_actions_that_changed_nothing():
+    obs = np.array([[0.0], [1.0], [1.0], [1.0], [1.0], [2.0], [2.0]])
+    o, a = blocked_steps(obs, np.array([5, 3, 3, 4, 1, 0]))
+    assert o[:, 0].tolist() == [1.0, 1.0, 2.0] and a.tolist() == [3, 4, 0]
+    assert blocked_steps(obs[:2], np.array([5])) == (None, None)
+
+
+def test_blocked_weight_pushes_a_blocked_action_down_where_it_was_blocked():
+    """Data says "go right" (action 2) at x = 0; at x = 1 right was blocked (a wall). Without the
+    term the policy generalises "right" to x = 1; with it, right becomes unlikely there only."""
+    from fewhug.config import PolicyConfig
+    from learner.gcsl import GCSLLearner
+
+    probs = {}
+    for weight in (0.0, 1.0):
+        torch.manual_seed(0)
+        space = gym.spaces.Discrete(3)
+        policy = GoalConditionedPolicy(1, 1, space, NetworkConfig(hidden_sizes=(32,)))
+        learner = GCSLLearner(policy, PolicyConfig(batch_size=32, replay_ratio=32.0, blocked_weight=weight), seed=0)
+        buffer = TrajectoryBuffer(100)
+        xs = np.array([[0.0], [0.5]], np.float32)
+        for _ in range(5):
+            buffer.add(Trajectory(xs, xs, np.array([2]), commanded_goal=xs[-1],
+                                  blocked_observations=np.array([[1.0]], np.float32), blocked_actions=np.array([2])))
+        learner.earn(600)
+        learner.train(buffer)
+        with torch.no_grad():
+            p = torch.softmax(policy(torch.tensor([[0.0], [1.0]]), torch.tensor([[0.5], [0.5]])), -1)[:, 2]
+        probs[weight] = p.tolist()
+    assert probs[0.0][0] > 0.9 and probs[1.0][0] > 0.9        # the demonstrated move stays likely at x = 0
+    assert probs[0.0][1] > 0.5 > 0.2 > probs[1.0][1], probs    # and only the term lowers it at the wall
+
+
+def test_blocked_weight_needs_discrete_actions():
+    from fewhug.config import ConfigError, PolicyConfig
+    from learner.gcsl import GCSLLearner
+
+    policy = GoalConditionedPolicy(1, 1, gym.spaces.Box(-1, 1, (2,)), NetworkConfig(hidden_sizes=(8,)))
+    with pytest.raises(ConfigError, match="blocked_weight"):
+        GCSLLearner(policy, PolicyConfig(blocked_weight=1.0))
 
 
 def test_cut_loops_leaves_a_real_path():

@@ -29,6 +29,10 @@ def test_round_trip_keeps_arrays_and_fields():
     out = decode(encode(msg))
     assert isinstance(out, TrajectoryMsg) and out.seq == 3 and out.breadcrumb.dtype == np.float32
     assert np.array_equal(out.actions, msg.actions) and out.observations.shape == (5, 2)
+    assert out.blocked_observations is None and out.blocked_actions is None   # optional: older actors omit them
+    msg = trajectory(blocked_observations=np.ones((1, 2), np.float32), blocked_actions=np.array([5]))
+    blocked = decode(encode(msg))
+    assert blocked.blocked_actions.tolist() == [5] and blocked.blocked_observations.shape == (1, 2)
     w = decode(encode(PolicyWeights(version=4, weights={"w": np.eye(3, dtype=np.float32)})))
     assert w.version == 4 and np.array_equal(w.weights["w"], np.eye(3))
 

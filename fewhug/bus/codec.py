@@ -66,6 +66,8 @@ class TrajectoryMsg:
     reached_breadcrumb: bool
     policy_version: int
     selector_version: int
+    blocked_observations: np.ndarray | None = None
+    blocked_actions: np.ndarray | None = None
 
 
 @message("policy_weights")
@@ -256,7 +258,8 @@ def trajectory_to_msg(traj, actor_id: str, seq: int) -> TrajectoryMsg:
                          achieved_goals=traj.achieved_goals, actions=np.asarray(traj.actions),
                          commanded_goal=traj.commanded_goal, breadcrumb=traj.breadcrumb, env_steps=traj.env_steps,
                          reached_breadcrumb=traj.reached_breadcrumb, policy_version=traj.policy_version,
-                         selector_version=traj.selector_version)
+                         selector_version=traj.selector_version, blocked_observations=traj.blocked_observations,
+                         blocked_actions=None if traj.blocked_actions is None else np.asarray(traj.blocked_actions))
 
 
 def trajectory_from_msg(msg: TrajectoryMsg):
@@ -265,7 +268,8 @@ def trajectory_from_msg(msg: TrajectoryMsg):
     return Trajectory(observations=msg.observations, achieved_goals=msg.achieved_goals, actions=msg.actions,
                       commanded_goal=msg.commanded_goal, breadcrumb=msg.breadcrumb, env_steps=msg.env_steps,
                       reached_breadcrumb=msg.reached_breadcrumb, policy_version=msg.policy_version,
-                      selector_version=msg.selector_version)
+                      selector_version=msg.selector_version, blocked_observations=msg.blocked_observations,
+                      blocked_actions=msg.blocked_actions)
 
 
 def state_dict_to_numpy(state_dict) -> dict[str, np.ndarray]:
