@@ -104,7 +104,8 @@ def train(cfg: TrainConfig) -> dict:
             "frontier_distance": frontier_distance, "policy_version": learner.version,
             "selector_version": selector.version, "grad_samples": learner.samples_trained,
             "breadcrumb_oracle_rank": round(float(np.mean(breadcrumb_ranks)), 4) if breadcrumb_ranks else None,
-            "breadcrumb_reached_fraction": round(float(np.mean(reached)), 4) if reached else None})
+            "breadcrumb_reached_fraction": round(float(np.mean(reached)), 4) if reached else None,
+            "blocked_action_prob": learner.blocked_probability(buffer)})
         breadcrumb_ranks.clear()
         reached.clear()
         bar.set_postfix_str(report.progress_text())

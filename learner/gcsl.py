@@ -54,6 +54,18 @@ class GCSLLearner:
         self.samples_trained += len(obs)
         return float(loss.detach())
 
+    @torch.no_grad()
+    def blocked_probability(self, buffer: TrajectoryBuffer, n: int = 256) -> float | None:
+        """Mean pi(a | s, g) of stored blocked actions for random stored goals (a metric: the
+        unlikelihood term drives it down); None for continuous actions or when none are stored."""
+        batch = buffer.sample_blocked(n, np.random.default_rng(0)) if self.policy.discrete else None
+        if batch is None:
+            return None
+        obs, goals, actions = batch
+        d = self.device
+        p = self.policy.log_prob(as_tensor(obs, d), as_tensor(goals, d), torch.as_tensor(actions, device=d)).exp()
+        return round(float(p.mean()), 4)
+
     def earn(self, env_steps: int) -> None:
         """Credit newly collected env steps towards gradient samples."""
         self.sample_credit += env_steps * self.cfg.replay_ratio

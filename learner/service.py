@@ -135,7 +135,8 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                     "env_steps": env_steps, "episodes": episodes, "labels_used": latest_selector["labels_used"],
                     "frontier_distance": frontier, "policy_version": learner.version,
                     "selector_version": latest_selector["version"], "grad_samples": learner.samples_trained,
-                    "mean_policy_lag": round(float(np.mean(lags)), 1) if lags else 0.0})
+                    "mean_policy_lag": round(float(np.mean(lags)), 1) if lags else 0.0,
+                    "blocked_action_prob": learner.blocked_probability(buffer)})
                 stop = stop or env_steps >= cfg.budget_steps
                 report.checkpoint({"learner": learner.state_dict(), "counters": {
                     "env_steps": env_steps, "episodes": episodes, "frontier_distance": frontier}})
