@@ -375,9 +375,8 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     "pusher_walls": {
         "budget_steps": 300_000,
         "eval_every_steps": 5_000,
-        # positions are metres in [-0.3, 0.3] (finger xy, puck xy): rescale them to [-1, 1]. blocked_weight: greedy
-        # rollouts (oracle, 55k env steps, tolerance loop erasure) pushed the finger into a wall for 100+ steps, 5/5
-        "policy": {"blocked_weight": 1.0, "net": {"input_range": (-0.3, 0.3)}},
+        # positions are metres in [-0.3, 0.3] (finger xy, puck xy): rescale them to [-1, 1]
+        "policy": {"net": {"input_range": (-0.3, 0.3)}},
         "selector": {"net": {"input_range": (-0.3, 0.3)}},
         # success looks at the puck only, so a breadcrumb (a full state) is reached by L2 instead
         # loop_tolerance: the position-controlled finger lands up to ~2 mm off each commanded cell, so exact
