@@ -93,7 +93,8 @@ def cut_loops(observations: np.ndarray, achieved: np.ndarray, actions: np.ndarra
     (largest absolute difference over the observation's entries) of a kept one counts as a return,
     and the path goes on from the later state. The pusher needs that: its position-controlled
     finger lands a little off each commanded cell, so a random walk of 150 steps repeats almost no
-    state exactly (146-150 kept) while ~60-90 distinct cells are visited.
+    state exactly (141-151 of 151 kept, 8 walks) while it visits only 54-91 distinct states on a 2 cm
+    lattice (5 walks).
     """
     if tolerance > 0:
         return _cut_near_loops(observations, achieved, actions, tolerance)

@@ -380,7 +380,7 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "selector": {"net": {"input_range": (-0.3, 0.3)}},
         # success looks at the puck only, so a breadcrumb (a full state) is reached by L2 instead
         # loop_tolerance: the position-controlled finger lands up to ~2 mm off each commanded cell, so exact
-        # loop erasure kept 146-150 of 151 random-walk states; within a quarter of a step (5 mm), 30-54
+        # loop erasure kept 141-151 of 151 random-walk states (8 walks); within a quarter of a step (5 mm), 18-54
         "exploration": {"reach_epsilon": 0.04, "explore_steps": 30, "horizon_start": 50,
                         "horizon_growth": 25, "horizon_every": 100, "loop_tolerance": 0.005},
     },
