@@ -377,7 +377,11 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "eval_every_steps": 5_000,
         # positions are metres in [-0.3, 0.3] (finger xy, puck xy): rescale them to [-1, 1]
         "policy": {"net": {"input_range": (-0.3, 0.3)}},
-        "selector": {"net": {"input_range": (-0.3, 0.3)}},
+        # fewhug seed 0 (session 8): T = 1 and 4 pairs every 20 episodes guided little (breadcrumb oracle rank
+        # 0.31-0.44, 0.5 = chance; success 0 at 110k, cut); T = 0.3 and 4 pairs every 5: rank 0.13-0.30, frontier
+        # at the goal by 55k, 1.0 at 120k env steps (920 labels). One seed: not yet 3.
+        "selector": {"temperature": 0.3, "net": {"input_range": (-0.3, 0.3)}},
+        "queries": {"every_episodes": 5},
         # success looks at the puck only, so a breadcrumb (a full state) is reached by L2 instead
         # loop_tolerance: the position-controlled finger lands up to ~2 mm off each commanded cell, so exact
         # loop erasure kept 141-151 of 151 random-walk states (8 walks); within a quarter of a step (5 mm), 18-54
