@@ -223,7 +223,8 @@ class ExplorationActor:
         env_steps = len(actions)
         observations, achieved, actions = np.asarray(observations), np.asarray(achieved), np.asarray(actions)
         o, ag, a = cut_redundant(observations, achieved, actions, self.cfg.cut_loops, self.cfg.loop_tolerance)
-        blocked_obs, blocked_act = blocked_steps(observations, actions)
+        # vector states only: an image pair would cost ~12 KB in every message and in the replay buffer
+        blocked_obs, blocked_act = (None, None) if is_image(observations[0]) else blocked_steps(observations, actions)
         return Trajectory(observations=o, achieved_goals=ag, actions=a, commanded_goal=goal,
                           breadcrumb=None if breadcrumb is None else target.copy(),
                           env_steps=env_steps, reached_breadcrumb=reached,

@@ -22,6 +22,8 @@ class GCSLLearner:
         if cfg.blocked_weight > 0 and not policy.discrete:
             raise ConfigError("policy.blocked_weight: needs a discrete action space (it lowers the probability "
                               "of one action; a continuous action has a density, not a probability)")
+        if cfg.blocked_weight > 0 and policy.encoder is not None:
+            raise ConfigError("policy.blocked_weight: needs vector states (actors record no blocked steps for images)")
         self.policy = policy
         self.cfg = cfg
         self.device = next(policy.parameters()).device

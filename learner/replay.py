@@ -23,7 +23,8 @@ class TrajectoryBuffer:
         self._lengths = np.zeros(0, dtype=np.int64)  # transitions per stored trajectory
         self.total_added = 0
         self._flat = None
-        # (states, actions) of the actions that changed nothing, per episode, kept as long as its trajectory
+        # (states, actions) of the actions that changed nothing, one entry per episode that had any (the last
+        # ``capacity`` of them)
         self.blocked: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=capacity)
         self._blocked_flat = None
 
