@@ -379,7 +379,7 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "policy": {"net": {"input_range": (-0.3, 0.3)}},
         # fewhug seed 0 (session 8): T = 1 and 4 pairs every 20 episodes guided little (breadcrumb oracle rank
         # 0.31-0.44, 0.5 = chance; success 0 at 110k, cut); T = 0.3 and 4 pairs every 5: rank 0.13-0.30, frontier
-        # at the goal by 55k, 1.0 at 120k env steps (920 labels). One seed: not yet 3.
+        # at the goal by 55k, 1.0 first at 100k env steps (788 labels), unsteady, 1.0 at 150k and 155k. One seed.
         "selector": {"temperature": 0.3, "net": {"input_range": (-0.3, 0.3)}},
         "queries": {"every_episodes": 5},
         # success looks at the puck only, so a breadcrumb (a full state) is reached by L2 instead
