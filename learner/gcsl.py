@@ -44,9 +44,7 @@ class GCSLLearner:
         act = torch.as_tensor(actions, device=d) if self.policy.discrete else as_tensor(actions, d)
         loss = -self.policy.log_prob(as_tensor(obs, d), as_tensor(goals, d), act).mean()
         if blocked is not None and self.cfg.blocked_weight > 0:
-            b_obs, b_goals, b_act = blocked
-            p = self.policy.log_prob(as_tensor(b_obs, d), as_tensor(b_goals, d),
-                                     torch.as_tensor(b_act, device=d)).exp()
+            p = self._discrete_probability(*blocked)
             loss = loss - self.cfg.blocked_weight * torch.log1p(-p.clamp(max=1 - 1e-6)).mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -61,12 +59,12 @@ class GCSLLearner:
         """Mean pi(a | s, g) of stored blocked actions for random stored goals (a metric: the
         unlikelihood term drives it down); None for continuous actions or when none are stored."""
         batch = buffer.sample_blocked(n, np.random.default_rng(0)) if self.policy.discrete else None
-        if batch is None:
-            return None
-        obs, goals, actions = batch
+        return None if batch is None else round(float(self._discrete_probability(*batch).mean()), 4)
+
+    def _discrete_probability(self, obs: np.ndarray, goals: np.ndarray, actions: np.ndarray) -> torch.Tensor:
+        """pi(a | s, g) for a batch of discrete actions."""
         d = self.device
-        p = self.policy.log_prob(as_tensor(obs, d), as_tensor(goals, d), torch.as_tensor(actions, device=d)).exp()
-        return round(float(p.mean()), 4)
+        return self.policy.log_prob(as_tensor(obs, d), as_tensor(goals, d), torch.as_tensor(actions, device=d)).exp()
 
     def earn(self, env_steps: int) -> None:
         """Credit newly collected env steps towards gradient samples."""
