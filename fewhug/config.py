@@ -66,6 +66,8 @@ class NetworkConfig:
     """Variance of the Fourier layer's initial weights is fourier_scale / input_dim."""
     input_range: tuple[float, float] | None = None
     """Rescale every input coordinate from [lo, hi] to [-1, 1] before the first layer (None: as is)."""
+    coordinate_scale: tuple[float, ...] | None = None
+    """Multiply each state coordinate (and the goal's same one) by this after input_range (None: all 1)."""
     conv_channels: tuple[int, ...] = (16, 32, 32)
     """Image inputs only: channels of the conv encoder's layers (first stride 4, then stride 2)."""
     image_features: int = 64
@@ -471,6 +473,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         _check(net.image_features >= 1, f"{prefix}.image_features", "must be >= 1")
         _check(net.input_range is None or (len(net.input_range) == 2 and net.input_range[0] < net.input_range[1]),
                f"{prefix}.input_range", "must be two numbers lo < hi")
+        _check(net.coordinate_scale is None or (len(net.coordinate_scale) >= 1
+                                                and all(c > 0 for c in net.coordinate_scale)),
+               f"{prefix}.coordinate_scale", "must be positive numbers, one per state coordinate")
     p = cfg.policy
     _check(p.lr > 0, "policy.lr", "must be > 0")
     _check(p.batch_size >= 1, "policy.batch_size", "must be >= 1")

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fewhug.config import NetworkConfig
+from fewhug.config import ConfigError, NetworkConfig
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -58,13 +58,37 @@ class InputRange(nn.Module):
         return f"lo={self.lo}, hi={self.hi}"
 
 
-def trunk(in_dim: int, cfg: NetworkConfig) -> tuple[nn.Sequential, int]:
-    """Input rescaling (optional), Fourier layer (optional), then ReLU MLP; returns the module and
-    its output width."""
+class CoordinateScale(nn.Module):
+    """Fixed per-coordinate multipliers, the same for the state half and the goal half of the input.
+
+    Kept out of ``state_dict`` (a non-persistent buffer), like ``InputRange``: checkpoints do not change.
+    """
+
+    def __init__(self, scale: tuple[float, ...]):
+        super().__init__()
+        self.register_buffer("scale", torch.tensor(list(scale) * 2, dtype=torch.float32), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.scale
+
+    def extra_repr(self) -> str:
+        return f"scale={self.scale[: len(self.scale) // 2].tolist()}"
+
+
+def trunk(in_dim: int, cfg: NetworkConfig, field: str = "net") -> tuple[nn.Sequential, int]:
+    """Input rescaling and per-coordinate scale (optional), Fourier layer (optional), then ReLU MLP;
+    returns the module and its output width. ``in_dim`` is the state's and the goal's widths together;
+    ``field`` names the config in errors (``policy.net``, ``selector.net``)."""
     layers: list[nn.Module] = []
     width = in_dim
     if cfg.input_range is not None:
         layers.append(InputRange(*cfg.input_range))
+    if cfg.coordinate_scale is not None:
+        if 2 * len(cfg.coordinate_scale) != in_dim:
+            raise ConfigError(f"{field}.coordinate_scale has {len(cfg.coordinate_scale)} numbers; this network's state "
+                             f"and goal are {in_dim} numbers together: it needs one per state coordinate, with the "
+                             "goal as wide as the state (vector inputs only)")
+        layers.append(CoordinateScale(cfg.coordinate_scale))
     if cfg.fourier_features:
         layers.append(FourierFeatures(in_dim, cfg.fourier_scale))
         width = 40 * in_dim
@@ -113,6 +137,8 @@ class ConvEncoder(nn.Module):
 
 def make_encoder(shape: tuple[int, ...], cfg: NetworkConfig) -> ConvEncoder | None:
     """The conv encoder for image inputs, None for vectors."""
+    if is_image_shape(shape) and cfg.coordinate_scale is not None:
+        raise ConfigError("net.coordinate_scale: scales state coordinates; this network's inputs are images")
     return ConvEncoder(shape, tuple(cfg.conv_channels), cfg.image_features) if is_image_shape(shape) else None
 
 

@@ -43,9 +43,9 @@ class GoalConditionedPolicy(nn.Module):
         if self.encoder is not None:
             if goal_shape != obs_shape:
                 raise ValueError(f"image observations {obs_shape} and goals {goal_shape} must have one shape")
-            self.body, width = trunk(2 * self.encoder.out_dim, cfg)
+            self.body, width = trunk(2 * self.encoder.out_dim, cfg, "policy.net")
         else:
-            self.body, width = trunk(obs_shape[-1] + goal_shape[-1], cfg)
+            self.body, width = trunk(obs_shape[-1] + goal_shape[-1], cfg, "policy.net")
         if self.discrete:
             self.head = nn.Linear(width, int(action_space.n))
         else:

@@ -26,7 +26,8 @@ class GoalSelectorNet(nn.Module):
         super().__init__()
         shape = input_shape(goal_dim)
         self.encoder = make_encoder(shape, cfg)
-        self.body, width = trunk(2 * (self.encoder.out_dim if self.encoder is not None else shape[-1]), cfg)
+        in_dim = 2 * (self.encoder.out_dim if self.encoder is not None else shape[-1])
+        self.body, width = trunk(in_dim, cfg, "selector.net")
         self.head = nn.Linear(width, 1)
 
     def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:

@@ -408,3 +408,30 @@ def test_input_range_rescales_inputs_before_the_first_layer():
     cfg.policy.net.input_range = (1.0, 1.0)
     with pytest.raises(ConfigError, match="policy.net.input_range"):
         validate(cfg)
+
+
+def test_coordinate_scale_multiplies_each_state_coordinate_and_the_goals_same_one():
+    from fewhug.config import ConfigError, TrainConfig, validate
+    from fewhug.nets import CoordinateScale, trunk
+    from selector.model import GoalSelectorNet
+
+    torch.manual_seed(0)
+    plain, _ = trunk(4, NetworkConfig(hidden_sizes=(8,), input_range=(0.0, 10.0)))
+    torch.manual_seed(0)
+    scaled, _ = trunk(4, NetworkConfig(hidden_sizes=(8,), input_range=(0.0, 10.0), coordinate_scale=(1.0, 3.0)))
+    assert isinstance(scaled[1], CoordinateScale)
+    assert len(scaled.state_dict()) == len(plain.state_dict())  # checkpoints keep their keys
+    x = torch.tensor([[0.0, 10.0, 5.0, 2.5]])  # state (0, 10), goal (5, 2.5)
+    np.testing.assert_allclose(scaled[:2](x).numpy(), [[-1.0, 3.0, 0.0, -1.5]])
+    torch.testing.assert_close(scaled(x), plain[1:](torch.tensor([[-1.0, 3.0, 0.0, -1.5]])))
+    # one number per state coordinate, the goal as wide as the state; vector inputs only
+    with pytest.raises(ConfigError, match="policy.net.coordinate_scale has 3 numbers"):
+        GoalConditionedPolicy(2, 2, gym.spaces.Discrete(4), NetworkConfig(hidden_sizes=(8,), coordinate_scale=(1,) * 3))
+    with pytest.raises(ConfigError, match="selector.net.coordinate_scale"):
+        GoalSelectorNet(3, NetworkConfig(hidden_sizes=(8,), coordinate_scale=(1, 1)))
+    with pytest.raises(ConfigError, match="inputs are images"):
+        GoalSelectorNet((64, 64, 3), NetworkConfig(hidden_sizes=(8,), coordinate_scale=(1, 1)))
+    cfg = TrainConfig()
+    cfg.selector.net.coordinate_scale = (1.0, 0.0)
+    with pytest.raises(ConfigError, match="selector.net.coordinate_scale"):
+        validate(cfg)
