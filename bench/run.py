@@ -30,7 +30,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
-BUDGETS = {"four_rooms": 100_000, "maze": 3_000_000, "block_stacking": 30_000}
+BUDGETS = {"four_rooms": 100_000, "maze": 3_000_000, "block_stacking": 30_000, "bandu": 30_000}
 DEMOS = {"kitchen": 50}
 """Scripted demonstrations per run in the ``demos`` suite, per env (``DEFAULT_DEMOS`` elsewhere): BC on 20
 kitchen demos reached 0.7 success even with 40000 pretraining steps, on 50 it reached 1.0

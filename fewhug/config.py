@@ -341,6 +341,8 @@ _STACKING_QUERIES = {"last_steps": 8, "every_episodes": 5}  # paper Table B.1: l
 # with 5 components, never in 30k with one Gaussian; bench/results/README.md).
 _STACKING_POLICY = {"mixture_components": 5}
 _STACKING_EXPLORATION = {"sticky_prob": 0.0, "horizon_start": 7, "horizon_growth": 0, "random_actions": "env"}
+# Bandu's state: tool x, y, then x, y, z of the cylinder, prism, block and star, then holding (envs/bandu.py)
+_BANDU_SCALE = (1.0, 1.0) + (1.0, 1.0, 5.0) * 4 + (1.0,)
 
 # Env-specific defaults (paper Table B.1 and the reference code's schedule).
 ENV_PRESETS: dict[str, dict[str, Any]] = {
@@ -415,14 +417,18 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "queries": _STACKING_QUERIES,
     },
     "bandu": {
-        "budget_steps": 150_000,
+        "budget_steps": 30_000,
         "eval_every_steps": 1_000,
-        # as block_stacking: metres (|x|, |y| <= 0.4 if knocked off, z in [0, 0.2]), 15-D states
-        "policy": {"net": {"input_range": (-0.25, 0.25)}},
-        "selector": {"net": {"input_range": (-0.25, 0.25)}},
+        # block stacking's recipe (mixture head, the true goal in 1 of 5 episodes, random primitives aimed at the
+        # objects, go phase capped at 9 of 12, T = 0.3, 4 pairs every 5 episodes), and the objects' heights
+        # weighed 5x (_BANDU_SCALE): with the recipe alone the greedy policy built the castle in the wrong order
+        # (oracle seed 0: no object in order by 21k env steps; wrong-order states match the castle in x, y and
+        # differ by 3-4 cm in z, 0.12-0.16 after input_range); with the heights weighed 5x, 1.0 at 6k
+        "policy": {**_STACKING_POLICY, "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
+        "selector": {**_STACKING_SELECTOR, "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
         # T = 12 primitives (8 solve it); no sticky random primitive (it would put a picked object straight back)
-        "exploration": {"sticky_prob": 0.0, "horizon_start": 12},
-        "queries": {"last_steps": 8},
+        "exploration": {**_STACKING_EXPLORATION, "horizon_start": 9},
+        "queries": _STACKING_QUERIES,
     },
     "kitchen": {
         "budget_steps": 1_000_000,
