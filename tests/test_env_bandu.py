@@ -241,3 +241,31 @@ def test_env_checker():
     e = envs.make("bandu")
     check_env(e.unwrapped, skip_render_check=True)
     e.close()
+
+
+def test_preset_weighs_each_objects_height_and_nothing_else():
+    # the castle and its wrong-order twins differ in the objects' z only: the preset weighs those 5x
+    import torch
+
+    from fewhug.builder import env_info, make_env, make_policy
+    from fewhug.config import defaults_for
+    from fewhug.nets import CoordinateScale
+
+    cfg = defaults_for("bandu")
+    heights = [object_slice(i).stop - 1 for i in (CYLINDER, PRISM, BLOCK, STAR)]
+    for net in (cfg.policy.net, cfg.selector.net):
+        scale = np.asarray(net.coordinate_scale)
+        assert scale.shape == (STATE_DIM,)
+        assert np.all(scale[heights] == 5.0)
+        assert np.all(np.delete(scale, heights) == 1.0)
+    env = make_env(cfg)
+    try:
+        policy = make_policy(cfg, env_info(env, 0))
+    finally:
+        env.close()
+    layer = next(m for m in policy.body if isinstance(m, CoordinateScale))
+    state = torch.as_tensor(np.asarray(DEFAULT_START, np.float32))[None]
+    goal = torch.as_tensor(np.asarray(DEFAULT_GOAL, np.float32))[None]
+    scaled = layer(policy.body[0](torch.cat([state, goal], dim=-1)))[0].numpy()
+    np.testing.assert_allclose(scaled[heights], 5 * np.asarray(DEFAULT_START)[heights] / 0.25, rtol=1e-5)
+    np.testing.assert_allclose(scaled[STATE_DIM + TOOL.start], DEFAULT_GOAL[TOOL.start] / 0.25, rtol=1e-5)
