@@ -10,7 +10,7 @@ import torch
 from torch import nn
 from torch.distributions import Categorical, Normal
 
-from fewhug.config import NetworkConfig
+from fewhug.config import ConfigError, NetworkConfig
 from fewhug.nets import as_tensor, encode_pair, input_shape, make_encoder, trunk
 
 
@@ -45,6 +45,9 @@ class GoalConditionedPolicy(nn.Module):
                 raise ValueError(f"image observations {obs_shape} and goals {goal_shape} must have one shape")
             self.body, width = trunk(2 * self.encoder.out_dim, cfg, "policy.net")
         else:
+            if cfg.coordinate_scale is not None and obs_shape != goal_shape:
+                raise ConfigError(f"policy.net.coordinate_scale: scales the state's and the goal's same coordinates; "
+                                  f"states {obs_shape} and goals {goal_shape} differ")
             self.body, width = trunk(obs_shape[-1] + goal_shape[-1], cfg, "policy.net")
         if self.discrete:
             self.head = nn.Linear(width, int(action_space.n))

@@ -427,6 +427,8 @@ def test_coordinate_scale_multiplies_each_state_coordinate_and_the_goals_same_on
     # one number per state coordinate, the goal as wide as the state; vector inputs only
     with pytest.raises(ConfigError, match="policy.net.coordinate_scale has 3 numbers"):
         GoalConditionedPolicy(2, 2, gym.spaces.Discrete(4), NetworkConfig(hidden_sizes=(8,), coordinate_scale=(1,) * 3))
+    with pytest.raises(ConfigError, match="states \\(3,\\) and goals \\(1,\\) differ"):
+        GoalConditionedPolicy(3, 1, gym.spaces.Discrete(4), NetworkConfig(hidden_sizes=(8,), coordinate_scale=(1, 1)))
     with pytest.raises(ConfigError, match="selector.net.coordinate_scale"):
         GoalSelectorNet(3, NetworkConfig(hidden_sizes=(8,), coordinate_scale=(1, 1)))
     with pytest.raises(ConfigError, match="inputs are images"):
