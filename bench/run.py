@@ -29,8 +29,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from fewhug.config import defaults_for
+
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
-BUDGETS = {"four_rooms": 100_000, "maze": 3_000_000, "block_stacking": 30_000, "bandu": 30_000}
 DEMOS = {"kitchen": 50}
 """Scripted demonstrations per run in the ``demos`` suite, per env (``DEFAULT_DEMOS`` elsewhere): BC on 20
 kitchen demos reached 0.7 success even with 40000 pretraining steps, on 50 it reached 1.0
@@ -106,6 +107,13 @@ def run_one(row: Row, seed: int, budget: int, runs_dir: Path, rerun: bool, extra
     if proc.returncode != 0:
         raise RuntimeError(f"run failed ({proc.returncode}): {' '.join(cmd)}; see {out / 'log.txt'}")
     return json.loads(summary_path.read_text())
+
+
+def run_budget(row: Row, cli_budget: int | None) -> int:
+    """Env steps per run: the row's own budget, else ``--budget``, else the env preset's ``budget_steps``."""
+    if row.budget is not None:
+        return row.budget
+    return cli_budget or defaults_for(row.env).budget_steps
 
 
 def median_or_none(values: list) -> float | None:
@@ -197,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", nargs="+", default=None, choices=METHODS,
                         help="main suite: the rows (default: all); demos suite: the bc+ rows (default: fewhug)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--budget", type=int, default=None, help="env steps per run (default: per env)")
+    parser.add_argument("--budget", type=int, default=None,
+                        help="env steps per run (default: the env preset's budget_steps)")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one core each)")
     parser.add_argument("--out", type=Path, default=Path("bench/results"))
     parser.add_argument("--runs-dir", type=Path, default=Path("runs/bench"))
@@ -215,9 +224,6 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = suite_rows(args.suite, args.envs, args.methods)
 
-    def row_budget(row: Row) -> int:
-        return row.budget if row.budget is not None else args.budget or BUDGETS.get(row.env, 100_000)
-
     jobs = [(row, seed) for row in rows for seed in args.seeds]
     t0 = time.perf_counter()
     done = 0
@@ -225,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     def task(job):
         nonlocal done
         row, seed = job
-        budget = row_budget(row)
+        budget = run_budget(row, args.budget)
         result = run_one(row, seed, budget, args.runs_dir, args.rerun, args.extra)
         done += 1
         hit = result["env_steps_to_target"]
@@ -237,7 +243,8 @@ def main(argv: list[str] | None = None) -> int:
     with ThreadPoolExecutor(args.jobs) as pool:
         results = list(pool.map(task, jobs))
 
-    by_row = [aggregate(row, [r for (rw, _), r in zip(jobs, results) if rw is row], row_budget(row)) for row in rows]
+    by_row = [aggregate(row, [r for (rw, _), r in zip(jobs, results) if rw is row], run_budget(row, args.budget))
+              for row in rows]
     machine = machine_info()
     args.out.mkdir(parents=True, exist_ok=True)
     payload = {"suite": args.suite, "machine": machine, "target_success": 0.9, "rows": by_row,

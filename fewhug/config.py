@@ -368,7 +368,8 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     # four rooms seen through 64x64 images (envs/four_rooms.py): a conv encoder in both networks,
     # no Fourier layer on the image features, and a replay ratio a CPU can afford
     "four_rooms_image": {
-        "budget_steps": 60_000,
+        # fewhug reached 0.9 at 67.5k, 60k and 35k env steps (bench/results/four_rooms_image.json)
+        "budget_steps": 100_000,
         "policy": {"replay_ratio": 40.0, "buffer_trajectories": 1500,
                    "net": {"hidden_sizes": (256, 256), "fourier_features": False}},
         "selector": {"steps_per_round": 50,
@@ -377,7 +378,8 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "exploration": {"reach_pixel_threshold": 0.003},
     },
     "pusher_walls": {
-        "budget_steps": 300_000,
+        # oracle and fewhug reached 0.9 by 145k and 135k env steps in every seed (bench/results/pusher_walls.json)
+        "budget_steps": 200_000,
         "eval_every_steps": 5_000,
         # positions are metres in [-0.3, 0.3] (finger xy, puck xy): rescale them to [-1, 1]
         "policy": {"net": {"input_range": (-0.3, 0.3)}},
@@ -393,7 +395,8 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
                         "horizon_growth": 25, "horizon_every": 100, "loop_tolerance": 0.005},
     },
     "block_stacking": {
-        "budget_steps": 100_000,
+        # every method reached 0.9 by 9k env steps in every seed (bench/results/block_stacking.json)
+        "budget_steps": 30_000,
         "eval_every_steps": 1_000,
         # positions are metres, |x|, |y| <= 0.24, z in [0, 0.2]; the holding bit becomes 4
         "policy": {**_STACKING_POLICY, "net": {"input_range": (-0.25, 0.25)}},

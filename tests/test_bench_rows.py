@@ -45,3 +45,13 @@ def test_table_counts_seeds_that_fell_below_the_target_apart(tmp_path):
     assert main(["--render", str(path)]) == 0
     line = next(x for x in path.with_suffix(".md").read_text().splitlines() if x.startswith("| kitchen"))
     assert line.startswith("| kitchen | bc+oracle | 2/3 | 1/3 | ")
+
+
+def test_budget_is_the_rows_then_the_flags_then_the_env_presets():
+    from bench.run import Row, run_budget
+    from fewhug.config import ENV_PRESETS
+
+    assert run_budget(Row("kitchen", "gcsl", name="bc", budget=0), 5000) == 0  # BC alone: no env steps
+    assert run_budget(Row("maze", "fewhug"), 700_000) == 700_000
+    assert run_budget(Row("maze", "fewhug"), None) == ENV_PRESETS["maze"]["budget_steps"] == 3_000_000
+    assert run_budget(Row("four_rooms", "fewhug"), None) == 100_000  # no preset value: the dataclass default
