@@ -75,19 +75,15 @@ class CoordinateScale(nn.Module):
         return f"scale={self.scale[: len(self.scale) // 2].tolist()}"
 
 
-def trunk(in_dim: int, cfg: NetworkConfig, field: str = "net") -> tuple[nn.Sequential, int]:
-    """Input rescaling and per-coordinate scale (optional), Fourier layer (optional), then ReLU MLP;
-    returns the module and its output width. ``in_dim`` is the state's and the goal's widths together;
-    ``field`` names the config in errors (``policy.net``, ``selector.net``)."""
+def trunk(in_dim: int, cfg: NetworkConfig) -> tuple[nn.Sequential, int]:
+    """Input rescaling and per-coordinate scale (optional, see ``check_coordinate_scale``), Fourier layer
+    (optional), then ReLU MLP; returns the module and its output width. ``in_dim`` is the state's and the
+    goal's widths together."""
     layers: list[nn.Module] = []
     width = in_dim
     if cfg.input_range is not None:
         layers.append(InputRange(*cfg.input_range))
     if cfg.coordinate_scale is not None:
-        if 2 * len(cfg.coordinate_scale) != in_dim:
-            raise ConfigError(f"{field}.coordinate_scale has {len(cfg.coordinate_scale)} numbers; this network's state "
-                             f"and goal are {in_dim} numbers together: it needs one per state coordinate, with the "
-                             "goal as wide as the state (vector inputs only)")
         layers.append(CoordinateScale(cfg.coordinate_scale))
     if cfg.fourier_features:
         layers.append(FourierFeatures(in_dim, cfg.fourier_scale))
@@ -135,10 +131,25 @@ class ConvEncoder(nn.Module):
         return self.out(self.convs(x))
 
 
+def check_coordinate_scale(cfg: NetworkConfig, state_shape: tuple[int, ...], goal_shape: tuple[int, ...],
+                           field: str) -> None:
+    """``coordinate_scale`` multiplies the state's and the goal's same coordinates: it needs vector inputs,
+    goals as wide as states and one number per coordinate. ``field`` names the config (``policy.net``)."""
+    scale = cfg.coordinate_scale
+    if scale is None:
+        return
+    if is_image_shape(state_shape) or is_image_shape(goal_shape):
+        raise ConfigError(f"{field}.coordinate_scale: scales state coordinates; this network's inputs are images")
+    if state_shape != goal_shape:
+        raise ConfigError(f"{field}.coordinate_scale: scales the state's and the goal's same coordinates; "
+                          f"states {state_shape} and goals {goal_shape} differ")
+    if len(scale) != state_shape[-1]:
+        raise ConfigError(f"{field}.coordinate_scale has {len(scale)} numbers; this network's states have "
+                          f"{state_shape[-1]}: it needs one per state coordinate")
+
+
 def make_encoder(shape: tuple[int, ...], cfg: NetworkConfig) -> ConvEncoder | None:
     """The conv encoder for image inputs, None for vectors."""
-    if is_image_shape(shape) and cfg.coordinate_scale is not None:
-        raise ConfigError("net.coordinate_scale: scales state coordinates; this network's inputs are images")
     return ConvEncoder(shape, tuple(cfg.conv_channels), cfg.image_features) if is_image_shape(shape) else None
 
 

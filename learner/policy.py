@@ -10,8 +10,8 @@ import torch
 from torch import nn
 from torch.distributions import Categorical, Normal
 
-from fewhug.config import ConfigError, NetworkConfig
-from fewhug.nets import as_tensor, encode_pair, input_shape, make_encoder, trunk
+from fewhug.config import NetworkConfig
+from fewhug.nets import as_tensor, check_coordinate_scale, encode_pair, input_shape, make_encoder, trunk
 
 
 class GoalConditionedPolicy(nn.Module):
@@ -39,16 +39,14 @@ class GoalConditionedPolicy(nn.Module):
         if self.components < 1:
             raise ValueError(f"policy.mixture_components must be >= 1, got {mixture_components}")
         obs_shape, goal_shape = input_shape(obs_dim), input_shape(goal_dim)
+        check_coordinate_scale(cfg, obs_shape, goal_shape, "policy.net")
         self.encoder = make_encoder(obs_shape, cfg)
         if self.encoder is not None:
             if goal_shape != obs_shape:
                 raise ValueError(f"image observations {obs_shape} and goals {goal_shape} must have one shape")
-            self.body, width = trunk(2 * self.encoder.out_dim, cfg, "policy.net")
+            self.body, width = trunk(2 * self.encoder.out_dim, cfg)
         else:
-            if cfg.coordinate_scale is not None and obs_shape != goal_shape:
-                raise ConfigError(f"policy.net.coordinate_scale: scales the state's and the goal's same coordinates; "
-                                  f"states {obs_shape} and goals {goal_shape} differ")
-            self.body, width = trunk(obs_shape[-1] + goal_shape[-1], cfg, "policy.net")
+            self.body, width = trunk(obs_shape[-1] + goal_shape[-1], cfg)
         if self.discrete:
             self.head = nn.Linear(width, int(action_space.n))
         else:

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from fewhug.config import NetworkConfig, SelectorConfig
-from fewhug.nets import as_tensor, encode_pair, input_shape, make_encoder, trunk
+from fewhug.nets import as_tensor, check_coordinate_scale, encode_pair, input_shape, make_encoder, trunk
 from fewhug.types import Comparison
 
 
@@ -25,9 +25,10 @@ class GoalSelectorNet(nn.Module):
     def __init__(self, goal_dim: int | tuple[int, ...], cfg: NetworkConfig):
         super().__init__()
         shape = input_shape(goal_dim)
+        check_coordinate_scale(cfg, shape, shape, "selector.net")
         self.encoder = make_encoder(shape, cfg)
         in_dim = 2 * (self.encoder.out_dim if self.encoder is not None else shape[-1])
-        self.body, width = trunk(in_dim, cfg, "selector.net")
+        self.body, width = trunk(in_dim, cfg)
         self.head = nn.Linear(width, 1)
 
     def forward(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:

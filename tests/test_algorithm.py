@@ -431,8 +431,11 @@ def test_coordinate_scale_multiplies_each_state_coordinate_and_the_goals_same_on
         GoalConditionedPolicy(3, 1, gym.spaces.Discrete(4), NetworkConfig(hidden_sizes=(8,), coordinate_scale=(1, 1)))
     with pytest.raises(ConfigError, match="selector.net.coordinate_scale"):
         GoalSelectorNet(3, NetworkConfig(hidden_sizes=(8,), coordinate_scale=(1, 1)))
-    with pytest.raises(ConfigError, match="inputs are images"):
+    with pytest.raises(ConfigError, match="selector.net.coordinate_scale: .* inputs are images"):
         GoalSelectorNet((64, 64, 3), NetworkConfig(hidden_sizes=(8,), coordinate_scale=(1, 1)))
+    with pytest.raises(ConfigError, match="policy.net.coordinate_scale: .* inputs are images"):
+        GoalConditionedPolicy((64, 64, 3), (64, 64, 3), gym.spaces.Discrete(4),
+                              NetworkConfig(hidden_sizes=(8,), coordinate_scale=(1, 1)))
     cfg = TrainConfig()
     cfg.selector.net.coordinate_scale = (1.0, 0.0)
     with pytest.raises(ConfigError, match="selector.net.coordinate_scale"):
