@@ -224,14 +224,14 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = suite_rows(args.suite, args.envs, args.methods)
 
-    jobs = [(row, seed) for row in rows for seed in args.seeds]
+    budgets = [run_budget(row, args.budget) for row in rows]  # once per row: it builds the env's config
+    jobs = [(row, budget, seed) for row, budget in zip(rows, budgets) for seed in args.seeds]
     t0 = time.perf_counter()
     done = 0
 
     def task(job):
         nonlocal done
-        row, seed = job
-        budget = run_budget(row, args.budget)
+        row, budget, seed = job
         result = run_one(row, seed, budget, args.runs_dir, args.rerun, args.extra)
         done += 1
         hit = result["env_steps_to_target"]
@@ -243,8 +243,8 @@ def main(argv: list[str] | None = None) -> int:
     with ThreadPoolExecutor(args.jobs) as pool:
         results = list(pool.map(task, jobs))
 
-    by_row = [aggregate(row, [r for (rw, _), r in zip(jobs, results) if rw is row], run_budget(row, args.budget))
-              for row in rows]
+    by_row = [aggregate(row, [r for (rw, _, _), r in zip(jobs, results) if rw is row], budget)
+              for row, budget in zip(rows, budgets)]
     machine = machine_info()
     args.out.mkdir(parents=True, exist_ok=True)
     payload = {"suite": args.suite, "machine": machine, "target_success": 0.9, "rows": by_row,
