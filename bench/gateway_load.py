@@ -56,7 +56,10 @@ def _wait(cond, timeout: float, what: str) -> None:
 
 
 def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think: tuple[float, float],
-        work: Path) -> dict:
+        work: Path, after_restart_answers: int = 0, deadline_s: float = 180.0) -> dict:
+    """``after_restart_answers``: with ``kill_at``, go on past ``seconds`` until every annotator has
+    reconnected and this many answers were acknowledged after the restart (a condition, not a time,
+    so a busy machine gets there later rather than failing); ``deadline_s`` bounds the whole run."""
     work.mkdir(parents=True, exist_ok=True)
     for name in ("labels.sqlite", "labels.sqlite-wal", "labels.sqlite-shm", "gateway.json"):
         (work / name).unlink(missing_ok=True)
@@ -73,7 +76,7 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
                                        stderr=subprocess.STDOUT)
 
     start("router", ["router", "--listen", endpoint, *flags])
-    time.sleep(1.0)
+    _wait(lambda: _port_open(int(endpoint.rsplit(":", 1)[1])), 60, "the router")
     bus = bus_from_config(cfg.bus)
     inbox, raw, accepted = AnswerInbox(), Counter(), Counter()
     lock = threading.Lock()
@@ -136,7 +139,21 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
         tasks = [asyncio.ensure_future(p.run(stop)) for p in people]
         t0 = started["t0"] = time.monotonic()
         killed = False
-        while time.monotonic() - t0 < seconds:
+        acked_at_restart = None
+
+        def more_to_do() -> bool:
+            elapsed = time.monotonic() - t0
+            if elapsed < seconds:
+                return True
+            if kill_at is None or not after_restart_answers or elapsed > deadline_s:
+                return False
+            if acked_at_restart is None:
+                return True  # not restarted yet
+            acked_now = sum(len(p.log.acked) for p in people)
+            return (acked_now - acked_at_restart < after_restart_answers
+                    or any(p.log.reconnects == 0 for p in people))
+
+        while more_to_do():
             await asyncio.sleep(0.25)
             if kill_at is not None and not killed and time.monotonic() - t0 >= kill_at:
                 procs["gateway"].send_signal(signal.SIGKILL)
@@ -147,6 +164,7 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
                 kill_info.update(killed_at_s=round(killed_at - t0, 2),
                                  restarted_after_s=round(time.monotonic() - killed_at, 2))
                 killed = True
+                acked_at_restart = sum(len(p.log.acked) for p in people)
         stop.set()
         await asyncio.gather(*tasks)
         return time.monotonic() - t0

@@ -351,7 +351,14 @@ def test_policy_heads():
 def test_grid_and_mixture_heads_pick_one_mode_where_the_gaussian_averages_them():
     """Two equally likely targets for one input (pick this cube or that one): the Gaussian's mean lands
     between them, the grid head's argmax on one of them (within a cell), the mixture's likeliest
-    component's mean on one of them."""
+    component's mean on one of them.
+
+    Trained at the policy's own learning rate: at 1e-2 (20x it) Adam let one mixture component take
+    both modes on 5 of 12 seeds (winner takes all), at ``PolicyConfig().lr`` on none of 20 seeds, where
+    the worst seed still had 0.44 of mixture samples and 0.45 of grid samples near each mode (the
+    assertion asks 0.3) and greedy mixture actions within 0.005 of a mode (it asks 0.05)."""
+    from fewhug.config import PolicyConfig
+
     torch.manual_seed(0)
     box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
     modes = torch.tensor([[-0.6, -0.5], [0.6, 0.5]])
@@ -360,8 +367,8 @@ def test_grid_and_mixture_heads_pick_one_mode_where_the_gaussian_averages_them()
     greedy, sampled, pols = {}, {}, {}
     for head, kwargs in {"gaussian": {}, "grid": {"action_bins": 20}, "mixture": {"mixture_components": 3}}.items():
         pol = GoalConditionedPolicy(2, 2, box, NetworkConfig(hidden_sizes=(32,)), **kwargs)
-        opt = torch.optim.Adam(pol.parameters(), lr=1e-2)
-        for _ in range(300):
+        opt = torch.optim.Adam(pol.parameters(), lr=PolicyConfig().lr)
+        for _ in range(1000):
             loss = -pol.log_prob(obs, goal, actions).mean()
             opt.zero_grad()
             loss.backward()

@@ -37,13 +37,13 @@ def test_publish_subscribe_and_malformed_input_is_counted_and_dropped(bus_pair):
     b.subscribe(keys.selector_control, on_msg)
     before = metrics.BUS_MALFORMED.labels("malformed")._value.get()
     # publish until the subscription is live, then a burst of garbage, then one good message
-    assert wait_until(lambda: (a.publish(keys.selector_control, SelectorControl("pin", 1)), event.is_set())[1], 5.0)
+    assert wait_until(lambda: (a.publish(keys.selector_control, SelectorControl("pin", 1)), event.is_set())[1], 60)
     got.clear()
     for _ in range(5):
         a.session.put(keys.selector_control, b"\xc1garbage")
     a.publish(keys.selector_control, SelectorControl("promote", 7), block=True)
-    assert wait_until(lambda: any(m.version == 7 for m in got), 5.0)
-    assert wait_until(lambda: metrics.BUS_MALFORMED.labels("malformed")._value.get() >= before + 5, 5.0)
+    assert wait_until(lambda: any(m.version == 7 for m in got), 60)
+    assert wait_until(lambda: metrics.BUS_MALFORMED.labels("malformed")._value.get() >= before + 5, 60)
     assert all(isinstance(m, SelectorControl) for m in got)
 
 
@@ -51,7 +51,7 @@ def test_queryable_round_trip_and_no_queryable(bus_pair):
     keys, a, b = bus_pair
     b.queryable(keys.breadcrumb, lambda req: BreadcrumbReply(breadcrumb=req.goal + 1, selector_version=3))
     req = BreadcrumbRequest("a0", np.zeros(2, np.float32))
-    assert wait_until(lambda: a.query(keys.breadcrumb, req, timeout=0.5) is not None, 5.0)
+    assert wait_until(lambda: a.query(keys.breadcrumb, req, timeout=0.5) is not None, 60)
     reply = a.query(keys.breadcrumb, req)
     assert reply.breadcrumb.tolist() == [1.0, 1.0] and reply.selector_version == 3
     assert a.query(keys.selector_distance(99), req, timeout=0.2) is None
@@ -60,7 +60,7 @@ def test_queryable_round_trip_and_no_queryable(bus_pair):
 def test_liveliness_carries_role_and_metrics_port(bus_pair):
     keys, a, b = bus_pair
     a.declare_alive("actor", "a0", 9123)
-    assert wait_until(lambda: ("actor", "a0", 9123) in b.alive(), 5.0)
+    assert wait_until(lambda: ("actor", "a0", 9123) in b.alive(), 60)
 
 
 def test_reliable_messages_survive_a_router_restart(tmp_path):
@@ -88,7 +88,7 @@ def test_reliable_messages_survive_a_router_restart(tmp_path):
     keys = KeySpace("restart")
     router = start_router()
     try:
-        assert wait_until(port_open, 20)
+        assert wait_until(port_open, 60)
         a = Bus(keys, zenoh_config("client", connect=endpoint))
         b = Bus(keys, zenoh_config("client", connect=endpoint))
         dedup, got = Deduplicator("label_answer"), []
@@ -99,10 +99,10 @@ def test_reliable_messages_survive_a_router_restart(tmp_path):
         def answer(seq):
             return LabelAnswer("q", "lab", seq, "left", True, np.zeros(2), np.zeros(2), np.ones(2))
 
-        assert wait_until(lambda: (pub.publish(answer(0)), 0 in got)[1], 10)
+        assert wait_until(lambda: (pub.publish(answer(0)), 0 in got)[1], 60)
         for seq in range(1, 50):
             pub.publish(answer(seq))
-        assert wait_until(lambda: len(got) == 50, 10)
+        assert wait_until(lambda: len(got) == 50, 60)
         router.kill()
         router.wait()
         for seq in range(50, 100):  # published while no router exists

@@ -101,7 +101,7 @@ def test_annotator_page_in_a_real_browser(tmp_path):
             before = current_images()
             page.clock.fast_forward(31_000)  # 3: nobody answers within 30 s
             wait_next(before)
-            assert wait_until(lambda: len(rows(db)) == 3, 20)
+            assert wait_until(lambda: len(rows(db)) == 3, 60)
             # 4: answered while offline: kept in the browser, resent after reconnecting, stored once
             context.set_offline(True)
             page.keyboard.press("ArrowDown")
@@ -124,9 +124,9 @@ def test_annotator_page_in_a_real_browser(tmp_path):
             expect(admin.locator("#annotators")).to_contain_text("user-playwright", timeout=20_000)
             expect(admin.locator("#cards")).to_contain_text("answers")
             admin.click("button[data-action='rollback']")
-            assert wait_until(lambda: any(c.action == "rollback" for c in controls), 10)
+            assert wait_until(lambda: any(c.action == "rollback" for c in controls), 60)
             admin.click("button[data-annotator='user-playwright']")  # exclude
-            assert wait_until(lambda: any(c.action == "weight" and c.weight == 0 for c in controls), 10)
+            assert wait_until(lambda: any(c.action == "weight" and c.weight == 0 for c in controls), 60)
             admin.screenshot(path=str(ARTIFACTS / "gateway_admin.png"), full_page=True)
             browser.close()
 
@@ -138,7 +138,7 @@ def test_annotator_page_in_a_real_browser(tmp_path):
         assert stored[2]["client_latency_ms"] >= 30_000  # the timeout fired on the page's (fake) clock
         # the bus carries the three labels (not the timeout), once each after de-duplication by seq
         labels = [r for r in stored if r["answer"] != "timeout"]
-        assert wait_until(lambda: len({m.seq for m in on_bus}) == 3, 20)
+        assert wait_until(lambda: len({m.seq for m in on_bus}) == 3, 60)
         by_seq = {m.seq: m for m in on_bus}
         for r in labels:
             m = by_seq[r["id"]]

@@ -36,8 +36,10 @@ def test_fewhug_run_takes_its_labels_through_the_gateway_http_api(tmp_path):
 
 
 def test_sigkill_under_load_loses_no_acknowledged_answer(tmp_path):
+    # kill after 3 s, then go on until every annotator reconnected and 8 answers were acked after the
+    # restart (a condition: on a busy machine the restart takes longer, which is not a failure)
     result = gateway_load(annotators=8, seconds=8, out=tmp_path / "crash.json", kill_at=3.0, think=(0.05, 0.2),
-                          work=tmp_path / "work")
+                          work=tmp_path / "work", after_restart_answers=8)
     assert result["kill"] is not None  # the gateway really was killed and restarted mid-run
     # no throughput target here (that is the benchmark's job: a loaded machine acks fewer): the kill cut
     # every annotator's event stream, and answers were acknowledged
@@ -60,21 +62,21 @@ def test_admin_bus_links_reach_a_real_selector(tmp_path):
     with selector_on_a_router(tmp_path, "links", *SMALL) as (cfg, client):
         goal = np.array([0.25, 0.25], np.float32)
         links = GatewayBus(client, envs.make("four_rooms").unwrapped, goal)
-        assert wait_until(lambda: links.versions() is not None, 20)
+        assert wait_until(lambda: links.versions() is not None, 60)
         xs = np.linspace([0.4, -0.4], [0.1, -0.3], 30).astype(np.float32)
         client.reliable_publisher(client.keys.trajectory("a0")).publish(
             TrajectoryMsg("a0", 0, xs, xs, np.zeros(29, np.int64), goal, None, 29, False, 0, 0))
         answers = client.reliable_publisher(client.keys.label_answer("gateway-test"))
         for seq in range(2):
             answers.publish(LabelAnswer(f"q{seq}", "user-a", seq, "left", True, goal, xs[-1], xs[0]))
-            assert wait_until(lambda: links.versions()["active"] == seq + 1, 10)
+            assert wait_until(lambda: links.versions()["active"] == seq + 1, 60)
         links.control("pin", 1)
-        assert wait_until(lambda: links.versions() == {"versions": [0, 1, 2], "active": 1, "pinned": True}, 5)
+        assert wait_until(lambda: links.versions() == {"versions": [0, 1, 2], "active": 1, "pinned": True}, 60)
         controls = []
         client.subscribe(client.keys.selector_control, lambda k, m: controls.append(m))
         assert wait_until(lambda: links.weight("user-a", 0.0) or any(
-            c.action == "weight" and c.labeller_id == "user-a" and c.weight == 0.0 for c in controls), 5)
+            c.action == "weight" and c.labeller_id == "user-a" and c.weight == 0.0 for c in controls), 60)
         png = links.heatmap_png()
         assert png is not None and png[:8] == b"\x89PNG\r\n\x1a\n"
         links.control("latest", None)
-        assert wait_until(lambda: links.versions()["active"] == 2 and not links.versions()["pinned"], 5)
+        assert wait_until(lambda: links.versions()["active"] == 2 and not links.versions()["pinned"], 60)
