@@ -49,19 +49,21 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     goal = info.goal
     policy = make_policy(cfg, info)
     metrics_port = metrics.serve_metrics()
-    state = {"weights": None, "status": None, "unseen_steps": 0}
+    state = {"weights": None, "status": None, "status_at": None, "unseen_steps": 0}
     lock = threading.Lock()
 
     def on_weights(key, msg) -> None:
         if isinstance(msg, PolicyWeights):
             with lock:
-                if state["weights"] is None or msg.version > state["weights"].version:
+                held = state["weights"]
+                # newer within one learner incarnation; a restarted learner's versions start below
+                if held is None or msg.incarnation != held.incarnation or msg.version > held.version:
                     state["weights"] = msg
 
     def on_status(key, msg) -> None:
         if isinstance(msg, LearnerStatus):
             with lock:
-                state["status"] = msg
+                state["status"], state["status_at"] = msg, time.monotonic()
                 state["unseen_steps"] = 0  # the learner's backlog now includes what we sent
 
     bus = bus_from_config(cfg.bus)
@@ -75,7 +77,8 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     if isinstance(late, PolicyWeights):
         on_weights(keys.policy_latest, late)
 
-    policy_version = -1
+    policy_version, policy_incarnation = -1, None
+    paused_for_learner = False
     last_good = [None] * k
     seq = episodes = steps = 0
     random_episodes = math.ceil(cfg.exploration.random_episodes / max(cfg.bus.actors, 1))
@@ -96,17 +99,27 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
             metrics.HEARTBEAT.set(time.time())
             with lock:
                 weights, status, unseen = state["weights"], state["status"], state["unseen_steps"]
+                status_at = state["status_at"]
             if status is not None and status.stop:
                 break
+            # The learner is away (died, restarting): pause rather than collect what it may never take in;
+            # what was sent and not yet taken is held in the publisher's cache and replayed to it.
+            if status_at is not None and time.monotonic() - status_at > cfg.bus.learner_timeout_s:
+                if not paused_for_learner:
+                    log.warning("no learner status for %.0f s: pausing", cfg.bus.learner_timeout_s)
+                    paused_for_learner = True
+                time.sleep(0.05)
+                continue
+            paused_for_learner = False
             # Wait rather than outrun the learner (that would silently lower its replay ratio):
             # its last reported backlog plus what we sent since, counted for every actor.
             backlog = (status.backlog_steps if status is not None else 0) + unseen * cfg.bus.actors
             if backlog > cfg.bus.max_backlog_steps:
                 time.sleep(0.002)
                 continue
-            if weights is not None and weights.version != policy_version:
+            if weights is not None and (weights.version, weights.incarnation) != (policy_version, policy_incarnation):
                 policy.load_state_dict(numpy_to_state_dict(weights.weights))
-                policy_version = weights.version
+                policy_version, policy_incarnation = weights.version, weights.incarnation
                 metrics.POLICY_VERSION.set(policy_version)
             if status is not None:
                 metrics.POLICY_LAG.set(max(status.policy_version - max(policy_version, 0), 0))

@@ -272,7 +272,7 @@ def cmd_record(argv):
 
 
 def cmd_run(argv):
-    from fewhug.launcher import Launcher
+    from fewhug.launcher import Launcher, RunFailed
 
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--actors", type=int)
@@ -285,6 +285,9 @@ def cmd_run(argv):
     except ConfigError as e:
         print(f"fewhug run: error: {e}", file=sys.stderr)
         return 2
+    except RunFailed as e:
+        print(f"fewhug run: failed: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("fewhug run: stopped; every child process was stopped", file=sys.stderr)
         return 130

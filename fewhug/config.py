@@ -230,6 +230,14 @@ class BusConfig:
     """Learner: continue from OUT/checkpoint.pt (policy, optimiser, counters); replay rebuilt from OUT/mcap."""
     record_weights_every_s: float = 0.0
     """Record policy weights at most this often (0 = every one; they are ~0.4 MB each, 2 per second)."""
+    restart_limit: int = 5
+    """``fewhug run`` restarts a role that dies at most this many times per ``restart_window_s``, then fails."""
+    restart_window_s: float = 600.0
+    """The window the restart limit counts over (seconds)."""
+    restart_backoff_s: float = 1.0
+    """Wait before a role's first restart; doubled for each further restart in the window, at most 30 s."""
+    learner_timeout_s: float = 15.0
+    """Actors pause (holding what they collected) when the learner's status is older than this."""
 
 
 @dataclass
@@ -531,6 +539,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(b.weights_every_s > 0, "bus.weights_every_s", "must be > 0")
     _check(b.max_backlog_steps >= 1, "bus.max_backlog_steps", "must be >= 1")
     _check(b.breadcrumb_timeout_s > 0, "bus.breadcrumb_timeout_s", "must be > 0")
+    _check(b.restart_limit >= 0, "bus.restart_limit", "must be >= 0 (0: a role that dies fails the run)")
+    _check(b.restart_window_s > 0, "bus.restart_window_s", "must be > 0")
+    _check(b.restart_backoff_s >= 0, "bus.restart_backoff_s", "must be >= 0")
+    _check(b.learner_timeout_s > 0, "bus.learner_timeout_s", "must be > 0")
     g = cfg.gateway
     _check(g.synthetic_annotators >= 0, "gateway.synthetic_annotators", "must be >= 0")
     _check(0 <= g.port <= 65535, "gateway.port", "must be in [0, 65535]")

@@ -5,12 +5,20 @@ Each is its own process (``python -m fewhug.cli <role> --config OUT/run_config.j
 so the same commands start any of them on another machine against the same router.
 Children get SIGTERM if the launcher dies for any reason (Linux parent-death signal),
 and Ctrl-C / SIGTERM on the launcher stops them all; no orphans.
+
+The launcher is also the run's supervisor: a role that dies (non-zero exit or a signal) is
+restarted after a backoff, at most ``bus.restart_limit`` times per ``bus.restart_window_s``;
+the learner comes back with ``--bus.resume``. The run goes on meanwhile. Only a role past its
+limit stops the run (status ``failed``, exit 1). ``summary.json`` says ``status`` and ``restarts``.
 """
 
 from __future__ import annotations
 
+import collections
 import ctypes
 import json
+import logging
+import os
 import signal
 import socket
 import subprocess
@@ -20,7 +28,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from fewhug.bus import metrics
 from fewhug.config import TrainConfig, to_dict
+
+log = logging.getLogger("fewhug.launcher")
 
 PR_SET_PDEATHSIG = 1
 
@@ -44,38 +55,73 @@ def _wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen)
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if proc.poll() is not None:
-            raise RuntimeError(f"the router exited with code {proc.returncode}; is {host}:{port} already in use?")
+            raise RunFailed(f"the router exited with code {proc.returncode}; is {host}:{port} already in use?")
         try:
             with socket.create_connection((host, port), timeout=0.2):
                 return
         except OSError:
             time.sleep(0.05)
-    raise RuntimeError(f"the router did not listen on {host}:{port} within {timeout:.0f} s")
+    raise RunFailed(f"the router did not listen on {host}:{port} within {timeout:.0f} s")
+
+
+class RunFailed(RuntimeError):
+    """The run could not go on (a role past its restart limit, a router that cannot bind)."""
+
+
+def _describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"signal {-code} ({signal.Signals(-code).name})"
+        except ValueError:
+            return f"signal {-code}"
+    return f"exit code {code}"
+
+
+def write_json_atomic(path: Path, data) -> None:
+    """Write whole, then rename: a reader (or a crash) never sees half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+class Child:
+    """One supervised role: how to start it, its process, and its recent restarts."""
+
+    def __init__(self, name: str, args: list[str]):
+        self.name, self.args = name, args
+        self.proc: subprocess.Popen | None = None
+        self.restart_times: collections.deque[float] = collections.deque()
+        self.restarts = 0
+        self.restart_at: float | None = None  # when a pending restart is due
 
 
 class Launcher:
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
         self.out = Path(cfg.out)
-        self.children: dict[str, subprocess.Popen] = {}
+        self.children: dict[str, Child] = {}
         self.logs = self.out / "logs"
+        self.status = "completed"
+        self.reason: str | None = None
 
+    # -- processes -------------------------------------------------------------------
     def spawn(self, name: str, args: list[str]) -> subprocess.Popen:
-        log = open(self.logs / f"{name}.log", "w")
-        proc = subprocess.Popen([sys.executable, "-m", "fewhug.cli", *args], stdout=log, stderr=subprocess.STDOUT,
-                                preexec_fn=_die_with_parent)
-        self.children[name] = proc
-        tmp = self.out / "pids.json.tmp"  # written whole, then renamed: readers never see half a file
-        tmp.write_text(json.dumps({n: p.pid for n, p in self.children.items()}))
-        tmp.replace(self.out / "pids.json")
-        return proc
+        child = self.children.get(name) or Child(name, args)
+        self.children[name] = child
+        # appended, so a restarted role's log keeps what its previous life wrote (why it died)
+        log = open(self.logs / f"{name}.log", "a")
+        child.proc = subprocess.Popen([sys.executable, "-m", "fewhug.cli", *child.args], stdout=log,
+                                      stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
+        log.close()
+        write_json_atomic(self.out / "pids.json", {n: c.proc.pid for n, c in self.children.items() if c.proc})
+        return child.proc
 
     def stop_all(self, grace: float = 5.0) -> None:
         """Workers first, then the recorder (so it keeps their last messages), then the router."""
         last = ("recorder", "router")
         workers = [n for n in self.children if n not in last]
         for group in (workers, ["recorder"], ["router"]):
-            procs = [self.children[n] for n in group if n in self.children]
+            procs = [self.children[n].proc for n in group if n in self.children and self.children[n].proc]
             for proc in procs:
                 if proc.poll() is None:
                     proc.terminate()
@@ -87,6 +133,38 @@ class Launcher:
                     proc.kill()
                     proc.wait()
 
+    def supervise(self, now: float | None = None) -> None:
+        """Restart what died (after its backoff); raise RunFailed for a role past its limit.
+
+        A role that exits 0 decided to stop (an actor told to by the learner): it is not restarted."""
+        bus = self.cfg.bus
+        now = time.monotonic() if now is None else now
+        for child in self.children.values():
+            code = child.proc.poll() if child.proc else None
+            if code is None or code == 0:
+                continue
+            if child.restart_at is None:  # just found dead
+                while child.restart_times and now - child.restart_times[0] > bus.restart_window_s:
+                    child.restart_times.popleft()
+                log_file = self.logs / f"{child.name}.log"
+                if len(child.restart_times) >= bus.restart_limit:
+                    raise RunFailed(f"{child.name} died ({_describe_exit(code)}) {len(child.restart_times) + 1} "
+                                    f"times in {bus.restart_window_s:.0f} s, past bus.restart_limit "
+                                    f"{bus.restart_limit}; see {log_file}")
+                delay = min(bus.restart_backoff_s * 2 ** len(child.restart_times), 30.0)
+                child.restart_at = now + delay
+                print(f"fewhug run: {child.name} died ({_describe_exit(code)}), log {log_file}; restart "
+                      f"{child.restarts + 1} in {delay:.1f} s", file=sys.stderr, flush=True)
+            if now >= child.restart_at:
+                child.restart_at = None
+                child.restart_times.append(now)
+                child.restarts += 1
+                metrics.RESTARTS.labels(child.name).inc()
+                if child.name == "learner" and "--bus.resume" not in child.args:
+                    child.args = [*child.args, "--bus.resume"]  # back from its checkpoint and the recording
+                self.spawn(child.name, child.args)
+
+    # -- the run ---------------------------------------------------------------------
     def run(self) -> dict:
         cfg = self.cfg
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -94,6 +172,7 @@ class Launcher:
         config_path.write_text(json.dumps(to_dict(cfg), indent=2))
         common = ["--config", str(config_path)]
         host, port = _endpoint_host_port(cfg.bus.connect)
+        (self.out / "summary.json").unlink(missing_ok=True)  # never a previous run's
 
         def on_signal(signum, frame):
             raise KeyboardInterrupt
@@ -104,7 +183,8 @@ class Launcher:
             _wait_for_port(host, port, 15.0, router)
             if cfg.bus.record:
                 self.spawn("recorder", ["record", *common, "--dir", str(self.out / "mcap")])
-            learner = self.spawn("learner", ["learner", *common])
+            learner_args = ["learner", *common]
+            self.spawn("learner", learner_args)
             self.spawn("selector", ["selector", "serve", *common])
             if cfg.gateway.enabled:  # labels come through the web gateway (people and/or synthetic annotators)
                 (self.out / "gateway.json").unlink(missing_ok=True)  # not a previous run's URLs
@@ -116,25 +196,60 @@ class Launcher:
                 self.spawn("labeller", ["labeller", *common, "--id", "synthetic-0"])
             for i in range(cfg.bus.actors):
                 self.spawn(f"actor-{i}", ["actor", *common, "--id", f"actor-{i}", "--index", str(i)])
-            self._watch(learner)
+            self._watch()
+        except KeyboardInterrupt:
+            self.status = "stopped"
+            raise
+        except RunFailed as e:
+            self.status, self.reason = "failed", str(e)
         finally:
             self.stop_all()
             signal.signal(signal.SIGTERM, previous)
-        summary_path = self.out / "summary.json"
-        if learner.returncode != 0 or not summary_path.exists():
-            raise RuntimeError(f"the learner failed (exit {learner.returncode}); see {self.logs / 'learner.log'}")
-        return json.loads(summary_path.read_text())
+            summary = self._final_summary()
+        if self.status == "failed":
+            raise RunFailed(self.reason)
+        return summary
+
+    def _final_summary(self) -> dict:
+        """The learner's summary (if it wrote one) with the run's status and restarts, written atomically."""
+        path = self.out / "summary.json"
+        summary = {}
+        if path.exists():
+            try:
+                summary = json.loads(path.read_text())
+            except ValueError:
+                summary = {}
+        learner = self.children.get("learner")
+        if self.status == "completed" and (not summary or learner is None or learner.proc.returncode != 0):
+            self.status = "failed"
+            self.reason = self.reason or f"the learner wrote no summary; see {self.logs / 'learner.log'}"
+        if not summary:  # what the metrics say so far, so a failed or stopped run still reports
+            rows = [json.loads(x) for x in (self.out / "metrics.jsonl").read_text().splitlines() if x.strip()] \
+                if (self.out / "metrics.jsonl").exists() else []
+            last = rows[-1] if rows else {}
+            summary = {"env": self.cfg.env, "method": self.cfg.method, "seed": self.cfg.seed,
+                       "env_steps": last.get("env_steps", 0), "labels_used": last.get("labels_used", 0),
+                       "final_success_rate": last.get("success_rate")}
+        if summary.get("status") == "stopped" and self.status == "completed":
+            self.status = "stopped"  # the learner was stopped before its target or budget
+        summary.update(status=self.status, reason=self.reason,
+                       restarts={n: c.restarts for n, c in self.children.items() if c.restarts})
+        try:
+            write_json_atomic(path, summary)
+        except OSError as e:
+            print(f"fewhug run: could not write {path}: {e}", file=sys.stderr, flush=True)
+        return summary
 
     def _announce_gateway(self, timeout_s: float = 60.0) -> None:
         """Wait for the gateway's URLs and print the link to share and the admin page."""
         path = self.out / "gateway.json"
         end = time.monotonic() + timeout_s
         while not path.exists():
-            proc = self.children["gateway"]
+            proc = self.children["gateway"].proc
             if proc.poll() is not None:
-                raise RuntimeError(f"the gateway exited with code {proc.returncode}; see {self.logs / 'gateway.log'}")
+                raise RunFailed(f"the gateway exited with code {proc.returncode}; see {self.logs / 'gateway.log'}")
             if time.monotonic() > end:
-                raise RuntimeError(f"the gateway wrote no {path} within {timeout_s:.0f} s")
+                raise RunFailed(f"the gateway wrote no {path} within {timeout_s:.0f} s")
             time.sleep(0.1)
         info = json.loads(path.read_text())
         print(f"label gateway: share {info['invite_url']}\n  admin page: {info['admin_url']}\n"
@@ -148,32 +263,33 @@ class Launcher:
                 groups.setdefault(role, []).append(f"127.0.0.1:{port}")
         targets = [{"targets": sorted(t), "labels": {"role": role, "run": self.cfg.bus.run_id}}
                    for role, t in sorted(groups.items())]
-        tmp = self.out / "prometheus_targets.json.tmp"
-        tmp.write_text(json.dumps(targets, indent=2))
-        tmp.replace(self.out / "prometheus_targets.json")
+        try:
+            write_json_atomic(self.out / "prometheus_targets.json", targets)
+        except OSError as e:  # a full disk must not end the run; the next write tries again
+            log.warning("could not write the Prometheus targets: %s", e)
 
-    def _watch(self, learner: subprocess.Popen) -> None:
-        """Live progress from the learner's metrics until it exits; a dead helper stops the run."""
+    def _watch(self) -> None:
+        """Live progress from the learner's metrics and supervision until the learner finishes."""
         from fewhug.bus.session import bus_from_config
 
         bus = bus_from_config(self.cfg.bus)
+        bus.declare_alive("launcher", self.cfg.bus.run_id, metrics.serve_metrics())
         try:
-            self._watch_loop(learner, bus)
+            self._watch_loop(bus)
         finally:
             bus.close()
 
-    def _watch_loop(self, learner: subprocess.Popen, bus) -> None:
-        metrics = self.out / "metrics.jsonl"
+    def _watch_loop(self, bus) -> None:
+        metrics_file = self.out / "metrics.jsonl"
         last_targets = 0.0
         bar = tqdm(total=self.cfg.budget_steps, unit="step", disable=not self.cfg.progress, dynamic_ncols=True,
                    desc=f"run {self.cfg.env}/{self.cfg.method} x{self.cfg.bus.actors}", mininterval=1.0)
         seen = 0
-        while learner.poll() is None:
-            for name, proc in self.children.items():
-                if name != "learner" and proc.poll() not in (None, 0):
-                    raise RuntimeError(f"{name} exited with code {proc.returncode}; see {self.logs / (name + '.log')}")
-            if metrics.exists():
-                lines = metrics.read_text().splitlines()
+        learner = self.children["learner"]
+        while not (learner.proc.poll() == 0):
+            self.supervise()
+            if metrics_file.exists():
+                lines = metrics_file.read_text().splitlines()
                 if len(lines) > seen:
                     row = json.loads(lines[-1])
                     bar.update(row["env_steps"] - bar.n)
@@ -184,5 +300,5 @@ class Launcher:
             if time.monotonic() - last_targets > 2.0:
                 self.write_scrape_targets(bus)
                 last_targets = time.monotonic()
-            time.sleep(0.5)
+            time.sleep(0.2)
         bar.close()

@@ -3,7 +3,9 @@
 The Zenoh callback only appends (key, bytes, time) to a bounded ring; a writer
 thread drains it, so a slow disk never slows a publisher (a full ring drops the
 oldest message and counts it). Messages keep their msgpack payload as is
-(message encoding ``msgpack``), one channel per key. Each file is flushed at least
+(message encoding ``msgpack``), one channel per key. Trajectories and answers come through
+reliable subscribers: a restarted recorder catches up what the publishers still cache and writes
+each payload once (what no one still had is counted in ``fewhug_recorder_unrecovered_total``). Each file is flushed at least
 every second and rotated by size; policy weights, the one big message, can be
 decimated for long runs (``bus.record_weights_every_s``; skipped ones are counted); on start,
 footer-less files left by a crash are recovered by re-writing every complete record into a valid file.
@@ -12,6 +14,7 @@ footer-less files left by a crash are recovered by re-writing every complete rec
 from __future__ import annotations
 
 import collections
+import hashlib
 import logging
 import threading
 import time
@@ -26,6 +29,8 @@ from fewhug.bus.session import Bus
 log = logging.getLogger("fewhug.recorder")
 RECORDED = Counter("fewhug_recorder_messages_total", "Messages written to MCAP")
 LOST = Counter("fewhug_recorder_lost_total", "Messages dropped because the ring was full")
+UNRECOVERED = Counter("fewhug_recorder_unrecovered_total",
+                      "Trajectories or answers published while the recorder was away that no publisher still had")
 SKIPPED_WEIGHTS = Counter("fewhug_recorder_weights_skipped_total", "Policy weight messages not recorded (decimated)")
 
 
@@ -75,22 +80,61 @@ class Recorder:
         self.ring: collections.deque = collections.deque(maxlen=ring_size)
         self.rotate_bytes = rotate_bytes
         self.stop = threading.Event()
+        self._seen: set[bytes] = set()
+        self._seen_lock = threading.Lock()
         self.thread = threading.Thread(target=self._write_loop, daemon=True)
+
+    def _reliable_topics(self) -> tuple[str, ...]:
+        k = self.bus.keys
+        return (k.all_trajectories[:-1], k.all_label_answers[:-1])  # the key prefixes, without the '*'
+
+    def _seen_in_files(self) -> set[bytes]:
+        """Digests of the trajectories and answers already in this folder (a restarted recorder's)."""
+        from mcap.reader import make_reader
+
+        seen, prefixes = set(), self._reliable_topics()
+        for path in sorted(self.dir.glob("*.mcap")):
+            try:
+                with open(path, "rb") as f:
+                    for _schema, channel, message in make_reader(f).iter_messages():
+                        if channel.topic.startswith(prefixes):
+                            seen.add(hashlib.blake2b(message.data, digest_size=16).digest())
+            except Exception as e:  # an unreadable old file: recorded again rather than lost
+                log.warning("could not read %s for catch-up: %s", path, e)
+        return seen
+
+    def on_reliable(self, key: str, data: bytes) -> None:
+        """Trajectories and answers: also replayed from the publishers' caches after a restart of the
+        recorder, so each payload is written once (a resend has the same bytes)."""
+        digest = hashlib.blake2b(data, digest_size=16).digest()
+        with self._seen_lock:
+            if digest in self._seen:
+                return
+            self._seen.add(digest)
+        self._append(key, data)
 
     def on_sample(self, sample) -> None:
         key = str(sample.key_expr)
+        if key.startswith(self._reliable_topics()):
+            return  # taken by the reliable subscribers
         if key == self.bus.keys.policy and self.weights_every_s > 0:
             now = time.monotonic()
             if now - self._last_weights < self.weights_every_s:
                 SKIPPED_WEIGHTS.inc()
                 return
             self._last_weights = now
+        self._append(key, sample.payload.to_bytes())
+
+    def _append(self, key: str, data: bytes) -> None:
         if len(self.ring) == self.ring.maxlen:
             LOST.inc()
-        self.ring.append((key, sample.payload.to_bytes(), time.time_ns()))
+        self.ring.append((key, data, time.time_ns()))
 
     def start(self) -> None:
+        self._seen = self._seen_in_files()
         self.subscriber = self.bus.session.declare_subscriber(self.bus.keys.everything, self.on_sample)
+        for key in (self.bus.keys.all_trajectories, self.bus.keys.all_label_answers):
+            self.bus.subscribe_raw(key, self.on_reliable, reliable=True, on_miss=UNRECOVERED.inc)
         self.thread.start()
 
     def _open(self):

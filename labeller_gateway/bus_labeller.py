@@ -11,6 +11,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
+import uuid
 import zlib
 
 import numpy as np
@@ -38,6 +39,7 @@ def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event
                   else None)
     bus.declare_alive("labeller", labeller_id, metrics.serve_metrics())
     answers = bus.reliable_publisher(keys.label_answer(labeller_id))
+    sender = f"{labeller_id}@{uuid.uuid4().hex[:12]}"  # this incarnation: its seqs start at 0 again
     seq = 0
     try:
         while not (stop_event and stop_event.is_set()) and (max_answers is None or seq < max_answers):
@@ -51,7 +53,7 @@ def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event
                 continue  # silent: the question goes unanswered
             answers.publish(LabelAnswer(
                 question_id=req.question_id, labeller_id=labeller_id, seq=seq, answer=answer, left_is_a=True,
-                goal=req.goal, state_a=req.state_a, state_b=req.state_b))
+                goal=req.goal, state_a=req.state_a, state_b=req.state_b, sender=sender))
             seq += 1
         return seq
     finally:

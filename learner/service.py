@@ -11,6 +11,7 @@ import collections
 import logging
 import threading
 import time
+import uuid
 
 import numpy as np
 import torch
@@ -56,19 +57,34 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     dedup = Deduplicator("trajectory")
     latest_selector: dict = {"version": 0, "labels_used": 0, "weights": None}
     weights_lock = threading.Lock()
-    published = {"msg": PolicyWeights(version=0, weights=state_dict_to_numpy(policy.state_dict()))}
+    incarnation = uuid.uuid4().hex[:12]
+    published = {"msg": PolicyWeights(version=0, weights=state_dict_to_numpy(policy.state_dict()),
+                                      incarnation=incarnation)}
 
     def on_trajectory(key: str, msg) -> None:
         if isinstance(msg, TrajectoryMsg) and dedup.first_time(msg.actor_id, msg.seq):
             inbox.append(msg)
 
     def on_snapshot(key: str, msg) -> None:
-        if isinstance(msg, SelectorSnapshot) and msg.version >= latest_selector["version"]:
+        if isinstance(msg, SelectorSnapshot) and msg.version >= latest_selector["version"] \
+                and msg.labels_used >= latest_selector["labels_used"]:
             latest_selector.update(version=msg.version, labels_used=msg.labels_used, weights=msg.weights)
 
     def latest_weights(_request):
         with weights_lock:
             return published["msg"]
+
+    env_steps = episodes = 0
+    frontier = float("inf")
+    if cfg.bus.resume:
+        # before subscribing: the actors' caches replay their history to a new subscriber at once, and
+        # what the recording holds must already be known (deduplicated, counted) when it arrives
+        env_steps, episodes, frontier, seen = resume_from(cfg, learner, buffer, dedup, task, goal)
+        latest_selector.update(version=seen.get("selector_version", 0), labels_used=seen.get("labels_used", 0))
+        print(f"[learner] resumed at env steps {env_steps}, policy v{learner.version}, "
+              f"{len(buffer)} trajectories rebuilt from the recording", flush=True)
+        published["msg"] = PolicyWeights(version=learner.version, weights=state_dict_to_numpy(policy.state_dict()),
+                                         samples_trained=learner.samples_trained, incarnation=incarnation)
 
     bus = bus_from_config(cfg.bus)
     keys = bus.keys
@@ -77,15 +93,13 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     bus.queryable(keys.policy_latest, latest_weights)
     bus.declare_alive("learner", "learner", metrics_port)
 
-    env_steps = episodes = 0
-    frontier = float("inf")
     last_publish = last_status = 0.0
     stop = False
     lags = collections.deque(maxlen=200)
 
     def publish_weights() -> None:
         msg = PolicyWeights(version=learner.version, weights=state_dict_to_numpy(policy.state_dict()),
-                            samples_trained=learner.samples_trained)
+                            samples_trained=learner.samples_trained, incarnation=incarnation)
         with weights_lock:
             published["msg"] = msg
         bus.publish(keys.policy, msg)
@@ -99,10 +113,6 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
             success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0, stop=stop_flag), block=stop_flag)
 
     try:
-        if cfg.bus.resume:
-            env_steps, episodes, frontier = resume_from(cfg, learner, buffer, dedup)
-            print(f"[learner] resumed at env steps {env_steps}, policy v{learner.version}, "
-                  f"{len(buffer)} trajectories rebuilt from the recording", flush=True)
         next_eval = (env_steps // cfg.eval_every_steps + 1) * cfg.eval_every_steps
         while not stop and not (stop_event and stop_event.is_set()):
             metrics.HEARTBEAT.set(time.time())
@@ -139,7 +149,8 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                     "blocked_action_prob": learner.blocked_probability(buffer)})
                 stop = stop or env_steps >= cfg.budget_steps
                 report.checkpoint({"learner": learner.state_dict(), "counters": {
-                    "env_steps": env_steps, "episodes": episodes, "frontier_distance": frontier}})
+                    "env_steps": env_steps, "episodes": episodes, "frontier_distance": frontier,
+                    "selector_version": latest_selector["version"], "labels_used": latest_selector["labels_used"]}})
                 metrics.SUCCESS_RATE.set(report.rows[-1]["success_rate"])
                 metrics.STEPS_PER_SECOND.set(report.rows[-1]["steps_per_s"])
                 metrics.TRAIN_SAMPLES_PER_SECOND.set(report.rows[-1]["grad_samples_per_s"])
@@ -159,28 +170,47 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         return report.finish({"env_steps": env_steps, "episodes": episodes,
                               "labels_used": latest_selector["labels_used"]}, task, plot_goal, visited,
                              selector_distance,
-                             latest_selector["version"], extra={"actors": cfg.bus.actors,
-                                                               "envs_per_actor": cfg.bus.envs_per_actor})
+                             latest_selector["version"], extra={
+                                 "actors": cfg.bus.actors, "envs_per_actor": cfg.bus.envs_per_actor,
+                                 # stopped: by a signal before its target or budget
+                                 "status": "completed" if stop else "stopped"})
     finally:
         bus.close()
 
 
-def resume_from(cfg: TrainConfig, learner: GCSLLearner, buffer: TrajectoryBuffer,
-                dedup: Deduplicator) -> tuple[int, int, float]:
-    """Load OUT/checkpoint.pt and rebuild the replay buffer from the run's recording."""
+def resume_from(cfg: TrainConfig, learner: GCSLLearner, buffer: TrajectoryBuffer, dedup: Deduplicator,
+                task, goal: np.ndarray) -> tuple[int, int, float, dict]:
+    """Load OUT/checkpoint.pt (if there is one yet) and rebuild the replay buffer from the recording.
+
+    The counters come from the recording, not the checkpoint: every distinct trajectory recorded
+    (by sender and sequence number) counts once, including those that arrived after the last
+    checkpoint, and is marked seen so a resend from an actor's cache is not counted again. The
+    replay-ratio credit is what those env steps earned minus what the checkpoint had trained.
+    """
     from pathlib import Path
 
     from fewhug.replay import read_recording
 
     path = Path(cfg.out) / "checkpoint.pt"
-    if not path.exists():
-        raise FileNotFoundError(f"bus.resume: no checkpoint at {path}")
-    state = torch.load(path, weights_only=False)
-    learner.load_state_dict(state["learner"])
-    counters = state["counters"]
+    counters = {}
+    if path.exists():
+        state = torch.load(path, weights_only=False)
+        learner.load_state_dict(state["learner"])
+        counters = state.get("counters", {})
+    else:  # died before its first evaluation: a fresh policy, but the data and counters are not lost
+        log.warning("bus.resume: no checkpoint at %s yet; the policy starts afresh", path)
     trajs, _answers, _bad = read_recording(sorted((Path(cfg.out) / "mcap").glob("*.mcap")))
-    for msg in trajs[-cfg.policy.buffer_trajectories:]:
-        buffer.add(trajectory_from_msg(msg))
+    env_steps = episodes = 0
+    frontier = float("inf")
     for msg in trajs:
-        dedup.first_time(msg.actor_id, msg.seq)  # a resend of an old one is not new data
-    return counters["env_steps"], counters["episodes"], counters["frontier_distance"]
+        if env_steps >= cfg.budget_steps:
+            break  # the live learner stops taking in at the budget too
+        dedup.first_time(msg.actor_id, msg.seq)
+        env_steps += msg.env_steps
+        episodes += 1
+        frontier = min(frontier, float(task.oracle_distance(msg.achieved_goals, goal).min()))
+    for msg in trajs[:episodes][-cfg.policy.buffer_trajectories:]:
+        buffer.add(trajectory_from_msg(msg))
+    learner.sample_credit = max(env_steps * cfg.policy.replay_ratio - learner.samples_trained, 0.0)
+    # the selector version and labels it last reported: a metrics row never shows fewer than before
+    return env_steps, episodes, frontier, counters

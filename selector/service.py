@@ -14,6 +14,7 @@ import logging
 import threading
 import time
 import uuid
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -42,27 +43,50 @@ from learner.replay import TrajectoryBuffer
 from selector.breadcrumbs import SelectorSampler
 from selector.model import GoalSelector, net_distance
 from selector.queries import choose_pairs
+from selector.store import SelectorStore
 
 log = logging.getLogger("fewhug.selector")
 KEEP_VERSIONS = 50
 
 
 class VersionStore:
-    """Immutable selector versions and which one actors are served (latest unless pinned)."""
+    """Immutable selector versions and which one actors are served (latest unless pinned).
 
-    def __init__(self, selector: GoalSelector):
+    With a ``SelectorStore`` every version and the serving choice are kept durably; a restarted
+    selector gets them back (``restore``), so a version number never names two nets."""
+
+    def __init__(self, selector: GoalSelector, store: SelectorStore | None = None):
         self.template = selector.net
+        self.store = store
         self.nets: dict[int, torch.nn.Module] = {}
         self.active: int = 0
         self.pinned = False
         self.history: list[int] = []
         self.lock = threading.Lock()
-        self.add(selector.version, selector.net.state_dict())
+        if not self.restore(selector):
+            self.add(selector.version, selector.net.state_dict())
 
-    def add(self, version: int, state_dict) -> None:
+    def restore(self, selector: GoalSelector) -> bool:
+        """Load the held versions from the store; the selector continues from the newest. False if none."""
+        saved = self.store.versions() if self.store else {}
+        if not saved:
+            return False
+        for version, state in saved.items():
+            self.add(version, state, persist=False)
+        active, pinned, history = self.store.serving()
+        with self.lock:
+            self.pinned, self.history = pinned, history
+            self._activate(active if active in self.nets else max(self.nets), remember=False)
+        selector.version = max(saved)
+        selector.net.load_state_dict(saved[selector.version])
+        return True
+
+    def add(self, version: int, state_dict, labels_used: int = 0, persist: bool = True) -> None:
         net = copy.deepcopy(self.template)
         net.load_state_dict(state_dict)
         net.eval()
+        if persist and self.store:
+            self.store.add_version(version, state_dict, labels_used)
         with self.lock:
             self.nets[version] = net
             for old in sorted(self.nets)[:-KEEP_VERSIONS]:
@@ -71,11 +95,13 @@ class VersionStore:
             if not self.pinned:
                 self._activate(version)
 
-    def _activate(self, version: int) -> None:
-        if version != self.active:
+    def _activate(self, version: int, remember: bool = True) -> None:
+        if version != self.active and remember:
             self.history.append(self.active)
         self.active = version
         metrics.SELECTOR_VERSION.set(version)
+        if self.store:
+            self.store.set_serving(self.active, self.pinned, self.history)
 
     def control(self, msg: SelectorControl) -> None:
         with self.lock:
@@ -84,8 +110,7 @@ class VersionStore:
                 self._activate(msg.version)
             elif msg.action == "rollback" and self.history:
                 self.pinned = True
-                self.active = self.history.pop()
-                metrics.SELECTOR_VERSION.set(self.active)
+                self._activate(self.history.pop(), remember=False)
             elif msg.action == "latest":
                 self.pinned = False
                 self._activate(max(self.nets))
@@ -106,21 +131,41 @@ class VersionStore:
 
 
 class AnswerInbox:
-    """Label answers as they come off the bus: a repeat of (labeller, seq) (a resend after a
-    reconnect or a gateway restart) is dropped; the first answer to a question is the one used."""
+    """Label answers as they come off the bus: a repeat of (sender incarnation, seq) (a resend after
+    a reconnect or a gateway restart) is dropped; the first answer to a question is the one used.
+    With a ``SelectorStore`` every answer is kept before it is queued, and ``restore`` gives back
+    the used ones after a restart (their (sender, seq) marked seen)."""
 
-    def __init__(self):
+    def __init__(self, store: SelectorStore | None = None):
+        self.store = store
         self.dedup = Deduplicator("label_answer")
         self.answered: set[str] = set()
         self.queue: collections.deque[LabelAnswer] = collections.deque()
         self.later_answers = 0
 
+    def restore(self) -> list[LabelAnswer]:
+        used = []
+        for sender, msg, was_used in self.store.answers() if self.store else []:
+            self.dedup.first_time(sender, msg.seq)
+            self.answered.add(msg.question_id)
+            if was_used:
+                used.append(msg)
+            else:
+                self.later_answers += 1
+        return used
+
     def offer(self, msg) -> bool:
         """True if ``msg`` is a new label to train on."""
-        if not isinstance(msg, LabelAnswer) or not self.dedup.first_time(msg.labeller_id, msg.seq):
+        if not isinstance(msg, LabelAnswer):
+            return False
+        sender = msg.sender or msg.labeller_id
+        if not self.dedup.first_time(sender, msg.seq):
             return False
         metrics.LABELS_RECEIVED.labels(msg.labeller_id).inc()
-        if msg.question_id in self.answered:
+        used = msg.question_id not in self.answered
+        if self.store:
+            self.store.add_answer(sender, msg, used)
+        if not used:
             self.later_answers += 1
             return False
         self.answered.add(msg.question_id)
@@ -138,14 +183,24 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     task = env.unwrapped
     info = env_info(env, cfg.seed)
     selector = GoalSelector(info.net_goal, cfg.selector, device, seed=cfg.seed)
-    versions = VersionStore(selector)
+    store = SelectorStore(Path(cfg.out) / "selector.sqlite", KEEP_VERSIONS)
+    versions = VersionStore(selector, store)
+    for labeller_id, weight in store.weights().items():
+        selector.labels.labeller_weights[labeller_id] = weight
     frontier = TrajectoryBuffer(max(cfg.selector.candidate_trajectories, cfg.queries.last_trajectories))
     frontier_lock = threading.Lock()
-    inbox = AnswerInbox()
+    inbox = AnswerInbox(store)
+    restored = inbox.restore()  # a restart: every label used so far is back in the buffer, none asked again
+    for m in restored:
+        selector.labels.add(_comparison(m))
+    labels_used = len(restored)
+    if labels_used or selector.version:
+        print(f"[selector] restored {labels_used} labels, versions up to v{selector.version} "
+              f"(serving v{versions.active}) from {store.path}", flush=True)
+    metrics.LABELS_USED.set(labels_used)
     answers = inbox.queue
     traj_dedup = Deduplicator("trajectory")
     episodes = {"n": 0, "asked_at": 0}
-    labels_used = 0
     metrics_port = metrics.serve_metrics()
 
     def on_trajectory(key, msg) -> None:
@@ -187,6 +242,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
             return
         if msg.action == "weight" and msg.labeller_id is not None and msg.weight is not None and msg.weight >= 0:
             selector.labels.labeller_weights[msg.labeller_id] = float(msg.weight)  # applies from the next round
+            store.set_weight(msg.labeller_id, float(msg.weight))
             log.warning("labeller %s weighted %.2f", msg.labeller_id, msg.weight)
         else:
             versions.control(msg)
@@ -198,6 +254,10 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     bus.declare_alive("selector", "selector", metrics_port)
     goal = info.goal
     last_census = 0.0
+    if restored or selector.version:  # say at once what this selector holds (a restarted learner listens)
+        bus.publish(keys.selector_snapshot(selector.version), SelectorSnapshot(
+            version=selector.version, weights=state_dict_to_numpy(selector.net.state_dict()),
+            labels_used=labels_used), block=True)
     try:
         while not (stop_event and stop_event.is_set()):
             metrics.HEARTBEAT.set(time.time())
@@ -223,13 +283,11 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
             # Train on whatever answers arrived; each round is a new version.
             new = 0
             while answers and not frozen:
-                m = answers.popleft()
-                left, right = (m.state_a, m.state_b) if m.left_is_a else (m.state_b, m.state_a)
-                selector.labels.add(Comparison(left, right, m.goal, m.answer, m.labeller_id))
+                selector.labels.add(_comparison(answers.popleft()))
                 labels_used += 1
                 new += 1
             if new and selector.train_round():
-                versions.add(selector.version, selector.net.state_dict())
+                versions.add(selector.version, selector.net.state_dict(), labels_used)
                 bus.publish(keys.selector_snapshot(selector.version), SelectorSnapshot(
                     version=selector.version, weights=state_dict_to_numpy(selector.net.state_dict()),
                     labels_used=labels_used), block=True)
@@ -238,3 +296,9 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
                 time.sleep(0.01)
     finally:
         bus.close()
+        store.close()
+
+
+def _comparison(m: LabelAnswer) -> Comparison:
+    left, right = (m.state_a, m.state_b) if m.left_is_a else (m.state_b, m.state_a)
+    return Comparison(left, right, m.goal, m.answer, m.labeller_id)

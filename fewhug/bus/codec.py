@@ -75,6 +75,9 @@ class PolicyWeights:
     version: int
     weights: dict[str, np.ndarray]
     samples_trained: int = 0
+    incarnation: str = ""
+    """The learner's start nonce: versions are ordered within one incarnation; a restarted learner
+    resumes from its checkpoint, below the last version its former self published."""
 
 
 @message("selector_snapshot")
@@ -141,6 +144,10 @@ class LabelAnswer:
     goal: np.ndarray
     state_a: np.ndarray
     state_b: np.ndarray
+    sender: str = ""
+    """Who published it, with its incarnation (``labeller@nonce``): ``seq`` counts within it, so a
+    restarted labeller never collides with its former self. Empty: ``labeller_id`` (the gateway's
+    seqs are durable answer ids)."""
 
 
 @message("selector_versions")

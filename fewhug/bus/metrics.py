@@ -41,6 +41,7 @@ GATEWAY_QUEUE = Gauge("fewhug_gateway_queue_depth", "Questions waiting for an an
 GATEWAY_OUTBOX = Gauge("fewhug_gateway_outbox_pending", "Committed answers not yet published to the bus")
 GATEWAY_ANNOTATORS = Gauge("fewhug_gateway_active_annotators", "Annotators who answered in the last 2 minutes")
 ALIVE = Gauge("fewhug_alive_processes", "Processes alive on the bus, by role", ["role"])
+RESTARTS = Counter("fewhug_supervisor_restarts_total", "Roles restarted by the fewhug run supervisor", ["child"])
 HEARTBEAT = Gauge("fewhug_heartbeat_timestamp_seconds", "Unix time of this process's last loop iteration")
 
 

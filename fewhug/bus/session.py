@@ -91,19 +91,33 @@ class Bus:
         away (pair it with ``reliable_publisher``; recovered repeats are the consumer's to dedup).
         """
 
+        def on_payload(key: str, data: bytes) -> None:
+            msg = self._decode(key, data)
+            if msg is not None:
+                callback(key, msg)
+
+        self.subscribe_raw(key_expr, on_payload, reliable)
+
+    def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes], None], reliable: bool = False,
+                      on_miss: Callable[[int], None] | None = None) -> None:
+        """``callback(key, payload bytes)``, undecoded (the recorder keeps payloads as they are).
+        ``reliable`` as for ``subscribe`` (it also replays what late-detected publishers still cache);
+        ``on_miss(n)``: n samples a publisher sent that could not be recovered."""
+
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            msg = self._decode(key, sample.payload.to_bytes())
-            if msg is not None:
-                try:
-                    callback(key, msg)
-                except Exception:  # a bug in a handler must not kill the zenoh thread
-                    log.exception("handler for %s failed", key)
+            try:
+                callback(key, sample.payload.to_bytes())
+            except Exception:  # a bug in a handler must not kill the zenoh thread
+                log.exception("handler for %s failed", key)
 
         if reliable:
-            self._entities.append(zext.declare_advanced_subscriber(
+            sub = zext.declare_advanced_subscriber(
                 self.session, key_expr, on_sample, history=zext.HistoryConfig(detect_late_publishers=True),
-                recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True))
+                recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+            if on_miss is not None:
+                self._entities.append(sub.sample_miss_listener(lambda miss: on_miss(int(miss.nb))))
+            self._entities.append(sub)
         else:
             self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
 

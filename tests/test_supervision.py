@@ -1,0 +1,164 @@
+"""Runs that survive: fewhug run restarts a role that dies; state that matters comes back with it."""
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from helpers import free_endpoint, wait_until
+
+from fewhug.bus.codec import LabelAnswer, decode
+
+SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64",
+         "--policy.replay-ratio", "20"]
+
+
+def _pids(out):
+    try:
+        return json.loads((out / "pids.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _rows(out):
+    path = out / "metrics.jsonl"
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
+
+
+def _log(out, name):
+    path = out / "logs" / f"{name}.log"
+    return path.read_text(errors="replace") if path.exists() else ""
+
+
+def _senders(out):
+    """Who (labeller incarnation) the selector has stored answers from."""
+    db = sqlite3.connect(out / "selector.sqlite")
+    try:
+        return {s for (s,) in db.execute("SELECT DISTINCT sender FROM answers")}
+    finally:
+        db.close()
+
+
+def _kill_and_wait_for_restart(out, name, ready, timeout=180):
+    """kill -9 ``name``; wait until the supervisor started a new process and ``ready()`` holds."""
+    old = _pids(out)[name]
+    os.kill(old, signal.SIGKILL)
+    assert wait_until(lambda: _pids(out).get(name) not in (None, old), timeout), f"{name} was not restarted"
+    assert wait_until(ready, timeout), f"{name} did not come back: {_log(out, name)[-2000:]}"
+
+
+def test_every_role_killed_in_turn_is_restarted_and_nothing_counted_goes_down(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "2", "--seed", "0",
+           "--budget-steps", "10000000", "--eval-every-steps", "600", "--out", str(out),
+           "--bus.connect", free_endpoint(), "--bus.restart-backoff-s", "0.2", "--no-progress",
+           "--queries.every-episodes", "2", *SMALL]
+    launcher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_until(lambda: len(_rows(out)) >= 1 and _rows(out)[-1]["labels_used"] > 0, 300), \
+            _log(out, "learner")[-2000:]
+        # the learner: back from its checkpoint and the recording, counting what it had received
+        before = _rows(out)[-1]
+        _kill_and_wait_for_restart(out, "learner", lambda: "resumed at env steps" in _log(out, "learner"))
+        resumed = int(_log(out, "learner").split("resumed at env steps ")[1].split(",")[0])
+        assert resumed >= before["env_steps"]
+        # the selector: every label and version back from OUT/selector.sqlite
+        _kill_and_wait_for_restart(out, "selector", lambda: "[selector] restored" in _log(out, "selector"))
+        for name in ("actor-0", "labeller", "recorder", "router"):
+            _kill_and_wait_for_restart(out, name, lambda: True)
+        # after all that, learning goes on: two more evaluations, and the labeller's second life is heard
+        n = len(_rows(out))
+        assert wait_until(lambda: len(_rows(out)) >= n + 2, 300), _log(out, "learner")[-2000:]
+        assert wait_until(lambda: len(_senders(out)) == 2, 300), _senders(out)
+        launcher.send_signal(signal.SIGTERM)
+        _, err = launcher.communicate(timeout=120)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 130, err[-2000:]
+    for name in ("learner", "selector", "actor-0", "labeller", "recorder", "router"):
+        assert f"fewhug run: {name} died (signal 9 (SIGKILL)), log " in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "stopped"
+    assert summary["restarts"] == {n: 1 for n in ("learner", "selector", "actor-0", "labeller", "recorder",
+                                                  "router")}
+    rows = _rows(out)
+    for key in ("env_steps", "labels_used", "selector_version", "policy_version"):
+        values = [r[key] for r in rows]
+        assert values == sorted(values), (key, values)  # never went down across the restarts
+    assert rows[-1]["labels_used"] > before["labels_used"] and rows[-1]["env_steps"] > before["env_steps"]
+    # every answer the selector holds is stored once, whoever (which incarnation) sent it
+    db = sqlite3.connect(out / "selector.sqlite")
+    senders = _senders(out)
+    assert len(senders) == 2 and all(s.startswith("synthetic-0@") for s in senders)  # two labeller lives
+    questions = [q for (q,) in db.execute("SELECT question_id FROM answers WHERE used = 1")]
+    assert len(questions) == len(set(questions)) >= rows[-1]["labels_used"]
+    answers = [decode(m) for (m,) in db.execute("SELECT message FROM answers")]
+    assert all(isinstance(a, LabelAnswer) for a in answers)
+
+
+def test_a_role_past_its_restart_limit_fails_the_run_with_one_line(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "fewhug.cli", "run", "--actors", "1", "--budget-steps", "10000000",
+           "--out", str(out), "--bus.connect", free_endpoint(), "--bus.restart-limit", "0", "--no-progress",
+           "--method", "gcsl", *SMALL]
+    launcher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert wait_until(lambda: "actor-0" in _pids(out), 120)
+        os.kill(_pids(out)["actor-0"], signal.SIGKILL)
+        _, err = launcher.communicate(timeout=120)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 1
+    lines = [x for x in err.splitlines() if x.startswith("fewhug run: failed:")]
+    assert len(lines) == 1 and "actor-0 died (signal 9 (SIGKILL))" in lines[0] and "restart_limit 0" in lines[0]
+    assert "Traceback" not in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and "actor-0" in summary["reason"]
+
+
+def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_says(tmp_path):
+    """The learner's counters after a restart come from the recording (deduplicated by sender and seq):
+    trajectories that arrived after its last checkpoint are counted, a resend is not."""
+    import time
+
+    import torch
+    from mcap.writer import Writer
+
+    from fewhug.bus.codec import TrajectoryMsg, encode
+    from fewhug.bus.session import Deduplicator
+    from fewhug.builder import env_info, make_env, make_policy
+    from fewhug.cli import parse_train_args
+    from learner.gcsl import GCSLLearner
+    from learner.replay import TrajectoryBuffer
+    from learner.service import resume_from
+
+    cfg = parse_train_args(["--out", str(tmp_path), *SMALL])
+    env = make_env(cfg)
+    info = env_info(env, 0)
+    learner = GCSLLearner(make_policy(cfg, info), cfg.policy)
+    torch.save({"learner": learner.state_dict(), "counters": {"env_steps": 5, "episodes": 1,
+                                                              "frontier_distance": 1.0}}, tmp_path / "checkpoint.pt")
+    (tmp_path / "mcap").mkdir()
+    xs = np.linspace([0.4, -0.4], [0.1, -0.3], 11).astype(np.float32)
+    msgs = [TrajectoryMsg(f"actor-{a}@1", seq, xs, xs, np.zeros(10, np.int64), info.goal, None, 10 + seq, False, 0, 0)
+            for a in range(2) for seq in range(3)]
+    with open(tmp_path / "mcap" / "a.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        ch = w.register_channel("fewhug/default/traj/a", "msgpack", 0)
+        for m in msgs + msgs[:2]:  # two resends recorded too
+            w.add_message(ch, time.time_ns(), encode(m), time.time_ns())
+        w.finish()
+    buffer, dedup = TrajectoryBuffer(100), Deduplicator("trajectory")
+    env_steps, episodes, _, _ = resume_from(cfg, learner, buffer, dedup, env.unwrapped, info.goal)
+    assert (env_steps, episodes, len(buffer)) == (2 * (10 + 11 + 12), 6, 6)
+    assert not dedup.first_time("actor-0@1", 2) and dedup.first_time("actor-0@1", 3)
+    assert learner.sample_credit == pytest.approx(env_steps * cfg.policy.replay_ratio)
