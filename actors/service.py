@@ -81,7 +81,8 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     paused_for_learner = False
     last_good = [None] * k
     seq = episodes = steps = 0
-    random_episodes = math.ceil(cfg.exploration.random_episodes / max(cfg.bus.actors, 1))
+    # with demos the policy starts cloned from them: no random warm-up (as in fewhug train)
+    random_episodes = 0 if cfg.demos.num_demos else math.ceil(cfg.exploration.random_episodes / max(cfg.bus.actors, 1))
 
     def breadcrumb(i: int):
         t = time.perf_counter()
@@ -125,6 +126,9 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
                 metrics.POLICY_LAG.set(max(status.policy_version - max(policy_version, 0), 0))
             global_episodes = status.episodes if status is not None else episodes
             warmup = episodes < random_episodes
+            if not warmup and weights is None:
+                time.sleep(0.05)  # act with the learner's policy, never with this process's random init
+                continue
             crumbs, sel_versions = zip(*[breadcrumb(i) for i in range(k)]) if not warmup else ([None] * k, [0] * k)
             trajs = run_lockstep(actors, lambda o, g: policy.act(o, g), list(crumbs),
                                  go_steps(cfg, global_episodes, info.horizon), use_policy=not warmup)

@@ -258,12 +258,14 @@ def cmd_annotate(argv):
 
 def cmd_record(argv):
     def run(known, cfg, stop):
+        from fewhug.bus import metrics
         from fewhug.bus.session import bus_from_config
         from fewhug.recorder import Recorder
 
         bus = bus_from_config(cfg.bus)
         rec = Recorder(bus, Path(known.dir or Path(cfg.out) / "mcap"), weights_every_s=cfg.bus.record_weights_every_s)
         rec.start()
+        bus.declare_alive("recorder", "recorder", metrics.serve_metrics())
         stop.wait()
         rec.close()
         bus.close()

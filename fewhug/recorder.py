@@ -5,8 +5,8 @@ thread drains it, so a slow disk never slows a publisher (a full ring drops the
 oldest message and counts it). Messages keep their msgpack payload as is
 (message encoding ``msgpack``), one channel per key. Trajectories and answers come through
 reliable subscribers: a restarted recorder catches up what the publishers still cache and writes
-each payload once (what no one still had is counted in ``fewhug_recorder_unrecovered_total``). Each file is flushed at least
-every second and rotated by size; policy weights, the one big message, can be
+each payload once (what no one still had is counted in ``fewhug_recorder_unrecovered_total``).
+Each file is flushed at least every second and rotated by size; policy weights, the one big message, can be
 decimated for long runs (``bus.record_weights_every_s``; skipped ones are counted); on start,
 footer-less files left by a crash are recovered by re-writing every complete record into a valid file.
 """

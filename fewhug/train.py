@@ -13,35 +13,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from actors.rollout import ExplorationActor, cut_redundant
+from actors.rollout import ExplorationActor
 from fewhug.builder import breadcrumb_candidates, env_info, go_steps, make_env, make_policy, make_sampler, plot_inputs
 from fewhug.config import TrainConfig, validate
+from fewhug.demos import behaviour_cloning, demo_trajectories, warm_start_comparisons
 from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
-from fewhug.types import Comparison, Trajectory
+from fewhug.types import Comparison
 from labeller_gateway.synthetic import SyntheticLabeller
 from learner.gcsl import GCSLLearner
 from learner.replay import TrajectoryBuffer
 from selector.model import GoalSelector
 from selector.queries import choose_pairs
-
-
-def demo_trajectories(cfg: TrainConfig, rng: np.random.Generator) -> list[Trajectory]:
-    """Scripted demonstrations from jittered starts, cut like any rollout."""
-    env = make_env(cfg)
-    demos = []
-    for i in range(cfg.demos.num_demos):
-        obs, _ = env.reset(seed=10_000 + cfg.seed * 100 + i)
-        observations, achieved, actions = [obs["observation"]], [obs["achieved_goal"]], []
-        for a in env.unwrapped.scripted_demo(rng):
-            obs, *_ = env.step(a)
-            observations.append(obs["observation"])
-            achieved.append(obs["achieved_goal"])
-            actions.append(a)
-        o, ag, act = cut_redundant(np.asarray(observations), np.asarray(achieved), np.asarray(actions),
-                                   cfg.exploration.cut_loops, cfg.exploration.loop_tolerance)
-        demos.append(Trajectory(o, ag, act, commanded_goal=obs["desired_goal"], env_steps=len(actions)))
-    return demos
 
 
 def oracle_rank(distances: np.ndarray, chosen: int) -> float:
@@ -77,15 +60,9 @@ def train(cfg: TrainConfig) -> dict:
     demo_steps = 0
     if cfg.demos.num_demos:
         demos = demo_trajectories(cfg, rng)
-        demo_steps = sum(d.env_steps for d in demos)
-        for d in demos:
-            buffer.add(d)
-        for _ in range(cfg.demos.pretrain_steps):
-            learner.step(*buffer.sample_relabelled(cfg.policy.batch_size, rng))
-        for _ in range(cfg.demos.warm_start_pairs):
-            d = demos[int(rng.integers(len(demos)))]
-            i, j = sorted(rng.choice(len(d.achieved_goals), size=2, replace=False))
-            selector.labels.add(Comparison(d.achieved_goals[j], d.achieved_goals[i], goal, "left", "demo"))
+        demo_steps = behaviour_cloning(learner, buffer, demos, cfg, rng)
+        for c in warm_start_comparisons(demos, goal, cfg, rng):
+            selector.labels.add(c)
         selector.train_round()
 
     # -- the loop ------------------------------------------------------------------------

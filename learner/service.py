@@ -29,6 +29,7 @@ from fewhug.bus.codec import (
 )
 from fewhug.bus.session import Deduplicator, bus_from_config
 from fewhug.config import TrainConfig
+from fewhug.demos import behaviour_cloning, demo_trajectories
 from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
 from learner.gcsl import GCSLLearner
@@ -58,8 +59,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     latest_selector: dict = {"version": 0, "labels_used": 0, "weights": None}
     weights_lock = threading.Lock()
     incarnation = uuid.uuid4().hex[:12]
-    published = {"msg": PolicyWeights(version=0, weights=state_dict_to_numpy(policy.state_dict()),
-                                      incarnation=incarnation)}
+    published: dict = {"msg": None}  # nothing is served before resume / behaviour cloning is done
 
     def on_trajectory(key: str, msg) -> None:
         if isinstance(msg, TrajectoryMsg) and dedup.first_time(msg.actor_id, msg.seq):
@@ -72,19 +72,27 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
 
     def latest_weights(_request):
         with weights_lock:
-            return published["msg"]
+            return published["msg"]  # None: no reply (the actor waits for the first weights)
 
-    env_steps = episodes = 0
+    env_steps = episodes = demo_steps = 0
     frontier = float("inf")
+    # the same seeded demos as the selector service's warm start (fewhug.demos), kept in the buffer
+    demos = demo_trajectories(cfg, rng) if cfg.demos.num_demos else []
     if cfg.bus.resume:
         # before subscribing: the actors' caches replay their history to a new subscriber at once, and
         # what the recording holds must already be known (deduplicated, counted) when it arrives
+        for d in demos:
+            buffer.add(d)  # the checkpoint's policy was cloned from them already
         env_steps, episodes, frontier, seen = resume_from(cfg, learner, buffer, dedup, task, goal)
         latest_selector.update(version=seen.get("selector_version", 0), labels_used=seen.get("labels_used", 0))
         print(f"[learner] resumed at env steps {env_steps}, policy v{learner.version}, "
               f"{len(buffer)} trajectories rebuilt from the recording", flush=True)
-        published["msg"] = PolicyWeights(version=learner.version, weights=state_dict_to_numpy(policy.state_dict()),
-                                         samples_trained=learner.samples_trained, incarnation=incarnation)
+    elif demos:  # paper D.1: behaviour cloning before any actor acts with the policy
+        demo_steps = behaviour_cloning(learner, buffer, demos, cfg, rng)
+        print(f"[learner] behaviour cloning: {len(demos)} demos ({demo_steps} env steps), "
+              f"{cfg.demos.pretrain_steps} steps", flush=True)
+    published["msg"] = PolicyWeights(version=learner.version, weights=state_dict_to_numpy(policy.state_dict()),
+                                     samples_trained=learner.samples_trained, incarnation=incarnation)
 
     bus = bus_from_config(cfg.bus)
     keys = bus.keys
@@ -112,7 +120,26 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
             policy_version=learner.version, env_steps=env_steps, episodes=episodes, backlog_steps=backlog,
             success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0, stop=stop_flag), block=stop_flag)
 
+    def log_evaluation() -> bool:
+        """Evaluate, write a metrics row and a checkpoint; True when it is time to stop."""
+        done = report.evaluate(policy, {
+            "env_steps": env_steps, "episodes": episodes, "labels_used": latest_selector["labels_used"],
+            "frontier_distance": frontier, "policy_version": learner.version,
+            "selector_version": latest_selector["version"], "grad_samples": learner.samples_trained,
+            "mean_policy_lag": round(float(np.mean(lags)), 1) if lags else 0.0,
+            "blocked_action_prob": learner.blocked_probability(buffer)})
+        report.checkpoint({"learner": learner.state_dict(), "counters": {
+            "env_steps": env_steps, "episodes": episodes, "frontier_distance": frontier,
+            "selector_version": latest_selector["version"], "labels_used": latest_selector["labels_used"]}})
+        metrics.SUCCESS_RATE.set(report.rows[-1]["success_rate"])
+        metrics.STEPS_PER_SECOND.set(report.rows[-1]["steps_per_s"])
+        metrics.TRAIN_SAMPLES_PER_SECOND.set(report.rows[-1]["grad_samples_per_s"])
+        print(f"[learner] env steps {env_steps} {report.progress_text()}", flush=True)
+        return done or env_steps >= cfg.budget_steps
+
     try:
+        if demos and not cfg.bus.resume:
+            stop = log_evaluation()  # what behaviour cloning alone achieves, at 0 env steps
         next_eval = (env_steps // cfg.eval_every_steps + 1) * cfg.eval_every_steps
         while not stop and not (stop_event and stop_event.is_set()):
             metrics.HEARTBEAT.set(time.time())
@@ -141,20 +168,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
             # 3. Evaluate every eval_every_steps received steps.
             if env_steps >= next_eval or env_steps >= cfg.budget_steps:
                 next_eval += cfg.eval_every_steps
-                stop = report.evaluate(policy, {
-                    "env_steps": env_steps, "episodes": episodes, "labels_used": latest_selector["labels_used"],
-                    "frontier_distance": frontier, "policy_version": learner.version,
-                    "selector_version": latest_selector["version"], "grad_samples": learner.samples_trained,
-                    "mean_policy_lag": round(float(np.mean(lags)), 1) if lags else 0.0,
-                    "blocked_action_prob": learner.blocked_probability(buffer)})
-                stop = stop or env_steps >= cfg.budget_steps
-                report.checkpoint({"learner": learner.state_dict(), "counters": {
-                    "env_steps": env_steps, "episodes": episodes, "frontier_distance": frontier,
-                    "selector_version": latest_selector["version"], "labels_used": latest_selector["labels_used"]}})
-                metrics.SUCCESS_RATE.set(report.rows[-1]["success_rate"])
-                metrics.STEPS_PER_SECOND.set(report.rows[-1]["steps_per_s"])
-                metrics.TRAIN_SAMPLES_PER_SECOND.set(report.rows[-1]["grad_samples_per_s"])
-                print(f"[learner] env steps {env_steps} {report.progress_text()}", flush=True)
+                stop = log_evaluation()
         publish_weights()
         publish_status(True)  # tells actors to stop
         # 4. Summary and plots, with the latest selector version for the heatmap.
@@ -172,6 +186,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                              selector_distance,
                              latest_selector["version"], extra={
                                  "actors": cfg.bus.actors, "envs_per_actor": cfg.bus.envs_per_actor,
+                                 "demo_env_steps": demo_steps,
                                  # stopped: by a signal before its target or budget
                                  "status": "completed" if stop else "stopped"})
     finally:

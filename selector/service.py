@@ -37,6 +37,7 @@ from fewhug.bus.codec import (
 )
 from fewhug.bus.session import Deduplicator, bus_from_config
 from fewhug.config import TrainConfig
+from fewhug.demos import demo_trajectories, warm_start_comparisons
 from fewhug.nets import pick_device
 from fewhug.types import Comparison
 from learner.replay import TrajectoryBuffer
@@ -187,13 +188,22 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     versions = VersionStore(selector, store)
     for labeller_id, weight in store.weights().items():
         selector.labels.labeller_weights[labeller_id] = weight
-    frontier = TrajectoryBuffer(max(cfg.selector.candidate_trajectories, cfg.queries.last_trajectories))
+    # what fewhug train draws candidates and questions from: its replay buffer ("all") or its recent tail
+    frontier = TrajectoryBuffer(cfg.policy.buffer_trajectories if cfg.selector.candidates == "all" else
+                                max(cfg.selector.candidate_trajectories, cfg.queries.last_trajectories))
     frontier_lock = threading.Lock()
     inbox = AnswerInbox(store)
+    demos = demo_trajectories(cfg, np.random.default_rng(cfg.seed)) if cfg.demos.num_demos else []
+    for c in warm_start_comparisons(demos, info.goal, cfg, rng) if demos else []:
+        selector.labels.add(c)  # paper D.1's warm start (not labels: nobody was asked), again after a restart
+    for d in demos:
+        frontier.add(d)  # breadcrumb candidates, as in fewhug train's buffer
     restored = inbox.restore()  # a restart: every label used so far is back in the buffer, none asked again
     for m in restored:
         selector.labels.add(_comparison(m))
     labels_used = len(restored)
+    if demos and not restored and selector.version == 0 and selector.train_round():
+        versions.add(selector.version, selector.net.state_dict(), labels_used)
     if labels_used or selector.version:
         print(f"[selector] restored {labels_used} labels, versions up to v{selector.version} "
               f"(serving v{versions.active}) from {store.path}", flush=True)

@@ -6,7 +6,8 @@ import numpy as np
 
 import envs
 from fewhug.cli import parse_train_args
-from fewhug.train import demo_trajectories, train
+from fewhug.demos import demo_trajectories
+from fewhug.train import train
 
 
 def test_scripted_demos_reach_the_goal_and_are_cut():
@@ -30,3 +31,25 @@ def test_bc_pretraining_and_selector_warm_start(tmp_path):
     assert bc["success_rate"] > 0.0  # a random policy never crosses four rooms in 70 steps
     assert bc["selector_version"] == 1  # warm-started from later-is-closer demo pairs
     assert summary["demo_env_steps"] > 0 and summary["labels_used"] <= summary["episodes"]
+
+
+def test_fewhug_run_clones_the_same_demos_as_fewhug_train(tmp_path):
+    """The distributed learner loads demos and pretrains before any actor acts (it used to ignore them):
+    with --budget-steps 0 both runners report behaviour cloning alone, on the same seeded demos."""
+    import subprocess
+    import sys
+
+    from helpers import free_endpoint
+
+    flags = ["--demos.num-demos", "5", "--demos.pretrain-steps", "1500", "--budget-steps", "0", "--no-progress",
+             "--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64"]
+    single = train(parse_train_args([*flags, "--out", str(tmp_path / "train")]))
+    proc = subprocess.run([sys.executable, "-m", "fewhug.cli", "run", "--actors", "1", "--out", str(tmp_path / "run"),
+                           "--bus.connect", free_endpoint(), *flags], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 1 and rows[0]["env_steps"] == 0 and rows[0]["policy_version"] == 1500
+    distributed = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert distributed["demo_env_steps"] == single["demo_env_steps"] > 0  # the same demos
+    # same demos, same pretraining steps, same seed: the same greedy success of the cloned policy
+    assert distributed["final_success_rate"] == single["final_success_rate"] > 0.0

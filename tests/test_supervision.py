@@ -132,9 +132,9 @@ def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_say
     import torch
     from mcap.writer import Writer
 
+    from fewhug.builder import env_info, make_env, make_policy
     from fewhug.bus.codec import TrajectoryMsg, encode
     from fewhug.bus.session import Deduplicator
-    from fewhug.builder import env_info, make_env, make_policy
     from fewhug.cli import parse_train_args
     from learner.gcsl import GCSLLearner
     from learner.replay import TrajectoryBuffer
