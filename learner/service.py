@@ -103,7 +103,8 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
 
     last_publish = last_status = 0.0
     stop = False
-    lags = collections.deque(maxlen=200)
+    # staleness of what each trajectory was collected with, over the last 200 taken in
+    lags, selector_lags, fallbacks = (collections.deque(maxlen=200) for _ in range(3))
 
     def publish_weights() -> None:
         msg = PolicyWeights(version=learner.version, weights=state_dict_to_numpy(policy.state_dict()),
@@ -127,6 +128,8 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
             "frontier_distance": frontier, "policy_version": learner.version,
             "selector_version": latest_selector["version"], "grad_samples": learner.samples_trained,
             "mean_policy_lag": round(float(np.mean(lags)), 1) if lags else 0.0,
+            "mean_selector_lag": round(float(np.mean(selector_lags)), 2) if selector_lags else None,
+            "breadcrumb_fallback_fraction": round(float(np.mean(fallbacks)), 4) if fallbacks else None,
             "blocked_action_prob": learner.blocked_probability(buffer)})
         report.checkpoint({"learner": learner.state_dict(), "counters": {
             "env_steps": env_steps, "episodes": episodes, "frontier_distance": frontier,
@@ -151,6 +154,9 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                 env_steps += traj.env_steps
                 episodes += 1
                 lags.append(learner.version - traj.policy_version)
+                if traj.selector_version >= 0:  # -1: the actor fell back (no breadcrumb from the selector)
+                    selector_lags.append(latest_selector["version"] - traj.selector_version)
+                fallbacks.append(traj.selector_version < 0)
                 metrics.ENV_STEPS.inc(traj.env_steps)
                 metrics.EPISODES.inc()
                 frontier = min(frontier, float(task.oracle_distance(traj.achieved_goals, goal).min()))
