@@ -108,7 +108,9 @@ class RunReport:
             "machine": machine(self.device),
             **(extra or {}),
         }
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        tmp = self.out / "summary.json.tmp"  # whole or not at all: a reader never sees half a summary
+        tmp.write_text(json.dumps(summary, indent=2))
+        tmp.replace(self.out / "summary.json")
         self._plots(task, goal, visited, selector_distance, selector_version)
         return summary
 
