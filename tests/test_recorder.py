@@ -77,3 +77,54 @@ def test_kill_minus_9_mid_recording_then_restart_recovers(tmp_path):
     with open(recovered[0], "rb") as f:
         n = sum(1 for _ in make_reader(f).iter_messages())
     assert n >= 1000
+
+
+def test_a_restarted_recorder_catches_up_from_the_publishers_caches(tmp_path):
+    """Trajectories published while the recorder was down are in the recording after its restart,
+    and nothing it had already written is written twice."""
+    import numpy as np
+    from helpers import free_endpoint, wait_until
+
+    from fewhug.bus.codec import TrajectoryMsg
+    from fewhug.bus.keys import KeySpace
+    from fewhug.bus.session import Bus, zenoh_config
+    from fewhug.recorder import RECORDED, Recorder
+
+    endpoint = free_endpoint()
+    keys = KeySpace("catchup")
+    router = Bus(keys, zenoh_config("router", connect=None, listen=endpoint))
+    actor = Bus(keys, zenoh_config("client", connect=endpoint))
+    xs = np.zeros((3, 2), np.float32)
+    pub = actor.reliable_publisher(keys.trajectory("a0"))
+
+    def send(seqs):
+        for seq in seqs:
+            pub.publish(TrajectoryMsg("a0@1", seq, xs, xs, np.zeros(2, np.int64), xs[0], None, 2, False, 0, 0))
+
+    def one_life(seqs, expect_written: int):
+        bus = Bus(keys, zenoh_config("client", connect=endpoint))
+        rec = Recorder(bus, tmp_path)
+        before = RECORDED._value.get()
+        rec.start()
+        try:
+            send(seqs)
+            assert wait_until(lambda: RECORDED._value.get() - before >= expect_written, 60)
+        finally:
+            rec.close()
+            bus.close()
+
+    def recorded_seqs() -> list[int]:
+        seqs = []
+        for path in sorted(tmp_path.glob("*.mcap")):
+            with open(path, "rb") as f:
+                seqs += [decode(m.data).seq for _, ch, m in make_reader(f).iter_messages() if "/traj/" in ch.topic]
+        return sorted(seqs)
+
+    try:
+        one_life(range(0, 5), 5)
+        send(range(5, 10))  # published while no recorder runs
+        one_life(range(10, 15), 10)  # the 5 it missed, from the publisher's cache, and 5 new
+        assert recorded_seqs() == list(range(15))  # each once across both files: none missing, none doubled
+    finally:
+        actor.close()
+        router.close()
