@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from actors.rollout import ExplorationActor, run_lockstep
-from fewhug.builder import env_info, go_steps, make_env, make_policy
+from fewhug.builder import env_info, go_steps, make_env, make_policy, run_spec
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     BreadcrumbReply,
@@ -66,7 +66,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
                 state["status"], state["status_at"] = msg, time.monotonic()
                 state["unseen_steps"] = 0  # the learner's backlog now includes what we sent
 
-    bus = bus_from_config(cfg.bus)
+    bus = bus_from_config(cfg.bus, spec=run_spec(cfg, info))
     keys = bus.keys
     bus.subscribe(keys.policy, on_weights)
     bus.subscribe(keys.learner_status, on_status)

@@ -123,3 +123,20 @@ def plot_inputs(task, info: EnvInfo, goal: np.ndarray, visited: np.ndarray | Non
         def fn(points, _goal):
             return selector_distance(task.render_observations(points), goal_image)
     return task.state_of(goal_image), states, fn
+
+
+def run_spec(cfg: TrainConfig, info: EnvInfo):
+    """What this run's bus messages must look like (``fewhug.bus.spec.RunSpec``), from the env and nets."""
+    from fewhug.bus.spec import RunSpec
+    from selector.model import GoalSelectorNet
+
+    space = info.action_space
+    discrete = isinstance(space, gym.spaces.Discrete)
+    policy = make_policy(cfg, info)
+    return RunSpec(obs_shape=info.obs_shape, goal_shape=info.goal_shape,
+                   action_shape=() if discrete else tuple(space.shape), action_n=int(space.n) if discrete else None,
+                   max_episode_steps=info.horizon + cfg.exploration.explore_steps,
+                   policy_shapes={k: tuple(v.shape) for k, v in policy.state_dict().items()},
+                   selector_shapes={k: tuple(v.shape) for k, v in
+                                    GoalSelectorNet(info.net_goal, cfg.selector.net).state_dict().items()},
+                   obs_kind="u" if info.images else "f", goal_kind="u" if len(info.goal_shape) == 3 else "f")

@@ -23,14 +23,18 @@ from fewhug.evaluation import evaluate
 from fewhug.types import Comparison
 
 
-def read_recording(paths: list[Path]) -> tuple[list[TrajectoryMsg], list[LabelAnswer], int]:
-    """Trajectories and answers in log-time order, deduplicated; also how many records failed to decode."""
+def read_recording(paths: list[Path], spec=None) -> tuple[list[TrajectoryMsg], list[LabelAnswer], int]:
+    """Trajectories and answers in log-time order, deduplicated; also how many records failed to decode
+    or (with ``spec``, the run's ``RunSpec``) do not fit the run: those are skipped, as the bus drops them."""
     trajs, answers, bad = {}, {}, 0
     for path in paths:
         for data in _payloads(Path(path)):
             try:
                 msg = decode(data)
             except CodecError:
+                bad += 1
+                continue
+            if spec is not None and spec.check(msg) is not None:
                 bad += 1
                 continue
             if isinstance(msg, TrajectoryMsg):
@@ -59,19 +63,19 @@ def _payloads(path: Path):
 
 
 def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
-    from fewhug.builder import env_info, make_env, make_policy
+    from fewhug.builder import env_info, make_env, make_policy, run_spec
     from learner.gcsl import GCSLLearner
     from learner.replay import TrajectoryBuffer
     from selector.model import GoalSelector
 
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed)
-    trajs, answers, bad = read_recording(paths)
     env = make_env(cfg)
     info = env_info(env, cfg.seed)
+    trajs, answers, bad = read_recording(paths, run_spec(cfg, info))
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    result: dict = {"trajectories": len(trajs), "answers": len(answers), "undecodable_records": bad}
+    result: dict = {"trajectories": len(trajs), "answers": len(answers), "skipped_records": bad}
     if what in ("selector", "both") and answers:
         selector = GoalSelector(info.net_goal, cfg.selector, torch.device("cpu"), seed=cfg.seed)
         for m in answers:

@@ -26,14 +26,14 @@ from labeller_gateway.synthetic import SyntheticLabeller
 def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event | None = None,
                  max_answers: int | None = None) -> int:
     """Answer until stopped (or ``max_answers``); returns how many answers were published."""
-    from fewhug.builder import env_info, make_env
+    from fewhug.builder import env_info, make_env, run_spec
 
     env = make_env(cfg)
     labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, env.unwrapped.oracle_distance,
                                  np.random.default_rng(zlib.crc32(labeller_id.encode())),
                                  default_wrong_goal=env_info(env, cfg.seed).start, labeller_id=labeller_id)
     requests: collections.deque[LabelRequest] = collections.deque()
-    bus = bus_from_config(cfg.bus)
+    bus = bus_from_config(cfg.bus, spec=run_spec(cfg, env_info(env, cfg.seed)))
     keys = bus.keys
     bus.subscribe(keys.all_label_requests, lambda key, msg: requests.append(msg) if isinstance(msg, LabelRequest)
                   else None)

@@ -136,7 +136,7 @@ def run_outbox(store: LabelStore, publisher, wake: threading.Event, stop: thread
 
 
 def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
-    from fewhug.builder import env_info, make_env
+    from fewhug.builder import env_info, make_env, run_spec
 
     stop_event = stop_event or threading.Event()
     g = cfg.gateway
@@ -154,7 +154,7 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     info = env_info(env, cfg.seed)
     intake = QuestionIntake(store, g.image_px, g.gold_fraction, np.random.default_rng(cfg.seed + 11))
 
-    bus = bus_from_config(cfg.bus)
+    bus = bus_from_config(cfg.bus, spec=run_spec(cfg, info))
     keys = bus.keys
     links = GatewayBus(bus, task, info.goal)
     requests: collections.deque[LabelRequest] = collections.deque()

@@ -16,7 +16,7 @@ import uuid
 import numpy as np
 import torch
 
-from fewhug.builder import env_info, make_env, make_policy, plot_inputs
+from fewhug.builder import env_info, make_env, make_policy, plot_inputs, run_spec
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     LearnerStatus,
@@ -74,6 +74,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         with weights_lock:
             return published["msg"]  # None: no reply (the actor waits for the first weights)
 
+    spec = run_spec(cfg, info)  # what a message must look like in this run (bus and recording alike)
     env_steps = episodes = demo_steps = 0
     frontier = float("inf")
     # the same seeded demos as the selector service's warm start (fewhug.demos), kept in the buffer
@@ -83,7 +84,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         # what the recording holds must already be known (deduplicated, counted) when it arrives
         for d in demos:
             buffer.add(d)  # the checkpoint's policy was cloned from them already
-        env_steps, episodes, frontier, seen = resume_from(cfg, learner, buffer, dedup, task, goal)
+        env_steps, episodes, frontier, seen = resume_from(cfg, learner, buffer, dedup, task, goal, spec)
         latest_selector.update(version=seen.get("selector_version", 0), labels_used=seen.get("labels_used", 0))
         print(f"[learner] resumed at env steps {env_steps}, policy v{learner.version}, "
               f"{len(buffer)} trajectories rebuilt from the recording", flush=True)
@@ -94,7 +95,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     published["msg"] = PolicyWeights(version=learner.version, weights=state_dict_to_numpy(policy.state_dict()),
                                      samples_trained=learner.samples_trained, incarnation=incarnation)
 
-    bus = bus_from_config(cfg.bus)
+    bus = bus_from_config(cfg.bus, spec=spec)
     keys = bus.keys
     bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
     bus.subscribe(keys.all_selector_snapshots, on_snapshot)
@@ -200,7 +201,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
 
 
 def resume_from(cfg: TrainConfig, learner: GCSLLearner, buffer: TrajectoryBuffer, dedup: Deduplicator,
-                task, goal: np.ndarray) -> tuple[int, int, float, dict]:
+                task, goal: np.ndarray, spec=None) -> tuple[int, int, float, dict]:
     """Load OUT/checkpoint.pt (if there is one yet) and rebuild the replay buffer from the recording.
 
     The counters come from the recording, not the checkpoint: every distinct trajectory recorded
@@ -220,7 +221,10 @@ def resume_from(cfg: TrainConfig, learner: GCSLLearner, buffer: TrajectoryBuffer
         counters = state.get("counters", {})
     else:  # died before its first evaluation: a fresh policy, but the data and counters are not lost
         log.warning("bus.resume: no checkpoint at %s yet; the policy starts afresh", path)
-    trajs, _answers, _bad = read_recording(sorted((Path(cfg.out) / "mcap").glob("*.mcap")))
+    trajs, _answers, skipped = read_recording(sorted((Path(cfg.out) / "mcap").glob("*.mcap")), spec)
+    if skipped:
+        log.warning("bus.resume: skipped %d recorded messages that are malformed or do not fit this run", skipped)
+        metrics.BUS_MALFORMED.labels("recorded").inc(skipped)
     env_steps = episodes = 0
     frontier = float("inf")
     for msg in trajs:

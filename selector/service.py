@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fewhug.builder import breadcrumb_candidates, env_info, make_env, make_sampler
+from fewhug.builder import breadcrumb_candidates, env_info, make_env, make_sampler, run_spec
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     BreadcrumbReply,
@@ -243,7 +243,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
         return DistanceReply(distances=net_distance(net, request.states, request.goal).astype(np.float32),
                              selector_version=version)
 
-    bus = bus_from_config(cfg.bus)
+    bus = bus_from_config(cfg.bus, spec=run_spec(cfg, info))
     keys = bus.keys
     bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
     bus.subscribe(keys.all_label_answers, lambda key, msg: inbox.offer(msg), reliable=True)

@@ -40,8 +40,11 @@ def zenoh_config(mode: str = "client", connect: str | None = DEFAULT_ENDPOINT, l
 class Bus:
     _open: set["Bus"] = set()  # so a crashing service can still close its sessions (see close_all)
 
-    def __init__(self, keys: KeySpace, config: zenoh.Config, max_message_bytes: int = 64 * 1024 * 1024):
+    def __init__(self, keys: KeySpace, config: zenoh.Config, max_message_bytes: int = 64 * 1024 * 1024,
+                 spec=None):
+        """``spec``: a ``fewhug.bus.spec.RunSpec``; messages that do not fit the run are dropped too."""
         self.keys = keys
+        self.spec = spec
         self.max_message_bytes = max_message_bytes
         self.session = zenoh.open(config)
         self._entities: list = []
@@ -73,6 +76,9 @@ class Bus:
         metrics.BUS_BYTES_IN.inc(len(data))
         try:
             msg = decode(data, self.max_message_bytes)
+            problem = self.spec.explain(msg) if self.spec is not None else None
+            if problem is not None:
+                raise CodecError(problem.split(":", 1)[0], f"{msg.TYPE}: {problem}")
         except CodecError as e:
             metrics.BUS_MALFORMED.labels(e.reason).inc()
             with self._lock:
@@ -207,13 +213,13 @@ class ReliablePublisher:
         metrics.BUS_BYTES_OUT.inc(len(data))
 
 
-def bus_from_config(bus_cfg, mode: str = "client", listen: str | None = None) -> Bus:
-    """A Bus for one process of a run, from the run's BusConfig."""
+def bus_from_config(bus_cfg, mode: str = "client", listen: str | None = None, spec=None) -> Bus:
+    """A Bus for one process of a run, from the run's BusConfig (``spec``: the run's RunSpec)."""
     from fewhug.bus.keys import KeySpace
 
     connect = None if mode == "router" else bus_cfg.connect
     return Bus(KeySpace(bus_cfg.run_id), zenoh_config(mode, connect=connect, listen=listen,
-                                                      config_file=bus_cfg.zenoh_config))
+                                                      config_file=bus_cfg.zenoh_config), spec=spec)
 
 
 class Deduplicator:

@@ -1,0 +1,193 @@
+"""What every message of one run must look like, checked before any callback sees it.
+
+The codec checks that a message is well-formed (its fields have the declared kinds); a ``RunSpec``
+checks that it makes sense for *this* run: every array has the env's shape and a sane dtype and
+is finite, every number is in its range, every query is of a bounded size. ``check`` returns the
+reason a message fails (``bad_shape``, ``bad_dtype``, ``not_finite``, ``out_of_range``,
+``too_large``) or None; ``Bus`` counts the reason in ``fewhug_bus_malformed_dropped_total`` and drops
+the message, so no role ever crashes on bus input. Resume and ``fewhug replay`` skip recorded
+messages that fail the same checks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fewhug.bus.codec import (
+    BreadcrumbReply,
+    BreadcrumbRequest,
+    DistanceReply,
+    DistanceRequest,
+    LabelAnswer,
+    LabelRequest,
+    LearnerStatus,
+    PolicyWeights,
+    SelectorControl,
+    SelectorSnapshot,
+    SelectorVersions,
+    TrajectoryMsg,
+)
+from fewhug.types import ANSWERS
+
+MAX_VERSION = 10**12
+"""No version or sequence number of a real run gets near this (10^6 gradient steps a day for 3,000 years)."""
+MAX_COUNT = 10**10
+"""Env steps, episodes, labels: a bound no real run reaches, so absurd values are refused."""
+
+
+class SpecError(ValueError):
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    obs_shape: tuple[int, ...]
+    """One observation (d,) or (H, W, C)."""
+    goal_shape: tuple[int, ...]
+    """One achieved / desired goal."""
+    action_shape: tuple[int, ...]
+    """One action: () for a discrete action, (d,) for a box."""
+    action_n: int | None
+    """Discrete actions: how many (actions are integers in [0, n)); None for a box."""
+    max_episode_steps: int
+    """Env steps one trajectory can take: the horizon plus the exploration phase."""
+    policy_shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    """The policy's parameter names and shapes (PolicyWeights must match exactly)."""
+    selector_shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    """The selector network's (SelectorSnapshot must match exactly)."""
+    max_distance_states: int = 10_000
+    """States in one distance request (a request asks one forward pass of this many)."""
+    obs_kind: str = "f"
+    """numpy dtype kind of observations: 'f' (floats, any width) or 'u' (uint8 images)."""
+    goal_kind: str = "f"
+    """numpy dtype kind of goals."""
+
+    # -- the checks ---------------------------------------------------------------------------
+    def check(self, msg) -> str | None:
+        """The reason ``msg`` does not fit this run, or None."""
+        try:
+            self._check(msg)
+        except SpecError as e:
+            return e.reason
+        return None
+
+    def explain(self, msg) -> str | None:
+        try:
+            self._check(msg)
+        except SpecError as e:
+            return str(e)
+        return None
+
+    def _check(self, msg) -> None:
+        g = self.goal_shape
+        if isinstance(msg, TrajectoryMsg):
+            _int(msg.seq, "seq")
+            n = _array(msg.observations, "observations", (None, *self.obs_shape), self.obs_kind)
+            if n < 1:
+                raise SpecError("bad_shape", "a trajectory has at least its first state")
+            _array(msg.achieved_goals, "achieved_goals", (n, *g), self.goal_kind)
+            self._actions(msg.actions, "actions", n - 1)
+            _array(msg.commanded_goal, "commanded_goal", g, self.goal_kind)
+            if msg.breadcrumb is not None:
+                _array(msg.breadcrumb, "breadcrumb", g, self.goal_kind)
+            _int(msg.env_steps, "env_steps", hi=self.max_episode_steps)
+            if msg.env_steps < n - 1:
+                raise SpecError("out_of_range", f"env_steps {msg.env_steps} < {n - 1} stored actions")
+            _int(msg.policy_version, "policy_version")
+            _int(msg.selector_version, "selector_version", lo=-1)
+            if (msg.blocked_observations is None) != (msg.blocked_actions is None):
+                raise SpecError("bad_shape", "blocked_observations and blocked_actions come together")
+            if msg.blocked_observations is not None:
+                m = _array(msg.blocked_observations, "blocked_observations", (None, *self.obs_shape), self.obs_kind)
+                self._actions(msg.blocked_actions, "blocked_actions", m)
+        elif isinstance(msg, PolicyWeights):
+            _int(msg.version, "version")
+            _int(msg.samples_trained, "samples_trained", hi=MAX_COUNT * 1000)
+            _weights(msg.weights, self.policy_shapes, "policy")
+        elif isinstance(msg, SelectorSnapshot):
+            _int(msg.version, "version")
+            _int(msg.labels_used, "labels_used", hi=MAX_COUNT)
+            _weights(msg.weights, self.selector_shapes, "selector")
+        elif isinstance(msg, BreadcrumbRequest):
+            _array(msg.goal, "goal", g, self.goal_kind)
+        elif isinstance(msg, BreadcrumbReply):
+            if msg.breadcrumb is not None:
+                _array(msg.breadcrumb, "breadcrumb", g, self.goal_kind)
+            _int(msg.selector_version, "selector_version", lo=-1)
+        elif isinstance(msg, DistanceRequest):
+            n = _array(msg.states, "states", (None, *g), self.goal_kind)
+            if n > self.max_distance_states:
+                raise SpecError("too_large", f"{n} states > {self.max_distance_states} per distance request")
+            _array(msg.goal, "goal", g if msg.goal.shape == g else (n, *g), self.goal_kind)  # one goal, or one per state
+        elif isinstance(msg, DistanceReply):
+            n = _array(msg.distances, "distances", (None,), "f")
+            if n > self.max_distance_states:
+                raise SpecError("too_large", f"{n} distances")
+            _int(msg.selector_version, "selector_version")
+        elif isinstance(msg, LearnerStatus):
+            _int(msg.policy_version, "policy_version")
+            _int(msg.env_steps, "env_steps", hi=MAX_COUNT)
+            _int(msg.episodes, "episodes", hi=MAX_COUNT)
+            _int(msg.backlog_steps, "backlog_steps", hi=MAX_COUNT)
+            if not (0.0 <= msg.success_rate <= 1.0):
+                raise SpecError("out_of_range", f"success_rate {msg.success_rate}")
+        elif isinstance(msg, LabelRequest):
+            for name in ("goal", "state_a", "state_b"):
+                _array(getattr(msg, name), name, g, self.goal_kind)
+            _int(msg.selector_version, "selector_version")
+        elif isinstance(msg, LabelAnswer):
+            _int(msg.seq, "seq")
+            if msg.answer not in ANSWERS:
+                raise SpecError("out_of_range", f"answer {msg.answer!r} is not one of {ANSWERS}")
+            for name in ("goal", "state_a", "state_b"):
+                _array(getattr(msg, name), name, g, self.goal_kind)
+        elif isinstance(msg, SelectorVersions):
+            for v in msg.versions:
+                _int(v, "versions")
+            _int(msg.active, "active")
+        elif isinstance(msg, SelectorControl):
+            if msg.action not in ("promote", "pin", "rollback", "latest", "weight"):
+                raise SpecError("out_of_range", f"selector control action {msg.action!r}")
+            if msg.version is not None:
+                _int(msg.version, "version")
+            if msg.weight is not None and not (np.isfinite(msg.weight) and 0.0 <= msg.weight <= 1e6):
+                raise SpecError("out_of_range", f"weight {msg.weight}")
+
+    def _actions(self, actions: np.ndarray, name: str, n: int) -> None:
+        if self.action_n is not None:
+            _array(actions, name, (n,), "iu")
+            if n and (actions.min() < 0 or actions.max() >= self.action_n):
+                raise SpecError("out_of_range", f"{name} outside [0, {self.action_n})")
+        else:
+            _array(actions, name, (n, *self.action_shape), "f")
+
+
+def _int(value: int, name: str, lo: int = 0, hi: int = MAX_VERSION) -> None:
+    if not (lo <= value <= hi):
+        raise SpecError("out_of_range", f"{name} {value} not in [{lo}, {hi}]")
+
+
+def _array(a: np.ndarray, name: str, shape: tuple, kinds: str) -> int:
+    """Check shape (None: any length on that axis), dtype kind (one of ``kinds``, numpy's letters) and
+    finiteness; returns the first axis' length."""
+    if len(a.shape) != len(shape) or any(want is not None and have != want for have, want in zip(a.shape, shape)):
+        raise SpecError("bad_shape", f"{name} has shape {a.shape}, this run's is {tuple(shape)}")
+    kind = a.dtype.kind
+    if kind not in kinds:
+        raise SpecError("bad_dtype", f"{name} is {a.dtype}, this run's kind is {kinds!r}")
+    if kind == "f" and a.size and not np.isfinite(a).all():
+        raise SpecError("not_finite", f"{name} has NaN or inf")
+    return a.shape[0] if a.shape else 0
+
+
+def _weights(weights: dict[str, np.ndarray], shapes: dict[str, tuple[int, ...]], what: str) -> None:
+    if not shapes:
+        return  # nothing to compare with (a role without this network)
+    if set(weights) != set(shapes):
+        raise SpecError("bad_shape", f"{what} weights have other parameters than this run's network")
+    for k, v in weights.items():
+        _array(v, f"{what} weight {k}", shapes[k], "fiub")  # float weights, integer buffers
