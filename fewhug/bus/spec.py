@@ -122,7 +122,8 @@ class RunSpec:
             n = _array(msg.states, "states", (None, *g), self.goal_kind)
             if n > self.max_distance_states:
                 raise SpecError("too_large", f"{n} states > {self.max_distance_states} per distance request")
-            _array(msg.goal, "goal", g if msg.goal.shape == g else (n, *g), self.goal_kind)  # one goal, or one per state
+            # one goal, or one per state
+            _array(msg.goal, "goal", g if msg.goal.shape == g else (n, *g), self.goal_kind)
         elif isinstance(msg, DistanceReply):
             n = _array(msg.distances, "distances", (None,), "f")
             if n > self.max_distance_states:
