@@ -142,14 +142,18 @@ def _service(run, argv, prog, *flags):
 
 def cmd_router(argv):
     def run(known, cfg, stop):
-        from fewhug.bus.session import bus_from_config
+        from fewhug.bus.session import DEFAULT_ENDPOINT, bus_from_config
 
-        bus = bus_from_config(cfg.bus, mode="router", listen=known.listen or cfg.bus.connect)
-        print(f"router listening on {known.listen or cfg.bus.connect}", flush=True)
+        listen = known.listen or cfg.bus.connect or DEFAULT_ENDPOINT
+        bus = bus_from_config(cfg.bus, mode="router", listen=listen)
+        if known.nonce:  # fewhug run checks that the router it reaches is the one it started
+            bus.declare_alive("router", known.nonce)
+        print(f"router listening on {listen}", flush=True)
         stop.wait()
         bus.close()
 
-    return _service(run, argv, "fewhug router", ("--listen", {"help": "endpoint to listen on, tcp/HOST:PORT"}))
+    return _service(run, argv, "fewhug router", ("--listen", {"help": "endpoint to listen on, tcp/HOST:PORT"}),
+                    ("--nonce", {"default": None, "help": "an id to declare (fewhug run checks it is its router)"}))
 
 
 def cmd_learner(argv):
@@ -199,13 +203,51 @@ def _selector_control(action: str, argv: list[str]) -> int:
     except ConfigError as e:
         print(f"fewhug selector {action}: error: {e}", file=sys.stderr)
         return 2
-    with bus_from_config(cfg.bus) as bus:
+    import time
+
+    prog = f"fewhug selector {action}"
+    where = f"{cfg.bus.connect or 'tcp/127.0.0.1:7447'}, run {cfg.bus.run_id or 'default'}"
+    try:
+        bus = bus_from_config(cfg.bus, connect_timeout_s=5.0)
+    except Exception as e:  # zenoh's own error: no router there
+        reason = str(e).split(" at /")[0]  # zenoh appends its source location
+        print(f"{prog}: error: no router at {where} ({reason}); give --config OUT/run_config.json", file=sys.stderr)
+        return 1
+    with bus:
+        before = bus.query(bus.keys.selector_versions, timeout=3.0)
+        if before is None:
+            print(f"{prog}: error: no selector answered at {where} within 3 s; give --config OUT/run_config.json "
+                  "of the run", file=sys.stderr)
+            return 1
         if action == "list":
-            reply = bus.query(bus.keys.selector_versions, timeout=2.0)
-            print(json.dumps(reply.__dict__ if reply else {"error": "no selector service answered"}, indent=2))
-            return 0 if reply else 1
+            print(json.dumps(before.__dict__, indent=2))
+            return 0
+        if version is not None and version not in before.versions:
+            print(f"{prog}: error: the selector holds no version {version} (it holds {before.versions})",
+                  file=sys.stderr)
+            return 1
         bus.publish(bus.keys.selector_control, control or SelectorControl(action, version), block=True)
-    return 0
+        if action == "weight":
+            print(f"labeller {control.labeller_id} weighted {control.weight} from the selector's next round")
+            return 0
+
+        def done(v) -> bool:
+            if action in ("pin", "promote"):
+                return v.active == version and v.pinned == (action == "pin")
+            if action == "latest":
+                return not v.pinned and v.active == max(v.versions)
+            return v.pinned and (v.active != before.active or not before.versions)  # rollback
+
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end:
+            now = bus.query(bus.keys.selector_versions, timeout=1.0)
+            if now is not None and done(now):
+                print(f"selector: serving v{now.active}{' (pinned)' if now.pinned else ''}; was v{before.active}")
+                return 0
+            time.sleep(0.1)
+        print(f"{prog}: error: the selector did not do it within 5 s (it serves v{before.active}; nothing to roll "
+              "back to?)", file=sys.stderr)
+        return 1
 
 
 def cmd_actor(argv):

@@ -208,10 +208,12 @@ class DemoConfig:
 class BusConfig:
     """The distributed runner (``fewhug run`` and the processes it starts)."""
 
-    connect: str = "tcp/127.0.0.1:7447"
-    """Zenoh router endpoint every process connects to (the router listens here)."""
-    run_id: str = "default"
-    """Separates runs sharing one router (first segment of every key after 'fewhug/')."""
+    connect: str | None = None
+    """Zenoh router endpoint every process connects to (the router listens here). Unset: ``fewhug run``
+    picks a free port on 127.0.0.1 (written to OUT/run_config.json); other commands use tcp/127.0.0.1:7447."""
+    run_id: str | None = None
+    """Separates runs sharing one router (first segment of every key after 'fewhug/'). Unset: ``fewhug run``
+    makes a unique one; other commands use 'default'."""
     zenoh_config: str | None = None
     """Zenoh config file (JSON5) for TLS or user/password auth across machines."""
     actors: int = 2

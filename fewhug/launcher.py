@@ -19,6 +19,7 @@ import ctypes
 import json
 import logging
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -49,6 +50,12 @@ def _endpoint_host_port(endpoint: str) -> tuple[str, int]:
     if proto not in ("tcp", "tls") or not port.isdigit():
         raise ValueError(f"bus.connect: expected tcp/HOST:PORT, got {endpoint!r}")
     return host, int(port)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def _wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen) -> None:
@@ -168,10 +175,18 @@ class Launcher:
     def run(self) -> dict:
         cfg = self.cfg
         self.logs.mkdir(parents=True, exist_ok=True)
+        # runs never mix: a free port and a unique run id unless told otherwise, and the router checked
+        if cfg.bus.connect is None:
+            cfg.bus.connect = f"tcp/127.0.0.1:{_free_port()}"
+        if cfg.bus.run_id is None:
+            cfg.bus.run_id = f"run-{secrets.token_hex(4)}"
+        host, port = _endpoint_host_port(cfg.bus.connect)
         config_path = self.out / "run_config.json"
         config_path.write_text(json.dumps(to_dict(cfg), indent=2))
         common = ["--config", str(config_path)]
-        host, port = _endpoint_host_port(cfg.bus.connect)
+        nonce = secrets.token_hex(8)
+        print(f"fewhug run: router {cfg.bus.connect}, run id {cfg.bus.run_id}; other commands join with "
+              f"--config {config_path}", file=sys.stderr, flush=True)
         (self.out / "summary.json").unlink(missing_ok=True)  # never a previous run's
 
         def on_signal(signum, frame):
@@ -179,8 +194,9 @@ class Launcher:
 
         previous = signal.signal(signal.SIGTERM, on_signal)
         try:
-            router = self.spawn("router", ["router", "--listen", cfg.bus.connect, *common])
-            _wait_for_port(host, port, 15.0, router)
+            router = self.spawn("router", ["router", "--listen", cfg.bus.connect, "--nonce", nonce, *common])
+            _wait_for_port(host, port, 30.0, router)
+            self._check_own_router(nonce)
             if cfg.bus.record:
                 self.spawn("recorder", ["record", *common, "--dir", str(self.out / "mcap")])
             learner_args = ["learner", *common]
@@ -209,6 +225,32 @@ class Launcher:
         if self.status == "failed":
             raise RunFailed(self.reason)
         return summary
+
+    def _check_own_router(self, nonce: str, timeout_s: float = 30.0) -> None:
+        """The router on our address must be the one we started: another process may hold the port, in
+        which case ours exits (it cannot listen) and whatever answers there is not ours."""
+        from fewhug.bus.keys import KeySpace
+        from fewhug.bus.session import Bus, zenoh_config
+
+        router, end = self.children["router"].proc, time.monotonic() + timeout_s
+        try:
+            bus = Bus(KeySpace(self.cfg.bus.run_id), zenoh_config(
+                "client", connect=self.cfg.bus.connect, config_file=self.cfg.bus.zenoh_config,
+                connect_timeout_s=timeout_s))
+        except Exception:  # what listens there does not speak Zenoh (or not to us)
+            bus = None
+        try:
+            while time.monotonic() < end:
+                if router.poll() is not None:
+                    raise RunFailed(f"the router could not listen on {self.cfg.bus.connect} (exit {router.returncode})"
+                                    f"; is the address in use? see {self.logs / 'router.log'}")
+                if bus is not None and ("router", nonce, None) in bus.alive(timeout=0.5):
+                    return
+                time.sleep(0.1)
+            raise RunFailed(f"the router at {self.cfg.bus.connect} is not this run's (another process listens there)")
+        finally:
+            if bus is not None:
+                bus.close()
 
     def _final_summary(self) -> dict:
         """The learner's summary (if it wrote one) with the run's status and restarts, written atomically."""

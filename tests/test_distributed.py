@@ -179,7 +179,13 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
         assert versions().versions[-1] == latest and versions().active == latest
         cli = [sys.executable, "-m", "fewhug.cli", "selector"]
         flags = ["--bus.connect", endpoint, "--bus.run-id", "swap"]
-        assert subprocess.run(cli + ["pin", "1", *flags], timeout=60).returncode == 0
+        pinned = subprocess.run(cli + ["pin", "1", *flags], capture_output=True, text=True, timeout=60)
+        assert pinned.returncode == 0 and "serving v1 (pinned); was v6" in pinned.stdout  # waits, says what it did
+        missing = subprocess.run(cli + ["pin", "99", *flags], capture_output=True, text=True, timeout=60)
+        assert missing.returncode == 1 and "holds no version 99" in missing.stderr
+        nobody = subprocess.run(cli + ["list", "--bus.connect", endpoint, "--bus.run-id", "other-run"],
+                                capture_output=True, text=True, timeout=60)
+        assert nobody.returncode == 1 and "no selector answered" in nobody.stderr  # another run: not this selector
         # the control message is out when the CLI exits: actors must be served version 1 within 1 s
         assert wait_until(lambda: client.query(keys.breadcrumb, request).selector_version == 1, 60)
         assert versions().pinned and versions().active == 1
@@ -193,3 +199,46 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
         assert dist.distances[-1] < dist.distances[0]  # trained: the later state (answered closer) scores closer
         assert client.query(keys.selector_distance(999), DistanceRequest(xs, xs[0]), timeout=1.0) is None
         assert isinstance(client.query(keys.breadcrumb, request), BreadcrumbReply)  # still serving
+
+
+def test_two_runs_with_default_flags_at_once_never_mix(tmp_path):
+    """No --bus.connect, no --bus.run-id: each run picks a free port and its own run id, so two at once
+    on one machine each finish with their own traffic only."""
+    cmds = [[sys.executable, "-m", "fewhug.cli", "run", "--actors", "1", "--budget-steps", "1500", "--full-budget",
+             "--eval-every-steps", "1500", "--out", str(tmp_path / name), "--no-progress", *SMALL] for name in "ab"]
+    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for c in cmds]
+    try:
+        results = [p.communicate(timeout=400) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _, err in results]
+    configs = [json.loads((tmp_path / n / "run_config.json").read_text())["bus"] for n in "ab"]
+    assert configs[0]["connect"] != configs[1]["connect"] and configs[0]["run_id"] != configs[1]["run_id"]
+    for name, bus in zip("ab", configs):
+        assert f"router {bus['connect']}, run id {bus['run_id']}" in results["ab".index(name)][1]
+        topics = set()
+        for path in (tmp_path / name / "mcap").glob("*.mcap"):
+            with open(path, "rb") as f:
+                topics |= {channel.topic for _s, channel, _m in make_reader(f).iter_messages()}
+        assert topics and all(t.startswith(f"fewhug/{bus['run_id']}/") for t in topics)  # its own traffic only
+
+
+def test_a_run_whose_router_cannot_listen_fails_at_once_in_one_line(tmp_path):
+    """Another router holds the address: fewhug run says so and exits, instead of joining that bus."""
+    from fewhug.bus.keys import KeySpace
+    from fewhug.bus.session import Bus, zenoh_config
+
+    endpoint = free_endpoint()
+    other = Bus(KeySpace("other"), zenoh_config("router", connect=None, listen=endpoint))
+    try:
+        proc = subprocess.run([sys.executable, "-m", "fewhug.cli", "run", "--actors", "1", "--out",
+                               str(tmp_path / "run"), "--bus.connect", endpoint, "--no-progress", *SMALL],
+                              capture_output=True, text=True, timeout=120)
+    finally:
+        other.close()
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    failed = [x for x in proc.stderr.splitlines() if x.startswith("fewhug run: failed:")]
+    assert len(failed) == 1 and f"could not listen on {endpoint}" in failed[0] and "Traceback" not in proc.stderr
+    assert not (tmp_path / "run" / "metrics.jsonl").exists()  # nothing ran against the other router

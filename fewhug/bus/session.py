@@ -24,14 +24,16 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
 def zenoh_config(mode: str = "client", connect: str | None = DEFAULT_ENDPOINT, listen: str | None = None,
-                 config_file: str | None = None) -> zenoh.Config:
-    """Client by default. A Zenoh config file (TLS, user/password) is the base when given."""
+                 config_file: str | None = None, connect_timeout_s: float | None = None) -> zenoh.Config:
+    """Client by default. A Zenoh config file (TLS, user/password) is the base when given.
+    ``connect_timeout_s``: fail to open after that long without a router (None: services wait for it)."""
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     cfg.insert_json5("mode", f'"{mode}"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     if connect and mode != "router":
         cfg.insert_json5("connect/endpoints", f'["{connect}"]')
-        cfg.insert_json5("connect/timeout_ms", "-1")  # wait for the router instead of failing at start
+        timeout_ms = -1 if connect_timeout_s is None else int(connect_timeout_s * 1000)
+        cfg.insert_json5("connect/timeout_ms", str(timeout_ms))  # -1: wait for the router instead of failing
     if listen:
         cfg.insert_json5("listen/endpoints", f'["{listen}"]')
     return cfg
@@ -213,13 +215,15 @@ class ReliablePublisher:
         metrics.BUS_BYTES_OUT.inc(len(data))
 
 
-def bus_from_config(bus_cfg, mode: str = "client", listen: str | None = None, spec=None) -> Bus:
+def bus_from_config(bus_cfg, mode: str = "client", listen: str | None = None, spec=None,
+                    connect_timeout_s: float | None = None) -> Bus:
     """A Bus for one process of a run, from the run's BusConfig (``spec``: the run's RunSpec)."""
     from fewhug.bus.keys import KeySpace
 
-    connect = None if mode == "router" else bus_cfg.connect
-    return Bus(KeySpace(bus_cfg.run_id), zenoh_config(mode, connect=connect, listen=listen,
-                                                      config_file=bus_cfg.zenoh_config), spec=spec)
+    connect = None if mode == "router" else bus_cfg.connect or DEFAULT_ENDPOINT
+    return Bus(KeySpace(bus_cfg.run_id or "default"), zenoh_config(
+        mode, connect=connect, listen=listen, config_file=bus_cfg.zenoh_config, connect_timeout_s=connect_timeout_s),
+        spec=spec)
 
 
 class Deduplicator:
