@@ -181,6 +181,8 @@ class Launcher:
         if cfg.bus.run_id is None:
             cfg.bus.run_id = f"run-{secrets.token_hex(4)}"
         host, port = _endpoint_host_port(cfg.bus.connect)
+        if not cfg.bus.resume:
+            self._set_aside_previous_state()
         config_path = self.out / "run_config.json"
         config_path.write_text(json.dumps(to_dict(cfg), indent=2))
         common = ["--config", str(config_path)]
@@ -225,6 +227,20 @@ class Launcher:
         if self.status == "failed":
             raise RunFailed(self.reason)
         return summary
+
+    def _set_aside_previous_state(self) -> None:
+        """A new run in an old OUT: the old recording and selector state are moved aside (never deleted),
+        so a restarted learner or selector of this run resumes from this run's state only."""
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        old_recording = sorted((self.out / "mcap").glob("*.mcap")) + sorted((self.out / "mcap").glob("*.crashed"))
+        if old_recording:
+            aside = self.out / "mcap" / f"previous-{stamp}"
+            aside.mkdir(parents=True, exist_ok=True)
+            for path in old_recording:
+                path.rename(aside / path.name)
+        for name in ("selector.sqlite", "selector.sqlite-wal", "selector.sqlite-shm", "checkpoint.pt"):
+            if (self.out / name).exists():
+                (self.out / name).rename(self.out / f"{name}.previous-{stamp}")
 
     def _check_own_router(self, nonce: str, timeout_s: float = 30.0) -> None:
         """The router on our address must be the one we started: another process may hold the port, in
@@ -303,7 +319,7 @@ class Launcher:
         for role, ident, port in bus.alive(timeout=0.5):
             if port:
                 groups.setdefault(role, []).append(f"127.0.0.1:{port}")
-        targets = [{"targets": sorted(t), "labels": {"role": role, "run": self.cfg.bus.run_id}}
+        targets = [{"targets": sorted(t), "labels": {"role": role, "run": self.cfg.bus.run_id or "default"}}
                    for role, t in sorted(groups.items())]
         try:
             write_json_atomic(self.out / "prometheus_targets.json", targets)
@@ -315,7 +331,7 @@ class Launcher:
         from fewhug.bus.session import bus_from_config
 
         bus = bus_from_config(self.cfg.bus)
-        bus.declare_alive("launcher", self.cfg.bus.run_id, metrics.serve_metrics())
+        bus.declare_alive("launcher", self.cfg.bus.run_id or "default", metrics.serve_metrics())
         try:
             self._watch_loop(bus)
         finally:

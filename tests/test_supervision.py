@@ -162,3 +162,21 @@ def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_say
     assert (env_steps, episodes, len(buffer)) == (2 * (10 + 11 + 12), 6, 6)
     assert not dedup.first_time("actor-0@1", 2) and dedup.first_time("actor-0@1", 3)
     assert learner.sample_credit == pytest.approx(env_steps * cfg.policy.replay_ratio)
+
+
+def test_a_new_run_in_an_old_out_dir_sets_the_old_state_aside(tmp_path):
+    """Otherwise a restarted learner or selector of the new run would resume the old run's recording,
+    labels and versions. Nothing is deleted."""
+    from fewhug.cli import parse_train_args
+    from fewhug.launcher import Launcher
+
+    (tmp_path / "mcap").mkdir()
+    (tmp_path / "mcap" / "old.mcap").write_bytes(b"old")
+    for name in ("selector.sqlite", "selector.sqlite-wal", "checkpoint.pt"):
+        (tmp_path / name).write_bytes(b"old")
+    Launcher(parse_train_args(["--out", str(tmp_path)]))._set_aside_previous_state()
+    assert not list((tmp_path / "mcap").glob("*.mcap")) and not (tmp_path / "selector.sqlite").exists()
+    assert not (tmp_path / "checkpoint.pt").exists()
+    assert [p.read_bytes() for p in (tmp_path / "mcap").glob("previous-*/old.mcap")] == [b"old"]
+    assert len(list(tmp_path.glob("selector.sqlite*.previous-*"))) == 2
+    assert len(list(tmp_path.glob("checkpoint.pt.previous-*"))) == 1
