@@ -315,6 +315,20 @@ def cmd_record(argv):
     return _service(run, argv, "fewhug record", ("--dir", {"default": None, "help": "output folder (OUT/mcap)"}))
 
 
+def _check_run_builds(cfg: TrainConfig) -> None:
+    """Resolve the env and build the networks and learner once, so a wrong --env, bad --env-kwargs or a
+    network that does not fit the env is a ConfigError now, not a traceback in a child's log later."""
+    from fewhug.builder import env_info, make_env, make_policy, run_spec
+    from learner.gcsl import GCSLLearner
+
+    try:
+        info = env_info(make_env(cfg), cfg.seed)
+        run_spec(cfg, info)
+        GCSLLearner(make_policy(cfg, info), cfg.policy)
+    except ValueError as e:  # the networks' own shape checks
+        raise ConfigError(str(e)) from None
+
+
 def cmd_run(argv):
     from fewhug.launcher import Launcher, RunFailed
 
@@ -325,6 +339,7 @@ def cmd_run(argv):
         rest += ["--bus.actors", str(known.actors)]
     try:
         cfg = parse_train_args(rest, prog="fewhug run")
+        _check_run_builds(cfg)  # before any process starts: the same one-line errors as fewhug train
         summary = Launcher(cfg).run()
     except ConfigError as e:
         print(f"fewhug run: error: {e}", file=sys.stderr)

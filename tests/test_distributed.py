@@ -242,3 +242,13 @@ def test_a_run_whose_router_cannot_listen_fails_at_once_in_one_line(tmp_path):
     failed = [x for x in proc.stderr.splitlines() if x.startswith("fewhug run: failed:")]
     assert len(failed) == 1 and f"could not listen on {endpoint}" in failed[0] and "Traceback" not in proc.stderr
     assert not (tmp_path / "run" / "metrics.jsonl").exists()  # nothing ran against the other router
+
+
+@pytest.mark.parametrize("flags, says", [(["--env", "nope"], "unknown env 'nope'"),
+                                         (["--env-kwargs", '{"bogus": 1}'], "env_kwargs:")])
+def test_fewhug_run_refuses_a_bad_env_before_starting_anything(tmp_path, flags, says):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "fewhug.cli", "run", "--out", str(out), *flags],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and says in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not (out / "pids.json").exists()  # no process started
