@@ -72,9 +72,9 @@ class VersionStore:
         saved = self.store.versions() if self.store else {}
         if not saved:
             return False
+        active, pinned, history = self.store.serving()  # read first: adding the versions re-activates each
         for version, state in saved.items():
             self.add(version, state, persist=False)
-        active, pinned, history = self.store.serving()
         with self.lock:
             self.pinned, self.history = pinned, history
             self._activate(active if active in self.nets else max(self.nets), remember=False)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from helpers import free_endpoint, wait_until
 
-from fewhug.bus.codec import LabelAnswer, decode
+from fewhug.bus.codec import LabelAnswer, SelectorControl, decode
 
 SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64",
          "--policy.replay-ratio", "20"]
@@ -180,3 +180,42 @@ def test_a_new_run_in_an_old_out_dir_sets_the_old_state_aside(tmp_path):
     assert [p.read_bytes() for p in (tmp_path / "mcap").glob("previous-*/old.mcap")] == [b"old"]
     assert len(list(tmp_path.glob("selector.sqlite*.previous-*"))) == 2
     assert len(list(tmp_path.glob("checkpoint.pt.previous-*"))) == 1
+
+
+def test_the_selector_state_comes_back_from_its_store(tmp_path):
+    """Answers (with who sent them), annotator weights, held versions and the serving choice survive a
+    restart: labels_used and the version number never go down, a resend is still a resend."""
+    import torch
+
+    from fewhug.config import NetworkConfig, SelectorConfig
+    from selector.model import GoalSelector
+    from selector.service import KEEP_VERSIONS, AnswerInbox, VersionStore
+    from selector.store import SelectorStore
+
+    def life():
+        store = SelectorStore(tmp_path / "selector.sqlite", KEEP_VERSIONS)
+        sel = GoalSelector(2, SelectorConfig(net=NetworkConfig(hidden_sizes=(8,))), torch.device("cpu"))
+        return store, sel, VersionStore(sel, store), AnswerInbox(store)
+
+    g, a, b = (np.array(v, np.float32) for v in ([0.25, 0.25], [0.1, 0.1], [-0.3, 0.2]))
+    store, sel, versions, inbox = life()
+    for seq in range(3):
+        assert inbox.offer(LabelAnswer(f"q{seq}", "ann", seq, "left", True, g, a, b, "ann@1"))
+    assert not inbox.offer(LabelAnswer("q0", "other", 0, "right", True, g, a, b, "other@1"))  # later answer
+    for v in (1, 2, 3):
+        sel.version = v
+        versions.add(v, sel.net.state_dict(), labels_used=v)
+    versions.control(SelectorControl("pin", 2))
+    store.set_weight("ann", 0.5)
+    net2 = {k: t.clone() for k, t in versions.get(2).state_dict().items()}
+    store.close()
+
+    store, sel, versions, inbox = life()  # the restart
+    assert [m.question_id for m in inbox.restore()] == ["q0", "q1", "q2"] and inbox.later_answers == 1
+    assert not inbox.offer(LabelAnswer("q1", "ann", 1, "left", True, g, a, b, "ann@1"))  # a resend: dropped
+    assert inbox.offer(LabelAnswer("q9", "ann", 0, "left", True, g, a, b, "ann@2"))  # a new incarnation's seq 0
+    assert sel.version == 3 and versions.describe().__dict__ == {"versions": [0, 1, 2, 3], "active": 2,
+                                                                   "pinned": True}
+    assert all(torch.equal(t, net2[k]) for k, t in versions.get(2).state_dict().items())  # v2 is the same net
+    assert store.weights() == {"ann": 0.5}
+    store.close()
