@@ -1,7 +1,9 @@
 # Prometheus scrape config for a FewHug run.
 # Every FewHug process serves /metrics on 127.0.0.1 at a free port and advertises the
 # port in its liveliness token; `fewhug run` turns those into OUT/prometheus_targets.json
-# every 2 s (file-based service discovery). Point `files:` at your run's folder.
+# every 2 s (file-based service discovery). Point `files:` at your runs' folders, one entry
+# each: Prometheus globs only the file name, never a directory (`runs/*/...` is rejected).
+# The path below is the README main job's.
 #
 #   prometheus --config.file=deploy/prometheus.yml --web.listen-address=127.0.0.1:9090
 global:
@@ -11,5 +13,5 @@ global:
 scrape_configs:
   - job_name: fewhug
     file_sd_configs:
-      - files: ["runs/*/prometheus_targets.json"]
+      - files: ["runs/four_rooms/prometheus_targets.json"]
         refresh_interval: 5s

@@ -47,11 +47,14 @@ def test_prometheus_scrapes_the_gateway_found_by_liveliness(tmp_path):
         assert wait_until(lambda: launcher.write_scrape_targets(client) or "gateway" in
                           (tmp_path / "prometheus_targets.json").read_text(), 30)
         port = free_port()
-        (tmp_path / "prometheus.yml").write_text(
-            "global: {scrape_interval: 1s}\n"
-            "scrape_configs:\n"
-            "  - job_name: fewhug\n"
-            f"    file_sd_configs: [{{files: ['{tmp_path}/prometheus_targets.json'], refresh_interval: 1s}}]\n")
+        # the shipped config, with only its targets file pointed at this run (and faster intervals)
+        import yaml
+
+        shipped = yaml.safe_load((Path(__file__).parents[1] / "deploy" / "prometheus.yml").read_text())
+        shipped["global"]["scrape_interval"] = "1s"
+        (job,) = shipped["scrape_configs"]
+        job["file_sd_configs"][0].update(files=[str(tmp_path / "prometheus_targets.json")], refresh_interval="1s")
+        (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(shipped))
         prom = subprocess.Popen([PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}",
                                  f"--web.listen-address=127.0.0.1:{port}", f"--storage.tsdb.path={tmp_path / 'tsdb'}"],
                                 stdout=open(tmp_path / "prometheus.log", "w"), stderr=subprocess.STDOUT)
@@ -75,3 +78,12 @@ def test_prometheus_scrapes_the_gateway_found_by_liveliness(tmp_path):
                     proc.kill()
         client.close()
         router.close()
+
+
+def test_the_shipped_prometheus_config_is_valid():
+    promtool = shutil.which("promtool")
+    if promtool is None:
+        pytest.skip("promtool comes with Debian's prometheus")
+    shipped = Path(__file__).parents[1] / "deploy" / "prometheus.yml"
+    proc = subprocess.run([promtool, "check", "config", str(shipped)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
