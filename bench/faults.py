@@ -99,7 +99,8 @@ def one_run(role: str, seed: int, runs_dir: Path, target: float, kill_window_s: 
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     cmd = [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "2", "--seed", str(seed),
-           "--out", str(out), "--bus.connect", endpoint, "--bus.run-id", "faults", "--target-success", str(target), "--no-progress", *extra]
+           "--out", str(out), "--bus.connect", endpoint, "--bus.run-id", "faults", "--target-success", str(target),
+           "--no-progress", *extra]
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("metrics.jsonl", "summary.json", "checkpoint.pt", "selector.sqlite", "pids.json"):
         (out / stale).unlink(missing_ok=True)
