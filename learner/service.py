@@ -236,6 +236,11 @@ def resume_from(cfg: TrainConfig, learner: GCSLLearner, buffer: TrajectoryBuffer
         frontier = min(frontier, float(task.oracle_distance(msg.achieved_goals, goal).min()))
     for msg in trajs[:episodes][-cfg.policy.buffer_trajectories:]:
         buffer.add(trajectory_from_msg(msg))
+    if counters.get("env_steps", 0) > env_steps:  # no recording (bus.record off) or one cut short
+        log.warning("bus.resume: the recording holds %d env steps, the checkpoint %d; counting from the checkpoint "
+                    "(exact only with the recorder on)", env_steps, counters["env_steps"])
+        env_steps, episodes = counters["env_steps"], counters["episodes"]
+        frontier = min(frontier, counters.get("frontier_distance", float("inf")))
     learner.sample_credit = max(env_steps * cfg.policy.replay_ratio - learner.samples_trained, 0.0)
     # the selector version and labels it last reported: a metrics row never shows fewer than before
     return env_steps, episodes, frontier, counters
