@@ -36,7 +36,16 @@ class RunReport:
         metrics_path = self.out / "metrics.jsonl"
         self.rows: list[dict] = []
         if resume and metrics_path.exists():
-            self.rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+            lines = metrics_path.read_text().splitlines()
+            for i, line in enumerate(lines):
+                try:
+                    self.rows.append(json.loads(line))
+                except ValueError:  # a line torn by a kill mid-write: dropped, and the file rewritten whole
+                    if line.strip():
+                        print(f"[report] dropped a torn line {i + 1} of {metrics_path}", flush=True)
+            tmp = metrics_path.with_name(metrics_path.name + ".tmp")
+            tmp.write_text("".join(json.dumps(r) + "\n" for r in self.rows))
+            tmp.replace(metrics_path)
         self.eval_env_steps = self.rows[-1]["eval_env_steps"] if self.rows else 0
         self.at_target_streak = 0
         self.t0 = time.perf_counter() - (self.rows[-1]["wall_s"] if self.rows else 0.0)

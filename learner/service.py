@@ -221,7 +221,8 @@ def resume_from(cfg: TrainConfig, learner: GCSLLearner, buffer: TrajectoryBuffer
         counters = state.get("counters", {})
     else:  # died before its first evaluation: a fresh policy, but the data and counters are not lost
         log.warning("bus.resume: no checkpoint at %s yet; the policy starts afresh", path)
-    trajs, _answers, skipped = read_recording(sorted((Path(cfg.out) / "mcap").glob("*.mcap")), spec)
+    recorded: dict = {}
+    trajs, _answers, skipped = read_recording(sorted((Path(cfg.out) / "mcap").glob("*.mcap")), spec, recorded)
     if skipped:
         log.warning("bus.resume: skipped %d recorded messages that are malformed or do not fit this run", skipped)
         metrics.BUS_MALFORMED.labels("recorded").inc(skipped)
@@ -242,5 +243,22 @@ def resume_from(cfg: TrainConfig, learner: GCSLLearner, buffer: TrajectoryBuffer
         env_steps, episodes = counters["env_steps"], counters["episodes"]
         frontier = min(frontier, counters.get("frontier_distance", float("inf")))
     learner.sample_credit = max(env_steps * cfg.policy.replay_ratio - learner.samples_trained, 0.0)
+    # The former learner may have published (and reported) versions past its last checkpoint: continue
+    # above all of them, so a version number never names two nets.
+    last_row = _last_metrics_row(Path(cfg.out))
+    learner.version = max(learner.version, recorded["max_policy_version"] + 1, last_row.get("policy_version", -1) + 1)
+    for key in ("selector_version", "labels_used"):  # a row may be newer than the checkpoint (killed in between)
+        counters[key] = max(counters.get(key, 0), last_row.get(key, 0))
     # the selector version and labels it last reported: a metrics row never shows fewer than before
     return env_steps, episodes, frontier, counters
+
+
+def _last_metrics_row(out) -> dict:
+    import json
+
+    path = out / "metrics.jsonl"
+    lines = [x for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
+    try:
+        return json.loads(lines[-1]) if lines else {}
+    except ValueError:  # a torn last line (killed mid-write): the one before
+        return json.loads(lines[-2]) if len(lines) > 1 else {}
