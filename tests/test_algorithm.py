@@ -353,10 +353,11 @@ def test_grid_and_mixture_heads_pick_one_mode_where_the_gaussian_averages_them()
     between them, the grid head's argmax on one of them (within a cell), the mixture's likeliest
     component's mean on one of them.
 
-    Trained at the policy's own learning rate: at 1e-2 (20x it) Adam let one mixture component take
-    both modes on 5 of 12 seeds (winner takes all), at ``PolicyConfig().lr`` on none of 20 seeds, where
-    the worst seed still had 0.44 of mixture samples and 0.45 of grid samples near each mode (the
-    assertion asks 0.3) and greedy mixture actions within 0.005 of a mode (it asks 0.05)."""
+    Trained at the policy's own learning rate. At 1e-2 (20x it) for 300 steps the mixture failed these
+    assertions on 8 of 12 seeds (on 2 one component took both modes, its mean between them); at
+    ``PolicyConfig().lr`` for 1000 steps it passed on 20 of 20 seeds, the worst still with 0.44 of mixture
+    samples and 0.45 of grid samples near each mode (the assertion asks 0.3) and greedy mixture actions
+    within 0.005 of a mode (it asks 0.05)."""
     from fewhug.config import PolicyConfig
 
     torch.manual_seed(0)
