@@ -12,21 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
-from bench.distributed import free_endpoint
+from bench.distributed import free_endpoint, run
 from bench.run import machine_info
-
-
-def one(cmd: list[str], out: Path) -> dict:
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "bench_log.txt", "w") as log:
-        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT)
-    if proc.returncode != 0:
-        raise RuntimeError(f"failed ({proc.returncode}): {' '.join(cmd)}; see {out / 'bench_log.txt'}")
-    return json.loads((out / "summary.json").read_text())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,10 +31,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for seed in args.seeds:
         base = args.runs_dir / args.env / f"seed{seed}"
-        single = one([sys.executable, "-m", "fewhug.cli", "train", *flags, "--seed", str(seed),
-                      "--out", str(base / "train")], base / "train")
-        dist = one([sys.executable, "-m", "fewhug.cli", "run", *flags, "--seed", str(seed), "--actors", "1",
-                    "--bus.connect", free_endpoint(), "--out", str(base / "run")], base / "run")
+        single = run([sys.executable, "-m", "fewhug.cli", "train", *flags, "--seed", str(seed),
+                      "--out", str(base / "train")], base / "train", rerun=True)
+        dist = run([sys.executable, "-m", "fewhug.cli", "run", *flags, "--seed", str(seed), "--actors", "1",
+                    "--bus.connect", free_endpoint(), "--out", str(base / "run")], base / "run", rerun=True)
         rows.append({"seed": seed, "train_success": single["final_success_rate"],
                      "run_success": dist["final_success_rate"],
                      "difference": round(abs(single["final_success_rate"] - dist["final_success_rate"]), 4),

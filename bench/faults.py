@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.gateway_load import port_open
 from bench.run import machine_info
 
 ROLES = ("actor-0", "learner", "selector", "labeller", "recorder", "router")
@@ -46,14 +47,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _port_open(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 def _rows(out: Path) -> list[dict]:
@@ -135,7 +128,7 @@ def one_run(role: str, seed: int, runs_dir: Path, target: float, kill_window_s: 
                     return set()
 
             if role == "router":
-                while not _port_open(port) and time.monotonic() - killed_at < 120:
+                while not port_open(port) and time.monotonic() - killed_at < 120:
                     time.sleep(0.02)
                 back = time.monotonic()
                 wanted = {("learner", "learner"), ("selector", "selector"), ("actor", "actor-0"),

@@ -76,7 +76,7 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
                                        stderr=subprocess.STDOUT)
 
     start("router", ["router", "--listen", endpoint, *flags])
-    _wait(lambda: _port_open(int(endpoint.rsplit(":", 1)[1])), 60, "the router")
+    _wait(lambda: port_open(int(endpoint.rsplit(":", 1)[1])), 60, "the router")
     bus = bus_from_config(cfg.bus)
     inbox, raw, accepted = AnswerInbox(), Counter(), Counter()
     lock = threading.Lock()
@@ -160,7 +160,7 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
                 procs["gateway"].wait()
                 killed_at = time.monotonic()
                 start("gateway", ["gateway", *gateway_flags])
-                await asyncio.to_thread(_wait, lambda: _port_open(port), 60, "the restarted gateway")
+                await asyncio.to_thread(_wait, lambda: port_open(port), 60, "the restarted gateway")
                 kill_info.update(killed_at_s=round(killed_at - t0, 2),
                                  restarted_after_s=round(time.monotonic() - killed_at, 2))
                 killed = True
@@ -285,7 +285,7 @@ def _server_histogram(bus) -> dict | None:
     return None
 
 
-def _port_open(port: int) -> bool:
+def port_open(port: int) -> bool:
     import socket
 
     try:
