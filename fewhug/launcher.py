@@ -113,10 +113,11 @@ class Launcher:
 
     # -- processes -------------------------------------------------------------------
     def spawn(self, name: str, args: list[str]) -> subprocess.Popen:
-        child = self.children.get(name) or Child(name, args)
+        restart = name in self.children
+        child = self.children[name] if restart else Child(name, args)
         self.children[name] = child
-        # appended, so a restarted role's log keeps what its previous life wrote (why it died)
-        log = open(self.logs / f"{name}.log", "a")
+        # a restart appends, so the log keeps what the role's previous life wrote (why it died)
+        log = open(self.logs / f"{name}.log", "a" if restart else "w")
         child.proc = subprocess.Popen([sys.executable, "-m", "fewhug.cli", *child.args], stdout=log,
                                       stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
         log.close()
