@@ -101,14 +101,18 @@ def test_a_restarted_recorder_catches_up_from_the_publishers_caches(tmp_path):
         for seq in seqs:
             pub.publish(TrajectoryMsg("a0@1", seq, xs, xs, np.zeros(2, np.int64), xs[0], None, 2, False, 0, 0))
 
-    def one_life(seqs, expect_written: int):
+    def one_life(caught_up: int, seqs):
+        """A recorder's life: first what it catches up from the cache, then ``seqs`` published live.
+        (Published before the catch-up is done, a live sample can overtake the cached ones, which the
+        subscriber then counts as missed: fewhug_recorder_unrecovered_total.)"""
         bus = Bus(keys, zenoh_config("client", connect=endpoint))
         rec = Recorder(bus, tmp_path)
         before = RECORDED._value.get()
         rec.start()
         try:
+            assert wait_until(lambda: RECORDED._value.get() - before >= caught_up, 60)
             send(seqs)
-            assert wait_until(lambda: RECORDED._value.get() - before >= expect_written, 60)
+            assert wait_until(lambda: RECORDED._value.get() - before >= caught_up + len(seqs), 60)
         finally:
             rec.close()
             bus.close()
@@ -121,9 +125,9 @@ def test_a_restarted_recorder_catches_up_from_the_publishers_caches(tmp_path):
         return sorted(seqs)
 
     try:
-        one_life(range(0, 5), 5)
+        one_life(0, range(0, 5))
         send(range(5, 10))  # published while no recorder runs
-        one_life(range(10, 15), 10)  # the 5 it missed, from the publisher's cache, and 5 new
+        one_life(5, range(10, 15))  # the 5 it missed, from the publisher's cache, then 5 new
         assert recorded_seqs() == list(range(15))  # each once across both files: none missing, none doubled
     finally:
         actor.close()
