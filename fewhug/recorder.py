@@ -81,18 +81,17 @@ class Recorder:
         self.rotate_bytes = rotate_bytes
         self.stop = threading.Event()
         self._seen: set[bytes] = set()
+        keys = bus.keys  # key prefixes of the reliable streams (without the '*'), once: on_sample is the hot path
+        self._reliable_prefixes = (keys.all_trajectories[:-1], keys.all_label_answers[:-1])
         self._seen_lock = threading.Lock()
         self.thread = threading.Thread(target=self._write_loop, daemon=True)
 
-    def _reliable_topics(self) -> tuple[str, ...]:
-        k = self.bus.keys
-        return (k.all_trajectories[:-1], k.all_label_answers[:-1])  # the key prefixes, without the '*'
 
     def _seen_in_files(self) -> set[bytes]:
         """Digests of the trajectories and answers already in this folder (a restarted recorder's)."""
         from mcap.reader import make_reader
 
-        seen, prefixes = set(), self._reliable_topics()
+        seen, prefixes = set(), self._reliable_prefixes
         for path in sorted(self.dir.glob("*.mcap")):
             try:
                 with open(path, "rb") as f:
@@ -115,7 +114,7 @@ class Recorder:
 
     def on_sample(self, sample) -> None:
         key = str(sample.key_expr)
-        if key.startswith(self._reliable_topics()):
+        if key.startswith(self._reliable_prefixes):
             return  # taken by the reliable subscribers
         if key == self.bus.keys.policy and self.weights_every_s > 0:
             now = time.monotonic()
