@@ -27,8 +27,8 @@ from fewhug.bus.codec import (
     numpy_to_state_dict,
     trajectory_to_msg,
 )
-from fewhug.bus.session import bus_from_config
 from fewhug.config import TrainConfig
+from fewhug.service import Service
 
 log = logging.getLogger("fewhug.actor")
 
@@ -48,7 +48,6 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     info = env_info(make_env(cfg), seed)
     goal = info.goal
     policy = make_policy(cfg, info)
-    metrics_port = metrics.serve_metrics()
     state = {"weights": None, "status": None, "status_at": None, "unseen_steps": 0}
     lock = threading.Lock()
 
@@ -66,11 +65,11 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
                 state["status"], state["status_at"] = msg, time.monotonic()
                 state["unseen_steps"] = 0  # the learner's backlog now includes what we sent
 
-    bus = bus_from_config(cfg.bus, spec=run_spec(cfg, info))
-    keys = bus.keys
+    service = Service(cfg, "actor", actor_id, spec=run_spec(cfg, info), stop_event=stop_event)
+    bus, keys = service.bus, service.keys
     bus.subscribe(keys.policy, on_weights)
     bus.subscribe(keys.learner_status, on_status)
-    bus.declare_alive("actor", actor_id, metrics_port)
+    service.announce()
     sender = f"{actor_id}@{int(time.time() * 1000)}"
     traj_pub = bus.reliable_publisher(keys.trajectory(actor_id))
     late = bus.query(keys.policy_latest, timeout=2.0)  # a late joiner starts from the current weights
@@ -96,8 +95,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
         return last_good[i], -1
 
     try:
-        while not (stop_event and stop_event.is_set()):
-            metrics.HEARTBEAT.set(time.time())
+        while service.running():
             with lock:
                 weights, status, unseen = state["weights"], state["status"], state["unseen_steps"]
                 status_at = state["status_at"]
@@ -144,4 +142,4 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
             episodes += k
         return steps
     finally:
-        bus.close()
+        service.close()

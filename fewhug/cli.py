@@ -84,33 +84,6 @@ def cmd_envs(argv: list[str]) -> int:
     return 0
 
 
-def _stop_event(grace_s: float = 10.0):
-    """A threading.Event set by SIGTERM / SIGINT, so services close their Zenoh session cleanly.
-
-    The signals are taken by a thread of their own (sigwait), not by a Python handler, which
-    would only run once the main thread is back in Python: a call blocked inside Zenoh (say,
-    waiting for a router that died) would never see it. If a clean stop takes longer than
-    ``grace_s``, the process exits anyway: no orphan outlives its launcher.
-    """
-    import os
-    import signal
-    import threading
-    import time
-
-    event = threading.Event()
-    signals = {signal.SIGTERM, signal.SIGINT}
-    signal.pthread_sigmask(signal.SIG_BLOCK, signals)  # threads started from here on inherit the mask
-
-    def wait_for_signal():
-        signal.sigwait(signals)
-        event.set()
-        time.sleep(grace_s)
-        os._exit(143)
-
-    threading.Thread(target=wait_for_signal, name="stop-signal", daemon=True).start()
-    return event
-
-
 def _role_args(prog: str, argv: list[str], *flags: tuple[str, dict]):
     """Role-specific flags (e.g. --id) first; everything else is the run's TrainConfig."""
     parser = argparse.ArgumentParser(prog=prog, add_help=False)
@@ -125,7 +98,9 @@ def _role_args(prog: str, argv: list[str], *flags: tuple[str, dict]):
 
 def _service(run, argv, prog, *flags):
     """Run a service: ``run(known_flags, cfg, stop_event)``; Zenoh sessions always closed at the end."""
-    stop = _stop_event()  # first, before anything (zenoh's import) starts threads that would take the signal
+    from fewhug.service import stop_on_signals
+
+    stop = stop_on_signals()  # first, before anything (zenoh's import) starts threads that would take the signal
     try:
         known, cfg = _role_args(prog, argv, *flags)
     except ConfigError as e:
@@ -142,15 +117,15 @@ def _service(run, argv, prog, *flags):
 
 def cmd_router(argv):
     def run(known, cfg, stop):
-        from fewhug.bus.session import DEFAULT_ENDPOINT, bus_from_config
+        from fewhug.bus.session import DEFAULT_ENDPOINT
+        from fewhug.service import Service
 
         listen = known.listen or cfg.bus.connect or DEFAULT_ENDPOINT
-        bus = bus_from_config(cfg.bus, mode="router", listen=listen)
-        if known.nonce:  # fewhug run checks that the router it reaches is the one it started
-            bus.declare_alive("router", known.nonce)
-        print(f"router listening on {listen}", flush=True)
-        stop.wait()
-        bus.close()
+        with Service(cfg, "router", known.nonce or "router", stop_event=stop, mode="router", listen=listen) as router:
+            if known.nonce:  # fewhug run checks that the router it reaches is the one it started
+                router.announce()
+            print(f"router listening on {listen}", flush=True)
+            stop.wait()
 
     return _service(run, argv, "fewhug router", ("--listen", {"help": "endpoint to listen on, tcp/HOST:PORT"}),
                     ("--nonce", {"default": None, "help": "an id to declare (fewhug run checks it is its router)"}))
@@ -300,17 +275,17 @@ def cmd_annotate(argv):
 
 def cmd_record(argv):
     def run(known, cfg, stop):
-        from fewhug.bus import metrics
-        from fewhug.bus.session import bus_from_config
         from fewhug.recorder import Recorder
+        from fewhug.service import Service
 
-        bus = bus_from_config(cfg.bus)
-        rec = Recorder(bus, Path(known.dir or Path(cfg.out) / "mcap"), weights_every_s=cfg.bus.record_weights_every_s)
-        rec.start()
-        bus.declare_alive("recorder", "recorder", metrics.serve_metrics())
-        stop.wait()
-        rec.close()
-        bus.close()
+        with Service(cfg, "recorder", "recorder", stop_event=stop) as service:
+            rec = Recorder(service.bus, Path(known.dir or Path(cfg.out) / "mcap"),
+                           weights_every_s=cfg.bus.record_weights_every_s)
+            rec.start()
+            service.announce()
+            while service.running():
+                stop.wait(1.0)
+            rec.close()
 
     return _service(run, argv, "fewhug record", ("--dir", {"default": None, "help": "output folder (OUT/mcap)"}))
 

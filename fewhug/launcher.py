@@ -329,14 +329,11 @@ class Launcher:
 
     def _watch(self) -> None:
         """Live progress from the learner's metrics and supervision until the learner finishes."""
-        from fewhug.bus.session import bus_from_config
+        from fewhug.service import Service
 
-        bus = bus_from_config(self.cfg.bus)
-        bus.declare_alive("launcher", self.cfg.bus.run_id or "default", metrics.serve_metrics())
-        try:
-            self._watch_loop(bus)
-        finally:
-            bus.close()
+        with Service(self.cfg, "launcher", self.cfg.bus.run_id or "default") as service:
+            service.announce()
+            self._watch_loop(service.bus)
 
     def _watch_loop(self, bus) -> None:
         metrics_file = self.out / "metrics.jsonl"

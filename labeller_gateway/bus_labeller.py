@@ -16,10 +16,9 @@ import zlib
 
 import numpy as np
 
-from fewhug.bus import metrics
 from fewhug.bus.codec import LabelAnswer, LabelRequest
-from fewhug.bus.session import bus_from_config
 from fewhug.config import TrainConfig
+from fewhug.service import Service
 from labeller_gateway.synthetic import SyntheticLabeller
 
 
@@ -33,17 +32,17 @@ def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event
                                  np.random.default_rng(zlib.crc32(labeller_id.encode())),
                                  default_wrong_goal=env_info(env, cfg.seed).start, labeller_id=labeller_id)
     requests: collections.deque[LabelRequest] = collections.deque()
-    bus = bus_from_config(cfg.bus, spec=run_spec(cfg, env_info(env, cfg.seed)))
-    keys = bus.keys
+    service = Service(cfg, "labeller", labeller_id, spec=run_spec(cfg, env_info(env, cfg.seed)),
+                      stop_event=stop_event)
+    bus, keys = service.bus, service.keys
     bus.subscribe(keys.all_label_requests, lambda key, msg: requests.append(msg) if isinstance(msg, LabelRequest)
                   else None)
-    bus.declare_alive("labeller", labeller_id, metrics.serve_metrics())
+    service.announce()
     answers = bus.reliable_publisher(keys.label_answer(labeller_id))
     sender = f"{labeller_id}@{uuid.uuid4().hex[:12]}"  # this incarnation: its seqs start at 0 again
     seq = 0
     try:
-        while not (stop_event and stop_event.is_set()) and (max_answers is None or seq < max_answers):
-            metrics.HEARTBEAT.set(time.time())
+        while service.running() and (max_answers is None or seq < max_answers):
             if not requests:
                 time.sleep(0.005)
                 continue
@@ -57,4 +56,4 @@ def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event
             seq += 1
         return seq
     finally:
-        bus.close()
+        service.close()

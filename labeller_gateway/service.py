@@ -32,8 +32,8 @@ from fewhug.bus.codec import (
     SelectorControl,
     SelectorVersions,
 )
-from fewhug.bus.session import bus_from_config
 from fewhug.config import TrainConfig
+from fewhug.service import Service
 from labeller_gateway.app import create_app
 from labeller_gateway.intake import QuestionIntake
 from labeller_gateway.store import LabelStore
@@ -154,8 +154,9 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     info = env_info(env, cfg.seed)
     intake = QuestionIntake(store, g.image_px, g.gold_fraction, np.random.default_rng(cfg.seed + 11))
 
-    bus = bus_from_config(cfg.bus, spec=run_spec(cfg, info))
-    keys = bus.keys
+    gateway_id = f"gateway-{g.port or 'auto'}"
+    service = Service(cfg, "gateway", gateway_id, spec=run_spec(cfg, info), stop_event=stop_event)
+    bus, keys = service.bus, service.keys
     links = GatewayBus(bus, task, info.goal)
     requests: collections.deque[LabelRequest] = collections.deque()
     intake_wake, outbox_wake = threading.Event(), threading.Event()
@@ -166,7 +167,6 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
             intake_wake.set()
 
     bus.subscribe(keys.all_label_requests, on_request, reliable=True)
-    gateway_id = f"gateway-{g.port or 'auto'}"
     publisher = bus.reliable_publisher(keys.label_answer(gateway_id))
     app = create_app(g, store, intake, admin_token, task.label_instructions, links=links, oracle=task.oracle_distance,
                      code_secret=code_secret, on_answer=outbox_wake.set)
@@ -180,7 +180,7 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     tmp.replace(out / "gateway.json")
     log.warning("label gateway at %s\n  share: %s\n  admin: %s\n  answers: %s", base, urls["invite_url"],
                 urls["admin_url"], store.path)
-    bus.declare_alive("gateway", gateway_id, metrics.serve_metrics())
+    service.announce()
 
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off",
                                            timeout_graceful_shutdown=2))
@@ -192,8 +192,7 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     outbox.start()
     last_gauges = last_checkpoint = 0.0
     try:
-        while not stop_event.is_set() and web.is_alive():
-            metrics.HEARTBEAT.set(time.time())
+        while service.running() and web.is_alive():
             batch = [requests.popleft() for _ in range(len(requests))]
             added = 0
             try:
@@ -223,5 +222,5 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         stop_event.set()
         outbox_wake.set()
         outbox.join(timeout=5)
-        bus.close()
+        service.close()
         store.close()

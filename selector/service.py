@@ -1,9 +1,9 @@
 """The selector process: learns f from labels on the bus, serves breadcrumbs, asks questions.
 
-Wraps the same pieces as ``fewhug train`` (GoalSelector, the samplers, choose_pairs).
-Training runs in this process's main loop; breadcrumbs are served from a separate
-copy of the *active* version, so a training round never blocks an actor and a
-hot swap (promote / pin / rollback) is one pointer change under a lock.
+Drives the same ``SelectorLoop`` as ``fewhug train`` (``selector/loop.py``); this file only adapts
+it to the bus: answers arrive on it, questions and versions go out on it. Training runs in this
+process's main loop; breadcrumbs are served from a separate copy of the *active* version, so a
+training round never blocks an actor and a hot swap (promote / pin / rollback) is one pointer change under a lock.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fewhug.builder import breadcrumb_candidates, env_info, make_env, make_sampler, run_spec
+from fewhug.builder import env_info, make_env, run_spec
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     BreadcrumbReply,
@@ -35,15 +35,14 @@ from fewhug.bus.codec import (
     state_dict_to_numpy,
     trajectory_from_msg,
 )
-from fewhug.bus.session import Deduplicator, bus_from_config
+from fewhug.bus.session import Deduplicator
 from fewhug.config import TrainConfig
 from fewhug.demos import demo_trajectories, warm_start_comparisons
 from fewhug.nets import pick_device
+from fewhug.service import Service
 from fewhug.types import Comparison
-from learner.replay import TrajectoryBuffer
-from selector.breadcrumbs import SelectorSampler
+from selector.loop import SelectorLoop, candidate_buffer
 from selector.model import GoalSelector, net_distance
-from selector.queries import choose_pairs
 from selector.store import SelectorStore
 
 log = logging.getLogger("fewhug.selector")
@@ -183,53 +182,53 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     env = make_env(cfg)
     task = env.unwrapped
     info = env_info(env, cfg.seed)
-    selector = GoalSelector(info.net_goal, cfg.selector, device, seed=cfg.seed)
+    goal = info.goal
+    # the same loop as fewhug train's; its candidates are a copy of what the learner's buffer holds
+    selecting = SelectorLoop(cfg, info, task, device, candidates=candidate_buffer(cfg))
+    selector = selecting.selector
     store = SelectorStore(Path(cfg.out) / "selector.sqlite", KEEP_VERSIONS)
     versions = VersionStore(selector, store)
     for labeller_id, weight in store.weights().items():
         selector.labels.labeller_weights[labeller_id] = weight
-    # what fewhug train draws candidates and questions from: its replay buffer ("all") or its recent tail
-    frontier = TrajectoryBuffer(cfg.policy.buffer_trajectories if cfg.selector.candidates == "all" else
-                                max(cfg.selector.candidate_trajectories, cfg.queries.last_trajectories))
-    frontier_lock = threading.Lock()
+    candidates_lock = threading.Lock()
     inbox = AnswerInbox(store)
     demos = demo_trajectories(cfg, np.random.default_rng(cfg.seed)) if cfg.demos.num_demos else []
-    for c in warm_start_comparisons(demos, info.goal, cfg, rng) if demos else []:
-        selector.labels.add(c)  # paper D.1's warm start (not labels: nobody was asked), again after a restart
     for d in demos:
-        frontier.add(d)  # breadcrumb candidates, as in fewhug train's buffer
+        selecting.candidates.add(d)  # breadcrumb candidates, as in fewhug train's buffer
     restored = inbox.restore()  # a restart: every label used so far is back in the buffer, none asked again
     for m in restored:
-        selector.labels.add(_comparison(m))
-    labels_used = len(restored)
-    if demos and not restored and selector.version == 0 and selector.train_round():
-        versions.add(selector.version, selector.net.state_dict(), labels_used)
-    if labels_used or selector.version:
-        print(f"[selector] restored {labels_used} labels, versions up to v{selector.version} "
+        selecting.restore_label(_comparison(m))
+    if demos:  # paper D.1's warm start (not labels: nobody was asked); after a restart too, without a new version
+        if restored or selector.version:
+            for c in warm_start_comparisons(demos, goal, cfg, rng):
+                selector.labels.add(c)
+        elif selecting.warm_start(demos, rng):
+            versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
+    if selecting.labels_used or selector.version:
+        print(f"[selector] restored {selecting.labels_used} labels, versions up to v{selector.version} "
               f"(serving v{versions.active}) from {store.path}", flush=True)
-    metrics.LABELS_USED.set(labels_used)
-    answers = inbox.queue
+    metrics.LABELS_USED.set(selecting.labels_used)
     traj_dedup = Deduplicator("trajectory")
-    episodes = {"n": 0, "asked_at": 0}
-    metrics_port = metrics.serve_metrics()
+    samplers: dict[int, object] = {}  # one breadcrumb sampler per served version, built on first use
 
     def on_trajectory(key, msg) -> None:
         if isinstance(msg, TrajectoryMsg) and traj_dedup.first_time(msg.actor_id, msg.seq):
-            with frontier_lock:
-                frontier.add(trajectory_from_msg(msg))
-                episodes["n"] += 1
+            with candidates_lock:
+                selecting.observe(trajectory_from_msg(msg))
 
     def serve_breadcrumb(request) -> BreadcrumbReply:
         version, net = versions.serving()
         if not isinstance(request, BreadcrumbRequest):
             raise ValueError("expected a breadcrumb_request")
         with breadcrumb_lock:
-            with frontier_lock:
-                candidates = breadcrumb_candidates(frontier, cfg.selector, breadcrumb_rng)
+            with candidates_lock:
+                candidates = selecting.draw_candidates(breadcrumb_rng)
             if len(candidates) == 0:
                 return BreadcrumbReply(breadcrumb=None, selector_version=version)
-            sampler = make_sampler(cfg, lambda s, g: net_distance(net, s, g), task)
-            idx = sampler.choose(candidates, request.goal, breadcrumb_rng)
+            if version not in samplers:
+                samplers.clear()  # only the served version's is kept
+                samplers[version] = selecting.sampler(lambda s, g: net_distance(net, s, g))
+            idx = samplers[version].choose(candidates, request.goal, breadcrumb_rng)
         return BreadcrumbReply(breadcrumb=None if idx is None else candidates[idx], selector_version=version)
 
     def serve_distances(query_key: str, request) -> DistanceReply:
@@ -243,10 +242,6 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
         return DistanceReply(distances=net_distance(net, request.states, request.goal).astype(np.float32),
                              selector_version=version)
 
-    bus = bus_from_config(cfg.bus, spec=run_spec(cfg, info))
-    keys = bus.keys
-    bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
-    bus.subscribe(keys.all_label_answers, lambda key, msg: inbox.offer(msg), reliable=True)
     def on_control(key, msg) -> None:
         if not isinstance(msg, SelectorControl):
             return
@@ -257,55 +252,49 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
         else:
             versions.control(msg)
 
+    service = Service(cfg, "selector", "selector", spec=run_spec(cfg, info), stop_event=stop_event)
+    bus, keys = service.bus, service.keys
+    bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
+    bus.subscribe(keys.all_label_answers, lambda key, msg: inbox.offer(msg), reliable=True)
     bus.subscribe(keys.selector_control, on_control)
     bus.queryable(keys.breadcrumb, serve_breadcrumb)
     bus.queryable(keys.selector_versions, versions.describe)
     bus.queryable(keys.all_selector_distances, serve_distances, with_key=True)
-    bus.declare_alive("selector", "selector", metrics_port)
-    goal = info.goal
-    last_census = 0.0
-    if restored or selector.version:  # say at once what this selector holds (a restarted learner listens)
+    service.announce()
+
+    def publish_snapshot() -> None:
         bus.publish(keys.selector_snapshot(selector.version), SelectorSnapshot(
             version=selector.version, weights=state_dict_to_numpy(selector.net.state_dict()),
-            labels_used=labels_used), block=True)
+            labels_used=selecting.labels_used), block=True)
+
+    if selecting.labels_used or selector.version:
+        publish_snapshot()  # say at once what this selector holds (a restarted learner listens)
     try:
-        while not (stop_event and stop_event.is_set()):
-            metrics.HEARTBEAT.set(time.time())
-            if time.monotonic() - last_census > 2.0:  # alive processes by role, from liveliness
-                roles = collections.Counter(role for role, _, _ in bus.alive(timeout=0.2))
-                for role in ("learner", "selector", "actor", "labeller", "gateway", "recorder"):
-                    metrics.ALIVE.labels(role).set(roles.get(role, 0))
-                last_census = time.monotonic()
-            frozen = cfg.selector.freeze_after_labels is not None and labels_used >= cfg.selector.freeze_after_labels
-            # Ask questions every N episodes (fewhug only: the other methods use no labels).
-            due = episodes["n"] - episodes["asked_at"] >= cfg.queries.every_episodes
-            if cfg.method == "fewhug" and not frozen and due:
-                episodes["asked_at"] = episodes["n"]
-                _, serving_net = versions.serving()
-                focus = SelectorSampler(lambda s, g: net_distance(serving_net, s, g), cfg.selector.temperature)
-                with frontier_lock:
-                    pairs = choose_pairs(frontier, cfg.queries, rng, lambda pool: focus.probs(pool, goal))
-                for a, b in pairs:
-                    qid = uuid.uuid4().hex[:12]
-                    bus.publish(keys.label_request(qid), LabelRequest(
-                        question_id=qid, env=cfg.env, goal=goal, state_a=a, state_b=b,
-                        selector_version=selector.version, env_kwargs=cfg.env_kwargs), block=True)
-            # Train on whatever answers arrived; each round is a new version.
+        while service.running():
+            service.census()
+            # Ask questions every N episodes, drawn with the served version (as breadcrumbs are).
+            with candidates_lock:
+                due = selecting.questions_due()
+                if due:
+                    _, serving_net = versions.serving()
+                    pairs = selecting.questions(rng, lambda s, g: net_distance(serving_net, s, g))
+            for a, b in pairs if due else []:
+                qid = uuid.uuid4().hex[:12]
+                bus.publish(keys.label_request(qid), LabelRequest(
+                    question_id=qid, env=cfg.env, goal=goal, state_a=a, state_b=b,
+                    selector_version=selector.version, env_kwargs=cfg.env_kwargs), block=True)
+            # Train on whatever answers arrived (until the freeze); each round is a new version.
             new = 0
-            while answers and not frozen:
-                selector.labels.add(_comparison(answers.popleft()))
-                labels_used += 1
+            while inbox.queue and selecting.add_label(_comparison(inbox.queue.popleft())):
                 new += 1
-            if new and selector.train_round():
-                versions.add(selector.version, selector.net.state_dict(), labels_used)
-                bus.publish(keys.selector_snapshot(selector.version), SelectorSnapshot(
-                    version=selector.version, weights=state_dict_to_numpy(selector.net.state_dict()),
-                    labels_used=labels_used), block=True)
-                metrics.LABELS_USED.set(labels_used)
+            if new and selecting.train_round():
+                versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
+                publish_snapshot()
+                metrics.LABELS_USED.set(selecting.labels_used)
             elif not new:
                 time.sleep(0.01)
     finally:
-        bus.close()
+        service.close()
         store.close()
 
 

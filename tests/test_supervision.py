@@ -137,8 +137,7 @@ def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_say
     from fewhug.bus.session import Deduplicator
     from fewhug.cli import parse_train_args
     from learner.gcsl import GCSLLearner
-    from learner.replay import TrajectoryBuffer
-    from learner.service import resume_from
+    from learner.loop import LearnerLoop
 
     cfg = parse_train_args(["--out", str(tmp_path), *SMALL])
     env = make_env(cfg)
@@ -157,11 +156,12 @@ def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_say
         for m in msgs + msgs[:2]:  # two resends recorded too
             w.add_message(ch, time.time_ns(), encode(m), time.time_ns())
         w.finish()
-    buffer, dedup = TrajectoryBuffer(100), Deduplicator("trajectory")
-    env_steps, episodes, _, _ = resume_from(cfg, learner, buffer, dedup, env.unwrapped, info.goal)
-    assert (env_steps, episodes, len(buffer)) == (2 * (10 + 11 + 12), 6, 6)
+    dedup = Deduplicator("trajectory")
+    loop = LearnerLoop(cfg, info, env.unwrapped, report=None, device="cpu", rng=np.random.default_rng(0))
+    loop.resume(dedup.first_time)
+    assert (loop.env_steps, loop.episodes, len(loop.buffer)) == (2 * (10 + 11 + 12), 6, 6)
     assert not dedup.first_time("actor-0@1", 2) and dedup.first_time("actor-0@1", 3)
-    assert learner.sample_credit == pytest.approx(env_steps * cfg.policy.replay_ratio)
+    assert loop.learner.sample_credit == pytest.approx(loop.env_steps * cfg.policy.replay_ratio)
 
 
 def test_a_new_run_in_an_old_out_dir_sets_the_old_state_aside(tmp_path):

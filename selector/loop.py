@@ -1,0 +1,101 @@
+"""The selector's part of Algorithm 1, once, with no bus code.
+
+``fewhug train`` and the selector service (``selector/service.py``) both drive a ``SelectorLoop``:
+
+    warm start on demos (optional) -> count episodes -> every N episodes choose M pairs to ask
+    -> take in answers (until the freeze) -> train a round (a new version) -> draw breadcrumbs.
+
+In ``fewhug train`` the candidates buffer is the learner's replay buffer and answers come back at
+once; in the service it is a copy built from the bus and answers arrive whenever people give them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fewhug.builder import EnvInfo, breadcrumb_candidates, make_sampler
+from fewhug.config import TrainConfig
+from fewhug.demos import warm_start_comparisons
+from fewhug.types import Comparison, Trajectory
+from learner.replay import TrajectoryBuffer
+from selector.breadcrumbs import SelectorSampler
+from selector.model import GoalSelector
+from selector.queries import choose_pairs
+
+
+def candidate_buffer(cfg: TrainConfig) -> TrajectoryBuffer:
+    """What a selector without the learner's buffer keeps of the trajectories it sees: as much as the
+    replay buffer for ``selector.candidates=all``, else the recent tail candidates and questions use."""
+    if cfg.selector.candidates == "all":
+        return TrajectoryBuffer(cfg.policy.buffer_trajectories)
+    return TrajectoryBuffer(max(cfg.selector.candidate_trajectories, cfg.queries.last_trajectories))
+
+
+class SelectorLoop:
+    """Labels, the query schedule, the freeze rule, training rounds and breadcrumb draws of one run."""
+
+    def __init__(self, cfg: TrainConfig, info: EnvInfo, task, device, candidates: TrajectoryBuffer):
+        self.cfg, self.info, self.task = cfg, info, task
+        self.selector = GoalSelector(info.net_goal, cfg.selector, device, seed=cfg.seed)
+        self.candidates = candidates
+        self.labels_used = 0
+        self.episodes = 0  # seen, for the query schedule
+        self._asked_at = 0
+
+    @property
+    def version(self) -> int:
+        return self.selector.version
+
+    @property
+    def frozen(self) -> bool:
+        """``selector.freeze_after_labels`` reached: no more questions, no more training."""
+        n = self.cfg.selector.freeze_after_labels
+        return n is not None and self.labels_used >= n
+
+    def warm_start(self, demos: list[Trajectory], rng: np.random.Generator) -> bool:
+        """Paper D.1: later-is-closer pairs from the demos (not labels: nobody was asked), one round."""
+        for c in warm_start_comparisons(demos, self.info.goal, self.cfg, rng):
+            self.selector.labels.add(c)
+        return self.selector.train_round()
+
+    def observe(self, traj: Trajectory | None = None) -> None:
+        """One more episode; ``traj`` is stored as a candidate when the candidates buffer is this loop's own."""
+        if traj is not None:
+            self.candidates.add(traj)
+        self.episodes += 1
+
+    def questions_due(self) -> bool:
+        """fewhug only (the other methods use no labels), every ``queries.every_episodes`` episodes."""
+        return (self.cfg.method == "fewhug" and not self.frozen
+                and self.episodes - self._asked_at >= self.cfg.queries.every_episodes)
+
+    def questions(self, rng: np.random.Generator, distance_fn) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The next M pairs to ask; ``distance_fn`` is the f breadcrumbs are drawn with (pair_choice=breadcrumb)."""
+        self._asked_at = self.episodes
+        focus = SelectorSampler(distance_fn, self.cfg.selector.temperature)
+        return choose_pairs(self.candidates, self.cfg.queries, rng, lambda pool: focus.probs(pool, self.info.goal))
+
+    def add_label(self, c: Comparison) -> bool:
+        """Take in one answered comparison; False once frozen (it is not used)."""
+        if self.frozen:
+            return False
+        self.selector.labels.add(c)
+        self.labels_used += 1
+        return True
+
+    def restore_label(self, c: Comparison) -> None:
+        """A label used before a restart: back in the buffer and counted, never asked again."""
+        self.selector.labels.add(c)
+        self.labels_used += 1
+
+    def train_round(self) -> bool:
+        """One round on every trainable label; a new version. False if there is nothing to train on."""
+        return self.selector.train_round()
+
+    def draw_candidates(self, rng: np.random.Generator) -> np.ndarray:
+        """Visited states a breadcrumb is drawn from (``selector.candidates``)."""
+        return breadcrumb_candidates(self.candidates, self.cfg.selector, rng)
+
+    def sampler(self, distance_fn):
+        """The breadcrumb sampler of ``cfg.method`` over f = ``distance_fn`` (the served version's)."""
+        return make_sampler(self.cfg, distance_fn, self.task)
