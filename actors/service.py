@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from actors.rollout import ExplorationActor, run_lockstep
-from fewhug.builder import env_info, go_steps, make_env, make_policy, run_spec
+from fewhug.builder import env_info, go_steps, make_env, make_policy, random_episodes, run_spec
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     BreadcrumbReply,
@@ -80,8 +80,8 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     paused_for_learner = False
     last_good = [None] * k
     seq = episodes = steps = 0
-    # with demos the policy starts cloned from them: no random warm-up (as in fewhug train)
-    random_episodes = 0 if cfg.demos.num_demos else math.ceil(cfg.exploration.random_episodes / max(cfg.bus.actors, 1))
+    # this actor's share of the run's random warm-up (as in fewhug train)
+    random_share = math.ceil(random_episodes(cfg) / max(cfg.bus.actors, 1))
 
     def breadcrumb(i: int):
         t = time.perf_counter()
@@ -123,7 +123,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
             if status is not None:
                 metrics.POLICY_LAG.set(max(status.policy_version - max(policy_version, 0), 0))
             global_episodes = status.episodes if status is not None else episodes
-            warmup = episodes < random_episodes
+            warmup = episodes < random_share
             if not warmup and weights is None:
                 time.sleep(0.05)  # act with the learner's policy, never with this process's random init
                 continue

@@ -108,6 +108,12 @@ def go_steps(cfg: TrainConfig, episodes: int, horizon: int) -> int:
     return min(horizon, e.horizon_start + e.horizon_growth * (episodes // e.horizon_every))
 
 
+def random_episodes(cfg: TrainConfig) -> int:
+    """Random-action episodes of the whole run before the policy acts; none with demos (the policy
+    starts cloned from them)."""
+    return 0 if cfg.demos.num_demos else cfg.exploration.random_episodes
+
+
 def plot_inputs(task, info: EnvInfo, goal: np.ndarray, visited: np.ndarray | None, selector_distance=None):
     """What the 2-D heatmaps need: states. For image envs the visited images and the goal image are
     read back to states (``task.state_of``) and the selector is asked about each grid point's

@@ -275,17 +275,9 @@ def cmd_annotate(argv):
 
 def cmd_record(argv):
     def run(known, cfg, stop):
-        from fewhug.recorder import Recorder
-        from fewhug.service import Service
+        from fewhug.recorder import run_recorder
 
-        with Service(cfg, "recorder", "recorder", stop_event=stop) as service:
-            rec = Recorder(service.bus, Path(known.dir or Path(cfg.out) / "mcap"),
-                           weights_every_s=cfg.bus.record_weights_every_s)
-            rec.start()
-            service.announce()
-            while service.running():
-                stop.wait(1.0)
-            rec.close()
+        run_recorder(cfg, known.dir, stop)
 
     return _service(run, argv, "fewhug record", ("--dir", {"default": None, "help": "output folder (OUT/mcap)"}))
 

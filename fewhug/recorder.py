@@ -169,3 +169,17 @@ class Recorder:
         self.subscriber.undeclare()
         self.stop.set()
         self.thread.join()
+
+
+def run_recorder(cfg, directory: Path | None = None, stop_event: threading.Event | None = None) -> None:
+    """The recorder role: record the run's bus to ``directory`` (default OUT/mcap) until stopped."""
+    from fewhug.service import Service
+
+    with Service(cfg, "recorder", "recorder", stop_event=stop_event) as service:
+        rec = Recorder(service.bus, Path(directory or Path(cfg.out) / "mcap"),
+                       weights_every_s=cfg.bus.record_weights_every_s)
+        rec.start()
+        service.announce()
+        while service.running():
+            service.stop_event.wait(1.0)
+        rec.close()

@@ -14,7 +14,7 @@ import torch
 from tqdm import tqdm
 
 from actors.rollout import ExplorationActor
-from fewhug.builder import env_info, go_steps, make_env, plot_inputs
+from fewhug.builder import env_info, go_steps, make_env, plot_inputs, random_episodes
 from fewhug.config import TrainConfig, validate
 from fewhug.demos import demo_trajectories
 from fewhug.nets import pick_device
@@ -74,7 +74,7 @@ def train(cfg: TrainConfig) -> dict:
     # -- the loop ------------------------------------------------------------------------
     while not learning.at_budget:
         # 1. Exploration: command a breadcrumb, then explore (Algorithm 2).
-        warmup = learning.episodes < cfg.exploration.random_episodes and not cfg.demos.num_demos
+        warmup = learning.episodes < random_episodes(cfg)
         breadcrumb = None
         if not warmup:
             candidates = selecting.draw_candidates(rng)
