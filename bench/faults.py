@@ -11,11 +11,12 @@ the target before) the role gets SIGKILL; the launcher's supervisor restarts it.
 - whether the run reached ``--target`` success (``env_steps_to_target``) and its status;
 - trajectories: sent (each actor incarnation's sequence numbers 0..max, from the recording),
   recorded (distinct (sender, seq) in ``OUT/mcap``), doubled in the recording, missing (gaps),
-  and taken in by the learner (its ``episodes``);
+  received by the learner (distinct, ``trajectories_received``: taken in or still queued at its
+  stop) and taken in (its ``episodes``);
 - ``labels_used`` never decreasing over the metrics rows;
 - seconds from the kill until the role is serving again (its liveliness token is back on the
   bus); for the router, until every role's token is back, and the same measured from the
-  moment the router's port accepts connections again (the "reconnects within 2 s" figure).
+  moment the restarted router's port accepts connections (the "reconnects within 2 s" figure).
 
 Writes ``--out`` (JSON) and a plot beside it (recovery seconds per role).
 """
@@ -128,13 +129,15 @@ def one_run(role: str, seed: int, runs_dir: Path, target: float, kill_window_s: 
                     return set()
 
             if role == "router":
+                while port_open(port) and time.monotonic() - killed_at < 10:
+                    time.sleep(0.01)  # the old listener is gone (a connect to it can still succeed for a moment)
                 while not port_open(port) and time.monotonic() - killed_at < 120:
-                    time.sleep(0.02)
+                    time.sleep(0.01)
                 back = time.monotonic()
                 wanted = {("learner", "learner"), ("selector", "selector"), ("actor", "actor-0"),
-                          ("actor", "actor-1"), ("labeller", "synthetic-0")}
+                          ("actor", "actor-1"), ("labeller", "synthetic-0"), ("recorder", "recorder")}
                 while not wanted <= tokens() and time.monotonic() - killed_at < 120:
-                    time.sleep(0.05)
+                    time.sleep(0.02)
                 result.update(router_back_after_s=round(back - killed_at, 2),
                               roles_back_after_router_s=round(time.monotonic() - back, 2))
             else:
@@ -169,6 +172,7 @@ def one_run(role: str, seed: int, runs_dir: Path, target: float, kill_window_s: 
         reached_target=summary.get("env_steps_to_target") is not None,
         env_steps_to_target=summary.get("env_steps_to_target"), labels_to_target=summary.get("labels_to_target"),
         wall_s=round(time.monotonic() - t0, 1), learner_episodes=summary.get("episodes"),
+        received=summary.get("trajectories_received"),
         labels_never_decreased=labels == sorted(labels), **recording_counts(out))
     return result
 

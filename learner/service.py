@@ -165,6 +165,8 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                              selector_distance, latest_selector["version"], extra={
                                  "actors": cfg.bus.actors, "envs_per_actor": cfg.bus.envs_per_actor,
                                  "demo_env_steps": learning.demo_steps,
+                                 # distinct trajectories that reached the learner: taken in, or queued at its stop
+                                 "trajectories_received": learning.episodes + len(inbox),
                                  # stopped: by a signal before its target or budget
                                  "status": "completed" if stop else "stopped"})
     finally:

@@ -23,6 +23,9 @@ log = logging.getLogger("fewhug.bus")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+RECONNECT = '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}'
+
+
 def zenoh_config(mode: str = "client", connect: str | None = DEFAULT_ENDPOINT, listen: str | None = None,
                  config_file: str | None = None, connect_timeout_s: float | None = None) -> zenoh.Config:
     """Client by default. A Zenoh config file (TLS, user/password) is the base when given.
@@ -34,6 +37,10 @@ def zenoh_config(mode: str = "client", connect: str | None = DEFAULT_ENDPOINT, l
         cfg.insert_json5("connect/endpoints", f'["{connect}"]')
         timeout_ms = -1 if connect_timeout_s is None else int(connect_timeout_s * 1000)
         cfg.insert_json5("connect/timeout_ms", str(timeout_ms))  # -1: wait for the router instead of failing
+        if not config_file:  # a user's file keeps its own retry
+            # Zenoh retries a lost router at 1 s, 2 s, then every 4 s: a restarted router would wait up to
+            # 4 s for its clients. Every 0.1-0.5 s on loopback costs nothing and brings them back within 0.5 s.
+            cfg.insert_json5("connect/retry", RECONNECT)
     if listen:
         cfg.insert_json5("listen/endpoints", f'["{listen}"]')
     return cfg
