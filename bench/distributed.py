@@ -2,6 +2,7 @@
 
     python -m bench.distributed --env four_rooms --seeds 0 1 2 --actors 2
     python -m bench.distributed --name distributed_no_loops --extra --exploration.no-cut-loops
+    python -m bench.distributed --seeds 0 1 2 3 4 --hogs 2 --name distributed_loaded   # two CPU hogs beside
 
 For each seed: ``fewhug train`` alone, then ``fewhug run --actors K`` alone (never
 both at once, so wall clocks compare). Writes ``NAME.json``, ``.md`` and
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import statistics
 import subprocess
@@ -55,25 +57,42 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs-dir", type=Path, default=Path("runs/bench_distributed"))
     p.add_argument("--rerun", action="store_true")
     p.add_argument("--name", default="distributed", help="results file name and runs sub-folder")
+    p.add_argument("--hogs", type=int, default=0, help="CPU hogs (busy processes) running beside every run")
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="flags passed to both runs of every seed")
     args = p.parse_args(argv)
     runs_dir = args.runs_dir / args.name if args.name != "distributed" else args.runs_dir
 
     rows = []
-    for seed in args.seeds:
-        common = ["--env", args.env, "--method", "fewhug", "--seed", str(seed), "--budget-steps", str(args.budget),
-                  "--no-progress", *args.extra]
-        single_out = runs_dir / args.env / "single" / f"seed{seed}"
-        dist_out = runs_dir / args.env / f"distributed-{args.actors}" / f"seed{seed}"
-        t = time.perf_counter()
-        single = run([sys.executable, "-m", "fewhug.cli", "train", *common, "--out", str(single_out)], single_out,
-                     args.rerun)
-        dist = run([sys.executable, "-m", "fewhug.cli", "run", *common, "--actors", str(args.actors),
-                    "--bus.connect", free_endpoint(), "--out", str(dist_out)], dist_out, args.rerun)
-        print(f"seed {seed} ({time.perf_counter() - t:.0f}s): single {fmt(single['env_steps_to_target'])} steps "
-              f"{fmt(single['wall_s_to_target'])}s, distributed {fmt(dist['env_steps_to_target'])} steps "
-              f"{fmt(dist['wall_s_to_target'])}s", flush=True)
-        rows.append({"seed": seed, "single": single, "distributed": dist})
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.hogs)]
+    load_before = os.getloadavg()
+    try:
+        for seed in args.seeds:
+            rows.append(_one_seed(args, runs_dir, seed))
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    load_after = os.getloadavg()
+    return _report(args, argv, runs_dir, rows, load_before, load_after)
+
+
+def _one_seed(args, runs_dir: Path, seed: int) -> dict:
+    common = ["--env", args.env, "--method", "fewhug", "--seed", str(seed), "--budget-steps", str(args.budget),
+              "--no-progress", *args.extra]
+    single_out = runs_dir / args.env / "single" / f"seed{seed}"
+    dist_out = runs_dir / args.env / f"distributed-{args.actors}" / f"seed{seed}"
+    t = time.perf_counter()
+    single = run([sys.executable, "-m", "fewhug.cli", "train", *common, "--out", str(single_out)], single_out,
+                 args.rerun)
+    dist = run([sys.executable, "-m", "fewhug.cli", "run", *common, "--actors", str(args.actors),
+                "--bus.connect", free_endpoint(), "--out", str(dist_out)], dist_out, args.rerun)
+    print(f"seed {seed} ({time.perf_counter() - t:.0f}s, load {os.getloadavg()[0]:.1f}): single "
+          f"{fmt(single['env_steps_to_target'])} steps {fmt(single['wall_s_to_target'])}s, distributed "
+          f"{fmt(dist['env_steps_to_target'])} steps {fmt(dist['wall_s_to_target'])}s", flush=True)
+    return {"seed": seed, "single": single, "distributed": dist}
+
+
+def _report(args, argv, runs_dir: Path, rows: list[dict], load_before, load_after) -> int:
 
     def med(kind, key):
         return median_or_none([r[kind][key] for r in rows])
@@ -84,31 +103,38 @@ def main(argv: list[str] | None = None) -> int:
                   "median_wall_s_to_target": med(kind, "wall_s_to_target"),
                   "median_steps_per_s": statistics.median(r[kind]["steps_per_s"] for r in rows)}
            for kind in ("single", "distributed")}
+    s_labels, d_labels = agg["single"]["median_labels_to_target"], agg["distributed"]["median_labels_to_target"]
+    agg["labels_ratio"] = None if not (s_labels and d_labels) else d_labels / s_labels
     s_steps, d_steps = agg["single"]["median_env_steps_to_target"], agg["distributed"]["median_env_steps_to_target"]
     agg["steps_ratio"] = None if not (s_steps and d_steps) else d_steps / s_steps
     s_wall, d_wall = agg["single"]["median_wall_s_to_target"], agg["distributed"]["median_wall_s_to_target"]
     agg["wall_ratio"] = None if not (s_wall and d_wall) else d_wall / s_wall
     machine = machine_info()
-    payload = {"env": args.env, "actors": args.actors, "machine": machine, "aggregate": agg, "rows": rows,
+    payload = {"env": args.env, "actors": args.actors, "machine": machine, "hogs": args.hogs,
+               "load_avg_before": load_before, "load_avg_after": load_after, "aggregate": agg, "rows": rows,
                "command": " ".join(["python -m bench.distributed", *(argv if argv is not None else sys.argv[1:])])}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{args.name}.json").write_text(json.dumps(payload, indent=2))
 
     lines = [f"# Distributed (`fewhug run --actors {args.actors}`) vs single process (`fewhug train`): {args.env}", "",
-             f"Machine: {machine['cpu']}, {machine['cores']} cores. One run at a time. fewhug method, perfect "
-             "synthetic labeller, target success 0.9."
+             f"Machine: {machine['cpu']}, {machine['cores']} cores. One run at a time"
+             + (f", with {args.hogs} CPU hogs (busy Python processes) beside every run" if args.hogs else
+                ", nothing else running") + f"; load average {load_before[0]:.1f} before, {load_after[0]:.1f} after. "
+             "fewhug method, perfect synthetic labeller, target success 0.9."
              + (f" Extra flags on both: `{' '.join(args.extra)}`." if args.extra else ""), "",
              "| seed | single: steps to 0.9 | labels | wall s to 0.9 | distributed: steps to 0.9 | labels "
-             "| wall s to 0.9 | mean policy lag (grad steps) |", "|---|---|---|---|---|---|---|---|"]
+             "| wall s to 0.9 | mean policy lag (grad steps) | mean selector lag (versions) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         s, d = r["single"], r["distributed"]
-        lag = _last_metric(runs_dir / args.env / f"distributed-{args.actors}" / f"seed{r['seed']}", "mean_policy_lag")
+        where = runs_dir / args.env / f"distributed-{args.actors}" / f"seed{r['seed']}"
+        lag, selector_lag = _last_metric(where, "mean_policy_lag"), _last_metric(where, "mean_selector_lag")
         lines.append(f"| {r['seed']} | {fmt(s['env_steps_to_target'])} | {fmt(s['labels_to_target'])} | "
                      f"{fmt(s['wall_s_to_target'])} | {fmt(d['env_steps_to_target'])} | {fmt(d['labels_to_target'])} | "
-                     f"{fmt(d['wall_s_to_target'])} | {fmt(lag, '{:.1f}')} |")
+                     f"{fmt(d['wall_s_to_target'])} | {fmt(lag, '{:.1f}')} | {fmt(selector_lag, '{:.2f}')} |")
     lines += ["", f"Medians: single {fmt(s_steps)} steps / {fmt(s_wall)} s; distributed {fmt(d_steps)} steps / "
-              f"{fmt(d_wall)} s; steps ratio {fmt(agg['steps_ratio'], '{:.2f}')}, wall ratio "
-              f"{fmt(agg['wall_ratio'], '{:.2f}')}."]
+              f"{fmt(d_wall)} s; steps ratio {fmt(agg['steps_ratio'], '{:.2f}')}, labels ratio "
+              f"{fmt(agg['labels_ratio'], '{:.2f}')}, wall ratio {fmt(agg['wall_ratio'], '{:.2f}')}."]
     (args.out / f"{args.name}.md").write_text("\n".join(lines) + "\n")
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
