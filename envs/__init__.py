@@ -9,7 +9,7 @@ from .base import GoalEnv
 from .four_rooms import FourRooms
 from .maze import Maze
 from .planar import ACTION_DIRECTIONS, NOOP_ACTION, PlanarWallEnv, action_index
-from .registry import ENVS, env_id, make, register_env
+from .registry import ENVS, env_id, known, make, register_env, resolve
 
 __all__ = [
     "ACTION_DIRECTIONS",
@@ -21,6 +21,8 @@ __all__ = [
     "PlanarWallEnv",
     "action_index",
     "env_id",
+    "known",
     "make",
     "register_env",
+    "resolve",
 ]

@@ -8,6 +8,9 @@ task functions (``oracle_distance``, ``is_success``, ``render_state``, ``scripte
 
 from __future__ import annotations
 
+import importlib
+import importlib.metadata
+import warnings
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -41,11 +44,87 @@ def register_env(name: str, entry_point: str | Callable[..., gym.Env], max_episo
     return gid
 
 
+ENTRY_POINT_GROUP = "fewhug.envs"
+_entry_points_loaded = False
+
+
+def resolve(name: str) -> str:
+    """The gymnasium id for an env name, importing what it names. Accepted, in this order:
+
+    - a short name registered here (``four_rooms``), also by an installed package through the
+      ``fewhug.envs`` entry-point group (each entry loaded on the first unknown name: a module that
+      calls ``register_env`` on import, a function that does, or an env class with ``max_episode_steps``);
+    - ``package.module:ClassName``: an env class (``max_episode_steps`` as a class attribute) or a
+      function returning an env, imported in every process that makes it, registered as ``name``;
+    - ``package.module:registered_id``: the module is imported (it registers), then the id is a short
+      name of ours or any gymnasium id, as ``gymnasium.make`` accepts.
+    """
+    if name in ENVS:
+        return ENVS[name]
+    if ":" in name:
+        module_name, _, attr = name.partition(":")
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as e:
+            raise ValueError(f"env {name!r}: cannot import {module_name!r} ({e})") from None
+        if attr in ENVS:
+            return ENVS[attr]
+        if attr in gym.registry:
+            return attr
+        target = getattr(module, attr, None)
+        if target is None:
+            raise ValueError(f"env {name!r}: {module_name} has no {attr!r} and registers no env of that name")
+        return _register_target(name, target)
+    load_entry_points()
+    if name in ENVS:
+        return ENVS[name]
+    raise ValueError(f"unknown env {name!r}; known envs: {sorted(ENVS)}, or give package.module:ClassName")
+
+
+def _register_target(name: str, target) -> str:
+    """Register an env class (or a factory with ``max_episode_steps``) under the id for ``name``."""
+    steps = getattr(target, "max_episode_steps", None)
+    if not callable(target) or not isinstance(steps, int) or steps <= 0:
+        raise ValueError(f"env {name!r}: expected an env class or factory with an int max_episode_steps > 0 "
+                         f"(the episode length T), got {target!r}")
+    gid = f"{NAMESPACE}/{name.replace(':', '.')}-v0"
+    if gid not in gym.registry:
+        gym.register(id=gid, entry_point=target, max_episode_steps=steps)
+    ENVS[name] = gid
+    return gid
+
+
+def load_entry_points() -> None:
+    global _entry_points_loaded
+    if _entry_points_loaded:
+        return
+    _entry_points_loaded = True
+    for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            target = ep.load()  # a module registers on import
+        except Exception as e:  # one broken plug-in must not hide the others
+            warnings.warn(f"{ENTRY_POINT_GROUP} entry point {ep.name!r} ({ep.value}) failed to load: {e}",
+                          stacklevel=2)
+            continue
+        if isinstance(target, type) or hasattr(target, "max_episode_steps"):
+            if ep.name not in ENVS:
+                _register_target(ep.name, target)
+        elif callable(target):
+            target()  # a function that calls register_env
+
+
 def make(name: str, **kwargs) -> gym.Env:
-    """``gymnasium.make("fewhug/<name>-v0", **kwargs)`` for a registered short name."""
-    if name not in ENVS:
-        raise ValueError(f"unknown env {name!r}; known envs: {sorted(ENVS)}")
-    return gym.make(ENVS[name], **kwargs)
+    """``gymnasium.make`` of the env ``name`` (see ``resolve``), kwargs to its constructor."""
+    return gym.make(resolve(name), **kwargs)
+
+
+def known(name: str) -> bool:
+    """Whether ``name`` resolves to an env (imports what it names)."""
+    try:
+        resolve(name)
+        return True
+    except ValueError:
+        return False
 
 
 register_env("four_rooms", "envs.four_rooms:FourRooms", max_episode_steps=70)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -79,6 +80,7 @@ def cmd_envs(argv: list[str]) -> int:
 
     import envs
 
+    envs.registry.load_entry_points()  # envs of installed packages (the fewhug.envs entry-point group)
     for name, gid in sorted(envs.ENVS.items()):
         print(f"{name:20s} {gid:32s} T={gym.spec(gid).max_episode_steps}")
     return 0
@@ -343,6 +345,10 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        # the `fewhug` script does not put the current folder on sys.path and `python -m fewhug.cli` (how
+        # fewhug run starts its roles) does: both find an env module there (--env my_module:MyEnv)
+        sys.path.insert(0, os.getcwd())
     command = COMMANDS.get(argv[0])
     if command is None:
         print(f"fewhug: unknown command {argv[0]!r}\n\n{USAGE}", file=sys.stderr)
