@@ -160,7 +160,23 @@ class GoalEnv(gym.Env):
         return self._goal.copy()
 
     def render(self):
+        """The current state with the goal drawn (``render_mode="rgb_array"``); None without a render mode,
+        as Gymnasium's API says."""
+        if getattr(self, "render_mode", None) is None:
+            gym.logger.warn(f"{type(self).__name__}.render() without a render_mode: make it with "
+                            "render_mode='rgb_array' to get images")
+            return None
         return self.render_state(self._achieved(), self._goal)
+
+    # gymnasium-robotics' GoalEnv API: FewHug episodes never end early (the TimeLimit truncates at T),
+    # whether or not the goal is reached, so relabelled hindsight goals see the whole episode.
+    def compute_terminated(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info=None) -> np.ndarray:
+        """Whether an episode ends at these goals: never (batched like the task functions)."""
+        return np.zeros(np.shape(self.is_success(achieved_goal, desired_goal)), dtype=bool)
+
+    def compute_truncated(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info=None) -> np.ndarray:
+        """Whether an episode is cut at these goals: never here (the registration's TimeLimit does it at T)."""
+        return np.zeros(np.shape(self.is_success(achieved_goal, desired_goal)), dtype=bool)
 
     def _achieved(self) -> np.ndarray:
         raise NotImplementedError

@@ -289,7 +289,7 @@ class TrainConfig:
     """``fewhug train``: one process runs the paper's Algorithm 1 top to bottom."""
 
     env: str = "four_rooms"
-    """Registered env name (see ``fewhug envs``), or ``package.module:ClassName`` / ``package.module:name`` of your own."""
+    """Registered env name (see ``fewhug envs``), or your own: ``package.module:ClassName`` / ``module:name``."""
     method: Literal["fewhug", "oracle", "gcsl", "uniform"] = "fewhug"
     """Breadcrumb choice: learned selector, true distance, always the true goal, or lowest density."""
     seed: int = 0

@@ -35,9 +35,10 @@ class CodecError(ValueError):
         self.reason = reason
 
 
-MESSAGES: dict[str, type] = {}
+MESSAGES: dict[str, Any] = {}  # wire name -> message class (with TYPE, VERSION, _hints)
 
 
+@typing.dataclass_transform()  # type checkers see each message's fields and constructor
 def message(name: str, version: int = 1):
     """Register a dataclass as a message type with a wire name and schema version."""
 

@@ -75,7 +75,9 @@ class Bus:
         publisher keeps the last ``cache`` samples, and advanced subscribers recover misses."""
         pub = zext.declare_advanced_publisher(
             self.session, key, congestion_control=zenoh.CongestionControl.BLOCK,
-            cache=zext.CacheConfig(max_samples=cache), sample_miss_detection=zext.MissDetectionConfig(heartbeat=0.5),
+            cache=zext.CacheConfig(max_samples=cache),
+            # (the stubs ask for both options; Zenoh takes exactly one of heartbeat / sporadic_heartbeat)
+            sample_miss_detection=zext.MissDetectionConfig(heartbeat=0.5),  # type: ignore[call-arg]
             publisher_detection=True)
         self._entities.append(pub)
         return ReliablePublisher(pub)
@@ -129,7 +131,8 @@ class Bus:
         if reliable:
             sub = zext.declare_advanced_subscriber(
                 self.session, key_expr, on_sample, history=zext.HistoryConfig(detect_late_publishers=True),
-                recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+                # (as above: one of heartbeat / periodic_queries, whatever the stubs say)
+                recovery=zext.RecoveryConfig(heartbeat=True), subscriber_detection=True)  # type: ignore[call-arg]
             if on_miss is not None:
                 self._entities.append(sub.sample_miss_listener(lambda miss: on_miss(int(miss.nb))))
             self._entities.append(sub)

@@ -101,7 +101,7 @@ class RunSpec:
             _int(msg.selector_version, "selector_version", lo=-1)
             if (msg.blocked_observations is None) != (msg.blocked_actions is None):
                 raise SpecError("bad_shape", "blocked_observations and blocked_actions come together")
-            if msg.blocked_observations is not None:
+            if msg.blocked_observations is not None and msg.blocked_actions is not None:
                 m = _array(msg.blocked_observations, "blocked_observations", (None, *self.obs_shape), self.obs_kind)
                 self._actions(msg.blocked_actions, "blocked_actions", m)
         elif isinstance(msg, PolicyWeights):

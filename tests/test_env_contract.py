@@ -1,0 +1,32 @@
+"""The env contract, over every registered env: Gymnasium's checker, gymnasium-robotics' GoalEnv API
+(``compute_reward`` / ``compute_terminated`` / ``compute_truncated`` agree with ``step``), and
+``render()`` following ``render_mode``."""
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import envs
+
+ALL = sorted(envs.ENVS)
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_every_registered_env_keeps_the_goal_env_contract(name):
+    env = envs.make(name)
+    task = env.unwrapped
+    check_env(task, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"observation", "achieved_goal", "desired_goal"}
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        ag, g = obs["achieved_goal"], obs["desired_goal"]
+        assert bool(task.compute_terminated(ag, g, info)) == terminated
+        assert float(task.compute_reward(ag, g, info)) == reward
+        if not truncated:  # the TimeLimit wrapper truncates at T; the env itself never does
+            assert bool(task.compute_truncated(ag, g, info)) is False
+    # batched like the task functions: (n, ...) goals in, (n,) out
+    batch = np.stack([obs["achieved_goal"]] * 4)
+    assert task.compute_terminated(batch, np.stack([obs["desired_goal"]] * 4)).shape == (4,)
+    assert task.render() is None  # no render_mode: Gymnasium's API returns None
+    env.close()
