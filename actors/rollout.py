@@ -25,8 +25,8 @@ from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
+from fewhug.envs.base import GoalEnv
 
-from envs.base import GoalEnv
 from fewhug.config import ConfigError, ExplorationConfig
 from fewhug.types import Trajectory
 

@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 import torch
+from fewhug.actors.rollout import ExplorationActor, run_lockstep
 
-from actors.rollout import ExplorationActor, run_lockstep
 from fewhug.builder import env_info, go_steps, make_env, make_policy, random_episodes, run_spec
 from fewhug.bus import metrics
 from fewhug.bus.codec import (

@@ -29,14 +29,14 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from fewhug.labeller_gateway.http_annotator import HttpAnnotator
+from fewhug.labeller_gateway.synthetic import SyntheticLabeller
+from fewhug.selector.service import AnswerInbox
 
 from bench.run import machine_info
 from fewhug.bus.codec import LabelAnswer, LabelRequest
 from fewhug.bus.session import bus_from_config, close_all
 from fewhug.cli import parse_train_args
-from labeller_gateway.http_annotator import HttpAnnotator
-from labeller_gateway.synthetic import SyntheticLabeller
-from selector.service import AnswerInbox
 
 
 def _free_port() -> int:
@@ -95,7 +95,7 @@ def run(annotators: int, seconds: float, out: Path, kill_at: float | None, think
 
     # Questions: keep a backlog of 3 per annotator, so nobody waits for one and the gateway
     # does not draw thousands nobody will answer.
-    import envs
+    from fewhug import envs
 
     task = envs.make("four_rooms").unwrapped
     goal = np.array([0.25, 0.25], np.float32)

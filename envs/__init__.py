@@ -1,6 +1,6 @@
 """FewHug goal-reaching envs. Importing this package registers them with gymnasium.
 
-    import envs
+    from fewhug import envs
     env = envs.make("four_rooms")           # or gymnasium.make("fewhug/four_rooms-v0")
     task = env.unwrapped                   # oracle_distance, is_success, render_state, ...
 """

@@ -148,4 +148,4 @@ class FourRooms(PlanarWallEnv):
 # next to the class, rather than in registry.py; ``make("four_rooms", image_obs=True)`` is the same env.
 from .registry import register_env  # noqa: E402
 
-register_env("four_rooms_image", "envs.four_rooms:FourRooms", max_episode_steps=70, image_obs=True)
+register_env("four_rooms_image", "fewhug.envs.four_rooms:FourRooms", max_episode_steps=70, image_obs=True)

@@ -127,11 +127,12 @@ def known(name: str) -> bool:
         return False
 
 
-register_env("four_rooms", "envs.four_rooms:FourRooms", max_episode_steps=70)
-register_env("maze", "envs.maze:Maze", max_episode_steps=250)
-register_env("pusher_walls", "envs.pusher_walls:PusherWalls", max_episode_steps=150)  # MuJoCo, imported on make
-register_env("block_stacking", "envs.block_stacking:BlockStacking", max_episode_steps=10)  # PyBullet, imported on make
+register_env("four_rooms", "fewhug.envs.four_rooms:FourRooms", max_episode_steps=70)
+register_env("maze", "fewhug.envs.maze:Maze", max_episode_steps=250)
+# the simulator envs import MuJoCo / PyBullet on make, not here
+register_env("pusher_walls", "fewhug.envs.pusher_walls:PusherWalls", max_episode_steps=150)  # MuJoCo
+register_env("block_stacking", "fewhug.envs.block_stacking:BlockStacking", max_episode_steps=10)  # PyBullet
 # block stacking seen through 64x64 synthetic views (its own name: its own config preset)
-register_env("block_stacking_image", "envs.block_stacking:BlockStacking", max_episode_steps=10, image_obs=True)
-register_env("bandu", "envs.bandu:Bandu", max_episode_steps=12)  # PyBullet, imported on make
-register_env("kitchen", "envs.kitchen:Kitchen", max_episode_steps=200)  # MuJoCo, gymnasium-robotics assets
+register_env("block_stacking_image", "fewhug.envs.block_stacking:BlockStacking", max_episode_steps=10, image_obs=True)
+register_env("bandu", "fewhug.envs.bandu:Bandu", max_episode_steps=12)  # PyBullet
+register_env("kitchen", "fewhug.envs.kitchen:Kitchen", max_episode_steps=200)  # MuJoCo, gymnasium-robotics assets

@@ -12,11 +12,17 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import envs
+from fewhug import envs
 from fewhug.config import ConfigError, TrainConfig
-from learner.policy import GoalConditionedPolicy
-from learner.replay import TrajectoryBuffer
-from selector.breadcrumbs import LowDensitySampler, OracleSampler, SelectorSampler, SometimesTrueGoal, TrueGoalSampler
+from fewhug.learner.policy import GoalConditionedPolicy
+from fewhug.learner.replay import TrajectoryBuffer
+from fewhug.selector.breadcrumbs import (
+    LowDensitySampler,
+    OracleSampler,
+    SelectorSampler,
+    SometimesTrueGoal,
+    TrueGoalSampler,
+)
 
 
 def make_env(cfg: TrainConfig) -> gym.Env:
@@ -134,7 +140,7 @@ def plot_inputs(task, info: EnvInfo, goal: np.ndarray, visited: np.ndarray | Non
 def run_spec(cfg: TrainConfig, info: EnvInfo):
     """What this run's bus messages must look like (``fewhug.bus.spec.RunSpec``), from the env and nets."""
     from fewhug.bus.spec import RunSpec
-    from selector.model import GoalSelectorNet
+    from fewhug.selector.model import GoalSelectorNet
 
     space = info.action_space
     discrete = isinstance(space, gym.spaces.Discrete)

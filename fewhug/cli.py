@@ -78,7 +78,7 @@ def cmd_envs(argv: list[str]) -> int:
     parser.parse_args(argv)
     import gymnasium as gym
 
-    import envs
+    from fewhug import envs
 
     envs.registry.load_entry_points()  # envs of installed packages (the fewhug.envs entry-point group)
     for name, gid in sorted(envs.ENVS.items()):
@@ -135,7 +135,7 @@ def cmd_router(argv):
 
 def cmd_learner(argv):
     def run(known, cfg, stop):
-        from learner.service import run_learner
+        from fewhug.learner.service import run_learner
 
         print(json.dumps(run_learner(cfg, stop), indent=2), flush=True)
 
@@ -149,7 +149,7 @@ def cmd_selector(argv):
         argv = argv[1:]
 
     def run(known, cfg, stop):
-        from selector.service import run_selector
+        from fewhug.selector.service import run_selector
 
         run_selector(cfg, stop)
 
@@ -229,7 +229,7 @@ def _selector_control(action: str, argv: list[str]) -> int:
 
 def cmd_actor(argv):
     def run(known, cfg, stop):
-        from actors.service import run_actor
+        from fewhug.actors.service import run_actor
 
         run_actor(cfg, known.id, known.index, stop)
 
@@ -239,7 +239,7 @@ def cmd_actor(argv):
 
 def cmd_labeller(argv):
     def run(known, cfg, stop):
-        from labeller_gateway.bus_labeller import run_labeller
+        from fewhug.labeller_gateway.bus_labeller import run_labeller
 
         if known.profile:
             cfg.labeller = known.profile  # validated by SyntheticLabeller, which names the choices
@@ -251,7 +251,7 @@ def cmd_labeller(argv):
 
 def cmd_gateway(argv):
     def run(known, cfg, stop):
-        from labeller_gateway.service import run_gateway
+        from fewhug.labeller_gateway.service import run_gateway
 
         run_gateway(cfg, stop)
 
@@ -260,7 +260,7 @@ def cmd_gateway(argv):
 
 def cmd_annotate(argv):
     def run(known, cfg, stop):
-        from labeller_gateway.http_annotator import annotate_until_stopped
+        from fewhug.labeller_gateway.http_annotator import annotate_until_stopped
 
         if known.profile:
             cfg.labeller = known.profile
@@ -288,7 +288,7 @@ def _check_run_builds(cfg: TrainConfig) -> None:
     """Resolve the env and build the networks and learner once, so a wrong --env, bad --env-kwargs or a
     network that does not fit the env is a ConfigError now, not a traceback in a child's log later."""
     from fewhug.builder import env_info, make_env, make_policy, run_spec
-    from learner.gcsl import GCSLLearner
+    from fewhug.learner.gcsl import GCSLLearner
 
     try:
         info = env_info(make_env(cfg), cfg.seed)

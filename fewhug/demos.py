@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from actors.rollout import cut_redundant
+from fewhug.actors.rollout import cut_redundant
 from fewhug.builder import make_env
 from fewhug.config import TrainConfig
 from fewhug.types import Comparison, Trajectory

@@ -71,9 +71,9 @@ def _payloads(path: Path):
 
 def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
     from fewhug.builder import env_info, make_env, make_policy, run_spec
-    from learner.gcsl import GCSLLearner
-    from learner.replay import TrajectoryBuffer
-    from selector.model import GoalSelector
+    from fewhug.learner.gcsl import GCSLLearner
+    from fewhug.learner.replay import TrajectoryBuffer
+    from fewhug.selector.model import GoalSelector
 
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed)

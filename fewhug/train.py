@@ -13,16 +13,16 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from actors.rollout import ExplorationActor
+from fewhug.actors.rollout import ExplorationActor
 from fewhug.builder import env_info, go_steps, make_env, plot_inputs, random_episodes
 from fewhug.config import TrainConfig, validate
 from fewhug.demos import demo_trajectories
+from fewhug.labeller_gateway.synthetic import SyntheticLabeller
+from fewhug.learner.loop import LearnerLoop
 from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
+from fewhug.selector.loop import SelectorLoop
 from fewhug.types import Comparison
-from labeller_gateway.synthetic import SyntheticLabeller
-from learner.loop import LearnerLoop
-from selector.loop import SelectorLoop
 
 
 def oracle_rank(distances: np.ndarray, chosen: int) -> float:

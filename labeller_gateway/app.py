@@ -25,13 +25,13 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from fastapi.staticfiles import StaticFiles
+from fewhug.labeller_gateway.quality import annotator_stats
+from fewhug.labeller_gateway.store import AnswerRejected, LabelStore, completion_code
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from fewhug.bus import metrics
 from fewhug.config import GatewayConfig
-from labeller_gateway.quality import annotator_stats
-from labeller_gateway.store import AnswerRejected, LabelStore, completion_code
 
 STATIC = Path(__file__).parent / "static"
 SESSION_COOKIE = "fewhug_session"

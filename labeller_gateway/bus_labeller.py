@@ -15,11 +15,11 @@ import uuid
 import zlib
 
 import numpy as np
+from fewhug.labeller_gateway.synthetic import SyntheticLabeller
 
 from fewhug.bus.codec import LabelAnswer, LabelRequest
 from fewhug.config import TrainConfig
 from fewhug.service import Service
-from labeller_gateway.synthetic import SyntheticLabeller
 
 
 def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event | None = None,

@@ -15,9 +15,8 @@ from dataclasses import dataclass, field
 
 import httpx
 import numpy as np
+from fewhug.labeller_gateway.synthetic import SyntheticLabeller
 from httpx_sse import aconnect_sse
-
-from labeller_gateway.synthetic import SyntheticLabeller
 
 
 @dataclass

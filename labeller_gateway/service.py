@@ -21,6 +21,9 @@ from pathlib import Path
 
 import numpy as np
 import uvicorn
+from fewhug.labeller_gateway.app import create_app
+from fewhug.labeller_gateway.intake import QuestionIntake
+from fewhug.labeller_gateway.store import LabelStore
 
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
@@ -34,9 +37,6 @@ from fewhug.bus.codec import (
 )
 from fewhug.config import TrainConfig
 from fewhug.service import Service
-from labeller_gateway.app import create_app
-from labeller_gateway.intake import QuestionIntake
-from labeller_gateway.store import LabelStore
 
 log = logging.getLogger("fewhug.gateway")
 

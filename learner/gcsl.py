@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from fewhug.learner.policy import GoalConditionedPolicy
+from fewhug.learner.replay import TrajectoryBuffer
 
 from fewhug.config import ConfigError, PolicyConfig
 from fewhug.nets import as_tensor
-from learner.policy import GoalConditionedPolicy
-from learner.replay import TrajectoryBuffer
 
 
 class GCSLLearner:

@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from fewhug.learner.gcsl import GCSLLearner
+from fewhug.learner.replay import TrajectoryBuffer
 
 from fewhug.builder import EnvInfo, make_policy
 from fewhug.config import TrainConfig
 from fewhug.demos import behaviour_cloning
 from fewhug.reporting import RunReport
 from fewhug.types import Trajectory
-from learner.gcsl import GCSLLearner
-from learner.replay import TrajectoryBuffer
 
 log = logging.getLogger("fewhug.learner")
 STALENESS_WINDOW = 200  # trajectories the staleness means in a metrics row are taken over

@@ -14,6 +14,8 @@ import uuid
 
 import numpy as np
 import torch
+from fewhug.learner.loop import LearnerLoop
+from fewhug.selector.model import GoalSelectorNet, net_distance
 
 from fewhug.builder import env_info, make_env, plot_inputs, run_spec
 from fewhug.bus import metrics
@@ -32,8 +34,6 @@ from fewhug.demos import demo_trajectories
 from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
 from fewhug.service import Service
-from learner.loop import LearnerLoop
-from selector.model import GoalSelectorNet, net_distance
 
 
 def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> dict:

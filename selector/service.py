@@ -18,6 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from fewhug.selector.loop import SelectorLoop, candidate_buffer
+from fewhug.selector.model import GoalSelector, net_distance
+from fewhug.selector.store import SelectorStore
 
 from fewhug.builder import env_info, make_env, run_spec
 from fewhug.bus import metrics
@@ -41,9 +44,6 @@ from fewhug.demos import demo_trajectories, warm_start_comparisons
 from fewhug.nets import pick_device
 from fewhug.service import Service
 from fewhug.types import Comparison
-from selector.loop import SelectorLoop, candidate_buffer
-from selector.model import GoalSelector, net_distance
-from selector.store import SelectorStore
 
 log = logging.getLogger("fewhug.selector")
 KEEP_VERSIONS = 50

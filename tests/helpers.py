@@ -32,9 +32,10 @@ def selector_on_a_router(out_dir, run_id: str, *flags: str):
 
     Yields ``(cfg, client)``; stops the service and closes both sessions afterwards.
     """
+    from fewhug.selector.service import run_selector
+
     from fewhug.bus.session import bus_from_config
     from fewhug.cli import parse_train_args
-    from selector.service import run_selector
 
     endpoint = free_endpoint()
     cfg = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", run_id, "--selector.steps-per-round", "5",

@@ -4,17 +4,23 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from fewhug.actors.rollout import ExplorationActor, blocked_steps, cut_loops, cut_unchanged
+from fewhug.labeller_gateway.synthetic import SyntheticLabeller
+from fewhug.learner.policy import GoalConditionedPolicy
+from fewhug.learner.replay import TrajectoryBuffer
+from fewhug.selector.breadcrumbs import (
+    LowDensitySampler,
+    OracleSampler,
+    SelectorSampler,
+    SometimesTrueGoal,
+    softmax_probs,
+)
+from fewhug.selector.model import GoalSelector, bradley_terry_loss
+from fewhug.selector.queries import choose_pairs
 from scipy import stats
 
-from actors.rollout import ExplorationActor, blocked_steps, cut_loops, cut_unchanged
 from fewhug.config import ExplorationConfig, LabellerConfig, NetworkConfig, QueryConfig, SelectorConfig
 from fewhug.types import Comparison, Trajectory
-from labeller_gateway.synthetic import SyntheticLabeller
-from learner.policy import GoalConditionedPolicy
-from learner.replay import TrajectoryBuffer
-from selector.breadcrumbs import LowDensitySampler, OracleSampler, SelectorSampler, SometimesTrueGoal, softmax_probs
-from selector.model import GoalSelector, bradley_terry_loss
-from selector.queries import choose_pairs
 
 torch.set_num_threads(1)
 
@@ -244,8 +250,9 @@ def test_blocked_steps_are_the_distinct_actions_that_changed_nothing():
 def test_blocked_weight_pushes_a_blocked_action_down_where_it_was_blocked():
     """Data says "go right" (action 2) at x = 0; at x = 1 right was blocked (a wall). Without the
     term the policy generalises "right" to x = 1; with it, right becomes unlikely there only."""
+    from fewhug.learner.gcsl import GCSLLearner
+
     from fewhug.config import PolicyConfig
-    from learner.gcsl import GCSLLearner
 
     probs = {}
     for weight in (0.0, 1.0):
@@ -268,8 +275,9 @@ def test_blocked_weight_pushes_a_blocked_action_down_where_it_was_blocked():
 
 
 def test_blocked_weight_needs_discrete_actions():
+    from fewhug.learner.gcsl import GCSLLearner
+
     from fewhug.config import ConfigError, PolicyConfig
-    from learner.gcsl import GCSLLearner
 
     policy = GoalConditionedPolicy(1, 1, gym.spaces.Box(-1, 1, (2,)), NetworkConfig(hidden_sizes=(8,)))
     with pytest.raises(ConfigError, match="blocked_weight"):
@@ -278,7 +286,7 @@ def test_blocked_weight_needs_discrete_actions():
 
 def test_cut_loops_leaves_a_real_path():
     """Replaying the kept actions in a fresh env visits exactly the kept states, with no repeats."""
-    import envs.registry as registry
+    import fewhug.envs.registry as registry
 
     env = registry.make("four_rooms").unwrapped  # no time limit: a long walk
     rng = np.random.default_rng(3)
@@ -419,9 +427,10 @@ def test_input_range_rescales_inputs_before_the_first_layer():
 
 
 def test_coordinate_scale_multiplies_each_state_coordinate_and_the_goals_same_one():
+    from fewhug.selector.model import GoalSelectorNet
+
     from fewhug.config import ConfigError, TrainConfig, validate
     from fewhug.nets import CoordinateScale, trunk
-    from selector.model import GoalSelectorNet
 
     torch.manual_seed(0)
     plain, _ = trunk(4, NetworkConfig(hidden_sizes=(8,), input_range=(0.0, 10.0)))

@@ -3,6 +3,7 @@ are refused with a reason (they used to crash the selector, the labeller and the
 
 import numpy as np
 import pytest
+from fewhug.selector.model import GoalSelectorNet
 from helpers import selector_on_a_router, wait_until
 
 from fewhug.builder import env_info, make_env, make_policy, run_spec
@@ -26,7 +27,6 @@ from fewhug.bus.codec import (
     state_dict_to_numpy,
 )
 from fewhug.cli import parse_train_args
-from selector.model import GoalSelectorNet
 
 SMALL = ["--policy.net.hidden-sizes", "16", "--selector.net.hidden-sizes", "16"]
 

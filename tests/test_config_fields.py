@@ -84,12 +84,13 @@ def tracked(cfg, reads: set, prefix: str = ""):
 def distributed_reads(cfg) -> set:
     """Run the roles fewhug run starts (router, recorder, learner, selector, labeller, an actor) on one
     tracked config, in threads, to the budget."""
-    from actors.service import run_actor
+    from fewhug.actors.service import run_actor
+    from fewhug.labeller_gateway.bus_labeller import run_labeller
+    from fewhug.learner.service import run_learner
+    from fewhug.selector.service import run_selector
+
     from fewhug.bus.session import bus_from_config
     from fewhug.recorder import run_recorder
-    from labeller_gateway.bus_labeller import run_labeller
-    from learner.service import run_learner
-    from selector.service import run_selector
 
     reads: set = set()
     tracked(cfg, reads)

@@ -6,9 +6,9 @@ import sys
 import textwrap
 
 import pytest
+from fewhug.envs import registry
 
-import envs
-from envs import registry
+from fewhug import envs
 
 LINE = textwrap.dedent('''
     """A point on [0, 1] that must reach x = 0.9 (envs/README.md's example, defined outside FewHug)."""
@@ -16,8 +16,8 @@ LINE = textwrap.dedent('''
     import gymnasium as gym
     import numpy as np
 
-    import envs
-    from envs.base import GoalEnv
+    from fewhug import envs
+    from fewhug.envs.base import GoalEnv
 
 
     class Line(GoalEnv):

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-import envs
+from fewhug import envs
 from fewhug.cli import parse_train_args
 from fewhug.demos import demo_trajectories
 from fewhug.train import train

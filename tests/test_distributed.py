@@ -10,13 +10,13 @@ import threading
 import numpy as np
 import pytest
 import torch
+from fewhug.selector.model import GoalSelector
+from fewhug.selector.service import VersionStore
 from helpers import free_endpoint, selector_on_a_router, wait_until
 from mcap.reader import make_reader
 
 from fewhug.bus.codec import SelectorControl, decode
 from fewhug.config import NetworkConfig, SelectorConfig
-from selector.model import GoalSelector
-from selector.service import VersionStore
 
 # These tests check the plumbing, not learning: small networks and a low replay ratio keep them short.
 SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64",

@@ -5,10 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pybullet
 import pytest
-from gymnasium.utils.env_checker import check_env
-
-import envs
-from envs.bandu import (
+from fewhug.envs.bandu import (
     _BOTTOM,
     BLOCK,
     BONUS,
@@ -26,6 +23,9 @@ from envs.bandu import (
     castle_state,
     object_slice,
 )
+from gymnasium.utils.env_checker import check_env
+
+from fewhug import envs
 
 
 @pytest.fixture(scope="module")

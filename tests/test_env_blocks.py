@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-
-import envs
-from envs.block_stacking import (
+from fewhug.envs.block_stacking import (
     BONUS,
     CARRY_Z,
     CUBE_HALF,
@@ -20,6 +17,9 @@ from envs.block_stacking import (
     block_slice,
     tower_state,
 )
+from gymnasium.utils.env_checker import check_env
+
+from fewhug import envs
 
 RED, GREEN, BLUE = 0, 1, 2
 
@@ -234,7 +234,8 @@ def test_env_checker_and_continuous_rollout():
     e = envs.make("block_stacking")
     check_env(e.unwrapped, skip_render_check=True)
     # the actor stack runs a continuous-action episode with a tanh-Gaussian policy
-    from actors.rollout import ExplorationActor
+    from fewhug.actors.rollout import ExplorationActor
+
     from fewhug.builder import env_info, make_policy
     from fewhug.config import defaults_for
 
@@ -289,7 +290,8 @@ def test_explore_action_aims_random_primitives_at_the_cubes():
 def test_random_actions_env_needs_an_env_that_draws_them():
     import re
 
-    from actors.rollout import ExplorationActor
+    from fewhug.actors.rollout import ExplorationActor
+
     from fewhug.config import ConfigError, ExplorationConfig
 
     with pytest.raises(ConfigError, match=re.escape("exploration.random_actions")):

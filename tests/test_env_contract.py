@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import envs
+from fewhug import envs
 
 ALL = sorted(envs.ENVS)
 

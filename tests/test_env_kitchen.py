@@ -5,11 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
-from helpers import run_actions
-
-import envs
-from envs.kitchen import (
+from fewhug.envs.kitchen import (
     CLOSE,
     DEFAULT_GOAL,
     DOOR_JOINTS,
@@ -23,6 +19,10 @@ from envs.kitchen import (
     move_index,
     mujoco,
 )
+from gymnasium.utils.env_checker import check_env
+from helpers import run_actions
+
+from fewhug import envs
 
 FORWARD = move_index(0, 1, 0)
 

@@ -9,12 +9,12 @@ import re
 import gymnasium as gym
 import numpy as np
 import pytest
+from fewhug.envs.four_rooms import FourRooms
+from fewhug.envs.maze import ADJ, GOAL_CELL, MAZE_H, MAZE_W, Maze
+from fewhug.envs.planar import ACTION_DIRECTIONS, NOOP_ACTION, action_index
 from gymnasium.utils.env_checker import check_env
 
-import envs
-from envs.four_rooms import FourRooms
-from envs.maze import ADJ, GOAL_CELL, MAZE_H, MAZE_W, Maze
-from envs.planar import ACTION_DIRECTIONS, NOOP_ACTION, action_index
+from fewhug import envs
 
 LEFT, RIGHT, DOWN, UP = action_index(-1, 0), action_index(1, 0), action_index(0, -1), action_index(0, 1)
 ENV_CLASSES = {"four_rooms": FourRooms, "maze": Maze}
@@ -427,7 +427,7 @@ def test_registry():
     assert env.spec.max_episode_steps == 70 and envs.make("maze").spec.max_episode_steps == 250
     with pytest.raises(ValueError, match=re.escape("four_rooms")):
         envs.make("three_rooms")
-    gid = envs.register_env("four_rooms_fixed", "envs.four_rooms:FourRooms", max_episode_steps=40,
+    gid = envs.register_env("four_rooms_fixed", "fewhug.envs.four_rooms:FourRooms", max_episode_steps=40,
                             start_jitter=0.0)
     assert gid == "fewhug/four_rooms_fixed-v0"
     env = envs.make("four_rooms_fixed")

@@ -53,11 +53,11 @@ def test_sigkill_under_load_loses_no_acknowledged_answer(tmp_path):
 def test_admin_bus_links_reach_a_real_selector(tmp_path):
     """Versions, pin (the CLI's control), weights and the heatmap, against a selector service on a router."""
     import numpy as np
+    from fewhug.labeller_gateway.service import GatewayBus
     from helpers import selector_on_a_router, wait_until
 
-    import envs
+    from fewhug import envs
     from fewhug.bus.codec import LabelAnswer, TrajectoryMsg
-    from labeller_gateway.service import GatewayBus
 
     with selector_on_a_router(tmp_path, "links", *SMALL) as (cfg, client):
         goal = np.array([0.25, 0.25], np.float32)

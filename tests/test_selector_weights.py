@@ -2,10 +2,10 @@
 
 import numpy as np
 import torch
+from fewhug.selector.model import GoalSelector, bradley_terry_loss
 
 from fewhug.config import NetworkConfig, SelectorConfig
 from fewhug.types import Comparison
-from selector.model import GoalSelector, bradley_terry_loss
 
 
 def test_weighted_loss_is_the_weighted_mean_and_zero_weight_drops_a_comparison():
