@@ -70,6 +70,14 @@ class RendererCache:
             self._renderers[key] = renderer
         return renderer
 
+    # A copy (pickle, deepcopy: vector envs, checkpoints) gets the model and makes its own renderers:
+    # GL contexts and locks belong to this process and thread.
+    def __getstate__(self) -> dict:
+        return {"model": self.model, "max_geom": self.max_geom}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["model"], state["max_geom"])
+
     def close(self) -> None:
         """Free this thread's renderers; park the other threads' (see ``_OTHER_THREADS_RENDERERS``)."""
         with self.lock:

@@ -473,6 +473,32 @@ class SuctionEnv(GoalEnv):
                 self._render_scenes.clear()
         super().close()
 
+    # -- copies (pickle, deepcopy: vector envs, checkpoints) --------------------------------------
+    # A PyBullet client, its saved states and the render scenes belong to this process: a copy makes
+    # its own client and poses every object as it is here (pose, velocities), holding what is held.
+    _NOT_COPIED = ("_sim", "_render_local", "_render_scenes", "_render_lock", "_initial_state")
+
+    def __getstate__(self) -> dict:
+        state = {k: v for k, v in self.__dict__.items() if k not in self._NOT_COPIED}
+        c = self._sim.client
+        state["_bodies"] = [(*pybullet.getBasePositionAndOrientation(b, physicsClientId=c),
+                             *pybullet.getBaseVelocity(b, physicsClientId=c)) for b in self._sim.objects]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        state = dict(state)
+        bodies = state.pop("_bodies")
+        self.__dict__.update(state)
+        held, tool = self._held, self._tool
+        self._init_sim()  # a new client at the start, with the same saved start state for reset
+        c = self._sim.client
+        for body, (pos, orn, linear, angular) in zip(self._sim.objects, bodies):
+            pybullet.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=c)
+            pybullet.resetBaseVelocity(body, linear, angular, physicsClientId=c)
+        self._held, self._tool = held, tool
+        if held is not None:
+            self._sim.freeze(held)
+
     def __del__(self):
         try:
             self.close()

@@ -30,3 +30,25 @@ def test_every_registered_env_keeps_the_goal_env_contract(name):
     assert task.compute_terminated(batch, np.stack([obs["desired_goal"]] * 4)).shape == (4,)
     assert task.render() is None  # no render_mode: Gymnasium's API returns None
     env.close()
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_every_registered_env_pickles_and_deep_copies_mid_episode(name):
+    """A copy (vector envs, checkpoints, multiprocessing) is at the same state and steps the same way;
+    simulator clients and GL contexts are made anew in the copy."""
+    import copy
+    import pickle
+
+    env = envs.make(name)
+    env.reset(seed=0)
+    for _ in range(2):
+        env.step(env.action_space.sample())
+    for twin in (pickle.loads(pickle.dumps(env)), copy.deepcopy(env)):
+        np.testing.assert_array_equal(twin.unwrapped._achieved(), env.unwrapped._achieved())
+        action = env.action_space.sample()
+        ours, theirs = env.step(action)[0]["achieved_goal"], twin.step(action)[0]["achieved_goal"]
+        # a simulator's contact caches are not copied: the next state agrees to the observation rounding
+        tol = 1.0 if ours.dtype == np.uint8 else 2e-4
+        np.testing.assert_allclose(np.asarray(theirs, float), np.asarray(ours, float), atol=tol)
+        twin.close()
+    env.close()
