@@ -19,9 +19,21 @@ import sys
 import threading
 import warnings
 
+#: why MuJoCo cannot render in this process (None: it can, as far as we know). Set once a renderer
+#: failed to be made: trying again after such a failure can abort the interpreter (a C++ static
+#: initialisation left half done), so every later attempt, by any env, raises this at once.
+GL_UNAVAILABLE: str | None = None
+
 
 def import_mujoco():
     """Import mujoco with a working offscreen GL backend, or with GL disabled (see the module doc)."""
+    global GL_UNAVAILABLE
+    if "mujoco" in sys.modules and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        # imported before us (plain `import mujoco`, gymnasium_robotics) with its default, windowed GL
+        # backend, on a machine without a display: no renderer can be made, and trying may abort
+        GL_UNAVAILABLE = ("mujoco was imported before fewhug.envs with MUJOCO_GL unset and no display; "
+                          "set MUJOCO_GL=egl (or osmesa) before importing it to render with MuJoCo")
+        return sys.modules["mujoco"]
     if "MUJOCO_GL" not in os.environ:
         if ctypes.util.find_library("EGL") is None and ctypes.util.find_library("OSMesa") is not None:
             os.environ["MUJOCO_GL"] = "osmesa"
@@ -60,13 +72,20 @@ class RendererCache:
 
     def get(self, size: int):
         """This thread's renderer of ``size`` x ``size`` pixels (call with ``lock`` held)."""
+        global GL_UNAVAILABLE
         key = (threading.get_ident(), int(size))
         renderer = self._renderers.get(key)
         if renderer is None:
+            if GL_UNAVAILABLE is not None:
+                raise RuntimeError(GL_UNAVAILABLE)
             vis = self.model.vis.global_
             if size > vis.offwidth or size > vis.offheight:
                 vis.offwidth = vis.offheight = max(int(size), vis.offwidth, vis.offheight)
-            renderer = mujoco.Renderer(self.model, int(size), int(size), max_geom=self.max_geom)
+            try:
+                renderer = mujoco.Renderer(self.model, int(size), int(size), max_geom=self.max_geom)
+            except Exception as e:
+                GL_UNAVAILABLE = f"{type(e).__name__}: {e}"
+                raise
             self._renderers[key] = renderer
         return renderer
 

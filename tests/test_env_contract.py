@@ -52,3 +52,22 @@ def test_every_registered_env_pickles_and_deep_copies_mid_episode(name):
         np.testing.assert_allclose(np.asarray(theirs, float), np.asarray(ours, float), atol=tol)
         twin.close()
     env.close()
+
+
+@pytest.mark.parametrize("first", ["import mujoco", "import gymnasium_robotics"])
+def test_importing_mujoco_before_fewhug_never_aborts_rendering(first):
+    """MuJoCo imported first (MUJOCO_GL unset, no display) cannot render offscreen: every MuJoCo env
+    then draws with OpenCV, and making a second renderer never aborts the interpreter."""
+    import os
+    import subprocess
+    import sys
+
+    code = (f"{first}\nfrom fewhug import envs\n"
+            "for name in ('pusher_walls', 'pusher_walls', 'kitchen'):\n"
+            "    e = envs.make(name, render_mode='rgb_array'); e.reset(seed=0)\n"
+            "    assert e.render().shape == (128, 128, 3)\n"
+            "print('rendered')\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.run([sys.executable, "-W", "ignore", "-c", code], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0 and "rendered" in proc.stdout, proc.stderr[-2000:]
