@@ -60,11 +60,26 @@ def parse_train_args(argv: list[str], prog: str = "fewhug train") -> TrainConfig
     return validate(cfg)
 
 
+def check_out_dir(cfg: TrainConfig) -> None:
+    """``--out`` must be a folder this process can write (made if missing): a ConfigError line if not."""
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"out: {out} is a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".fewhug-write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise ConfigError(f"out: {out}: {e.strerror or e}") from None
+
+
 def cmd_train(argv: list[str]) -> int:
     from fewhug.train import train  # heavy imports only when training
 
     try:
         cfg = parse_train_args(argv)
+        check_out_dir(cfg)
         summary = train(cfg)
     except ConfigError as e:
         print(f"fewhug train: error: {e}", file=sys.stderr)
@@ -308,6 +323,7 @@ def cmd_run(argv):
         rest += ["--bus.actors", str(known.actors)]
     try:
         cfg = parse_train_args(rest, prog="fewhug run")
+        check_out_dir(cfg)
         _check_run_builds(cfg)  # before any process starts: the same one-line errors as fewhug train
         summary = Launcher(cfg).run()
     except ConfigError as e:

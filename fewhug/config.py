@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -578,8 +579,27 @@ def _deep_merge(base: dict, override: dict) -> dict:
 _TUPLE_FIELDS = dacite.Config(strict=True, cast=[tuple, Path])
 
 
+def _check_shapes(cls: type, data: Any, prefix: str = "") -> None:
+    """What dacite's casts would raise a bare TypeError for, named by field: a section that is not a
+    mapping, a list field given a scalar (``hidden_sizes: 256``)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a mapping of fields, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value, hint = data[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            _check_shapes(hint, value, f"{prefix}{f.name}.")
+        elif typing.get_origin(hint) is tuple or tuple in typing.get_args(hint) or any(
+                typing.get_origin(a) is tuple for a in typing.get_args(hint)):
+            if value is not None and not isinstance(value, (list, tuple)):
+                raise ConfigError(f"{prefix}{f.name}: expected a list, got {value!r}")
+
+
 def from_dict(data: dict[str, Any], cls: type = TrainConfig):
     """Build a config dataclass from a nested dict; unknown keys and wrong types name the field."""
+    _check_shapes(cls, data)
     try:
         return dacite.from_dict(cls, data, config=_TUPLE_FIELDS)
     except dacite.UnexpectedDataError as e:
@@ -591,9 +611,19 @@ def from_dict(data: dict[str, Any], cls: type = TrainConfig):
 
 
 def load_file(path: str | Path) -> dict[str, Any]:
-    """Read a YAML or JSON config file into a nested dict."""
-    text = Path(path).read_text()
-    data = json.loads(text) if str(path).endswith(".json") else yaml.safe_load(text)
+    """Read a YAML or JSON config file into a nested dict; what is wrong with it is one ConfigError line."""
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise ConfigError(f"--config {path}: {e.strerror or e}") from None
+    try:
+        data = json.loads(text) if str(path).endswith(".json") else yaml.safe_load(text)
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"--config {path}: JSON error at line {e.lineno}, column {e.colno}: {e.msg}") from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ConfigError(f"--config {path}: YAML error{where}: {getattr(e, 'problem', None) or e}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):

@@ -81,6 +81,29 @@ def test_cli_reports_errors_with_the_field_and_exit_code_2(capsys, tmp_path):
     assert "env_kwargs" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("command", ["train", "run"])
+@pytest.mark.parametrize("setup, flags, says", [
+    (lambda d: (d / "afile").write_text("x"), ["--out", "{d}/afile"], "out: {d}/afile is a file, not a folder"),
+    (lambda d: None, ["--out", "/proc/fewhug-cannot"], "out: /proc/fewhug-cannot: "),
+    (lambda d: None, ["--config", "{d}/missing.yaml"], "--config {d}/missing.yaml: No such file"),
+    (lambda d: (d / "bad.yaml").write_text("policy: [\n"), ["--config", "{d}/bad.yaml"], "YAML error at line 2"),
+    (lambda d: (d / "bad.json").write_text('{"seed": 1,}'), ["--config", "{d}/bad.json"], "JSON error at line 1"),
+    (lambda d: (d / "s.yaml").write_text("policy:\n  net:\n    hidden_sizes: 256\n"), ["--config", "{d}/s.yaml"],
+     "policy.net.hidden_sizes: expected a list, got 256"),
+    (lambda d: (d / "m.yaml").write_text("policy: 3\n"), ["--config", "{d}/m.yaml"],
+     "policy: expected a mapping of fields"),
+])
+def test_file_and_path_errors_are_one_line_before_anything_starts(command, setup, flags, says, tmp_path, capsys):
+    setup(tmp_path)
+    args = [f.format(d=tmp_path) for f in flags]
+    if "--out" not in args:
+        args += ["--out", str(tmp_path / "run")]
+    assert main([command, *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says.format(d=tmp_path) in err[0], err
+    assert not (tmp_path / "run" / "logs").exists()  # fewhug run started no process
+
+
 def test_every_subcommand_has_help():
     for cmd in (["--help"], ["train", "--help"], ["envs", "--help"]):
         proc = subprocess.run([sys.executable, "-m", "fewhug.cli", *cmd], capture_output=True, text=True)
