@@ -336,23 +336,26 @@ class Launcher:
             self._watch_loop(service.bus)
 
     def _watch_loop(self, bus) -> None:
-        metrics_file = self.out / "metrics.jsonl"
+        """Supervise the children until the learner is done; the progress line follows the learner's status
+        (env steps taken in, last success, labels and versions), so it moves between evaluations."""
+        from fewhug.bus.codec import LearnerStatus
+        from fewhug.reporting import RUN_BAR_FORMAT, progress_text
+
+        latest: dict = {}
+        bus.subscribe(bus.keys.learner_status,
+                      lambda key, msg: latest.update(status=msg) if isinstance(msg, LearnerStatus) else None)
         last_targets = 0.0
-        bar = tqdm(total=self.cfg.budget_steps, unit="step", disable=not self.cfg.progress, dynamic_ncols=True,
-                   desc=f"run {self.cfg.env}/{self.cfg.method} x{self.cfg.bus.actors}", mininterval=1.0)
-        seen = 0
+        bar = tqdm(total=self.cfg.budget_steps, unit="step", unit_scale=True, disable=not self.cfg.progress,
+                   dynamic_ncols=True, mininterval=1.0, desc=f"{self.cfg.env} x{self.cfg.bus.actors}",
+                   bar_format=RUN_BAR_FORMAT)
         learner = self.children["learner"]
         while not (learner.proc.poll() == 0):
             self.supervise()
-            if metrics_file.exists():
-                lines = metrics_file.read_text().splitlines()
-                if len(lines) > seen:
-                    row = json.loads(lines[-1])
-                    bar.update(row["env_steps"] - bar.n)
-                    bar.set_postfix_str(f"success {row['success_rate']:.2f} labels {row['labels_used']} "
-                                        f"policy v{row['policy_version']} selector v{row['selector_version']} "
-                                        f"lag {row.get('mean_policy_lag', 0)} {row['steps_per_s']:.0f} steps/s")
-                    seen = len(lines)
+            status = latest.get("status")
+            if status is not None and status.env_steps != bar.n:
+                bar.set_postfix_str(progress_text(status.success_rate, status.labels_used, status.policy_version,
+                                                  status.selector_version), refresh=False)
+                bar.update(status.env_steps - bar.n)
             if time.monotonic() - last_targets > 2.0:
                 self.write_scrape_targets(bus)
                 last_targets = time.monotonic()

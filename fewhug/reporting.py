@@ -24,6 +24,16 @@ def machine(device: torch.device) -> str:
     return f"{platform.node()} {platform.machine()} {torch.get_num_threads()} torch thread(s), device {device}"
 
 
+#: ``fewhug run``'s progress line: env steps taken in, rate, then ``progress_text`` (80 columns)
+RUN_BAR_FORMAT = "{desc} {n_fmt}/{total_fmt} {rate_fmt}{postfix}"
+
+
+def progress_text(success: float, labels: int, policy_version: int, selector_version: int) -> str:
+    """The short status both runners' progress lines end with (fits 80 columns with the counts)."""
+    policy = f"{policy_version // 1000}k" if policy_version >= 10_000 else str(policy_version)
+    return f"succ {success:.2f} labels {labels} pol v{policy} sel v{selector_version}"
+
+
 class RunReport:
     def __init__(self, cfg: TrainConfig, eval_envs: list, device: torch.device, resume: bool = False):
         """``resume``: keep the rows already in OUT/metrics.jsonl and append; wall clock continues."""
@@ -85,8 +95,7 @@ class RunReport:
         r = self.rows[-1] if self.rows else None
         if r is None:
             return ""
-        return (f"success {r['success_rate']:.2f} labels {r['labels_used']} policy v{r['policy_version']} "
-                f"selector v{r['selector_version']} {r['steps_per_s']:.0f} steps/s")
+        return progress_text(r["success_rate"], r["labels_used"], r["policy_version"], r["selector_version"])
 
     def checkpoint(self, state: dict) -> None:
         tmp = self.out / "checkpoint.pt.tmp"

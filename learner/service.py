@@ -112,7 +112,8 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         bus.publish(keys.learner_status, LearnerStatus(
             policy_version=learning.learner.version, env_steps=learning.env_steps, episodes=learning.episodes,
             backlog_steps=backlog, success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0,
-            stop=stop_flag), block=stop_flag)
+            stop=stop_flag, labels_used=latest_selector["labels_used"], selector_version=latest_selector["version"]),
+            block=stop_flag)
 
     def log_evaluation() -> bool:
         """Evaluate, write a metrics row and a checkpoint; True when it is time to stop."""

@@ -121,3 +121,15 @@ def test_config_round_trips_through_json(tmp_path):
     path.write_text(json.dumps(to_dict(cfg)))
     again = parse_train_args(["--config", str(path)])
     assert to_dict(again) == to_dict(cfg)
+
+
+def test_the_run_progress_line_fits_80_columns_with_labels_and_versions():
+    from tqdm import tqdm
+
+    from fewhug.reporting import RUN_BAR_FORMAT, progress_text
+
+    line = tqdm.format_meter(n=180_120, total=1_000_000, elapsed=1300.0, ncols=80, prefix="pusher_walls x8",
+                             unit="step", unit_scale=True, bar_format=RUN_BAR_FORMAT,
+                             postfix=progress_text(0.87, 1234, 2_701_234, 345))
+    assert len(line) <= 80, line
+    assert "180k/1.00M" in line and "labels 1234" in line and "pol v2701k" in line and "sel v345" in line

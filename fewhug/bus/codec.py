@@ -122,6 +122,9 @@ class LearnerStatus:
     """Collected env steps the learner has not yet trained on at its replay ratio."""
     success_rate: float
     stop: bool
+    labels_used: int = 0
+    """The newest selector's labels and version the learner knows of (for progress lines)."""
+    selector_version: int = 0
 
 
 @message("label_request")
