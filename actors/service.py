@@ -132,6 +132,8 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
                                  go_steps(cfg, global_episodes, info.horizon), use_policy=not warmup)
             for traj, sv in zip(trajs, sel_versions):
                 traj.policy_version, traj.selector_version = max(policy_version, 0), sv
+                if sv >= 0:
+                    metrics.SELECTOR_VERSION.set(sv)  # the version this actor's breadcrumbs came from
                 traj_pub.publish(trajectory_to_msg(traj, sender, seq))
                 seq += 1
                 steps += traj.env_steps

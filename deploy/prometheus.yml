@@ -10,6 +10,8 @@ global:
   scrape_interval: 2s
   evaluation_interval: 5s
 
+rule_files: [alerts.yml]  # relative to this file; unit tests: promtool test rules deploy/alerts_test.yml
+
 scrape_configs:
   - job_name: fewhug
     file_sd_configs:

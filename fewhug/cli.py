@@ -114,7 +114,8 @@ def _role_args(prog: str, argv: list[str], *flags: tuple[str, dict]):
 
 
 def _service(run, argv, prog, *flags):
-    """Run a service: ``run(known_flags, cfg, stop_event)``; Zenoh sessions always closed at the end."""
+    """Run a service: ``run(known_flags, cfg, stop_event)`` (its int result is the exit code); Zenoh sessions
+    always closed at the end."""
     from fewhug.service import stop_on_signals
 
     stop = stop_on_signals()  # first, before anything (zenoh's import) starts threads that would take the signal
@@ -126,10 +127,10 @@ def _service(run, argv, prog, *flags):
     from fewhug.bus.session import close_all
 
     try:
-        run(known, cfg, stop)
+        code = run(known, cfg, stop)
     finally:
         close_all()  # even after a crash, so the process exits instead of hanging on Zenoh threads
-    return 0
+    return code if isinstance(code, int) else 0
 
 
 def cmd_router(argv):
@@ -294,7 +295,7 @@ def cmd_record(argv):
     def run(known, cfg, stop):
         from fewhug.recorder import run_recorder
 
-        run_recorder(cfg, known.dir, stop)
+        return run_recorder(cfg, known.dir, stop)
 
     return _service(run, argv, "fewhug record", ("--dir", {"default": None, "help": "output folder (OUT/mcap)"}))
 

@@ -233,6 +233,9 @@ class BusConfig:
     """Learner: continue from OUT/checkpoint.pt (policy, optimiser, counters); replay rebuilt from OUT/mcap."""
     record_weights_every_s: float = 0.0
     """Record policy weights at most this often (0 = every one; they are ~0.4 MB each, 2 per second)."""
+    record_errors: Literal["warn", "stop"] = "warn"
+    """A recording write error (full disk, read-only folder): warn (counted, on the progress line and the
+    dashboard; the recorder retries every 2 s and the run goes on) or stop the run."""
     restart_limit: int = 5
     """``fewhug run`` restarts a role that dies at most this many times per ``restart_window_s``, then fails."""
     restart_window_s: float = 600.0

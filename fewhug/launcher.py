@@ -25,12 +25,14 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 from tqdm import tqdm
 
 from fewhug.bus import metrics
 from fewhug.config import TrainConfig, to_dict
+from fewhug.service import EXIT_FATAL
 
 log = logging.getLogger("fewhug.launcher")
 
@@ -144,13 +146,16 @@ class Launcher:
     def supervise(self, now: float | None = None) -> None:
         """Restart what died (after its backoff); raise RunFailed for a role past its limit.
 
-        A role that exits 0 decided to stop (an actor told to by the learner): it is not restarted."""
+        A role that exits 0 decided to stop (an actor told to by the learner): it is not restarted. One that
+        exits ``EXIT_FATAL`` (3) stops the run: restarting it would not help (``bus.record_errors stop``)."""
         bus = self.cfg.bus
         now = time.monotonic() if now is None else now
         for child in self.children.values():
             code = child.proc.poll() if child.proc else None
             if code is None or code == 0:
                 continue
+            if code == EXIT_FATAL:  # the role asked for the run to stop (a recording that cannot be written)
+                raise RunFailed(f"{child.name} stopped the run (exit {code}); see {self.logs / (child.name + '.log')}")
             if child.restart_at is None:  # just found dead
                 while child.restart_times and now - child.restart_times[0] > bus.restart_window_s:
                     child.restart_times.popleft()
@@ -314,18 +319,36 @@ class Launcher:
         print(f"label gateway: share {info['invite_url']}\n  admin page: {info['admin_url']}\n"
               f"  answers are stored in {info['db']}", file=sys.stderr, flush=True)
 
-    def write_scrape_targets(self, bus) -> None:
-        """Prometheus file_sd targets from the liveliness tokens (every process advertises its port)."""
-        groups: dict[str, list[str]] = {}
-        for role, ident, port in bus.alive(timeout=0.5):
-            if port:
-                groups.setdefault(role, []).append(f"127.0.0.1:{port}")
-        targets = [{"targets": sorted(t), "labels": {"role": role, "run": self.cfg.bus.run_id or "default"}}
-                   for role, t in sorted(groups.items())]
+    def write_scrape_targets(self, bus) -> list[tuple[str, str, int | None]]:
+        """Prometheus file_sd targets from the liveliness tokens (every process advertises its port), one group
+        per process, labelled with its role, its id (actor-0, synthetic-0, ...) and the run. Returns the
+        processes alive (role, id, metrics port)."""
+        run = self.cfg.bus.run_id or "default"
+        alive = sorted(bus.alive(timeout=0.5), key=lambda t: (t[0], t[1]))
+        targets = [{"targets": [f"127.0.0.1:{port}"], "labels": {"role": role, "id": ident, "run": run}}
+                   for role, ident, port in alive if port]
         try:
             write_json_atomic(self.out / "prometheus_targets.json", targets)
         except OSError as e:  # a full disk must not end the run; the next write tries again
             log.warning("could not write the Prometheus targets: %s", e)
+        return alive
+
+    def recording_problems(self, alive) -> str:
+        """What the recorder's own metrics say went wrong ("" if nothing): write errors, lost messages."""
+        from prometheus_client.parser import text_string_to_metric_families
+
+        port = next((p for role, _, p in alive if role == "recorder" and p), None)
+        if port is None:
+            return ""
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=0.5) as r:
+                text = r.read().decode()
+        except OSError:
+            return ""
+        values = {s.name: s.value for fam in text_string_to_metric_families(text) for s in fam.samples}
+        errors = int(values.get("fewhug_recorder_write_errors_total", 0))
+        lost = int(values.get("fewhug_recorder_lost_total", 0))
+        return ", ".join(x for x in (f"{errors} write errors" if errors else "", f"{lost} lost" if lost else "") if x)
 
     def _watch(self) -> None:
         """Live progress from the learner's metrics and supervision until the learner finishes."""
@@ -345,6 +368,7 @@ class Launcher:
         bus.subscribe(bus.keys.learner_status,
                       lambda key, msg: latest.update(status=msg) if isinstance(msg, LearnerStatus) else None)
         last_targets = 0.0
+        recording = ""  # what is wrong with the recording, shown on the progress line
         bar = tqdm(total=self.cfg.budget_steps, unit="step", unit_scale=True, disable=not self.cfg.progress,
                    dynamic_ncols=True, mininterval=1.0, desc=f"{self.cfg.env} x{self.cfg.bus.actors}",
                    bar_format=RUN_BAR_FORMAT)
@@ -353,11 +377,17 @@ class Launcher:
             self.supervise()
             status = latest.get("status")
             if status is not None and status.env_steps != bar.n:
-                bar.set_postfix_str(progress_text(status.success_rate, status.labels_used, status.policy_version,
-                                                  status.selector_version), refresh=False)
+                text = progress_text(status.success_rate, status.labels_used, status.policy_version,
+                                     status.selector_version)
+                bar.set_postfix_str(f"{text} REC: {recording}" if recording else text, refresh=False)
                 bar.update(status.env_steps - bar.n)
             if time.monotonic() - last_targets > 2.0:
-                self.write_scrape_targets(bus)
+                alive = self.write_scrape_targets(bus)
+                problems = self.recording_problems(alive) if self.cfg.bus.record else ""
+                if problems and not recording:  # once when it starts, not at every count
+                    print(f"fewhug run: the recording has {problems}; see {self.logs / 'recorder.log'}",
+                          file=sys.stderr, flush=True)
+                recording = problems
                 last_targets = time.monotonic()
             time.sleep(0.2)
         bar.close()

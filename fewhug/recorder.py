@@ -16,22 +16,22 @@ from __future__ import annotations
 import collections
 import hashlib
 import logging
+import shutil
 import threading
 import time
 from pathlib import Path
 
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
-from prometheus_client import Counter
 
+from fewhug.bus.metrics import RECORDED, RECORDED_BYTES, RECORDER_DISK_FREE, RECORDER_WRITE_ERRORS
+from fewhug.bus.metrics import RECORDER_LOST as LOST
+from fewhug.bus.metrics import RECORDER_SKIPPED_WEIGHTS as SKIPPED_WEIGHTS
+from fewhug.bus.metrics import RECORDER_UNRECOVERED as UNRECOVERED
 from fewhug.bus.session import Bus
+from fewhug.service import EXIT_FATAL
 
 log = logging.getLogger("fewhug.recorder")
-RECORDED = Counter("fewhug_recorder_messages_total", "Messages written to MCAP")
-LOST = Counter("fewhug_recorder_lost_total", "Messages dropped because the ring was full")
-UNRECOVERED = Counter("fewhug_recorder_unrecovered_total",
-                      "Trajectories or answers published while the recorder was away that no publisher still had")
-SKIPPED_WEIGHTS = Counter("fewhug_recorder_weights_skipped_total", "Policy weight messages not recorded (decimated)")
 
 
 def recover(path: Path) -> Path | None:
@@ -68,15 +68,26 @@ def is_complete(path: Path) -> bool:
 
 
 class Recorder:
+    """``on_error``: what a write error does: ``warn`` (counted in ``fewhug_recorder_write_errors_total``,
+    logged, retried every ``retry_s``; messages wait in the ring meanwhile, and those it cannot hold are
+    counted as lost) or ``stop`` (``failed`` says why; the caller ends the run)."""
+
     def __init__(self, bus: Bus, directory: Path, ring_size: int = 100_000, rotate_bytes: int = 256 * 2**20,
-                 weights_every_s: float = 0.0):
+                 weights_every_s: float = 0.0, on_error: str = "warn", retry_s: float = 2.0):
         self.bus, self.dir = bus, Path(directory)
         self.weights_every_s = weights_every_s
+        self.on_error, self.retry_s = on_error, retry_s
+        self.error: str | None = None  # the last write error
+        self.failed: str | None = None  # set when on_error is stop
+        self._last_logged = -float("inf")
         self._last_weights = -float("inf")
-        self.dir.mkdir(parents=True, exist_ok=True)
-        for old in sorted(self.dir.glob("*.mcap")):
-            if not old.name.endswith(".recovered.mcap") and not is_complete(old):
-                recover(old)
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            for old in sorted(self.dir.glob("*.mcap")):
+                if not old.name.endswith(".recovered.mcap") and not is_complete(old):
+                    recover(old)
+        except OSError as e:  # the write loop counts it and keeps trying (or stops, as configured)
+            self._write_failed(e)
         self.ring: collections.deque = collections.deque(maxlen=ring_size)
         self.rotate_bytes = rotate_bytes
         self.stop = threading.Event()
@@ -139,30 +150,74 @@ class Recorder:
     def _open(self):
         path = self.dir / f"fewhug-{time.strftime('%Y%m%d-%H%M%S')}-{time.time_ns() % 10**6:06d}.mcap"
         f = open(path, "wb")
-        writer = Writer(f, use_chunking=False, compression=CompressionType.NONE)
-        writer.start(profile="fewhug", library="fewhug-recorder")
+        try:
+            writer = Writer(f, use_chunking=False, compression=CompressionType.NONE)
+            writer.start(profile="fewhug", library="fewhug-recorder")
+        except OSError:
+            _abandon(f)
+            raise
         return f, writer, {}
 
+    def _write_failed(self, e: OSError) -> None:
+        RECORDER_WRITE_ERRORS.inc()
+        self.error = f"{e.strerror or e} in {self.dir}"
+        if time.monotonic() - self._last_logged > 30.0:  # once per 30 s, not per message
+            log.error("recording: write failed (%s); %s", self.error,
+                      "stopping the run (bus.record_errors stop)" if self.on_error == "stop" else
+                      f"retrying every {self.retry_s:.0f} s, messages wait in the ring")
+            self._last_logged = time.monotonic()
+        if self.on_error == "stop":
+            self.failed = self.error
+
     def _write_loop(self) -> None:
-        f, writer, channels = self._open()
-        last_flush = time.monotonic()
-        while not self.stop.is_set() or self.ring:
-            while self.ring:
-                key, data, t = self.ring.popleft()
-                if key not in channels:
-                    channels[key] = writer.register_channel(key, "msgpack", 0)
-                writer.add_message(channels[key], t, data, t)
-                RECORDED.inc()
-            if time.monotonic() - last_flush >= 0.5:
-                f.flush()
-                last_flush = time.monotonic()
-                if f.tell() > self.rotate_bytes:
-                    writer.finish()
-                    f.close()
+        f = writer = None
+        channels: dict = {}
+        last_flush = last_free = 0.0
+        while (not self.stop.is_set() or self.ring) and self.failed is None:
+            try:
+                if writer is None:
                     f, writer, channels = self._open()
+                while self.ring:
+                    key, data, t = self.ring[0]  # taken off only once written: a failed write keeps it
+                    if key not in channels:
+                        channels[key] = writer.register_channel(key, "msgpack", 0)
+                    writer.add_message(channels[key], t, data, t)
+                    self.ring.popleft()
+                    RECORDED.inc()
+                    RECORDED_BYTES.inc(len(data))
+                if time.monotonic() - last_flush >= 0.5:
+                    f.flush()
+                    last_flush = time.monotonic()
+                    if f.tell() > self.rotate_bytes:
+                        writer.finish()
+                        f.close()
+                        f, writer, channels = self._open()
+                self.error = None
+            except OSError as e:
+                self._write_failed(e)
+                _abandon(f)  # what it holds is recovered into a valid file on the next start
+                f = writer = None
+                if self.stop.is_set():  # closing and still cannot write: what is left is lost, and counted
+                    LOST.inc(len(self.ring))
+                    self.ring.clear()
+                    break
+                if self.failed is None:
+                    self.stop.wait(self.retry_s)
+                continue
+            if time.monotonic() - last_free >= 5.0:
+                try:
+                    RECORDER_DISK_FREE.set(shutil.disk_usage(self.dir).free)
+                except OSError:
+                    pass
+                last_free = time.monotonic()
             time.sleep(0.01)
-        writer.finish()
-        f.close()
+        try:
+            if writer is not None:
+                writer.finish()
+                f.close()
+        except OSError as e:
+            self._write_failed(e)
+            _abandon(f)
 
     def close(self) -> None:
         """Stop taking messages first, then drain the ring and finish the file (footer and index)."""
@@ -171,15 +226,31 @@ class Recorder:
         self.thread.join()
 
 
-def run_recorder(cfg, directory: Path | None = None, stop_event: threading.Event | None = None) -> None:
-    """The recorder role: record the run's bus to ``directory`` (default OUT/mcap) until stopped."""
+def _abandon(f) -> None:
+    """Close a file whose writes failed, ignoring that closing fails too (its buffer cannot be written)."""
+    if f is None:
+        return
+    try:
+        f.close()
+    except OSError:
+        pass
+
+
+def run_recorder(cfg, directory: Path | None = None, stop_event: threading.Event | None = None) -> int:
+    """The recorder role: record the run's bus to ``directory`` (default OUT/mcap) until stopped. Returns 0,
+    or ``EXIT_FATAL`` after a write error with ``bus.record_errors stop``."""
     from fewhug.service import Service
 
     with Service(cfg, "recorder", "recorder", stop_event=stop_event) as service:
         rec = Recorder(service.bus, Path(directory or Path(cfg.out) / "mcap"),
-                       weights_every_s=cfg.bus.record_weights_every_s)
+                       weights_every_s=cfg.bus.record_weights_every_s, on_error=cfg.bus.record_errors)
         rec.start()
         service.announce()
-        while service.running():
-            service.stop_event.wait(1.0)
+        while service.running() and rec.failed is None:
+            service.stop_event.wait(0.5)
         rec.close()
+        if rec.failed is not None:
+            print(f"[recorder] stopping the run: the recording failed ({rec.failed}); bus.record_errors is stop",
+                  flush=True)
+            return EXIT_FATAL
+        return 0

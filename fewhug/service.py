@@ -20,6 +20,9 @@ import time
 from fewhug.bus import metrics
 from fewhug.config import TrainConfig
 
+#: exit code of a role that asks for the whole run to stop (the supervisor does not restart it)
+EXIT_FATAL = 3
+
 ROLES = ("learner", "selector", "actor", "labeller", "gateway", "recorder")
 
 
@@ -32,7 +35,7 @@ class Service:
 
         self.cfg, self.role, self.ident = cfg, role, ident
         self.stop_event = stop_event or threading.Event()
-        self.metrics_port = None if mode == "router" else metrics.serve_metrics()
+        self.metrics_port = None if mode == "router" else metrics.serve_metrics(role)
         self.bus = bus_from_config(cfg.bus, mode=mode, listen=listen, spec=spec, connect_timeout_s=connect_timeout_s)
         self.keys = self.bus.keys
         self._last_census = 0.0

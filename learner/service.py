@@ -97,6 +97,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     bus.subscribe(keys.all_selector_snapshots, on_snapshot)
     bus.queryable(keys.policy_latest, latest_weights)
     service.announce()
+    metrics.REPLAY_RATIO.set(cfg.policy.replay_ratio)
 
     def publish_weights() -> None:
         msg = weights_msg()
@@ -109,6 +110,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         """Small and frequent: actors pause on the backlog, so it must be fresh. The backlog is every
         env step received and not trained on yet, in the inbox or as unspent credit."""
         backlog = learning.backlog_steps + sum(m.env_steps for m in list(inbox))
+        metrics.LEARNER_BACKLOG.set(backlog)
         bus.publish(keys.learner_status, LearnerStatus(
             policy_version=learning.learner.version, env_steps=learning.env_steps, episodes=learning.episodes,
             backlog_steps=backlog, success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0,
@@ -121,6 +123,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         metrics.SUCCESS_RATE.set(report.rows[-1]["success_rate"])
         metrics.STEPS_PER_SECOND.set(report.rows[-1]["steps_per_s"])
         metrics.TRAIN_SAMPLES_PER_SECOND.set(report.rows[-1]["grad_samples_per_s"])
+        metrics.MEAN_POLICY_LAG.set(report.rows[-1]["mean_policy_lag"] or 0.0)
         print(f"[learner] env steps {learning.env_steps} {report.progress_text()}", flush=True)
         return done
 

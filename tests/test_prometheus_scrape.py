@@ -52,6 +52,7 @@ def test_prometheus_scrapes_the_gateway_found_by_liveliness(tmp_path):
 
         shipped = yaml.safe_load((Path(__file__).parents[1] / "deploy" / "prometheus.yml").read_text())
         shipped["global"]["scrape_interval"] = "1s"
+        shipped["rule_files"] = [str(Path(__file__).parents[1] / "deploy" / "alerts.yml")]  # beside the shipped file
         (job,) = shipped["scrape_configs"]
         job["file_sd_configs"][0].update(files=[str(tmp_path / "prometheus_targets.json")], refresh_interval="1s")
         (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(shipped))
@@ -80,10 +81,31 @@ def test_prometheus_scrapes_the_gateway_found_by_liveliness(tmp_path):
         router.close()
 
 
-def test_the_shipped_prometheus_config_is_valid():
+def _promtool() -> str:
     promtool = shutil.which("promtool")
     if promtool is None:
         pytest.skip("promtool comes with Debian's prometheus")
-    shipped = Path(__file__).parents[1] / "deploy" / "prometheus.yml"
-    proc = subprocess.run([promtool, "check", "config", str(shipped)], capture_output=True, text=True, timeout=60)
+    return promtool
+
+
+def test_the_shipped_prometheus_config_and_alert_rules_are_valid():
+    deploy = Path(__file__).parents[1] / "deploy"
+    proc = subprocess.run([_promtool(), "check", "config", str(deploy / "prometheus.yml")], capture_output=True,
+                          text=True, timeout=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "10 rules found" in proc.stdout + proc.stderr  # the alert rules are loaded by the shipped config
+
+
+def test_every_alert_fires_on_its_unit_test_series():
+    """promtool's unit tests (deploy/alerts_test.yml): each alert fires where it should, with its labels
+    and rendered summary, and not on the healthy neighbour series."""
+    deploy = Path(__file__).parents[1] / "deploy"
+    proc = subprocess.run([_promtool(), "test", "rules", "alerts_test.yml"], cwd=deploy, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    import yaml
+
+    rules = {r["alert"] for g in yaml.safe_load((deploy / "alerts.yml").read_text())["groups"] for r in g["rules"]}
+    tested = {t["alertname"] for case in yaml.safe_load((deploy / "alerts_test.yml").read_text())["tests"]
+              for t in case["alert_rule_test"] if t.get("exp_alerts")}
+    assert rules == tested, f"alerts without a firing test: {sorted(rules - tested)}"

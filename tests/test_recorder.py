@@ -5,7 +5,9 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 
+import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
@@ -132,3 +134,101 @@ def test_a_restarted_recorder_catches_up_from_the_publishers_caches(tmp_path):
     finally:
         actor.close()
         router.close()
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MiB tmpfs (root only: `mount -t tmpfs`); unmounted afterwards."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)], capture_output=True)
+    if proc.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({proc.stderr.decode().strip()})")
+    yield mount
+    subprocess.run(["umount", "-l", str(mount)], capture_output=True)
+
+
+def _recorder_on_a_router(directory, **kw):
+    from helpers import free_endpoint
+
+    from fewhug.bus.keys import KeySpace
+    from fewhug.bus.session import Bus, zenoh_config
+    from fewhug.recorder import Recorder
+
+    endpoint = free_endpoint()
+    keys = KeySpace("disk")
+    router = Bus(keys, zenoh_config("router", connect=None, listen=endpoint))
+    client = Bus(keys, zenoh_config("client", connect=endpoint))
+    rec = Recorder(Bus(keys, zenoh_config("client", connect=endpoint)), directory, retry_s=0.2, **kw)
+    rec.start()
+    return router, client, rec
+
+
+def _count(metric) -> float:
+    return metric._value.get()
+
+
+@pytest.mark.parametrize("fault", ["full", "read-only"])
+def test_a_full_or_read_only_disk_is_counted_retried_and_nothing_waiting_is_lost(small_disk, fault):
+    import numpy as np
+    from helpers import wait_until
+
+    from fewhug.bus.codec import TrajectoryMsg
+    from fewhug.bus.metrics import RECORDED, RECORDER_WRITE_ERRORS
+
+    errors_before = _count(RECORDER_WRITE_ERRORS)
+    if fault == "read-only":  # before the recorder opens a file (a file open for writing blocks the remount)
+        (small_disk / "mcap").mkdir()
+        subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+    router, client, rec = _recorder_on_a_router(small_disk / "mcap")
+    pub = client.reliable_publisher(client.keys.trajectory("a0"))
+    xs = np.random.default_rng(0).random((2000, 2)).astype(np.float32)  # ~32 KB a message: 1 MiB fills fast
+    try:
+        sent = 0
+
+        def send(n: int) -> None:
+            nonlocal sent
+            for _ in range(n):
+                pub.publish(TrajectoryMsg("a0@1", sent, xs, xs, np.zeros(1999, np.int64), xs[0], None, 1999, False,
+                                          0, 0))
+                sent += 1
+                time.sleep(0.01)
+
+        while _count(RECORDER_WRITE_ERRORS) == errors_before and sent < 200:
+            send(1)
+        assert _count(RECORDER_WRITE_ERRORS) > errors_before, "the fault never showed"
+        send(10)  # while it lasts: these wait in the ring
+        assert wait_until(lambda: len(rec.ring) >= 10, 60), len(rec.ring)
+        assert rec.thread.is_alive() and rec.failed is None  # warn: the recorder goes on
+        assert ("No space" if fault == "full" else "Read-only") in (rec.error or "")
+        recorded_before = _count(RECORDED)
+        # room again: what waited in the ring is written
+        subprocess.run(["mount", "-o", "remount,rw,size=64m", str(small_disk)], check=True)
+        assert wait_until(lambda: not rec.ring and rec.error is None, 60), rec.error
+        assert _count(RECORDED) > recorded_before
+    finally:
+        rec.close()
+        client.close()
+        router.close()
+    seqs = set()
+    for path in sorted((small_disk / "mcap").glob("*.mcap")):
+        if not is_complete(path):
+            path = recover(path)  # a file abandoned at the fault: its complete records
+        with open(path, "rb") as f:
+            seqs |= {decode(m.data).seq for _, ch, m in make_reader(f).iter_messages() if "/traj/" in ch.topic}
+    assert seqs == set(range(sent)), f"missing {sorted(set(range(sent)) - seqs)[:10]}"
+
+
+def test_with_record_errors_stop_the_recorder_ends_the_run_in_one_line(small_disk, tmp_path):
+    from helpers import free_endpoint
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "mcap").symlink_to(small_disk)  # the recording on the small disk, everything else where it was
+    proc = subprocess.run(
+        [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "1", "--out", str(out),
+         "--bus.connect", free_endpoint(), "--no-progress", "--budget-steps", "100000", "--bus.record-errors", "stop",
+         "--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64"],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert "recorder stopped the run" in proc.stderr.strip().splitlines()[-1]

@@ -1,51 +1,126 @@
-"""Prometheus metrics every FewHug process exposes (names shared with deploy/ dashboards).
+"""Prometheus metrics of FewHug's processes (names shared with deploy/ dashboards and alerts).
 
-Naming: ``fewhug_<subsystem>_<name>_<unit>``; counters end in ``_total``. Each
-process serves them on 127.0.0.1 (``serve_metrics``) and advertises the port in
-its liveliness token.
+Naming: ``fewhug_<subsystem>_<name>_<unit>``; counters end in ``_total``. Every metric is made
+unregistered: each process serves only its role's (``serve_metrics(role)``: the bus counters and
+the heartbeat, plus ``BY_ROLE[role]``), so a learner's success rate is not also exported as 0 by
+every actor. Processes are told apart by the labels Prometheus adds from the discovery file
+(``role``, ``id``, ``run``; see ``Launcher.write_scrape_targets``). Labelled metrics whose label
+values are known up front start at 0 (``_known_labels``) so a panel shows 0, not "No data".
 """
 
 from __future__ import annotations
 
-from prometheus_client import Counter, Gauge, Histogram, start_http_server
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, start_http_server
 
-BUS_MESSAGES_IN = Counter("fewhug_bus_messages_in_total", "Bus messages received", ["type"])
-BUS_MESSAGES_OUT = Counter("fewhug_bus_messages_out_total", "Bus messages sent", ["type"])
-BUS_BYTES_IN = Counter("fewhug_bus_in_bytes_total", "Bus payload bytes received")
-BUS_BYTES_OUT = Counter("fewhug_bus_out_bytes_total", "Bus payload bytes sent")
-BUS_MALFORMED = Counter("fewhug_bus_malformed_dropped_total", "Malformed bus messages dropped", ["reason"])
-BUS_DUPLICATES = Counter("fewhug_bus_duplicates_dropped_total", "Duplicate sequence-numbered messages dropped",
+
+def _counter(name: str, doc: str, labels=(), **kw) -> Counter:
+    return Counter(name, doc, labels, registry=None, **kw)
+
+
+def _gauge(name: str, doc: str, labels=(), **kw) -> Gauge:
+    return Gauge(name, doc, labels, registry=None, **kw)
+
+
+def _histogram(name: str, doc: str, labels=(), **kw) -> Histogram:
+    return Histogram(name, doc, labels, registry=None, **kw)
+
+
+BUS_MESSAGES_IN = _counter("fewhug_bus_messages_in_total", "Bus messages received", ["type"])
+BUS_MESSAGES_OUT = _counter("fewhug_bus_messages_out_total", "Bus messages sent", ["type"])
+BUS_BYTES_IN = _counter("fewhug_bus_in_bytes_total", "Bus payload bytes received")
+BUS_BYTES_OUT = _counter("fewhug_bus_out_bytes_total", "Bus payload bytes sent")
+BUS_MALFORMED = _counter("fewhug_bus_malformed_dropped_total", "Malformed bus messages dropped", ["reason"])
+BUS_DUPLICATES = _counter("fewhug_bus_duplicates_dropped_total", "Duplicate sequence-numbered messages dropped",
                          ["type"])
 
-ENV_STEPS = Counter("fewhug_env_steps_total", "Training env steps collected (or received, for the learner)")
-EPISODES = Counter("fewhug_episodes_total", "Episodes collected (or received)")
-STEPS_PER_SECOND = Gauge("fewhug_env_steps_per_second", "Env steps per second over the last window")
-TRAIN_SAMPLES_PER_SECOND = Gauge("fewhug_train_samples_per_second", "Relabelled gradient samples per second")
-SUCCESS_RATE = Gauge("fewhug_success_rate", "Last evaluation's success rate (fraction)")
-POLICY_VERSION = Gauge("fewhug_policy_version", "Policy version held by this process")
-POLICY_LAG = Gauge("fewhug_policy_lag_versions", "Learner's policy version minus the version this actor used")
-SELECTOR_VERSION = Gauge("fewhug_selector_version", "Selector version in use")
-LABELS_RECEIVED = Counter("fewhug_labels_received_total", "Label answers received", ["labeller"])
-LABELS_USED = Gauge("fewhug_labels_used", "Answered comparisons in the selector's buffer (don't know included)")
-BREADCRUMB_LATENCY = Histogram("fewhug_breadcrumb_latency_seconds", "Breadcrumb request round trip",
+ENV_STEPS = _counter("fewhug_env_steps_total", "Training env steps collected (or received, for the learner)")
+EPISODES = _counter("fewhug_episodes_total", "Episodes collected (or received)")
+STEPS_PER_SECOND = _gauge("fewhug_env_steps_per_second", "Env steps per second over the last window")
+TRAIN_SAMPLES_PER_SECOND = _gauge("fewhug_train_samples_per_second", "Relabelled gradient samples per second")
+SUCCESS_RATE = _gauge("fewhug_success_rate", "Last evaluation's success rate (fraction)")
+POLICY_VERSION = _gauge("fewhug_policy_version", "Policy version held by this process")
+POLICY_LAG = _gauge("fewhug_policy_lag_versions", "Learner's policy version minus the version this actor used")
+SELECTOR_VERSION = _gauge("fewhug_selector_version", "Selector version in use")
+LABELS_RECEIVED = _counter("fewhug_labels_received_total", "Label answers received", ["labeller"])
+LABELS_USED = _gauge("fewhug_labels_used", "Answered comparisons in the selector's buffer (don't know included)")
+BREADCRUMB_LATENCY = _histogram("fewhug_breadcrumb_latency_seconds", "Breadcrumb request round trip",
                                buckets=(1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5,
                                         1.0))
-BREADCRUMB_FALLBACKS = Counter("fewhug_breadcrumb_fallbacks_total", "Breadcrumb requests that fell back", ["why"])
-GATEWAY_REQUESTS = Counter("fewhug_gateway_requests_total", "Gateway HTTP requests", ["route", "status"])
-GATEWAY_LATENCY = Histogram("fewhug_gateway_request_seconds", "Gateway HTTP request handling time", ["route"],
+BREADCRUMB_FALLBACKS = _counter("fewhug_breadcrumb_fallbacks_total", "Breadcrumb requests that fell back", ["why"])
+GATEWAY_REQUESTS = _counter("fewhug_gateway_requests_total", "Gateway HTTP requests", ["route", "status"])
+GATEWAY_LATENCY = _histogram("fewhug_gateway_request_seconds", "Gateway HTTP request handling time", ["route"],
                             buckets=(1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5, 1.0, 2.5))
-GATEWAY_ANSWERS = Counter("fewhug_gateway_answers_total", "Answers committed by the gateway", ["answer"])
-GATEWAY_LATE = Counter("fewhug_gateway_late_answers_total", "Answers committed after the countdown (in the grace)")
-GATEWAY_REJECTED = Counter("fewhug_gateway_rejected_answers_total", "Answers refused, by HTTP status", ["status"])
-GATEWAY_QUEUE = Gauge("fewhug_gateway_queue_depth", "Questions waiting for an annotator")
-GATEWAY_OUTBOX = Gauge("fewhug_gateway_outbox_pending", "Committed answers not yet published to the bus")
-GATEWAY_ANNOTATORS = Gauge("fewhug_gateway_active_annotators", "Annotators who answered in the last 2 minutes")
-ALIVE = Gauge("fewhug_alive_processes", "Processes alive on the bus, by role", ["role"])
-RESTARTS = Counter("fewhug_supervisor_restarts_total", "Roles restarted by the fewhug run supervisor", ["child"])
-HEARTBEAT = Gauge("fewhug_heartbeat_timestamp_seconds", "Unix time of this process's last loop iteration")
+GATEWAY_ANSWERS = _counter("fewhug_gateway_answers_total", "Answers committed by the gateway", ["answer"])
+GATEWAY_LATE = _counter("fewhug_gateway_late_answers_total", "Answers committed after the countdown (in the grace)")
+GATEWAY_REJECTED = _counter("fewhug_gateway_rejected_answers_total", "Answers refused, by HTTP status", ["status"])
+GATEWAY_QUEUE = _gauge("fewhug_gateway_queue_depth", "Questions waiting for an annotator")
+GATEWAY_OUTBOX = _gauge("fewhug_gateway_outbox_pending", "Committed answers not yet published to the bus")
+GATEWAY_ANNOTATORS = _gauge("fewhug_gateway_active_annotators", "Annotators who answered in the last 2 minutes")
+# "of_role", not "role": Prometheus's target label "role" (the exporting process's) would clash
+ALIVE = _gauge("fewhug_alive_processes", "Processes alive on the bus, by role",
+              ["of_role"])
+RESTARTS = _counter("fewhug_supervisor_restarts_total", "Roles restarted by the fewhug run supervisor", ["child"])
+HEARTBEAT = _gauge("fewhug_heartbeat_timestamp_seconds", "Unix time of this process's last loop iteration")
 
 
-def serve_metrics(port: int = 0, addr: str = "127.0.0.1") -> int:
-    """Start the /metrics HTTP server; port 0 picks a free port. Returns the port."""
-    server, _thread = start_http_server(port, addr=addr)
+LEARNER_BACKLOG = _gauge("fewhug_learner_backlog_steps",
+                        "Env steps the learner received and has not trained on yet")
+MEAN_POLICY_LAG = _gauge("fewhug_learner_mean_policy_lag_versions",
+                        "Mean policy version lag of the last 200 trajectories taken in")
+REPLAY_RATIO = _gauge("fewhug_learner_replay_ratio",
+                     "Relabelled gradient samples per env step (policy.replay_ratio)")
+RECORDED = _counter("fewhug_recorder_messages_total", "Messages written to MCAP")
+RECORDED_BYTES = _counter("fewhug_recorder_bytes_total", "Payload bytes written to MCAP")
+RECORDER_LOST = _counter("fewhug_recorder_lost_total",
+                        "Messages dropped because the ring was full")
+RECORDER_UNRECOVERED = _counter("fewhug_recorder_unrecovered_total",
+                               "Trajectories or answers published while the recorder was away that no "
+                                             "publisher still had")
+RECORDER_SKIPPED_WEIGHTS = _counter("fewhug_recorder_weights_skipped_total",
+                                   "Policy weight messages not recorded (decimated)")
+
+RECORDER_WRITE_ERRORS = _counter("fewhug_recorder_write_errors_total",
+                                 "Failed writes to the recording (full disk, read-only folder)")
+RECORDER_DISK_FREE = _gauge("fewhug_recorder_disk_free_bytes", "Free bytes where the recording is written")
+
+COMMON = (BUS_MESSAGES_IN, BUS_MESSAGES_OUT, BUS_BYTES_IN, BUS_BYTES_OUT, BUS_MALFORMED, BUS_DUPLICATES, HEARTBEAT)
+BY_ROLE = {
+    "learner": (ENV_STEPS, EPISODES, STEPS_PER_SECOND, TRAIN_SAMPLES_PER_SECOND, SUCCESS_RATE, POLICY_VERSION,
+                LEARNER_BACKLOG, MEAN_POLICY_LAG, REPLAY_RATIO),
+    "actor": (ENV_STEPS, EPISODES, POLICY_VERSION, POLICY_LAG, SELECTOR_VERSION, BREADCRUMB_LATENCY,
+              BREADCRUMB_FALLBACKS),
+    "selector": (SELECTOR_VERSION, LABELS_RECEIVED, LABELS_USED, ALIVE),
+    "labeller": (),
+    "gateway": (GATEWAY_REQUESTS, GATEWAY_LATENCY, GATEWAY_ANSWERS, GATEWAY_LATE, GATEWAY_REJECTED, GATEWAY_QUEUE,
+                GATEWAY_OUTBOX, GATEWAY_ANNOTATORS),
+    "recorder": (RECORDED, RECORDED_BYTES, RECORDER_LOST, RECORDER_UNRECOVERED, RECORDER_SKIPPED_WEIGHTS,
+                 RECORDER_WRITE_ERRORS, RECORDER_DISK_FREE),
+    "launcher": (RESTARTS,),
+}
+
+
+def _known_labels() -> None:
+    for why in ("last_good", "true_goal"):
+        BREADCRUMB_FALLBACKS.labels(why)
+    for kind in ("trajectory", "label_answer"):
+        BUS_DUPLICATES.labels(kind)
+    for answer in ("left", "right", "dont_know"):
+        GATEWAY_ANSWERS.labels(answer)
+
+
+_known_labels()
+
+
+def registry_for(role: str) -> CollectorRegistry:
+    """The metrics a process of ``role`` serves (unknown roles: the common ones)."""
+    registry = CollectorRegistry(auto_describe=True)
+    for metric in dict.fromkeys(COMMON + BY_ROLE.get(role, ())):
+        registry.register(metric)
+    ProcessCollector(registry=registry)  # the process's CPU, memory and open files
+    return registry
+
+
+def serve_metrics(role: str, port: int = 0, addr: str = "127.0.0.1") -> int:
+    """Start the /metrics HTTP server of a ``role`` process; port 0 picks a free port. Returns the port."""
+    server, _thread = start_http_server(port, addr=addr, registry=registry_for(role))
     return server.server_port
