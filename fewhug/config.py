@@ -231,8 +231,9 @@ class BusConfig:
     """Record all bus traffic to OUT/mcap."""
     resume: bool = False
     """Learner: continue from OUT/checkpoint.pt (policy, optimiser, counters); replay rebuilt from OUT/mcap."""
-    record_weights_every_s: float = 0.0
-    """Record policy weights at most this often (0 = every one; they are ~0.4 MB each, 2 per second)."""
+    record_weights_every_s: float = 10.0
+    """Record policy weights at most this often (0: every one; at the 256-256 default net ~0.3 MB each, every
+    10 s is ~100 MB an hour instead of ~2 GB); the learner's statuses record every version number."""
     record_errors: Literal["warn", "stop"] = "warn"
     """A recording write error (full disk, read-only folder): warn (counted, on the progress line and the
     dashboard; the recorder retries every 2 s and the run goes on) or stop the run."""

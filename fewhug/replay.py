@@ -17,7 +17,15 @@ from mcap.reader import make_reader
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
 
-from fewhug.bus.codec import CodecError, LabelAnswer, PolicyWeights, TrajectoryMsg, decode, trajectory_from_msg
+from fewhug.bus.codec import (
+    CodecError,
+    LabelAnswer,
+    LearnerStatus,
+    PolicyWeights,
+    TrajectoryMsg,
+    decode,
+    trajectory_from_msg,
+)
 from fewhug.config import TrainConfig
 from fewhug.evaluation import evaluate
 from fewhug.types import Comparison
@@ -27,7 +35,8 @@ def read_recording(paths: list[Path], spec=None, stats: dict | None = None
                    ) -> tuple[list[TrajectoryMsg], list[LabelAnswer], int]:
     """Trajectories and answers in log-time order, deduplicated; also how many records failed to decode
     or (with ``spec``, the run's ``RunSpec``) do not fit the run: those are skipped, as the bus drops them.
-    ``stats``, if given, gets ``max_policy_version``: the highest policy version recorded (-1 if none)."""
+    ``stats``, if given, gets ``max_policy_version``: the highest policy version recorded in weights or in the
+    learner's statuses (-1 if none)."""
     trajs, answers, bad = {}, {}, 0
     max_policy_version = -1
     for path in paths:
@@ -44,8 +53,9 @@ def read_recording(paths: list[Path], spec=None, stats: dict | None = None
                 trajs.setdefault((msg.actor_id, msg.seq), msg)
             elif isinstance(msg, LabelAnswer):
                 answers.setdefault(msg.question_id, msg)
-            elif isinstance(msg, PolicyWeights):
-                max_policy_version = max(max_policy_version, msg.version)
+            elif isinstance(msg, (PolicyWeights, LearnerStatus)):  # statuses: every version, weights decimated
+                max_policy_version = max(max_policy_version, msg.policy_version if isinstance(msg, LearnerStatus)
+                                         else msg.version)
     if stats is not None:
         stats["max_policy_version"] = max_policy_version
     return list(trajs.values()), list(answers.values()), bad

@@ -146,7 +146,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
             now = time.perf_counter()
             if now - last_publish >= cfg.bus.weights_every_s:
                 publish_weights()
-                last_publish = now
+                last_publish, last_status = now, 0.0  # a status right after: it records the version just published
             if now - last_status >= 0.01:
                 publish_status(learning.at_budget)  # at the budget, actors stop at once
                 last_status = now
