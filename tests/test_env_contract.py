@@ -41,9 +41,11 @@ def test_every_registered_env_pickles_and_deep_copies_mid_episode(name):
 
     env = envs.make(name)
     env.reset(seed=0)
+    env.action_space.seed(0)  # the same actions every run: a copy's physics agree closely, not bit for bit
     for _ in range(2):
         env.step(env.action_space.sample())
-    for twin in (pickle.loads(pickle.dumps(env)), copy.deepcopy(env)):
+    for make_twin in (lambda e: pickle.loads(pickle.dumps(e)), copy.deepcopy):
+        twin = make_twin(env)  # of the env as it is now (it steps on below)
         np.testing.assert_array_equal(twin.unwrapped._achieved(), env.unwrapped._achieved())
         action = env.action_space.sample()
         ours, theirs = env.step(action)[0]["achieved_goal"], twin.step(action)[0]["achieved_goal"]
