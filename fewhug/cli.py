@@ -85,6 +85,9 @@ def cmd_train(argv: list[str]) -> int:
         print(f"fewhug train: error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=2))
+    if summary.get("status") == "stopped":
+        print(f"fewhug train: stopped; summary and plots written to {cfg.out}", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -32,17 +32,28 @@ def learning_curve(rows: list[dict], path: Path, title: str, target: float = 0.9
 
 
 def distance_heatmap(env, distance_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], goal: np.ndarray,
-                     path: Path, title: str, visited: np.ndarray | None = None, n: int = 60) -> None:
-    """A 2-D env's map coloured by a distance to ``goal`` (like the paper's Fig. D.5), visited states on top."""
+                     path: Path, title: str, visited: np.ndarray | None = None, n: int = 60,
+                     units: str = "distance to goal") -> None:
+    """A 2-D env's map coloured by a distance to ``goal`` (like the paper's Fig. D.5): walls in grey,
+    visited states on top, the colour bar saying what the numbers are (``units``)."""
     xs, ys, points = env.heatmap_grid(n)
-    values = distance_fn(points.astype(np.float32), goal).reshape(len(ys), len(xs))
-    fig, ax = plt.subplots(figsize=(5, 4.4))
-    mesh = ax.pcolormesh(xs, ys, values, cmap="coolwarm", shading="auto")
-    fig.colorbar(mesh, ax=ax, label="distance to goal (blue = close)")
+    values = distance_fn(points.astype(np.float32), goal).reshape(len(ys), len(xs)).astype(np.float64)
+    try:  # grid cells inside walls carry no meaning: blanked
+        inside = ~np.asarray(env.free_space_mask(points)).reshape(len(ys), len(xs))
+    except NotImplementedError:
+        inside = np.zeros_like(values, dtype=bool)
+    fig, ax = plt.subplots(figsize=(5.2, 4.4))
+    mesh = ax.pcolormesh(xs, ys, np.ma.masked_where(inside, values), cmap="coolwarm", shading="auto")
+    # the walls themselves, drawn from the map's rectangles (x_lo, y_lo, x_hi, y_hi) over the colours
+    for x0, y0, x1, y1 in np.asarray(getattr(env, "walls", np.zeros((0, 4)))).reshape(-1, 4):
+        ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.15", zorder=2))
+    fig.colorbar(mesh, ax=ax, label=f"{units} (blue = closer)")
     if visited is not None and len(visited):
         ax.scatter(visited[:, 0], visited[:, 1], s=1, c="k", alpha=0.25, label="visited")
     ax.scatter([goal[0]], [goal[1]], marker="*", s=200, c="gold", edgecolors="k", label="goal")
     ax.set_aspect("equal")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
     ax.legend(loc="upper left", fontsize=7)
     ax.set_title(title)
     fig.tight_layout()

@@ -143,6 +143,7 @@ class RunReport:
             return  # not a 2-D env
         if selector_distance is not None:
             plots.distance_heatmap(task, selector_distance, goal, out / "selector_heatmap.png",
-                                   f"learned selector v{selector_version} ({cfg.env})", visited)
+                                   f"learned selector v{selector_version} ({cfg.env})", visited,
+                                   units="learned f(s, g): unitless, only its order matters")
         plots.distance_heatmap(task, task.oracle_distance, goal, out / "oracle_heatmap.png",
-                               f"oracle distance ({cfg.env})", visited)
+                               f"oracle distance ({cfg.env})", visited, units="oracle distance to the goal")

@@ -72,43 +72,48 @@ def train(cfg: TrainConfig) -> dict:
         log_evaluation()  # what behaviour cloning alone achieves, at 0 env steps
 
     # -- the loop ------------------------------------------------------------------------
-    while not learning.at_budget:
-        # 1. Exploration: command a breadcrumb, then explore (Algorithm 2).
-        warmup = learning.episodes < random_episodes(cfg)
-        breadcrumb = None
-        if not warmup:
-            candidates = selecting.draw_candidates(rng)
-            idx = sampler.choose(candidates, goal, rng) if len(candidates) else None
-            if idx is not None:
-                breadcrumb = candidates[idx]
-                if candidates.ndim == 2:
-                    breadcrumb_ranks.append(oracle_rank(task.oracle_distance(candidates, goal), idx))
-        traj = actor.run_episode(None if warmup else policy.act, breadcrumb,
-                                 go_steps(cfg, learning.episodes, info.horizon))
-        traj.policy_version, traj.selector_version = learning.learner.version, selecting.version
-        bar.update(traj.env_steps)
+    stopped = False  # Ctrl-C: the summary and the plots are still written
+    try:
+        while not learning.at_budget:
+            # 1. Exploration: command a breadcrumb, then explore (Algorithm 2).
+            warmup = learning.episodes < random_episodes(cfg)
+            breadcrumb = None
+            if not warmup:
+                candidates = selecting.draw_candidates(rng)
+                idx = sampler.choose(candidates, goal, rng) if len(candidates) else None
+                if idx is not None:
+                    breadcrumb = candidates[idx]
+                    if candidates.ndim == 2:
+                        breadcrumb_ranks.append(oracle_rank(task.oracle_distance(candidates, goal), idx))
+            traj = actor.run_episode(None if warmup else policy.act, breadcrumb,
+                                     go_steps(cfg, learning.episodes, info.horizon))
+            traj.policy_version, traj.selector_version = learning.learner.version, selecting.version
+            bar.update(traj.env_steps)
 
-        # 2. Store and train the policy by hindsight relabelling at the replay ratio.
-        learning.take_in(traj, selecting.version)
-        selecting.observe()  # the buffer it draws from is the learner's: already stored
-        learning.train()
+            # 2. Store and train the policy by hindsight relabelling at the replay ratio.
+            learning.take_in(traj, selecting.version)
+            selecting.observe()  # the buffer it draws from is the learner's: already stored
+            learning.train()
 
-        # 3. Every N episodes ask M comparisons; answers train the selector.
-        if selecting.questions_due():
-            new = 0
-            for left, right in selecting.questions(rng, selecting.selector.distance):
-                answer = labeller.answer(left, right, goal)
-                if answer is None:
-                    continue  # the annotator is silent: nothing to store, nothing counted
-                new += selecting.add_label(Comparison(left, right, goal, answer, labeller.labeller_id))
-            if new:
-                selecting.train_round()
+            # 3. Every N episodes ask M comparisons; answers train the selector.
+            if selecting.questions_due():
+                new = 0
+                for left, right in selecting.questions(rng, selecting.selector.distance):
+                    answer = labeller.answer(left, right, goal)
+                    if answer is None:
+                        continue  # the annotator is silent: nothing to store, nothing counted
+                    new += selecting.add_label(Comparison(left, right, goal, answer, labeller.labeller_id))
+                if new:
+                    selecting.train_round()
 
-        # 4. Evaluate on the true goal every eval_every_steps env steps.
-        if learning.evaluation_due() and log_evaluation():
-            break
+            # 4. Evaluate on the true goal every eval_every_steps env steps.
+            if learning.evaluation_due() and log_evaluation():
+                break
+    except KeyboardInterrupt:
+        stopped = True
     bar.close()
     plot_goal, visited, plot_distance = plot_inputs(task, info, goal, learning.visited_states(),
                                                     selecting.selector.distance if cfg.method == "fewhug" else None)
     return report.finish(learning.counters(selecting.labels_used), task, plot_goal, visited, plot_distance,
-                         selecting.version, extra={"demo_env_steps": learning.demo_steps})
+                         selecting.version, extra={"demo_env_steps": learning.demo_steps,
+                                                   "status": "stopped" if stopped else "completed"})

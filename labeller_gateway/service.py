@@ -102,7 +102,8 @@ class GatewayBus:
 
         buf = io.BytesIO()
         try:
-            plots.distance_heatmap(self.task, distance, self.goal, buf, f"selector v{version}", n=40)
+            plots.distance_heatmap(self.task, distance, self.goal, buf, f"selector v{version}", n=40,
+                                   units="learned f(s, g): unitless, only its order matters")
         except RuntimeError:
             return None
         return buf.getvalue()

@@ -83,3 +83,28 @@ def test_run_writes_metrics_summary_checkpoint_and_plots(fewhug_run):
     assert (out / "checkpoint.pt").stat().st_size > 0
     for plot in ("learning_curve.png", "selector_heatmap.png", "oracle_heatmap.png"):
         assert (out / "plots" / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_ctrl_c_still_writes_the_summary_and_the_plots(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    from helpers import wait_until
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "fewhug.cli", "train", "--out", str(out), "--no-progress",
+                             "--eval-every-steps", "300", "--eval-episodes", "2", "--policy.net.hidden-sizes", "32",
+                             "--selector.net.hidden-sizes", "32"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert wait_until(lambda: (out / "metrics.jsonl").exists() and (out / "metrics.jsonl").read_text(), 120)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "stopped" and summary["env_steps"] >= 300
+    assert (out / "plots" / "learning_curve.png").exists() and (out / "plots" / "selector_heatmap.png").exists()
