@@ -3,12 +3,15 @@
 The Zenoh callback only appends (key, bytes, time) to a bounded ring; a writer
 thread drains it, so a slow disk never slows a publisher (a full ring drops the
 oldest message and counts it). Messages keep their msgpack payload as is
-(message encoding ``msgpack``), one channel per key. Trajectories and answers come through
-reliable subscribers: a restarted recorder catches up what the publishers still cache and writes
-each payload once (what no one still had is counted in ``fewhug_recorder_unrecovered_total``).
-Each file is flushed at least every second and rotated by size; policy weights, the one big message, can be
-decimated for long runs (``bus.record_weights_every_s``; skipped ones are counted); on start,
-footer-less files left by a crash are recovered by re-writing every complete record into a valid file.
+(message encoding ``msgpack``), one channel per stream (``KeySpace.stream``: the actor, question or
+version is in the payload, so channels stay few however long the run). Files are chunked,
+zstd-compressed and indexed (a reader seeks by time); the chunk in progress is closed every second,
+so a crash loses at most a second. Trajectories and answers come through reliable subscribers: a
+restarted recorder catches up what the publishers still cache and writes each payload once (what no
+one still had is counted in ``fewhug_recorder_unrecovered_total``). Files rotate by size; policy
+weights, the one big message, are decimated (``bus.record_weights_every_s``; skipped ones are
+counted); on start, footer-less files left by a crash are recovered by re-writing every complete
+record into a valid file.
 """
 
 from __future__ import annotations
@@ -32,6 +35,10 @@ from fewhug.bus.session import Bus
 from fewhug.service import EXIT_FATAL
 
 log = logging.getLogger("fewhug.recorder")
+# A chunk is compressed and indexed as one. It is closed every FLUSH_S (the size is only a ceiling), so a
+# chunk is what reached the disk at one flush: after a failed write its messages are written again, once.
+CHUNK_BYTES = 64 << 20
+FLUSH_S = 1.0
 
 
 def recover(path: Path) -> Path | None:
@@ -41,7 +48,7 @@ def recover(path: Path) -> Path | None:
     out = path.with_suffix(".recovered.mcap")
     count = 0
     with open(path, "rb") as f, open(out, "wb") as g:
-        writer = Writer(g, compression=CompressionType.NONE)
+        writer = Writer(g, chunk_size=1 << 20, compression=CompressionType.ZSTD)
         writer.start(profile="fewhug", library="fewhug-recorder")
         channels: dict[int, int] = {}
         try:
@@ -94,6 +101,8 @@ class Recorder:
         self._seen: set[bytes] = set()
         keys = bus.keys  # key prefixes of the reliable streams (without the '*'), once: on_sample is the hot path
         self._reliable_prefixes = (keys.all_trajectories[:-1], keys.all_label_answers[:-1])
+        # their recording channels (older recordings: one channel per key, under the same prefix)
+        self._reliable_topics = (keys.stream(keys.trajectory("a")), keys.stream(keys.label_answer("a")))
         self._seen_lock = threading.Lock()
         self.thread = threading.Thread(target=self._write_loop, daemon=True)
 
@@ -102,7 +111,7 @@ class Recorder:
         """Digests of the trajectories and answers already in this folder (a restarted recorder's)."""
         from mcap.reader import make_reader
 
-        seen, prefixes = set(), self._reliable_prefixes
+        seen, prefixes = set(), self._reliable_topics
         for path in sorted(self.dir.glob("*.mcap")):
             try:
                 with open(path, "rb") as f:
@@ -150,8 +159,8 @@ class Recorder:
     def _open(self):
         path = self.dir / f"fewhug-{time.strftime('%Y%m%d-%H%M%S')}-{time.time_ns() % 10**6:06d}.mcap"
         f = open(path, "wb")
-        try:
-            writer = Writer(f, use_chunking=False, compression=CompressionType.NONE)
+        try:  # chunked, zstd-compressed and indexed: a viewer seeks by time without reading the file
+            writer = Writer(f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
             writer.start(profile="fewhug", library="fewhug-recorder")
         except OSError:
             _abandon(f)
@@ -172,21 +181,24 @@ class Recorder:
     def _write_loop(self) -> None:
         f = writer = None
         channels: dict = {}
+        unflushed: list = []  # written into the chunk in progress: on disk only once flush() returns
         last_flush = last_free = 0.0
-        while (not self.stop.is_set() or self.ring) and self.failed is None:
+        while (not self.stop.is_set() or self.ring or unflushed) and self.failed is None:
             try:
                 if writer is None:
                     f, writer, channels = self._open()
                 while self.ring:
-                    key, data, t = self.ring[0]  # taken off only once written: a failed write keeps it
-                    if key not in channels:
-                        channels[key] = writer.register_channel(key, "msgpack", 0)
-                    writer.add_message(channels[key], t, data, t)
-                    self.ring.popleft()
-                    RECORDED.inc()
-                    RECORDED_BYTES.inc(len(data))
-                if time.monotonic() - last_flush >= 0.5:
-                    f.flush()
+                    key, data, t = item = self.ring.popleft()
+                    unflushed.append(item)
+                    topic = self.bus.keys.stream(key)
+                    if topic not in channels:
+                        channels[topic] = writer.register_channel(topic, "msgpack", 0)
+                    writer.add_message(channels[topic], t, data, t)
+                if unflushed and (time.monotonic() - last_flush >= FLUSH_S or self.stop.is_set()):
+                    writer.flush()  # closes the chunk: at most FLUSH_S of messages are lost to a crash
+                    RECORDED.inc(len(unflushed))
+                    RECORDED_BYTES.inc(sum(len(d) for _, d, _ in unflushed))
+                    unflushed.clear()
                     last_flush = time.monotonic()
                     if f.tell() > self.rotate_bytes:
                         writer.finish()
@@ -195,8 +207,14 @@ class Recorder:
                 self.error = None
             except OSError as e:
                 self._write_failed(e)
-                _abandon(f)  # what it holds is recovered into a valid file on the next start
+                _abandon(f)  # its complete chunks are recovered into a valid file on the next start
                 f = writer = None
+                # the chunk that failed is torn on disk: its messages go back first, to the next file
+                overflow = len(self.ring) + len(unflushed) - (self.ring.maxlen or 0)
+                if self.ring.maxlen and overflow > 0:
+                    LOST.inc(overflow)  # the ring keeps the oldest here; what does not fit is counted
+                self.ring.extendleft(reversed(unflushed))
+                unflushed.clear()
                 if self.stop.is_set():  # closing and still cannot write: what is left is lost, and counted
                     LOST.inc(len(self.ring))
                     self.ring.clear()

@@ -123,7 +123,8 @@ def test_a_restarted_recorder_catches_up_from_the_publishers_caches(tmp_path):
         seqs = []
         for path in sorted(tmp_path.glob("*.mcap")):
             with open(path, "rb") as f:
-                seqs += [decode(m.data).seq for _, ch, m in make_reader(f).iter_messages() if "/traj/" in ch.topic]
+                seqs += [decode(m.data).seq for _, ch, m in make_reader(f).iter_messages()
+                         if ch.topic.endswith("/traj")]
         return sorted(seqs)
 
     try:
@@ -137,11 +138,14 @@ def test_a_restarted_recorder_catches_up_from_the_publishers_caches(tmp_path):
 
 
 @pytest.fixture
-def small_disk(tmp_path):
-    """A 1 MiB tmpfs (root only: `mount -t tmpfs`); unmounted afterwards."""
+def small_disk(tmp_path, request):
+    """A 1 MiB tmpfs (``@pytest.mark.disk_size("256k")`` for another size; root only: `mount -t tmpfs`);
+    unmounted afterwards."""
+    marker = request.node.get_closest_marker("disk_size")
+    size = marker.args[0] if marker else "1m"
     mount = tmp_path / "disk"
     mount.mkdir()
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)], capture_output=True)
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount)], capture_output=True)
     if proc.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({proc.stderr.decode().strip()})")
     yield mount
@@ -182,13 +186,14 @@ def test_a_full_or_read_only_disk_is_counted_retried_and_nothing_waiting_is_lost
         subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
     router, client, rec = _recorder_on_a_router(small_disk / "mcap")
     pub = client.reliable_publisher(client.keys.trajectory("a0"))
-    xs = np.random.default_rng(0).random((2000, 2)).astype(np.float32)  # ~32 KB a message: 1 MiB fills fast
+    rng = np.random.default_rng(0)  # new random states in every message: ~32 KB that zstd cannot shrink much
     try:
         sent = 0
 
         def send(n: int) -> None:
             nonlocal sent
             for _ in range(n):
+                xs = rng.random((2000, 2)).astype(np.float32)
                 pub.publish(TrajectoryMsg("a0@1", sent, xs, xs, np.zeros(1999, np.int64), xs[0], None, 1999, False,
                                           0, 0))
                 sent += 1
@@ -208,6 +213,7 @@ def test_a_full_or_read_only_disk_is_counted_retried_and_nothing_waiting_is_lost
         assert _count(RECORDED) > recorded_before
     finally:
         rec.close()
+        rec.bus.close()  # an open Zenoh session would keep the test process alive at exit
         client.close()
         router.close()
     seqs = set()
@@ -215,10 +221,12 @@ def test_a_full_or_read_only_disk_is_counted_retried_and_nothing_waiting_is_lost
         if not is_complete(path):
             path = recover(path)  # a file abandoned at the fault: its complete records
         with open(path, "rb") as f:
-            seqs |= {decode(m.data).seq for _, ch, m in make_reader(f).iter_messages() if "/traj/" in ch.topic}
+            seqs |= {decode(m.data).seq for _, ch, m in make_reader(f).iter_messages()
+                     if ch.topic.endswith("/traj")}
     assert seqs == set(range(sent)), f"missing {sorted(set(range(sent)) - seqs)[:10]}"
 
 
+@pytest.mark.disk_size("128k")
 def test_with_record_errors_stop_the_recorder_ends_the_run_in_one_line(small_disk, tmp_path):
     from helpers import free_endpoint
 
@@ -228,6 +236,7 @@ def test_with_record_errors_stop_the_recorder_ends_the_run_in_one_line(small_dis
     proc = subprocess.run(
         [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "1", "--out", str(out),
          "--bus.connect", free_endpoint(), "--no-progress", "--budget-steps", "100000", "--bus.record-errors", "stop",
+         "--bus.record-weights-every-s", "0",  # every weights message: the 1 MiB disk fills in seconds
          "--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64"],
         capture_output=True, text=True, timeout=300)
     assert proc.returncode == 1, proc.stderr[-2000:]

@@ -122,6 +122,23 @@ class KeySpace:
     def everything(self) -> str:
         return f"{self.prefix}/**"
 
+    def stream(self, key: str) -> str:
+        """The recording channel of a key: one per stream, with the id or version (which the payload also
+        carries) left out, so a long run's channels stay few: ``traj/<actor>`` -> ``traj``,
+        ``selector/<v>/snapshot`` -> ``selector/snapshot``, ``labels/request/<q>`` -> ``labels/request``,
+        ``labels/answer/<who>`` -> ``labels/answer``; fixed keys are their own stream; anything else
+        (not FewHug's) goes to ``other``."""
+        parts = key[len(self.prefix) + 1:].split("/") if key.startswith(self.prefix + "/") else []
+        if len(parts) == 2 and parts[0] == "traj":
+            return f"{self.prefix}/traj"
+        if len(parts) == 3 and parts[:2] in (["labels", "request"], ["labels", "answer"]):
+            return f"{self.prefix}/{parts[0]}/{parts[1]}"
+        if len(parts) == 3 and parts[0] == "selector" and parts[1].isdigit() and parts[2] == "snapshot":
+            return f"{self.prefix}/selector/snapshot"
+        if key in (self.policy, self.learner_status, self.selector_control):
+            return key
+        return f"{self.prefix}/other"
+
     def parse_alive(self, key: str) -> tuple[str, str, int | None]:
         """(role, id, metrics port or None) from a liveliness key."""
         parts = key[len(self.prefix) + 1:].split("/")
