@@ -241,3 +241,46 @@ def test_with_record_errors_stop_the_recorder_ends_the_run_in_one_line(small_dis
         capture_output=True, text=True, timeout=300)
     assert proc.returncode == 1, proc.stderr[-2000:]
     assert "recorder stopped the run" in proc.stderr.strip().splitlines()[-1]
+
+
+def test_a_long_runs_recording_is_indexed_and_its_channels_stay_few(tmp_path):
+    """1000 label requests and 50 selector versions through a real recorder: a handful of channels, and
+    the indexed reader returns exactly a time range's messages from the chunk index (no full scan)."""
+    import numpy as np
+    from helpers import wait_until
+    from mcap.reader import SeekingReader
+
+    from fewhug.bus.codec import LabelRequest, SelectorSnapshot
+    from fewhug.bus.metrics import RECORDED
+
+    router, client, rec = _recorder_on_a_router(tmp_path / "mcap")
+    before = _count(RECORDED)
+    goal = np.zeros(2, np.float32)
+    weights = {"w": np.arange(64, dtype=np.float32)}
+    try:
+        for i in range(1000):
+            qid = f"q{i}"
+            client.publish(client.keys.label_request(qid), LabelRequest(qid, "four_rooms", goal, goal, goal, i // 20),
+                           block=True)
+            if i % 20 == 0:
+                client.publish(client.keys.selector_snapshot(i // 20), SelectorSnapshot(i // 20, weights, i),
+                               block=True)
+        assert wait_until(lambda: _count(RECORDED) - before >= 1050, 120), _count(RECORDED) - before
+    finally:
+        rec.close()
+        rec.bus.close()
+        client.close()
+        router.close()
+    (path,) = sorted((tmp_path / "mcap").glob("*.mcap"))
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert isinstance(reader, SeekingReader)  # seekable and finished: reads by the summary's index
+        summary = reader.get_summary()
+        assert summary.chunk_indexes and all(c.compression == "zstd" for c in summary.chunk_indexes)
+        topics = sorted(c.topic for c in summary.channels.values())
+        assert topics == ["fewhug/disk/labels/request", "fewhug/disk/selector/snapshot"], topics
+        every = [m.log_time for _, _, m in reader.iter_messages(log_time_order=True)]
+        assert len(every) >= 1050
+        t0, t1 = every[len(every) // 3], every[2 * len(every) // 3]
+        window = [m.log_time for _, _, m in reader.iter_messages(start_time=t0, end_time=t1, log_time_order=True)]
+        assert window == [t for t in every if t0 <= t < t1]
