@@ -38,6 +38,39 @@ Configuration layers, later winning: defaults with the env's preset, then --conf
 (YAML or JSON, nested like the options below), then the command-line flags."""
 
 
+_JOIN = ("\n\nIt joins a run's bus: give the run's --config OUT/run_config.json (fewhug run prints it), or "
+         "--bus.connect tcp/HOST:PORT and --bus.run-id.")
+SELECTOR_CONTROLS = """  fewhug selector list                   the versions held, the active one, pinned or not
+  fewhug selector pin V                  serve version V until told otherwise
+  fewhug selector promote V              serve version V, newer versions take over again
+  fewhug selector rollback               back to the version served before, pinned
+  fewhug selector latest                 unpin: always serve the newest version
+  fewhug selector weight LABELLER W      weight LABELLER's answers W in training (0 excludes them)"""
+#: what each command's --help says about itself (its options follow, from TrainConfig's docstrings)
+HELP = {
+    "fewhug train": TRAIN_HELP,
+    "fewhug run": "Train distributed: start a Zenoh router, the recorder, the learner, the selector, a synthetic "
+                  "labeller (or, with --gateway.enabled, the label gateway) and K actors as processes on this "
+                  "machine, supervise them (a role that dies is restarted, see --bus.restart-*), and show progress. "
+                  "Every option means what it means for fewhug train.\n\n--actors K  actor processes (the same as "
+                  "--bus.actors K)",
+    "fewhug router": "A Zenoh router in this Python process (what fewhug run starts)." + _JOIN,
+    "fewhug learner": "The learner service: GCSL on the trajectories actors publish; publishes weights and its status; "
+                      "evaluates, checkpoints, writes metrics.jsonl and the summary." + _JOIN,
+    "fewhug selector serve": "The selector service: trains the goal selector on label answers, asks questions, serves "
+                             "breadcrumbs and distances. Operator controls:\n" + SELECTOR_CONTROLS + _JOIN,
+    "fewhug actor": "An actor service: steps --bus.envs-per-actor envs in lockstep with the learner's policy, to "
+                    "breadcrumbs from the selector, and publishes the trajectories." + _JOIN,
+    "fewhug labeller": "A synthetic annotator on the bus (--profile: perfect, noisy, ...)." + _JOIN,
+    "fewhug gateway": "The label gateway: a web page where people answer the selector's comparisons." + _JOIN,
+    "fewhug annotate": "Synthetic annotators that answer through a gateway's HTTP API, as people would." + _JOIN,
+    "fewhug record": "The recorder: every message of the run's bus to MCAP files (OUT/mcap)." + _JOIN,
+    "fewhug replay": "Retrain from a recording (OUT/mcap) without a bus.",
+    **{f"fewhug selector {a}": f"Operator control of a running selector:\n{SELECTOR_CONTROLS}" + _JOIN
+       for a in ("list", "pin", "promote", "rollback", "latest", "weight")},
+}
+
+
 def _split_config_flag(argv: list[str]) -> tuple[str | None, list[str]]:
     """Pull ``--config FILE`` out of argv (it selects the defaults, so it is read before tyro)."""
     pre = argparse.ArgumentParser(add_help=False)
@@ -56,7 +89,7 @@ def parse_train_args(argv: list[str], prog: str = "fewhug train") -> TrainConfig
     env = pre.parse_known_args(rest)[0].env or file_data.get("env", TrainConfig.env)
     default = defaults_for(env, file_data)
     cfg = tyro.cli(TrainConfig, args=rest, default=default, prog=prog,
-                   description=TRAIN_HELP + "\n\n--config FILE  load a YAML/JSON config file first")
+                   description=HELP.get(prog, TRAIN_HELP) + "\n\n--config FILE  load a YAML/JSON config file first")
     return validate(cfg)
 
 
@@ -162,6 +195,11 @@ def cmd_learner(argv):
 
 
 def cmd_selector(argv):
+    if argv and argv[0] in ("-h", "--help"):
+        print(f"usage: fewhug selector [serve] [options] | fewhug selector CONTROL ...\n\n"
+              f"  fewhug selector serve [options]        the selector service (options: serve --help)\n"
+              f"{SELECTOR_CONTROLS}")
+        return 0
     if argv and argv[0] in ("pin", "promote", "rollback", "latest", "list", "weight"):
         return _selector_control(argv[0], argv[1:])
     if argv and argv[0] == "serve":

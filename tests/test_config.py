@@ -113,6 +113,23 @@ def test_every_subcommand_has_help():
     assert "--selector.temperature" in out and "Softmax temperature" in out  # docstrings become help
 
 
+@pytest.mark.parametrize("command, says", [
+    (["run"], ["Train distributed", "--actors K", "--bus.restart-limit"]),
+    (["selector"], ["fewhug selector serve", "fewhug selector pin V", "rollback", "weight LABELLER W"]),
+    (["selector", "list"], ["Operator control of a running selector", "--config OUT/run_config.json"]),
+    (["selector", "serve"], ["The selector service", "--selector.temperature"]),
+    (["actor"], ["An actor service", "--bus.envs-per-actor"]),
+    (["record"], ["The recorder", "--bus.record-errors"]),
+])
+def test_each_subcommand_describes_itself_and_lists_its_options(command, says):
+    proc = subprocess.run([sys.executable, "-m", "fewhug.cli", *command, "--help"], capture_output=True, text=True,
+                          timeout=120)
+    text = " ".join((proc.stdout + proc.stderr).split())  # tyro wraps lines
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert all(" ".join(w.split()) in text for w in says), [w for w in says if w not in text]
+    assert "in one process: roll out" not in text  # not fewhug train's description
+
+
 def test_config_round_trips_through_json(tmp_path):
     from fewhug.config import to_dict
 
