@@ -52,11 +52,12 @@ class SelectorLoop:
         n = self.cfg.selector.freeze_after_labels
         return n is not None and self.labels_used >= n
 
-    def warm_start(self, demos: list[Trajectory], rng: np.random.Generator) -> bool:
-        """Paper D.1: later-is-closer pairs from the demos (not labels: nobody was asked), one round."""
+    def warm_start(self, demos: list[Trajectory], rng: np.random.Generator, train: bool = True) -> bool:
+        """Paper D.1: later-is-closer pairs from the demos (not labels: nobody was asked), then one round
+        (``train=False``: a restarted selector, whose versions already include it). True if a round ran."""
         for c in warm_start_comparisons(demos, self.info.goal, self.cfg, rng):
             self.selector.labels.add(c)
-        return self.selector.train_round()
+        return train and self.selector.train_round()
 
     def observe(self, traj: Trajectory | None = None) -> None:
         """One more episode; ``traj`` is stored as a candidate when the candidates buffer is this loop's own."""

@@ -40,7 +40,7 @@ from fewhug.bus.codec import (
 )
 from fewhug.bus.session import Deduplicator
 from fewhug.config import TrainConfig
-from fewhug.demos import demo_trajectories, warm_start_comparisons
+from fewhug.demos import demo_trajectories
 from fewhug.nets import pick_device
 from fewhug.service import Service
 from fewhug.types import Comparison
@@ -198,12 +198,9 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     restored = inbox.restore()  # a restart: every label used so far is back in the buffer, none asked again
     for m in restored:
         selecting.restore_label(_comparison(m))
-    if demos:  # paper D.1's warm start (not labels: nobody was asked); after a restart too, without a new version
-        if restored or selector.version:
-            for c in warm_start_comparisons(demos, goal, cfg, rng):
-                selector.labels.add(c)
-        elif selecting.warm_start(demos, rng):
-            versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
+    # paper D.1's warm start; after a restart too, but without a new version
+    if demos and selecting.warm_start(demos, rng, train=not (restored or selector.version)):
+        versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
     if selecting.labels_used or selector.version:
         print(f"[selector] restored {selecting.labels_used} labels, versions up to v{selector.version} "
               f"(serving v{versions.active}) from {store.path}", flush=True)

@@ -57,28 +57,20 @@ GATEWAY_QUEUE = _gauge("fewhug_gateway_queue_depth", "Questions waiting for an a
 GATEWAY_OUTBOX = _gauge("fewhug_gateway_outbox_pending", "Committed answers not yet published to the bus")
 GATEWAY_ANNOTATORS = _gauge("fewhug_gateway_active_annotators", "Annotators who answered in the last 2 minutes")
 # "of_role", not "role": Prometheus's target label "role" (the exporting process's) would clash
-ALIVE = _gauge("fewhug_alive_processes", "Processes alive on the bus, by role",
-              ["of_role"])
+ALIVE = _gauge("fewhug_alive_processes", "Processes alive on the bus, by role", ["of_role"])
 RESTARTS = _counter("fewhug_supervisor_restarts_total", "Roles restarted by the fewhug run supervisor", ["child"])
 HEARTBEAT = _gauge("fewhug_heartbeat_timestamp_seconds", "Unix time of this process's last loop iteration")
-
-
-LEARNER_BACKLOG = _gauge("fewhug_learner_backlog_steps",
-                        "Env steps the learner received and has not trained on yet")
+LEARNER_BACKLOG = _gauge("fewhug_learner_backlog_steps", "Env steps the learner received and has not trained on yet")
 MEAN_POLICY_LAG = _gauge("fewhug_learner_mean_policy_lag_versions",
-                        "Mean policy version lag of the last 200 trajectories taken in")
-REPLAY_RATIO = _gauge("fewhug_learner_replay_ratio",
-                     "Relabelled gradient samples per env step (policy.replay_ratio)")
+                         "Mean policy version lag of the last 200 trajectories taken in")
+REPLAY_RATIO = _gauge("fewhug_learner_replay_ratio", "Relabelled gradient samples per env step (policy.replay_ratio)")
 RECORDED = _counter("fewhug_recorder_messages_total", "Messages written to MCAP")
 RECORDED_BYTES = _counter("fewhug_recorder_bytes_total", "Payload bytes written to MCAP")
-RECORDER_LOST = _counter("fewhug_recorder_lost_total",
-                        "Messages dropped because the ring was full")
-RECORDER_UNRECOVERED = _counter("fewhug_recorder_unrecovered_total",
-                               "Trajectories or answers published while the recorder was away that no "
-                                             "publisher still had")
+RECORDER_LOST = _counter("fewhug_recorder_lost_total", "Messages dropped because the ring was full")
+RECORDER_UNRECOVERED = _counter("fewhug_recorder_unrecovered_total", "Trajectories or answers published while the "
+                                "recorder was away that no publisher still had")
 RECORDER_SKIPPED_WEIGHTS = _counter("fewhug_recorder_weights_skipped_total",
-                                   "Policy weight messages not recorded (decimated)")
-
+                                    "Policy weight messages not recorded (decimated)")
 RECORDER_WRITE_ERRORS = _counter("fewhug_recorder_write_errors_total",
                                  "Failed writes to the recording (full disk, read-only folder)")
 RECORDER_DISK_FREE = _gauge("fewhug_recorder_disk_free_bytes", "Free bytes where the recording is written")
