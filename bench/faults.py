@@ -38,6 +38,7 @@ import numpy as np
 
 from bench.gateway_load import port_open
 from bench.run import machine_info
+from fewhug.bus.access import read_credentials, username
 
 ROLES = ("actor-0", "learner", "selector", "labeller", "recorder", "router")
 TOKEN_ROLE = {"actor-0": ("actor", "actor-0"), "learner": ("learner", "learner"), "selector": ("selector", "selector"),
@@ -114,7 +115,9 @@ def one_run(role: str, seed: int, runs_dir: Path, target: float, kill_window_s: 
             time.sleep(0.1)
         rows = _rows(out)
         if launcher.poll() is None and not (rows and rows[-1]["success_rate"] >= target):
-            observer = Bus(KeySpace("faults"), zenoh_config("client", connect=endpoint))
+            creds = read_credentials(out / "credentials.json")  # the run's bus admits only its users
+            observer = Bus(KeySpace("faults"), zenoh_config("client", connect=endpoint,
+                                                            user=(username("observer"), creds["observer"])))
             pid = _pids(out)[role]
             before = rows[-1] if rows else {}
             os.kill(pid, signal.SIGKILL)

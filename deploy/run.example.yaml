@@ -10,3 +10,4 @@ bus:
   actors: 2                              # used by `fewhug run` only
   envs_per_actor: 4
   # zenoh_config: /etc/fewhug/zenoh-client-tls.json5
+  credentials: /etc/fewhug/credentials.json  # this host's roles only (deploy/README.md, "Identities")

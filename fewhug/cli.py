@@ -27,6 +27,7 @@ commands:
   annotate   synthetic annotators that answer through the gateway's HTTP API
   record     record all bus traffic of a run to MCAP files
   replay     retrain the selector and/or policy offline from MCAP recordings
+  credentials  write a credentials file: one user per role of a run's bus (deploy/README.md)
   envs       list the registered environments
 
 Run `fewhug <command> --help` for a command's options."""
@@ -164,6 +165,9 @@ def _service(run, argv, prog, *flags):
 
     try:
         code = run(known, cfg, stop)
+    except ConfigError as e:  # found once the service starts (a credentials file without this role's line)
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
     finally:
         close_all()  # even after a crash, so the process exits instead of hanging on Zenoh threads
     return code if isinstance(code, int) else 0
@@ -242,7 +246,7 @@ def _selector_control(action: str, argv: list[str]) -> int:
     prog = f"fewhug selector {action}"
     where = f"{cfg.bus.connect or 'tcp/127.0.0.1:7447'}, run {cfg.bus.run_id or 'default'}"
     try:
-        bus = bus_from_config(cfg.bus, connect_timeout_s=5.0)
+        bus = bus_from_config(cfg.bus, connect_timeout_s=5.0, identity="operator")
     except Exception as e:  # zenoh's own error: no router there
         reason = str(e).split(" at /")[0]  # zenoh appends its source location
         print(f"{prog}: error: no router at {where} ({reason}); give --config OUT/run_config.json", file=sys.stderr)
@@ -381,6 +385,31 @@ def cmd_run(argv):
     return 0
 
 
+def cmd_credentials(argv):
+    parser = argparse.ArgumentParser(prog="fewhug credentials", description=(
+        "Write a new credentials file: a password for every identity of a run's bus (fewhug.bus.access), mode "
+        "0600. Give it to the router and the learner's host as --bus.credentials FILE; give every other host a "
+        "copy holding only its roles' lines. --users-file also writes the Zenoh usrpwd dictionary for a plain "
+        "zenohd router (deploy/zenoh-router-tls.json5)."))
+    parser.add_argument("out", type=Path, help="the credentials file to write (JSON)")
+    parser.add_argument("--users-file", type=Path, help="also write zenohd's user:password dictionary here")
+    parser.add_argument("--force", action="store_true", help="replace an existing file")
+    args = parser.parse_args(argv)
+    from fewhug.bus.access import users_dictionary, write_credentials
+
+    if args.out.exists() and not args.force:
+        print(f"fewhug credentials: error: {args.out} exists (--force replaces it; every process then needs "
+              f"the new one)", file=sys.stderr)
+        return 2
+    creds = write_credentials(args.out)
+    if args.users_file:
+        fd = os.open(args.users_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(users_dictionary(creds))
+    print(f"wrote {args.out} ({', '.join(creds)})" + (f" and {args.users_file}" if args.users_file else ""))
+    return 0
+
+
 def cmd_replay(argv):
     def run(known, cfg, stop):
         from fewhug.replay import replay
@@ -394,7 +423,7 @@ def cmd_replay(argv):
 
 COMMANDS = {"train": cmd_train, "run": cmd_run, "replay": cmd_replay, "router": cmd_router, "learner": cmd_learner,
             "selector": cmd_selector, "actor": cmd_actor, "labeller": cmd_labeller, "record": cmd_record,
-            "gateway": cmd_gateway, "annotate": cmd_annotate,
+            "gateway": cmd_gateway, "annotate": cmd_annotate, "credentials": cmd_credentials,
             "envs": cmd_envs}
 
 

@@ -216,7 +216,12 @@ class BusConfig:
     """Separates runs sharing one router (first segment of every key after 'fewhug/'). Unset: ``fewhug run``
     makes a unique one; other commands use 'default'."""
     zenoh_config: str | None = None
-    """Zenoh config file (JSON5) for TLS or user/password auth across machines."""
+    """Zenoh config file (JSON5) for TLS across machines (FewHug adds the user, rules and endpoints on top)."""
+    credentials: str | None = None
+    """JSON file of identity -> password (fewhug.bus.access): each process connects as its role, and a router
+    given it admits only those users, each held to its role. Unset: ``fewhug run`` writes OUT/credentials.json."""
+    open_bus: bool = False
+    """``fewhug run`` without credentials or access rules: any local process may join its bus (not advised)."""
     actors: int = 2
     """Actor processes started by ``fewhug run``."""
     envs_per_actor: int = 1

@@ -31,6 +31,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from fewhug.bus import metrics
+from fewhug.bus.access import write_credentials
 from fewhug.config import TrainConfig, to_dict
 from fewhug.service import EXIT_FATAL
 
@@ -186,6 +187,10 @@ class Launcher:
             cfg.bus.connect = f"tcp/127.0.0.1:{_free_port()}"
         if cfg.bus.run_id is None:
             cfg.bus.run_id = f"run-{secrets.token_hex(4)}"
+        if cfg.bus.credentials is None and not cfg.bus.open_bus:  # each role its own user, held to its part
+            path = (self.out / "credentials.json").resolve()
+            write_credentials(path)
+            cfg.bus.credentials = str(path)
         host, port = _endpoint_host_port(cfg.bus.connect)
         if not cfg.bus.resume:
             self._set_aside_previous_state()
@@ -250,23 +255,22 @@ class Launcher:
 
     def _check_own_router(self, nonce: str, timeout_s: float = 30.0) -> None:
         """The router on our address must be the one we started: another process may hold the port, in
-        which case ours exits (it cannot listen) and whatever answers there is not ours."""
-        from fewhug.bus.keys import KeySpace
-        from fewhug.bus.session import Bus, zenoh_config
+        which case ours exits (it cannot listen) and whatever answers there is not ours (or refuses us)."""
+        from fewhug.bus.session import bus_from_config
 
-        router, end = self.children["router"].proc, time.monotonic() + timeout_s
-        try:
-            bus = Bus(KeySpace(self.cfg.bus.run_id), zenoh_config(
-                "client", connect=self.cfg.bus.connect, config_file=self.cfg.bus.zenoh_config,
-                connect_timeout_s=timeout_s))
-        except Exception:  # what listens there does not speak Zenoh (or not to us)
-            bus = None
+        router, end, bus = self.children["router"].proc, time.monotonic() + timeout_s, None
         try:
             while time.monotonic() < end:
                 if router.poll() is not None:
                     raise RunFailed(f"the router could not listen on {self.cfg.bus.connect} (exit {router.returncode})"
                                     f"; is the address in use? see {self.logs / 'router.log'}")
-                if bus is not None and ("router", nonce, None) in bus.alive(timeout=0.5):
+                if bus is None:
+                    try:
+                        bus = bus_from_config(self.cfg.bus, connect_timeout_s=2.0, identity="launcher")
+                    except Exception:  # what listens there does not speak Zenoh, or not to our credentials
+                        time.sleep(0.2)
+                        continue
+                if ("router", nonce, None) in bus.alive(timeout=0.5):
                     return
                 time.sleep(0.1)
             raise RunFailed(f"the router at {self.cfg.bus.connect} is not this run's (another process listens there)")

@@ -36,7 +36,8 @@ class Service:
         self.cfg, self.role, self.ident = cfg, role, ident
         self.stop_event = stop_event or threading.Event()
         self.metrics_port = None if mode == "router" else metrics.serve_metrics(role)
-        self.bus = bus_from_config(cfg.bus, mode=mode, listen=listen, spec=spec, connect_timeout_s=connect_timeout_s)
+        self.bus = bus_from_config(cfg.bus, mode=mode, listen=listen, spec=spec, connect_timeout_s=connect_timeout_s,
+                                   identity=role)
         self.keys = self.bus.keys
         self._last_census = 0.0
 

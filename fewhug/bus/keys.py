@@ -36,9 +36,11 @@ class KeySpace:
     """All keys of one run; ``run`` separates runs sharing a router."""
 
     run: str = "default"
+    """A run id, or '*': the patterns of every run (access-control rules for a shared router)."""
 
     def __post_init__(self):
-        _seg("run", self.run)
+        if self.run != "*":
+            _seg("run", self.run)
 
     @property
     def prefix(self) -> str:
@@ -113,6 +115,12 @@ class KeySpace:
             raise ValueError(f"role: {role!r} is not one of {', '.join(ROLES)}")
         key = f"{self.prefix}/alive/{role}/{_seg('id', ident)}"
         return key if metrics_port is None else f"{key}/{int(metrics_port)}"
+
+    def alive_of(self, role: str) -> str:
+        """Every liveliness token of one role (what the access rules let that role declare)."""
+        if role not in ROLES:
+            raise ValueError(f"role: {role!r} is not one of {', '.join(ROLES)}")
+        return f"{self.prefix}/alive/{role}/**"
 
     @property
     def all_alive(self) -> str:

@@ -8,7 +8,9 @@ dropped: no callback ever sees it and nothing crashes.
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import threading
 from collections.abc import Callable
 
@@ -27,12 +29,23 @@ RECONNECT = '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_fact
 
 
 def zenoh_config(mode: str = "client", connect: str | None = DEFAULT_ENDPOINT, listen: str | None = None,
-                 config_file: str | None = None, connect_timeout_s: float | None = None) -> zenoh.Config:
+                 config_file: str | None = None, connect_timeout_s: float | None = None,
+                 user: tuple[str, str] | None = None, users_file: str | None = None,
+                 access_control: dict | None = None) -> zenoh.Config:
     """Client by default. A Zenoh config file (TLS, user/password) is the base when given.
-    ``connect_timeout_s``: fail to open after that long without a router (None: services wait for it)."""
+    ``connect_timeout_s``: fail to open after that long without a router (None: services wait for it).
+    ``user``: (name, password) a client authenticates with; a router's ``users_file`` (Zenoh's usrpwd
+    dictionary) admits only those users and ``access_control`` (``fewhug.bus.access``) holds each to its part."""
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     cfg.insert_json5("mode", f'"{mode}"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    if user is not None:
+        cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(user[0]))
+        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(user[1]))
+    if users_file is not None:
+        cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(users_file))
+    if access_control is not None:
+        cfg.insert_json5("access_control", json.dumps(access_control))
     if connect and mode != "router":
         cfg.insert_json5("connect/endpoints", f'["{connect}"]')
         timeout_ms = -1 if connect_timeout_s is None else int(connect_timeout_s * 1000)
@@ -226,14 +239,30 @@ class ReliablePublisher:
 
 
 def bus_from_config(bus_cfg, mode: str = "client", listen: str | None = None, spec=None,
-                    connect_timeout_s: float | None = None) -> Bus:
-    """A Bus for one process of a run, from the run's BusConfig (``spec``: the run's RunSpec)."""
+                    connect_timeout_s: float | None = None, identity: str = "observer") -> Bus:
+    """A Bus for one process of a run, from the run's BusConfig (``spec``: the run's RunSpec).
+
+    With ``bus.credentials`` a client connects as ``identity`` (its role: ``fewhug.bus.access``), and a
+    router admits only the file's users and applies the role rules to this run's keys."""
+    from fewhug.bus import access
     from fewhug.bus.keys import KeySpace
 
+    keys = KeySpace(bus_cfg.run_id or "default")
     connect = None if mode == "router" else bus_cfg.connect or DEFAULT_ENDPOINT
-    return Bus(KeySpace(bus_cfg.run_id or "default"), zenoh_config(
-        mode, connect=connect, listen=listen, config_file=bus_cfg.zenoh_config, connect_timeout_s=connect_timeout_s),
-        spec=spec)
+    user = users = acl = None
+    if bus_cfg.credentials:
+        creds = access.read_credentials(bus_cfg.credentials)
+        if mode == "router":
+            users, acl = access.users_file(creds), access.access_control(keys)
+        else:
+            user = (access.username(identity), access.password_for(creds, identity, bus_cfg.credentials))
+    try:
+        return Bus(keys, zenoh_config(mode, connect=connect, listen=listen, config_file=bus_cfg.zenoh_config,
+                                      connect_timeout_s=connect_timeout_s, user=user, users_file=users,
+                                      access_control=acl), spec=spec)
+    finally:
+        if users is not None:
+            os.unlink(users)  # Zenoh has read it; no password file is left lying in /tmp
 
 
 class Deduplicator:

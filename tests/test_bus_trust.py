@@ -1,0 +1,144 @@
+"""Issue 18's table, replayed against a live ``fewhug run``: a stranger on the run's router, holding
+the credentials an actor host has (the most widely copied ones), tries every attack that used to
+work. Each is refused by the router (nothing it sends reaches any role) or harmless (the roles keep
+their state), and the run goes on. Without credentials it cannot even connect."""
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+from helpers import free_endpoint, wait_until
+
+from fewhug.bus.access import read_credentials, username
+from fewhug.bus.codec import (
+    BreadcrumbReply,
+    DistanceReply,
+    DistanceRequest,
+    LabelAnswer,
+    LearnerStatus,
+    PolicyWeights,
+    SelectorControl,
+    TrajectoryMsg,
+)
+from fewhug.bus.keys import KeySpace
+from fewhug.bus.session import Bus, zenoh_config
+
+SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64",
+         "--policy.replay-ratio", "20"]
+HUGE = 10**12
+FAR = np.array([7.0, -7.0], np.float32)  # outside the four-rooms map
+
+
+class Watch:
+    """Everything the run's bus carries, as the observer identity sees it."""
+
+    def __init__(self, bus: Bus):
+        self.lock = threading.Lock()
+        self.messages: list = []
+        bus.subscribe(bus.keys.everything, self._on)
+
+    def _on(self, key, msg):
+        with self.lock:
+            self.messages.append((key, msg))
+
+    def of(self, kind) -> list:
+        with self.lock:
+            return [m for _, m in self.messages if isinstance(m, kind)]
+
+
+def test_a_stranger_with_an_actors_credentials_changes_nothing(tmp_path):
+    out, endpoint = tmp_path / "run", free_endpoint()
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "2", "--budget-steps", "200000",
+         "--eval-every-steps", "100000", "--out", str(out), "--bus.connect", endpoint, "--no-progress", *SMALL],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    buses: list[Bus] = []
+    try:
+        assert wait_until(lambda: (out / "run_config.json").exists() and (out / "credentials.json").exists(), 60)
+        assert oct((out / "credentials.json").stat().st_mode & 0o777) == "0o600"
+        run_id = json.loads((out / "run_config.json").read_text())["bus"]["run_id"]
+        keys, creds = KeySpace(run_id), read_credentials(out / "credentials.json")
+
+        def connect(identity: str) -> Bus:
+            buses.append(Bus(keys, zenoh_config("client", connect=endpoint, connect_timeout_s=30,
+                                                user=(username(identity), creds[identity]))))
+            return buses[-1]
+
+        with pytest.raises(zenoh.ZError):  # no credentials: not admitted at all
+            zenoh.open(zenoh_config("client", connect=endpoint, connect_timeout_s=2.0)).close()
+
+        observer = connect("observer")
+        watch = Watch(observer)
+        assert wait_until(lambda: watch.of(PolicyWeights) and len(watch.of(TrajectoryMsg)) >= 2, 240), \
+            launcher.stderr.read() if launcher.poll() is not None else "no weights or trajectories"
+        real = watch.of(PolicyWeights)[-1]
+
+        stranger = connect("actor")
+        # operator controls, from a host that is not an operator's
+        for control in (SelectorControl("pin", 0), SelectorControl("rollback"), SelectorControl("latest"),
+                        SelectorControl("weight", labeller_id="synthetic-0", weight=0.0)):
+            stranger.publish(keys.selector_control, control, block=True)
+        # answers to every question, sent the moment it appears (the selector keeps the first answer)
+        stranger.subscribe(keys.all_label_requests, lambda k, q: stranger.publish(keys.label_answer("stranger"), LabelAnswer(
+            q.question_id, "stranger", 0, "right", True, q.goal, q.state_a, q.state_b, "stranger@1")))
+        # the learner's authority: weights, status, stop, the latest-policy query
+        zeros = {k: np.zeros_like(v) for k, v in real.weights.items()}
+        stranger.publish(keys.policy, PolicyWeights(HUGE, zeros, 0, "evil"), block=True)
+        stranger.queryable(keys.policy_latest, lambda req: PolicyWeights(HUGE, zeros, 0, "evil"))
+        for _ in range(200):
+            stranger.publish(keys.learner_status, LearnerStatus(HUGE, 0, 0, 10**9, 0.0, False))
+        stranger.publish(keys.learner_status, LearnerStatus(HUGE, 0, 0, 0, 1.0, True), block=True)
+        # the selector's authority: breadcrumbs to a point outside the map
+        stranger.queryable(keys.breadcrumb, lambda req: BreadcrumbReply(FAR, 0))
+        # liveliness of processes that do not exist
+        stranger.declare_alive("learner", "fake")
+        stranger.declare_alive("actor", "fake")
+        # a distance query far past the cap: refused, and the selector serves the next one at once
+        version = max(m.selector_version for m in watch.of(TrajectoryMsg))
+        goal = np.zeros(2, np.float32)
+        assert observer.query(keys.selector_distance(version), DistanceRequest(
+            np.zeros((500_000, 2), np.float32), goal), timeout=5.0) is None
+        assert isinstance(observer.query(keys.selector_distance(version), DistanceRequest(
+            np.zeros((10, 2), np.float32), goal), timeout=5.0), DistanceReply)
+
+        # the run goes on: both actors publish well after the stop, under the real learner's policy
+        seen_before = len(watch.of(TrajectoryMsg))
+
+        def both_actors_went_on() -> bool:
+            later = [m.actor_id.split("@")[0] for m in watch.of(TrajectoryMsg)[seen_before:]]
+            return all(later.count(a) >= 3 for a in ("actor-0", "actor-1"))
+
+        assert wait_until(both_actors_went_on, 240), "the actors stopped"
+        assert launcher.poll() is None, launcher.stderr.read()
+
+        # nothing the stranger sent reached any role
+        assert watch.of(SelectorControl) == []
+        assert [a for a in watch.of(LabelAnswer) if a.labeller_id == "stranger"] == []
+        assert all(w.version < HUGE for w in watch.of(PolicyWeights))
+        assert all(s.policy_version < HUGE and not s.stop and s.backlog_steps < 10**9 for s in watch.of(LearnerStatus))
+        trajectories = watch.of(TrajectoryMsg)
+        assert all(t.policy_version < HUGE for t in trajectories)
+        assert not [t for t in trajectories if t.breadcrumb is not None and np.allclose(t.breadcrumb, FAR)]
+        latest = observer.query(keys.policy_latest, timeout=5.0)
+        assert isinstance(latest, PolicyWeights) and latest.version < HUGE and latest.incarnation != "evil"
+        # a learner that does not exist is refused; an actor host may name its actors as it likes (one
+        # credential serves every actor host), so its "fake" actor counts as one more actor
+        fakes = {role for role, ident, _ in observer.alive() if ident == "fake"}
+        assert fakes == {"actor"}
+        versions = observer.query(keys.selector_versions, timeout=5.0)
+        assert versions is not None and not versions.pinned
+    finally:
+        for bus in buses:
+            bus.close()
+        if launcher.poll() is None:
+            launcher.send_signal(signal.SIGINT)
+            try:
+                launcher.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                launcher.kill()  # (its children die with it: the launcher's own guard)
+                launcher.wait()
