@@ -179,6 +179,10 @@ def cmd_router(argv):
         from fewhug.service import Service
 
         listen = known.listen or cfg.bus.connect or DEFAULT_ENDPOINT
+        import zenoh
+
+        # RUST_LOG=zenoh::net::routing::interceptor::access_control=trace shows each refusal in the router's log
+        zenoh.try_init_log_from_env()
         with Service(cfg, "router", known.nonce or "router", stop_event=stop, mode="router", listen=listen) as router:
             if known.nonce:  # fewhug run checks that the router it reaches is the one it started
                 router.announce()

@@ -358,7 +358,10 @@ class Launcher:
         """Live progress from the learner's metrics and supervision until the learner finishes."""
         from fewhug.service import Service
 
-        with Service(self.cfg, "launcher", self.cfg.bus.run_id or "default") as service:
+        from fewhug.builder import env_info, make_env, run_spec
+
+        spec = run_spec(self.cfg, env_info(make_env(self.cfg), self.cfg.seed))  # its progress line believes no junk
+        with Service(self.cfg, "launcher", self.cfg.bus.run_id or "default", spec=spec) as service:
             service.announce()
             self._watch_loop(service.bus)
 

@@ -14,7 +14,7 @@ from helpers import free_endpoint, wait_until
 
 from fewhug.bus import access
 from fewhug.bus.keys import ROLES, KeySpace
-from fewhug.bus.codec import SelectorControl
+from fewhug.bus.codec import SelectorControl, decode
 from fewhug.bus.session import Bus, zenoh_config
 
 SHIPPED = Path(__file__).resolve().parent.parent / "deploy" / "zenoh-router-tls.json5"
@@ -137,14 +137,14 @@ def test_each_identity_may_do_only_its_part(router):
 def test_reliable_streams_recover_history_under_the_rules(router):
     """An actor's trajectories and a labeller's answers go through Bus.reliable_publisher (Zenoh's
     advanced pub/sub, whose cache and tokens live under '@adv'): a late subscriber still gets what was
-    published before it joined."""
+    published before it joined. (The payloads are read raw: what they are does not matter to the router.)"""
     for who, key in (("actor", KEYS.trajectory("a0")), ("labeller", KEYS.label_answer("l0"))):
         with Bus(KEYS, router.config(who)) as sender, Bus(KEYS, router.config("learner")) as receiver:
             pub = sender.reliable_publisher(key)
             for i in range(3):
                 pub.publish(SelectorControl("pin", i))
             got: list = []
-            receiver.subscribe(key, lambda k, msg, got=got: got.append(msg.version), reliable=True)
+            receiver.subscribe_raw(key, lambda k, data, got=got: got.append(decode(data).version), reliable=True)
             assert wait_until(lambda got=got: got == [0, 1, 2], 10.0), (who, got)
 
 

@@ -57,6 +57,28 @@ def test_queryable_round_trip_and_no_queryable(bus_pair):
     assert a.query(keys.selector_distance(99), req, timeout=0.2) is None
 
 
+def test_a_message_of_the_wrong_type_for_its_key_is_counted_and_dropped(bus_pair):
+    """Each key carries one message type (KeySpace.message_type): a well-formed message of another type
+    (a SelectorControl on the policy key, a BreadcrumbRequest to the distance queryable, a wrong reply)
+    never reaches the callback, and is counted as wrong_type."""
+    keys, a, b = bus_pair
+    counted = metrics.BUS_MALFORMED.labels("wrong_type")._value.get
+    before = counted()
+    got = []
+    b.subscribe(keys.policy, lambda key, msg: got.append(msg))
+    assert wait_until(lambda: (a.publish(keys.policy, SelectorControl("pin", 1)), counted() > before)[1], 60)
+    assert got == []
+    asked = []
+    b.queryable(keys.selector_distance(3), lambda req: asked.append(req))
+    b.queryable(keys.breadcrumb, lambda req: SelectorControl("pin", 2))  # answers with the wrong type
+    req = BreadcrumbRequest("a0", np.zeros(2, np.float32))
+    now = counted()
+    assert wait_until(lambda: a.query(keys.selector_distance(3), req, timeout=0.5) is None and counted() > now, 60)
+    assert asked == []
+    now = counted()
+    assert wait_until(lambda: a.query(keys.breadcrumb, req, timeout=0.5) is None and counted() > now, 60)
+
+
 def test_liveliness_carries_role_and_metrics_port(bus_pair):
     keys, a, b = bus_pair
     a.declare_alive("actor", "a0", 9123)

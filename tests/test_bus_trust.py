@@ -142,3 +142,125 @@ def test_a_stranger_with_an_actors_credentials_changes_nothing(tmp_path):
             except subprocess.TimeoutExpired:
                 launcher.kill()  # (its children die with it: the launcher's own guard)
                 launcher.wait()
+
+
+#: which processes of a ``fewhug run`` decode what arrives on each kind of key (liveliness ids; the
+#: launcher's is the run id, "fuzz" here)
+RECEIVERS = {
+    "trajectory": ("learner", "selector"),
+    "policy": ("actor-0", "actor-1"),
+    "learner_status": ("actor-0", "actor-1", "fuzz"),
+    "selector_snapshot": ("learner",),
+    "label_request": ("synthetic-0",),
+    "label_answer": ("selector",),
+    "selector_control": ("selector",),
+    "breadcrumb": ("selector",),
+    "distance": ("selector",),
+}
+
+
+def _malformed_counted(port: int) -> float:
+    import urllib.request
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    return sum(s.value for fam in text_string_to_metric_families(text) if fam.name == "fewhug_bus_malformed_dropped"
+               for s in fam.samples if s.name.endswith("_total"))
+
+
+def test_a_fuzz_of_every_message_type_sent_to_live_roles_crashes_none_and_each_refusal_is_counted(tmp_path):
+    """Thousands of messages of every type with wrong shapes, dtypes, NaN/inf and out-of-range numbers,
+    each on the key where its type belongs (reply types on the policy key: the wrong type there), sent
+    to the roles of a live ``fewhug run`` by a sender holding every identity's credentials (an insider
+    with broken code): no process dies or restarts, and each process counts exactly the cases it
+    received that do not fit the run."""
+    from test_bus_spec import _mutations, good_messages
+
+    from fewhug.builder import env_info, make_env, run_spec
+    from fewhug.bus.codec import CodecError, decode, encode
+    from fewhug.cli import parse_train_args
+
+    out, endpoint = tmp_path / "run", free_endpoint()
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "2", "--budget-steps", "200000",
+         "--eval-every-steps", "100000", "--out", str(out), "--bus.connect", endpoint, "--no-progress",
+         "--bus.run-id", "fuzz", *SMALL], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    buses: list[Bus] = []
+    try:
+        assert wait_until(lambda: (out / "credentials.json").exists() and (out / "run_config.json").exists(), 60)
+        cfg = parse_train_args(["--config", str(out / "run_config.json")])
+        info = env_info(make_env(cfg), cfg.seed)
+        spec, keys, creds = run_spec(cfg, info), KeySpace("fuzz"), read_credentials(out / "credentials.json")
+        sender = {who: Bus(keys, zenoh_config("client", connect=endpoint, connect_timeout_s=30,
+                                              user=(username(who), creds[who]))) for who in creds}
+        buses += sender.values()
+        observer = sender["observer"]
+        ids = {ident for receivers in RECEIVERS.values() for ident in receivers}
+
+        def ports() -> dict:
+            return {ident: port for _, ident, port in observer.alive() if port is not None}
+
+        assert wait_until(lambda: ids <= set(ports()), 240), (ports(), launcher.poll())
+        # every role is serving (the actors are collecting) before the fuzz
+        assert wait_until(lambda: observer.query(keys.selector_versions, timeout=1.0) is not None, 120)
+        pids_before = json.loads((out / "pids.json").read_text())
+        port_of = ports()
+        before = {ident: _malformed_counted(port_of[ident]) for ident in ids}
+
+        where = {  # type -> (kind of key, key, sending identity, put or query)
+            "trajectory": ("trajectory", keys.trajectory("fuzz"), "actor", "put"),
+            "policy_weights": ("policy", keys.policy, "learner", "put"),
+            "learner_status": ("learner_status", keys.learner_status, "learner", "put"),
+            "selector_snapshot": ("selector_snapshot", keys.selector_snapshot(999), "selector", "put"),
+            "label_request": ("label_request", keys.label_request("fuzz"), "selector", "put"),
+            "label_answer": ("label_answer", keys.label_answer("fuzz"), "labeller", "put"),
+            "selector_control": ("selector_control", keys.selector_control, "operator", "put"),
+            "breadcrumb_request": ("breadcrumb", keys.breadcrumb, "observer", "query"),
+            "distance_request": ("distance", keys.selector_distance(0), "observer", "query"),
+        }
+        rng = np.random.default_rng(int.from_bytes(b"fuzz", "big"))
+        expected = dict.fromkeys(ids, 0)
+        cases = 0
+        for _ in range(20):
+            for msg in good_messages(cfg, info):
+                kind, key, who, how = where.get(msg.TYPE, ("policy", keys.policy, "learner", "put"))
+                for name, value in _mutations(msg, rng):
+                    try:
+                        data = encode(type(msg)(**{**msg.__dict__, name: value}))
+                    except TypeError:
+                        continue  # not even encodable: the codec refuses to send it
+                    try:
+                        back = decode(data)
+                        part = "request" if how == "query" else "put"
+                        refused = not isinstance(back, keys.message_type(key, part)) or spec.check(back) is not None
+                    except CodecError:
+                        refused = True
+                    cases += 1
+                    if how == "put":
+                        sender[who].session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+                    else:
+                        list(sender[who].session.get(key, payload=data, timeout=5.0))
+                    for ident in RECEIVERS[kind]:
+                        expected[ident] += refused
+        print(f"fuzz: {cases} cases sent, refusals each process should count: {expected}")
+        assert cases > 1500 and sum(expected.values()) > 1500
+
+        def counted() -> dict:
+            return {ident: _malformed_counted(port_of[ident]) - before[ident] for ident in ids}
+
+        assert wait_until(lambda: counted() == expected, 120), (counted(), expected)
+        # nobody died or was restarted, and the run goes on
+        assert launcher.poll() is None, launcher.stderr.read()
+        assert json.loads((out / "pids.json").read_text()) == pids_before
+        assert observer.query(keys.selector_versions, timeout=5.0) is not None
+    finally:
+        for bus in buses:
+            bus.close()
+        if launcher.poll() is None:
+            launcher.send_signal(signal.SIGINT)
+            try:
+                launcher.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                launcher.kill()
+                launcher.wait()

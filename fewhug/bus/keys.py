@@ -19,6 +19,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from fewhug.bus import codec
+
 ROOT = "fewhug"
 ROLES = ("router", "learner", "selector", "actor", "labeller", "gateway", "recorder", "launcher")
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -147,9 +149,40 @@ class KeySpace:
             return key
         return f"{self.prefix}/other"
 
+    def message_type(self, key: str, part: str = "put") -> type | None:
+        """The message type that belongs on ``key``: what is published there (``part="put"``), a query's
+        payload (``"request"``; None: a query without one) or its answer (``"reply"``). The Bus drops and
+        counts (``wrong_type``) any other, so no callback sees a message of the wrong kind. None: a key
+        that carries no such part, or not FewHug's."""
+        parts = key[len(self.prefix) + 1:].split("/") if key.startswith(self.prefix + "/") else []
+        shape = "/".join(parts)
+        if len(parts) == 2 and parts[0] == "traj":
+            shape = "traj/<actor>"
+        elif len(parts) == 3 and parts[0] == "labels":
+            shape = f"labels/{parts[1]}/<id>"
+        elif len(parts) == 3 and parts[0] == "selector" and parts[1].isdigit():
+            shape = f"selector/<v>/{parts[2]}"
+        return _MESSAGE_TYPES.get(shape, {}).get(part)
+
     def parse_alive(self, key: str) -> tuple[str, str, int | None]:
         """(role, id, metrics port or None) from a liveliness key."""
         parts = key[len(self.prefix) + 1:].split("/")
         if len(parts) not in (3, 4) or parts[0] != "alive":
             raise ValueError(f"not a liveliness key of run {self.run!r}: {key!r}")
         return parts[1], parts[2], int(parts[3]) if len(parts) == 4 else None
+
+
+#: what travels on each key (by its shape below the run prefix): published messages, query payloads, answers
+_MESSAGE_TYPES: dict[str, dict[str, type]] = {
+    "traj/<actor>": {"put": codec.TrajectoryMsg},
+    "policy": {"put": codec.PolicyWeights},
+    "policy/latest": {"reply": codec.PolicyWeights},
+    "selector/<v>/snapshot": {"put": codec.SelectorSnapshot},
+    "selector/<v>/distance": {"request": codec.DistanceRequest, "reply": codec.DistanceReply},
+    "selector/breadcrumb": {"request": codec.BreadcrumbRequest, "reply": codec.BreadcrumbReply},
+    "labels/request/<id>": {"put": codec.LabelRequest},
+    "labels/answer/<id>": {"put": codec.LabelAnswer},
+    "control/selector": {"put": codec.SelectorControl},
+    "control/selector/versions": {"reply": codec.SelectorVersions},
+    "learner/status": {"put": codec.LearnerStatus},
+}

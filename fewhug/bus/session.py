@@ -25,6 +25,8 @@ log = logging.getLogger("fewhug.bus")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+WAIT_SAYING_S = 10.0
+"""A service still without a router after this long says so in its log, and goes on waiting."""
 RECONNECT = '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}'
 
 
@@ -96,10 +98,13 @@ class Bus:
         return ReliablePublisher(pub)
 
     # -- receiving -----------------------------------------------------------------
-    def _decode(self, key: str, data: bytes):
+    def _decode(self, key: str, data: bytes, part: str = "put"):
         metrics.BUS_BYTES_IN.inc(len(data))
         try:
             msg = decode(data, self.max_message_bytes)
+            want = self.keys.message_type(key, part)
+            if want is not None and not isinstance(msg, want):
+                raise CodecError("wrong_type", f"a {msg.TYPE} message on {key}, where a {want.TYPE} belongs")
             problem = self.spec.explain(msg) if self.spec is not None else None
             if problem is not None:
                 raise CodecError(problem.split(":", 1)[0], f"{msg.TYPE}: {problem}")
@@ -159,7 +164,7 @@ class Bus:
         def on_query(query: zenoh.Query) -> None:
             request = None
             if query.payload is not None:
-                request = self._decode(str(query.key_expr), query.payload.to_bytes())
+                request = self._decode(str(query.key_expr), query.payload.to_bytes(), "request")
                 if request is None:
                     query.reply_err(b"malformed request")
                     return
@@ -182,7 +187,7 @@ class Bus:
         payload = encode(msg) if msg is not None else None
         for reply in self.session.get(key, payload=payload, timeout=timeout):
             if reply.ok is not None:
-                out = self._decode(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+                out = self._decode(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), "reply")
                 if out is not None:
                     return out
         return None
@@ -256,10 +261,21 @@ def bus_from_config(bus_cfg, mode: str = "client", listen: str | None = None, sp
             users, acl = access.users_file(creds), access.access_control(keys)
         else:
             user = (access.username(identity), access.password_for(creds, identity, bus_cfg.credentials))
-    try:
+    def open_bus(timeout_s):
         return Bus(keys, zenoh_config(mode, connect=connect, listen=listen, config_file=bus_cfg.zenoh_config,
-                                      connect_timeout_s=connect_timeout_s, user=user, users_file=users,
+                                      connect_timeout_s=timeout_s, user=user, users_file=users,
                                       access_control=acl), spec=spec)
+
+    try:
+        if mode == "router" or connect_timeout_s is not None:
+            return open_bus(connect_timeout_s)
+        try:  # a service waits for its router as long as it takes, but says so once
+            return open_bus(WAIT_SAYING_S)
+        except zenoh.ZError:
+            who = f" as {user[0]}" if user else ""
+            log.warning("no router at %s admits this process%s yet (not up, or it refuses these credentials); "
+                        "waiting", connect, who)
+            return open_bus(None)
     finally:
         if users is not None:
             os.unlink(users)  # Zenoh has read it; no password file is left lying in /tmp
