@@ -119,6 +119,7 @@ class Launcher:
         restart = name in self.children
         child = self.children[name] if restart else Child(name, args)
         self.children[name] = child
+        metrics.RESTARTS.labels(name)  # 0 from the start, so the dashboard's restarts panel has a series
         # a restart appends, so the log keeps what the role's previous life wrote (why it died)
         log = open(self.logs / f"{name}.log", "a" if restart else "w")
         child.proc = subprocess.Popen([sys.executable, "-m", "fewhug.cli", *child.args], stdout=log,

@@ -137,3 +137,14 @@ def test_reliable_messages_survive_a_router_restart(tmp_path):
     finally:
         router.kill()
         router.wait()
+
+
+def test_every_drop_reason_is_known_to_the_metrics_from_the_start():
+    """Each reason the codec, the key check and the run spec can give is a label of the malformed counter
+    at 0 from the start (so the dashboard's dropped-messages panel has its series before the first drop)."""
+    import re
+    from pathlib import Path
+
+    source = "".join(p.read_text() for p in (Path(metrics.__file__).parent).glob("*.py"))
+    reasons = set(re.findall(r'(?:CodecError|SpecError)\("([a-z_]+)"', source))
+    assert reasons and reasons == set(metrics.DROP_REASONS), reasons ^ set(metrics.DROP_REASONS)

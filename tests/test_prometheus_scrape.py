@@ -3,7 +3,9 @@ finds them: liveliness tokens -> OUT/prometheus_targets.json (file-based discove
 
 import json
 import os
+import re
 import shutil
+import signal
 import subprocess
 import sys
 import urllib.parse
@@ -109,3 +111,85 @@ def test_every_alert_fires_on_its_unit_test_series():
     tested = {t["alertname"] for case in yaml.safe_load((deploy / "alerts_test.yml").read_text())["tests"]
               for t in case["alert_rule_test"] if t.get("exp_alerts")}
     assert rules == tested, f"alerts without a firing test: {sorted(rules - tested)}"
+
+
+DASHBOARD = Path(__file__).parents[1] / "deploy" / "grafana-dashboard.json"
+_SELECTOR = re.compile(r"\b(fewhug_[a-z_]+|up)\{([^}]*)\}")
+
+
+def _dashboard_exprs(run: str) -> list[tuple[str, str]]:
+    """(panel title, PromQL) of every dashboard target, with the run variable set and every actor chosen."""
+    panels = json.loads(DASHBOARD.read_text())["panels"]
+    return [(p["title"], t["expr"].replace("$run", run).replace("$actor", ".*"))
+            for p in panels for t in p.get("targets", [])]
+
+
+def test_every_dashboard_expression_returns_the_owning_roles_series_in_a_live_run(tmp_path):
+    """A real Prometheus, loading the shipped prometheus.yml (pointed at this run's targets file), scrapes
+    a live ``fewhug run`` with the label gateway and a synthetic annotator. Every expression of the shipped
+    dashboard returns data, and every metric selector that names a role returns series of that role only,
+    of a metric that role's registry serves (no zeros exported by other roles)."""
+    import yaml
+
+    from fewhug.bus import metrics
+
+    out, run_id = tmp_path / "run", "promrun"
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "2", "--budget-steps", "200000",
+         "--eval-every-steps", "1000", "--out", str(out), "--bus.connect", free_endpoint(), "--bus.run-id", run_id,
+         "--gateway.enabled", "--gateway.port", "0", "--no-progress", "--policy.net.hidden-sizes", "64", "64",
+         "--selector.net.hidden-sizes", "64", "64", "--policy.replay-ratio", "20"],
+        stdout=subprocess.DEVNULL, stderr=open(tmp_path / "run.log", "w"))
+    prom = None
+    try:
+        port = free_port()
+        shipped = yaml.safe_load((Path(__file__).parents[1] / "deploy" / "prometheus.yml").read_text())
+        shipped["global"].update(scrape_interval="1s", evaluation_interval="1s")
+        shipped["rule_files"] = [str(Path(__file__).parents[1] / "deploy" / "alerts.yml")]
+        (job,) = shipped["scrape_configs"]
+        job["file_sd_configs"][0].update(files=[str(out / "prometheus_targets.json")], refresh_interval="1s")
+        (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(shipped))
+        prom = subprocess.Popen([PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}",
+                                 f"--web.listen-address=127.0.0.1:{port}", f"--storage.tsdb.path={tmp_path / 'tsdb'}"],
+                                stdout=open(tmp_path / "prometheus.log", "w"), stderr=subprocess.STDOUT)
+        roles = {"learner", "selector", "actor", "gateway", "recorder", "launcher"}
+        assert wait_until(lambda: {s["metric"].get("role") for s in prom_query(port, f'up{{run="{run_id}"}}')
+                                   if s["value"][1] == "1"} >= roles, 240), (tmp_path / "run.log").read_text()[-3000:]
+
+        exprs = _dashboard_exprs(run_id)
+        empty = set(range(len(exprs)))
+
+        def all_return_data() -> bool:
+            for i in list(empty):
+                if prom_query(port, exprs[i][1]):
+                    empty.discard(i)
+            return not empty
+
+        assert wait_until(all_return_data, 240), \
+            "panels without data: " + "; ".join(f"{exprs[i][0]}: {exprs[i][1]}" for i in sorted(empty))
+        # every metric a panel reads comes only from the roles that own it (a process exports its own role's
+        # metrics, never zeros of another's): queried without the panel's role matcher
+        owners: dict = {}
+        for role in metrics.BY_ROLE:
+            for m in (*metrics.COMMON, *metrics.BY_ROLE[role]):
+                owners.setdefault(m._name.removesuffix("_total"), set()).add(role)
+        for title, expr in exprs:
+            for name, matchers in _SELECTOR.findall(expr):
+                if name == "up":
+                    continue
+                base = name.removesuffix("_bucket").removesuffix("_total")
+                assert base in owners, f"{title}: {name} is no FewHug metric"
+                series = prom_query(port, f'{name}{{run="{run_id}"}}')
+                roles_seen = {s["metric"]["role"] for s in series}
+                assert series and roles_seen <= owners[base], (title, name, roles_seen, owners[base])
+                role = re.search(r'role="([a-z]+)"', matchers)
+                assert role is None or role[1] in roles_seen, (title, name, "the panel's role exports none")
+    finally:
+        for proc in (launcher, prom):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT if proc is launcher else signal.SIGTERM)
+                try:
+                    proc.wait(timeout=60)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()

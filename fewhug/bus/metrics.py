@@ -91,6 +91,13 @@ BY_ROLE = {
 }
 
 
+DROP_REASONS = ("malformed", "bad_envelope", "unknown_type", "wrong_version", "bad_body", "bad_array",
+                "bad_extension", "oversize",  # the codec's (fewhug.bus.codec)
+                "wrong_type",  # a message of another type than its key's (KeySpace.message_type)
+                "bad_shape", "bad_dtype", "not_finite", "out_of_range", "too_large")  # the run's (fewhug.bus.spec)
+"""Why a bus message is dropped: the ``reason`` label of ``fewhug_bus_malformed_dropped_total``."""
+
+
 def _known_labels() -> None:
     for why in ("last_good", "true_goal"):
         BREADCRUMB_FALLBACKS.labels(why)
@@ -98,6 +105,10 @@ def _known_labels() -> None:
         BUS_DUPLICATES.labels(kind)
     for answer in ("left", "right", "dont_know"):
         GATEWAY_ANSWERS.labels(answer)
+    for reason in DROP_REASONS:
+        BUS_MALFORMED.labels(reason)
+    for status in ("403", "404", "409", "410", "422"):  # labeller_gateway.store.AnswerRejected's
+        GATEWAY_REJECTED.labels(status)
 
 
 _known_labels()
