@@ -104,7 +104,7 @@ class Bus:
             msg = decode(data, self.max_message_bytes)
             want = self.keys.message_type(key, part)
             if want is not None and not isinstance(msg, want):
-                raise CodecError("wrong_type", f"a {msg.TYPE} message on {key}, where a {want.TYPE} belongs")
+                raise CodecError("wrong_type", f"a {msg.TYPE} message on {key}, where a {want.__name__} belongs")
             problem = self.spec.explain(msg) if self.spec is not None else None
             if problem is not None:
                 raise CodecError(problem.split(":", 1)[0], f"{msg.TYPE}: {problem}")
