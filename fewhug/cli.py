@@ -399,6 +399,7 @@ def cmd_credentials(argv):
     parser.add_argument("--users-file", type=Path, help="also write zenohd's user:password dictionary here")
     parser.add_argument("--force", action="store_true", help="replace an existing file")
     args = parser.parse_args(argv)
+    from fewhug import atomic
     from fewhug.bus.access import users_dictionary, write_credentials
 
     if args.out.exists() and not args.force:
@@ -407,9 +408,7 @@ def cmd_credentials(argv):
         return 2
     creds = write_credentials(args.out)
     if args.users_file:
-        fd = os.open(args.users_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(users_dictionary(creds))
+        atomic.write_text(args.users_file, users_dictionary(creds), mode=0o600)
     print(f"wrote {args.out} ({', '.join(creds)})" + (f" and {args.users_file}" if args.users_file else ""))
     return 0
 

@@ -239,6 +239,9 @@ class BusConfig:
     record_weights_every_s: float = 10.0
     """Record policy weights at most this often (0: every one; at the 256-256 default net ~0.3 MB each, every
     10 s is ~100 MB an hour instead of ~2 GB); the learner's statuses record every version number."""
+    record_views: bool = True
+    """Also record trajectories, questions, answers, statuses and controls as JSON with a JSON Schema
+    (channels ``<stream>/view``), which third-party viewers such as Foxglove decode."""
     record_errors: Literal["warn", "stop"] = "warn"
     """A recording write error (full disk, read-only folder): warn (counted, on the progress line and the
     dashboard; the recorder retries every 2 s and the run goes on) or stop the run."""

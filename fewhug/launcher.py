@@ -18,7 +18,6 @@ import collections
 import ctypes
 import json
 import logging
-import os
 import secrets
 import signal
 import socket
@@ -30,6 +29,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from fewhug.atomic import write_json
 from fewhug.bus import metrics
 from fewhug.bus.access import write_credentials
 from fewhug.config import TrainConfig, to_dict
@@ -87,13 +87,6 @@ def _describe_exit(code: int) -> str:
     return f"exit code {code}"
 
 
-def write_json_atomic(path: Path, data) -> None:
-    """Write whole, then rename: a reader (or a crash) never sees half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 class Child:
     """One supervised role: how to start it, its process, and its recent restarts."""
 
@@ -125,7 +118,7 @@ class Launcher:
         child.proc = subprocess.Popen([sys.executable, "-m", "fewhug.cli", *child.args], stdout=log,
                                       stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
         log.close()
-        write_json_atomic(self.out / "pids.json", {n: c.proc.pid for n, c in self.children.items() if c.proc})
+        write_json(self.out / "pids.json", {n: c.proc.pid for n, c in self.children.items() if c.proc})
         return child.proc
 
     def stop_all(self, grace: float = 5.0) -> None:
@@ -196,7 +189,7 @@ class Launcher:
         if not cfg.bus.resume:
             self._set_aside_previous_state()
         config_path = self.out / "run_config.json"
-        config_path.write_text(json.dumps(to_dict(cfg), indent=2))
+        write_json(config_path, to_dict(cfg))
         common = ["--config", str(config_path)]
         nonce = secrets.token_hex(8)
         print(f"fewhug run: router {cfg.bus.connect}, run id {cfg.bus.run_id}; other commands join with "
@@ -304,7 +297,7 @@ class Launcher:
         summary.update(status=self.status, reason=self.reason,
                        restarts={n: c.restarts for n, c in self.children.items() if c.restarts})
         try:
-            write_json_atomic(path, summary)
+            write_json(path, summary)
         except OSError as e:
             print(f"fewhug run: could not write {path}: {e}", file=sys.stderr, flush=True)
         return summary
@@ -333,7 +326,7 @@ class Launcher:
         targets = [{"targets": [f"127.0.0.1:{port}"], "labels": {"role": role, "id": ident, "run": run}}
                    for role, ident, port in alive if port]
         try:
-            write_json_atomic(self.out / "prometheus_targets.json", targets)
+            write_json(self.out / "prometheus_targets.json", targets)
         except OSError as e:  # a full disk must not end the run; the next write tries again
             log.warning("could not write the Prometheus targets: %s", e)
         return alive
@@ -357,9 +350,8 @@ class Launcher:
 
     def _watch(self) -> None:
         """Live progress from the learner's metrics and supervision until the learner finishes."""
-        from fewhug.service import Service
-
         from fewhug.builder import env_info, make_env, run_spec
+        from fewhug.service import Service
 
         spec = run_spec(self.cfg, env_info(make_env(self.cfg), self.cfg.seed))  # its progress line believes no junk
         with Service(self.cfg, "launcher", self.cfg.bus.run_id or "default", spec=spec) as service:

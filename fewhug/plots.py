@@ -11,6 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from fewhug import atomic
+
 
 def learning_curve(rows: list[dict], path: Path, title: str, target: float = 0.9) -> None:
     """Success vs env steps and vs labels used, from metrics.jsonl rows."""
@@ -27,7 +29,7 @@ def learning_curve(rows: list[dict], path: Path, title: str, target: float = 0.9
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic.replace_whole(path, lambda tmp: fig.savefig(tmp, dpi=110, format=Path(path).suffix[1:] or "png"))
     plt.close(fig)
 
 
@@ -57,5 +59,5 @@ def distance_heatmap(env, distance_fn: Callable[[np.ndarray, np.ndarray], np.nda
     ax.legend(loc="upper left", fontsize=7)
     ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic.replace_whole(path, lambda tmp: fig.savefig(tmp, dpi=110, format=Path(path).suffix[1:] or "png"))
     plt.close(fig)

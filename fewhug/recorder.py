@@ -4,7 +4,8 @@ The Zenoh callback only appends (key, bytes, time) to a bounded ring; a writer
 thread drains it, so a slow disk never slows a publisher (a full ring drops the
 oldest message and counts it). Messages keep their msgpack payload as is
 (message encoding ``msgpack``), one channel per stream (``KeySpace.stream``: the actor, question or
-version is in the payload, so channels stay few however long the run). Files are chunked,
+version is in the payload, so channels stay few however long the run); what people look at is also
+written as JSON with a JSON Schema on ``<stream>/view`` (``fewhug.views``). Files are chunked,
 zstd-compressed and indexed (a reader seeks by time); the chunk in progress is closed every second,
 so a crash loses at most a second. Trajectories and answers come through reliable subscribers: a
 restarted recorder catches up what the publishers still cache and writes each payload once (what no
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import collections
 import hashlib
+import json
 import logging
 import shutil
 import threading
@@ -27,12 +29,14 @@ from pathlib import Path
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from fewhug.bus.codec import CodecError, decode
 from fewhug.bus.metrics import RECORDED, RECORDED_BYTES, RECORDER_DISK_FREE, RECORDER_WRITE_ERRORS
 from fewhug.bus.metrics import RECORDER_LOST as LOST
 from fewhug.bus.metrics import RECORDER_SKIPPED_WEIGHTS as SKIPPED_WEIGHTS
 from fewhug.bus.metrics import RECORDER_UNRECOVERED as UNRECOVERED
 from fewhug.bus.session import Bus
 from fewhug.service import EXIT_FATAL
+from fewhug.views import SCHEMAS, VIEW_SUFFIX, view_of
 
 log = logging.getLogger("fewhug.recorder")
 # A chunk is compressed and indexed as one. It is closed every FLUSH_S (the size is only a ceiling), so a
@@ -43,18 +47,22 @@ FLUSH_S = 1.0
 
 def recover(path: Path) -> Path | None:
     """Rewrite the complete records of a crashed (footer-less) file; returns the new file or None."""
-    from mcap.records import Channel, Message
+    from mcap.records import Channel, Message, Schema
 
     out = path.with_suffix(".recovered.mcap")
     count = 0
     with open(path, "rb") as f, open(out, "wb") as g:
         writer = Writer(g, chunk_size=1 << 20, compression=CompressionType.ZSTD)
         writer.start(profile="fewhug", library="fewhug-recorder")
+        schemas: dict[int, int] = {0: 0}
         channels: dict[int, int] = {}
         try:
             for record in StreamReader(f, skip_magic=False).records:
-                if isinstance(record, Channel) and record.id not in channels:
-                    channels[record.id] = writer.register_channel(record.topic, record.message_encoding, 0)
+                if isinstance(record, Schema) and record.id not in schemas:
+                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                elif isinstance(record, Channel) and record.id not in channels:
+                    channels[record.id] = writer.register_channel(record.topic, record.message_encoding,
+                                                                  schemas.get(record.schema_id, 0))
                 elif isinstance(record, Message) and record.channel_id in channels:
                     writer.add_message(channels[record.channel_id], record.log_time, record.data, record.publish_time)
                     count += 1
@@ -80,8 +88,8 @@ class Recorder:
     counted as lost) or ``stop`` (``failed`` says why; the caller ends the run)."""
 
     def __init__(self, bus: Bus, directory: Path, ring_size: int = 100_000, rotate_bytes: int = 256 * 2**20,
-                 weights_every_s: float = 0.0, on_error: str = "warn", retry_s: float = 2.0):
-        self.bus, self.dir = bus, Path(directory)
+                 weights_every_s: float = 0.0, on_error: str = "warn", retry_s: float = 2.0, views: bool = True):
+        self.bus, self.dir, self.views = bus, Path(directory), views
         self.weights_every_s = weights_every_s
         self.on_error, self.retry_s = on_error, retry_s
         self.error: str | None = None  # the last write error
@@ -116,7 +124,7 @@ class Recorder:
             try:
                 with open(path, "rb") as f:
                     for _schema, channel, message in make_reader(f).iter_messages():
-                        if channel.topic.startswith(prefixes):
+                        if channel.message_encoding == "msgpack" and channel.topic.startswith(prefixes):
                             seen.add(hashlib.blake2b(message.data, digest_size=16).digest())
             except Exception as e:  # an unreadable old file: recorded again rather than lost
                 log.warning("could not read %s for catch-up: %s", path, e)
@@ -194,6 +202,15 @@ class Recorder:
                     if topic not in channels:
                         channels[topic] = writer.register_channel(topic, "msgpack", 0)
                     writer.add_message(channels[topic], t, data, t)
+                    view = _view(data) if self.views else None
+                    if view is not None:  # the same message as JSON with a schema, for a person's viewer
+                        name, body = view
+                        vtopic = topic + VIEW_SUFFIX
+                        if vtopic not in channels:
+                            schema = writer.register_schema(SCHEMAS[name]["title"], "jsonschema",
+                                                            json.dumps(SCHEMAS[name]).encode())
+                            channels[vtopic] = writer.register_channel(vtopic, "json", schema)
+                        writer.add_message(channels[vtopic], t, body, t)
                 if unflushed and (time.monotonic() - last_flush >= FLUSH_S or self.stop.is_set()):
                     writer.flush()  # closes the chunk: at most FLUSH_S of messages are lost to a crash
                     RECORDED.inc(len(unflushed))
@@ -244,6 +261,15 @@ class Recorder:
         self.thread.join()
 
 
+def _view(data: bytes):
+    """The JSON view of a recorded payload (``fewhug.views``), or None: not one people look at, or not a
+    message at all (junk on the bus is recorded as it came, without a view)."""
+    try:
+        return view_of(decode(data))
+    except (CodecError, ValueError, TypeError, IndexError, AttributeError):
+        return None
+
+
 def _abandon(f) -> None:
     """Close a file whose writes failed, ignoring that closing fails too (its buffer cannot be written)."""
     if f is None:
@@ -261,7 +287,8 @@ def run_recorder(cfg, directory: Path | None = None, stop_event: threading.Event
 
     with Service(cfg, "recorder", "recorder", stop_event=stop_event) as service:
         rec = Recorder(service.bus, Path(directory or Path(cfg.out) / "mcap"),
-                       weights_every_s=cfg.bus.record_weights_every_s, on_error=cfg.bus.record_errors)
+                       weights_every_s=cfg.bus.record_weights_every_s, on_error=cfg.bus.record_errors,
+                       views=cfg.bus.record_views)
         rec.start()
         service.announce()
         while service.running() and rec.failed is None:

@@ -8,15 +8,15 @@ trajectories (GCSL at the configured replay ratio), then evaluates the policy.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 from mcap.reader import make_reader
-from mcap.records import Message
+from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
+from fewhug import atomic
 from fewhug.bus.codec import (
     CodecError,
     LabelAnswer,
@@ -68,12 +68,16 @@ def _payloads(path: Path):
 
     with open(path, "rb") as f:
         if is_complete(path):
-            for _schema, _channel, record in make_reader(f).iter_messages(log_time_order=True):
-                yield record.data
+            for _schema, channel, record in make_reader(f).iter_messages(log_time_order=True):
+                if channel.message_encoding == "msgpack":  # not the JSON views (fewhug.views)
+                    yield record.data
             return
+        msgpack_channels = set()
         try:
             for record in StreamReader(f, skip_magic=False).records:
-                if isinstance(record, Message):
+                if isinstance(record, Channel) and record.message_encoding == "msgpack":
+                    msgpack_channels.add(record.id)
+                elif isinstance(record, Message) and record.channel_id in msgpack_channels:
                     yield record.data
         except Exception:  # the torn or still-growing tail
             return
@@ -103,7 +107,8 @@ def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
         agree = [(selector.distance(np.stack([c.state_left]), c.goal)[0] < selector.distance(
             np.stack([c.state_right]), c.goal)[0]) == (c.answer == "left") for c in trainable]
         result["selector_label_agreement"] = float(np.mean(agree)) if agree else None
-        torch.save({"selector": selector.state_dict()}, out / "replayed_selector.pt")
+        state = {"selector": selector.state_dict()}
+        atomic.replace_whole(out / "replayed_selector.pt", lambda tmp: torch.save(state, tmp))
     if what in ("policy", "both") and trajs:
         policy = make_policy(cfg, info)
         learner = GCSLLearner(policy, cfg.policy, seed=cfg.seed)
@@ -116,6 +121,7 @@ def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
         ev = evaluate(policy, [make_env(cfg) for _ in range(cfg.eval_episodes)], seed=1_000_000 + cfg.seed * 1000)
         result.update(policy_gradient_steps=learner.version, success_rate=ev.success_rate,
                       mean_final_distance=ev.mean_final_distance)
-        torch.save({"learner": learner.state_dict()}, out / "replayed_policy.pt")
-    (out / "replay_summary.json").write_text(json.dumps(result, indent=2))
+        policy = {"learner": learner.state_dict()}
+        atomic.replace_whole(out / "replayed_policy.pt", lambda tmp: torch.save(policy, tmp))
+    atomic.write_json(out / "replay_summary.json", result)
     return result

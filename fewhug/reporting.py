@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fewhug import plots
+from fewhug import atomic, plots
 from fewhug.config import TrainConfig, to_dict
 from fewhug.evaluation import evaluate
 
@@ -40,7 +40,7 @@ class RunReport:
         self.cfg = cfg
         self.out = Path(cfg.out)
         (self.out / "plots").mkdir(parents=True, exist_ok=True)
-        (self.out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+        atomic.write_json(self.out / "config.json", to_dict(cfg))
         self.eval_envs = eval_envs
         self.device = device
         metrics_path = self.out / "metrics.jsonl"
@@ -53,9 +53,7 @@ class RunReport:
                 except ValueError:  # a line torn by a kill mid-write: dropped, and the file rewritten whole
                     if line.strip():
                         print(f"[report] dropped a torn line {i + 1} of {metrics_path}", flush=True)
-            tmp = metrics_path.with_name(metrics_path.name + ".tmp")
-            tmp.write_text("".join(json.dumps(r) + "\n" for r in self.rows))
-            tmp.replace(metrics_path)
+            atomic.write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in self.rows))
         self.eval_env_steps = self.rows[-1]["eval_env_steps"] if self.rows else 0
         self.at_target_streak = 0
         self.t0 = time.perf_counter() - (self.rows[-1]["wall_s"] if self.rows else 0.0)
@@ -98,9 +96,8 @@ class RunReport:
         return progress_text(r["success_rate"], r["labels_used"], r["policy_version"], r["selector_version"])
 
     def checkpoint(self, state: dict) -> None:
-        tmp = self.out / "checkpoint.pt.tmp"
-        torch.save({"config": to_dict(self.cfg), "progress": self.rows[-1] if self.rows else None, **state}, tmp)
-        tmp.replace(self.out / "checkpoint.pt")  # atomic: a crash never leaves a half-written checkpoint
+        checkpoint = {"config": to_dict(self.cfg), "progress": self.rows[-1] if self.rows else None, **state}
+        atomic.replace_whole(self.out / "checkpoint.pt", lambda tmp: torch.save(checkpoint, tmp))
 
     def finish(self, counters: dict, task, goal: np.ndarray, visited: np.ndarray | None,
                selector_distance: Callable | None = None, selector_version: int = 0, extra: dict | None = None) -> dict:
@@ -126,9 +123,7 @@ class RunReport:
             "machine": machine(self.device),
             **(extra or {}),
         }
-        tmp = self.out / "summary.json.tmp"  # whole or not at all: a reader never sees half a summary
-        tmp.write_text(json.dumps(summary, indent=2))
-        tmp.replace(self.out / "summary.json")
+        atomic.write_json(self.out / "summary.json", summary)
         self._plots(task, goal, visited, selector_distance, selector_version)
         return summary
 

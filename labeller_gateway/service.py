@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import collections
 import io
-import json
 import logging
 import os
 import secrets
@@ -25,6 +24,7 @@ from fewhug.labeller_gateway.app import create_app
 from fewhug.labeller_gateway.intake import QuestionIntake
 from fewhug.labeller_gateway.store import LabelStore
 
+from fewhug import atomic
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     DistanceReply,
@@ -176,9 +176,7 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     base = f"http://{g.host}:{port}"
     urls = {"url": base, "invite_url": f"{base}/?invite={store.invites()[0]}", "invite": store.invites()[0],
             "admin_url": f"{base}/admin#token={admin_token}", "db": str(store.path), "pid": os.getpid()}
-    tmp = out / "gateway.json.tmp"
-    tmp.write_text(json.dumps(urls, indent=2))
-    tmp.replace(out / "gateway.json")
+    atomic.write_json(out / "gateway.json", urls)
     log.warning("label gateway at %s\n  share: %s\n  admin: %s\n  answers: %s", base, urls["invite_url"],
                 urls["admin_url"], store.path)
     service.announce()

@@ -13,8 +13,8 @@ import zenoh
 from helpers import free_endpoint, wait_until
 
 from fewhug.bus import access
-from fewhug.bus.keys import ROLES, KeySpace
 from fewhug.bus.codec import SelectorControl, decode
+from fewhug.bus.keys import ROLES, KeySpace
 from fewhug.bus.session import Bus, zenoh_config
 
 SHIPPED = Path(__file__).resolve().parent.parent / "deploy" / "zenoh-router-tls.json5"
@@ -90,7 +90,8 @@ def router(tmp_path):
 def test_each_identity_may_do_only_its_part(router):
     observer = router("observer")
     seen_puts: set = set()
-    subscriber = observer.declare_subscriber(KEYS.everything, lambda s: seen_puts.add((str(s.key_expr), s.payload.to_bytes().decode())))
+    subscriber = observer.declare_subscriber(
+        KEYS.everything, lambda s: seen_puts.add((str(s.key_expr), s.payload.to_bytes().decode())))
     sessions = {who: router(who) for who in IDENTITIES}
     held = []  # (a declaration is undone when its handle is dropped)
     for who, s in sessions.items():
@@ -125,8 +126,8 @@ def test_each_identity_may_do_only_its_part(router):
 
     # liveliness: each identity's tokens under its own role only
     def tokens() -> set:
-        return {tuple(str(r.ok.key_expr).split("/")[3:5]) for r in observer.liveliness().get(KEYS.all_alive, timeout=1.0)
-                if r.ok is not None}
+        replies = observer.liveliness().get(KEYS.all_alive, timeout=1.0)
+        return {tuple(str(r.ok.key_expr).split("/")[3:5]) for r in replies if r.ok is not None}
 
     want = {(role, who) for who, roles in MAY_BE_ALIVE_AS.items() for role in roles}
     assert wait_until(lambda: want <= tokens(), 10.0), f"tokens refused: {sorted(want - tokens())}"

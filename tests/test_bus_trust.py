@@ -84,8 +84,9 @@ def test_a_stranger_with_an_actors_credentials_changes_nothing(tmp_path):
                         SelectorControl("weight", labeller_id="synthetic-0", weight=0.0)):
             stranger.publish(keys.selector_control, control, block=True)
         # answers to every question, sent the moment it appears (the selector keeps the first answer)
-        stranger.subscribe(keys.all_label_requests, lambda k, q: stranger.publish(keys.label_answer("stranger"), LabelAnswer(
-            q.question_id, "stranger", 0, "right", True, q.goal, q.state_a, q.state_b, "stranger@1")))
+        stranger.subscribe(keys.all_label_requests, lambda k, q: stranger.publish(
+            keys.label_answer("stranger"),
+            LabelAnswer(q.question_id, "stranger", 0, "right", True, q.goal, q.state_a, q.state_b, "stranger@1")))
         # the learner's authority: weights, status, stop, the latest-policy query
         zeros = {k: np.zeros_like(v) for k, v in real.weights.items()}
         stranger.publish(keys.policy, PolicyWeights(HUGE, zeros, 0, "evil"), block=True)

@@ -55,7 +55,9 @@ def test_fewhug_run_trains_records_and_leaves_no_process(tmp_path):
     for path in (out / "mcap").glob("*.mcap"):
         with open(path, "rb") as f:
             for _schema, channel, message in make_reader(f).iter_messages():
-                assert channel.message_encoding == "msgpack"
+                assert channel.message_encoding in ("msgpack", "json")
+                if channel.message_encoding == "json":
+                    continue  # the views people look at (fewhug.views; tests/test_recorder.py)
                 t = decode(message.data).TYPE
                 types[t] = types.get(t, 0) + 1
     assert {"trajectory", "policy_weights", "label_request", "label_answer", "selector_snapshot"} <= set(types)

@@ -278,9 +278,63 @@ def test_a_long_runs_recording_is_indexed_and_its_channels_stay_few(tmp_path):
         summary = reader.get_summary()
         assert summary.chunk_indexes and all(c.compression == "zstd" for c in summary.chunk_indexes)
         topics = sorted(c.topic for c in summary.channels.values())
-        assert topics == ["fewhug/disk/labels/request", "fewhug/disk/selector/snapshot"], topics
+        assert topics == ["fewhug/disk/labels/request", "fewhug/disk/labels/request/view",
+                          "fewhug/disk/selector/snapshot"], topics
         every = [m.log_time for _, _, m in reader.iter_messages(log_time_order=True)]
         assert len(every) >= 1050
         t0, t1 = every[len(every) // 3], every[2 * len(every) // 3]
         window = [m.log_time for _, _, m in reader.iter_messages(start_time=t0, end_time=t1, log_time_order=True)]
         assert window == [t for t in every if t0 <= t < t1]
+
+
+def test_what_people_look_at_decodes_with_only_its_declared_schema(tmp_path):
+    """Trajectories, questions, answers, learner statuses and operator controls are also recorded as JSON
+    with a JSON Schema (fewhug.views): a third-party reader needs only the file (jsonschema validates
+    each message against the schema the file declares), and fewhug replay still reads the msgpack only."""
+    import json
+
+    import jsonschema
+    from helpers import wait_until
+    from test_bus_spec import good_messages
+
+    from fewhug.builder import env_info, make_env
+    from fewhug.bus.codec import LabelAnswer, LabelRequest, LearnerStatus, SelectorControl, TrajectoryMsg
+    from fewhug.bus.metrics import RECORDED
+    from fewhug.cli import parse_train_args
+    from fewhug.replay import _payloads
+
+    cfg = parse_train_args(["--policy.net.hidden-sizes", "16", "--selector.net.hidden-sizes", "16"])
+    sent = [m for m in good_messages(cfg, env_info(make_env(cfg), 0))
+            if isinstance(m, (TrajectoryMsg, LabelRequest, LabelAnswer, LearnerStatus, SelectorControl))]
+    router, client, rec = _recorder_on_a_router(tmp_path / "mcap")
+    keys = client.keys
+    where = {TrajectoryMsg: keys.trajectory("a0"), LabelRequest: keys.label_request("q1"),
+             LabelAnswer: keys.label_answer("user-a"), LearnerStatus: keys.learner_status,
+             SelectorControl: keys.selector_control}
+    before = _count(RECORDED)
+    try:
+        for m in sent:
+            client.publish(where[type(m)], m, block=True)
+        assert wait_until(lambda: _count(RECORDED) - before >= len(sent), 60)
+    finally:
+        rec.close()
+        rec.bus.close()
+        client.close()
+        router.close()
+    (path,) = sorted((tmp_path / "mcap").glob("*.mcap"))
+    views: dict = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.message_encoding == "json":
+                assert channel.topic.endswith("/view") and schema.encoding == "jsonschema"
+                body = json.loads(message.data)
+                jsonschema.Draft202012Validator(json.loads(schema.data)).validate(body)
+                views.setdefault(schema.name, []).append(body)
+    assert sorted(views) == ["fewhug.LabelAnswer", "fewhug.LabelRequest", "fewhug.LearnerStatus",
+                             "fewhug.SelectorControl", "fewhug.Trajectory"]
+    (traj,) = views["fewhug.Trajectory"]
+    original = next(m for m in sent if isinstance(m, TrajectoryMsg))
+    assert traj["achieved_goals"] == original.achieved_goals.tolist() and traj["seq"] == original.seq
+    assert len(views["fewhug.SelectorControl"]) == 2 and views["fewhug.LabelAnswer"][0]["answer"] == "left"
+    # replay reads exactly what was sent, none of the views
+    assert sorted(decode(d).TYPE for d in _payloads(path)) == sorted(m.TYPE for m in sent)

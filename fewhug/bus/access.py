@@ -28,6 +28,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from fewhug import atomic
 from fewhug.bus.keys import KeySpace
 from fewhug.config import ConfigError
 
@@ -90,7 +91,8 @@ def access_control(keys: KeySpace) -> dict:
         if auth.publish:
             own.append({"id": f"{who}-publish", "messages": ["put"], "key_exprs": list(auth.publish)})
         if auth.serve:
-            own.append({"id": f"{who}-serve", "messages": ["declare_queryable", "reply"], "key_exprs": list(auth.serve)})
+            own.append({"id": f"{who}-serve", "messages": ["declare_queryable", "reply"],
+                        "key_exprs": list(auth.serve)})
         if auth.reliable:
             own.append({"id": f"{who}-reliable", "messages": ["put", "reply"], "key_exprs": list(auth.reliable)})
             own.append({"id": f"{who}-reliable-cache", "messages": ["put", "reply", "declare_queryable",
@@ -124,13 +126,7 @@ def write_credentials(path: Path) -> dict[str, str]:
     """A new password for every identity, written to ``path`` (JSON, mode 0600, never readable by others)."""
     creds = {who: secrets.token_urlsafe(24) for who in IDENTITIES}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        json.dump(creds, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic.write_json(path, creds, mode=0o600)
     return creds
 
 
