@@ -33,6 +33,11 @@ from fewhug.types import Trajectory
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (obs[None], goal[None]) -> action[None]
 
 
+class EpisodeInterrupted(Exception):
+    """Raised by an env's step when its operator halted it (pause, emergency stop): the episode ends
+    before that action, with what it collected so far (``fewhug.actors.robot``)."""
+
+
 class RandomActions:
     """Sticky random actions: repeat the previous one with probability ``sticky_prob``; otherwise a
     uniform draw from ``space``, or ``draw(rng)`` when given (an env's ``explore_action``)."""
@@ -201,7 +206,10 @@ class ExplorationActor:
         def step(action) -> bool:
             nonlocal obs, unchanged
             prev = obs["observation"]
-            obs, _, terminated, truncated, _ = self.env.step(action)
+            try:
+                obs, _, terminated, truncated, _ = self.env.step(action)
+            except EpisodeInterrupted:
+                return True  # halted by an operator: the action was not taken, the episode ends here
             observations.append(obs["observation"])
             achieved.append(obs["achieved_goal"])
             actions.append(action)

@@ -15,11 +15,14 @@ import time
 
 import numpy as np
 import torch
-from fewhug.actors.rollout import ExplorationActor, run_lockstep
+from fewhug.actors.robot import RobotControls
+from fewhug.actors.rollout import EpisodeInterrupted, ExplorationActor, run_lockstep
 
-from fewhug.builder import env_info, go_steps, make_env, make_policy, random_episodes, run_spec
+from fewhug.builder import env_info, go_steps, make_actor_env, make_env, make_policy, random_episodes, run_spec
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
+    ActorControl,
+    ActorState,
     BreadcrumbReply,
     BreadcrumbRequest,
     LearnerStatus,
@@ -44,7 +47,31 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     k = cfg.bus.envs_per_actor
-    actors = [ExplorationActor(make_env(cfg), cfg.exploration, rng, seed=seed + i) for i in range(k)]
+    stopping = threading.Event()  # the service or the learner says stop: a wait for an operator ends
+
+    def waiting() -> None:  # while an operator's pause, stop or reset holds the envs
+        metrics.HEARTBEAT.set(time.time())
+        report_state()
+
+    controls = RobotControls(should_stop=stopping.is_set, on_wait=waiting)
+    clocks = [make_actor_env(cfg, controls) for _ in range(k)]
+    actors = [ExplorationActor(clock, cfg.exploration, rng, seed=seed + i) for i, clock in enumerate(clocks)]
+
+    def actor_state() -> ActorState:
+        rates = [c.control_hz for c in clocks]
+        return ActorState(actor_id, controls.state, float(np.mean(rates)), clocks[0].target_hz,
+                          sum(c.late_steps for c in clocks))
+
+    reported_late = [0]
+
+    def report_state() -> None:
+        s = actor_state()
+        for name in RobotControls.STATES:
+            metrics.ACTOR_STATE.labels(name).set(float(name == s.state))
+        metrics.ACTOR_CONTROL_HZ.set(s.control_hz)
+        metrics.ACTOR_TARGET_HZ.set(s.target_hz)
+        metrics.ACTOR_LATE_STEPS.inc(s.late_steps - reported_late[0])
+        reported_late[0] = s.late_steps
     info = env_info(make_env(cfg), seed)
     goal = info.goal
     policy = make_policy(cfg, info)
@@ -64,11 +91,23 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
             with lock:
                 state["status"], state["status_at"] = msg, time.monotonic()
                 state["unseen_steps"] = 0  # the learner's backlog now includes what we sent
+            if msg.stop:
+                stopping.set()
+
+    def on_control(key, msg: ActorControl) -> None:
+        if msg.actor_id in ("*", actor_id):
+            controls.apply(msg.action)
+            log.warning("operator %s: %s (now %s)", msg.operator or "?", msg.action, controls.state)
+            report_state()
 
     service = Service(cfg, "actor", actor_id, spec=run_spec(cfg, info), stop_event=stop_event)
     bus, keys = service.bus, service.keys
+    controls.should_stop = lambda: stopping.is_set() or service.stop_event.is_set()
     bus.subscribe(keys.policy, on_weights)
     bus.subscribe(keys.learner_status, on_status)
+    bus.subscribe(keys.actor_control, on_control)
+    bus.queryable(keys.actor_state(actor_id), lambda request: actor_state())
+    report_state()
     service.announce()
     sender = f"{actor_id}@{int(time.time() * 1000)}"
     traj_pub = bus.reliable_publisher(keys.trajectory(actor_id))
@@ -128,9 +167,15 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
                 time.sleep(0.05)  # act with the learner's policy, never with this process's random init
                 continue
             crumbs, sel_versions = zip(*[breadcrumb(i) for i in range(k)]) if not warmup else ([None] * k, [0] * k)
-            trajs = run_lockstep(actors, lambda o, g: policy.act(o, g), list(crumbs),
-                                 go_steps(cfg, global_episodes, info.horizon), use_policy=not warmup)
+            try:
+                trajs = run_lockstep(actors, lambda o, g: policy.act(o, g), list(crumbs),
+                                     go_steps(cfg, global_episodes, info.horizon), use_policy=not warmup)
+            except EpisodeInterrupted:  # stopping while an operator's pause or a manual reset held the envs
+                continue
+            report_state()
             for traj, sv in zip(trajs, sel_versions):
+                if traj.env_steps == 0:
+                    continue  # halted before its first step: nothing to learn from
                 traj.policy_version, traj.selector_version = max(policy_version, 0), sv
                 if sv >= 0:
                     metrics.SELECTOR_VERSION.set(sv)  # the version this actor's breadcrumbs came from
@@ -144,4 +189,5 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
             episodes += k
         return steps
     finally:
+        stopping.set()
         service.close()

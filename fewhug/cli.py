@@ -21,7 +21,8 @@ commands:
   learner    the GCSL learner service
   selector   the selector service (serve) and its operator controls (pin, promote, rollback, latest,
              weight LABELLER W, list)
-  actor      an actor service stepping K envs in lockstep
+  actor      an actor service stepping K envs in lockstep, and its operator controls (pause, resume,
+             estop, clear, reset-done ID, status)
   labeller   a synthetic annotator on the bus
   gateway    the label gateway: a web page where people answer comparisons
   annotate   synthetic annotators that answer through the gateway's HTTP API
@@ -41,6 +42,12 @@ Configuration layers, later winning: defaults with the env's preset, then --conf
 
 _JOIN = ("\n\nIt joins a run's bus: give the run's --config OUT/run_config.json (fewhug run prints it), or "
          "--bus.connect tcp/HOST:PORT and --bus.run-id.")
+ACTOR_CONTROLS = """  fewhug actor status [ID]               each actor's state, control rate and late steps
+  fewhug actor pause [ID]                stop stepping after the current step (every actor without ID)
+  fewhug actor resume [ID]               step again
+  fewhug actor estop                     every actor halts at once; latched until cleared
+  fewhug actor clear                     lift the emergency stop
+  fewhug actor reset-done ID             the robot ID waits for was reset by a person"""
 SELECTOR_CONTROLS = """  fewhug selector list                   the versions held, the active one, pinned or not
   fewhug selector pin V                  serve version V until told otherwise
   fewhug selector promote V              serve version V, newer versions take over again
@@ -61,7 +68,8 @@ HELP = {
     "fewhug selector serve": "The selector service: trains the goal selector on label answers, asks questions, serves "
                              "breadcrumbs and distances. Operator controls:\n" + SELECTOR_CONTROLS + _JOIN,
     "fewhug actor": "An actor service: steps --bus.envs-per-actor envs in lockstep with the learner's policy, to "
-                    "breadcrumbs from the selector, and publishes the trajectories." + _JOIN,
+                    "breadcrumbs from the selector, and publishes the trajectories, in robot time (the env's "
+                    "control rate, operator controls, manual resets). Operator controls:\n" + ACTOR_CONTROLS + _JOIN,
     "fewhug labeller": "A synthetic annotator on the bus (--profile: perfect, noisy, ...)." + _JOIN,
     "fewhug gateway": "The label gateway: a web page where people answer the selector's comparisons." + _JOIN,
     "fewhug annotate": "Synthetic annotators that answer through a gateway's HTTP API, as people would." + _JOIN,
@@ -221,9 +229,81 @@ def cmd_selector(argv):
     return _service(run, argv, "fewhug selector serve")
 
 
+def _operator_bus(cfg: TrainConfig, prog: str):
+    """(bus, where) as the operator identity, or (None, where) after saying in one line why not."""
+    from fewhug.bus.session import bus_from_config
+
+    where = f"{cfg.bus.connect or 'tcp/127.0.0.1:7447'}, run {cfg.bus.run_id or 'default'}"
+    try:
+        return bus_from_config(cfg.bus, connect_timeout_s=5.0, identity="operator"), where
+    except ConfigError:
+        raise
+    except Exception as e:  # zenoh's own error: no router there (or it refuses the operator's credentials)
+        reason = str(e).split(" at /")[0]  # zenoh appends its source location
+        print(f"{prog}: error: no router at {where} admits the operator ({reason}); give --config "
+              "OUT/run_config.json", file=sys.stderr)
+        return None, where
+
+
+#: what each control leaves an actor in (the command waits until the actors say so)
+_ACTOR_EXPECT = {"pause": lambda s: s.state in ("paused", "estopped"), "resume": lambda s: s.state != "paused",
+                 "estop": lambda s: s.state == "estopped", "clear": lambda s: s.state != "estopped",
+                 "reset_done": lambda s: s.state != "waiting_for_reset", "status": lambda s: True}
+
+
+def _actor_control(action: str, argv: list[str]) -> int:
+    import getpass
+    import socket
+    import time
+
+    from fewhug.bus.codec import ActorControl
+
+    prog = f"fewhug actor {action}"
+    action = action.replace("-", "_")
+    target = "*"
+    if argv and not argv[0].startswith("-"):
+        target, argv = argv[0], argv[1:]
+    if action == "reset_done" and target == "*":
+        print(f"{prog}: error: give the actor ID (a person resets one robot at a time)", file=sys.stderr)
+        return 2
+    try:
+        cfg = parse_train_args(argv, prog=prog)
+        bus, where = _operator_bus(cfg, prog)
+    except ConfigError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    if bus is None:
+        return 1
+    with bus:
+        key = bus.keys.all_actor_states if target == "*" else bus.keys.actor_state(target)
+        before = bus.query_all(key, timeout=3.0)
+        if not before:
+            print(f"{prog}: error: no actor{' ' + target if target != '*' else ''} answered at {where} within 3 s",
+                  file=sys.stderr)
+            return 1
+        if action == "reset_done" and before[0].state != "waiting_for_reset":
+            print(f"{prog}: error: {target} is not waiting for a reset (it is {before[0].state})", file=sys.stderr)
+            return 1
+        if action != "status":
+            operator = f"{getpass.getuser()}@{socket.gethostname()}"
+            bus.publish(bus.keys.actor_control, ActorControl(action, target, operator), block=True)
+        end, states = time.monotonic() + 10.0, before
+        while action != "status" and time.monotonic() < end:
+            states = bus.query_all(key, timeout=1.0)
+            if states and all(_ACTOR_EXPECT[action](s) for s in states):
+                break
+            time.sleep(0.1)
+        for s in sorted(states, key=lambda s: s.actor_id):
+            rate = f"{s.control_hz:.1f}/{s.target_hz:.1f} Hz" if s.target_hz else f"{s.control_hz:.1f} Hz"
+            print(f"{s.actor_id}: {s.state} ({rate}, {s.late_steps} late steps)")
+        if not (states and all(_ACTOR_EXPECT[action](s) for s in states)):
+            print(f"{prog}: error: not every actor did it within 10 s", file=sys.stderr)
+            return 1
+        return 0
+
+
 def _selector_control(action: str, argv: list[str]) -> int:
     from fewhug.bus.codec import SelectorControl
-    from fewhug.bus.session import bus_from_config
 
     version, control = None, None
     if action in ("pin", "promote"):
@@ -248,12 +328,8 @@ def _selector_control(action: str, argv: list[str]) -> int:
     import time
 
     prog = f"fewhug selector {action}"
-    where = f"{cfg.bus.connect or 'tcp/127.0.0.1:7447'}, run {cfg.bus.run_id or 'default'}"
-    try:
-        bus = bus_from_config(cfg.bus, connect_timeout_s=5.0, identity="operator")
-    except Exception as e:  # zenoh's own error: no router there
-        reason = str(e).split(" at /")[0]  # zenoh appends its source location
-        print(f"{prog}: error: no router at {where} ({reason}); give --config OUT/run_config.json", file=sys.stderr)
+    bus, where = _operator_bus(cfg, prog)
+    if bus is None:
         return 1
     with bus:
         before = bus.query(bus.keys.selector_versions, timeout=3.0)
@@ -293,6 +369,9 @@ def _selector_control(action: str, argv: list[str]) -> int:
 
 
 def cmd_actor(argv):
+    if argv and argv[0] in ("status", "pause", "resume", "estop", "clear", "reset-done"):
+        return _actor_control(argv[0], argv[1:])
+
     def run(known, cfg, stop):
         from fewhug.actors.service import run_actor
 

@@ -256,6 +256,20 @@ class BusConfig:
 
 
 @dataclass
+class RobotConfig:
+    """Robot-time operation of the actors' envs (fewhug.actors.robot). A real robot's env declares its control
+    rate, manual resets, safe action and time limit itself (fewhug.envs.robot_time); these simulate one."""
+
+    simulate_step_s: float = 0.0
+    """Wrap each actor's env in RobotTime: a step returns at the next tick of a clock with this period, as on
+    hardware (0: off). The learner still evaluates in plain simulation."""
+    simulate_manual_reset: bool = False
+    """With simulate_step_s: every reset waits for an operator's ``fewhug actor reset-done``."""
+    simulate_max_episode_s: float | None = None
+    """With simulate_step_s: an episode's wall-clock limit in seconds (None: only its step limit)."""
+
+
+@dataclass
 class GatewayConfig:
     """The label gateway: a web page where people (and synthetic annotators) answer comparisons."""
 
@@ -343,6 +357,8 @@ class TrainConfig:
     """Distributed runner (ignored by ``fewhug train``)."""
     gateway: GatewayConfig = field(default_factory=GatewayConfig)
     """Label gateway (web page for people; used by ``fewhug run`` and ``fewhug gateway``)."""
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    """Robot-time operation of the actors' envs (control rate, pause / e-stop, manual resets)."""
 
 
 # Block stacking's schedule, shared by its state and image presets.

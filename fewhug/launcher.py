@@ -199,7 +199,9 @@ class Launcher:
         def on_signal(signum, frame):
             raise KeyboardInterrupt
 
-        previous = signal.signal(signal.SIGTERM, on_signal)
+        # SIGINT too, explicitly: a launcher started in the background inherits SIGINT ignored (Python then
+        # installs no KeyboardInterrupt), and Ctrl-C or a supervisor's SIGINT must still stop the run
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
         try:
             router = self.spawn("router", ["router", "--listen", cfg.bus.connect, "--nonce", nonce, *common])
             _wait_for_port(host, port, 30.0, router)
@@ -227,7 +229,8 @@ class Launcher:
             self.status, self.reason = "failed", str(e)
         finally:
             self.stop_all()
-            signal.signal(signal.SIGTERM, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
             summary = self._final_summary()
         if self.status == "failed":
             raise RunFailed(self.reason)

@@ -14,7 +14,7 @@ import torch
 from tqdm import tqdm
 
 from fewhug.actors.rollout import ExplorationActor
-from fewhug.builder import env_info, go_steps, make_env, plot_inputs, random_episodes
+from fewhug.builder import env_info, go_steps, make_actor_env, make_env, plot_inputs, random_episodes
 from fewhug.config import TrainConfig, validate
 from fewhug.demos import demo_trajectories
 from fewhug.labeller_gateway.synthetic import SyntheticLabeller
@@ -49,7 +49,7 @@ def train(cfg: TrainConfig) -> dict:
     sampler = selecting.sampler(selecting.selector.distance)
     labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance, rng,
                                  default_wrong_goal=info.start)
-    actor = ExplorationActor(env, cfg.exploration, rng, seed=cfg.seed)
+    actor = ExplorationActor(make_actor_env(cfg), cfg.exploration, rng, seed=cfg.seed)
     policy = learning.policy
     breadcrumb_ranks: list[float] = []  # how good each breadcrumb was by the oracle, since the last evaluation
     bar = tqdm(total=cfg.budget_steps, unit="step", dynamic_ncols=True, disable=not cfg.progress,

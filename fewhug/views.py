@@ -1,6 +1,6 @@
 """What a person looks at in a recording, as JSON with a JSON Schema (what Foxglove and other viewers
 decode without FewHug): trajectories (states, actions, commanded goal and breadcrumb), label requests
-and answers, the learner's status rows and operator controls.
+and answers, the learner's status rows and operator controls (selector and actor).
 
 The recorder writes each of these streams twice: the msgpack payload as it came off the bus (what
 ``fewhug replay`` and resume read, exactly) and a view on ``<stream>/view`` (message encoding
@@ -81,9 +81,15 @@ SCHEMAS: dict[str, dict] = {
         "labeller_id": {"type": ["string", "null"]},
         "weight": {"type": ["number", "null"]},
     }),
+    "actor_control": _schema("fewhug.ActorControl", "An operator's pause, resume, emergency stop or reset", {
+        "action": {"enum": ["pause", "resume", "estop", "clear", "reset_done"]},
+        "actor_id": {"type": "string", "description": "'*': every actor"},
+        "operator": {"type": "string"},
+    }),
 }
 _OF_TYPE = {codec.TrajectoryMsg: "trajectory", codec.LabelRequest: "label_request", codec.LabelAnswer: "label_answer",
-            codec.LearnerStatus: "learner_status", codec.SelectorControl: "selector_control"}
+            codec.LearnerStatus: "learner_status", codec.SelectorControl: "selector_control",
+            codec.ActorControl: "actor_control"}
 
 
 def _plain(value):

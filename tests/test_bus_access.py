@@ -30,6 +30,7 @@ MAY_PUT = {
     KEYS.trajectory("a0"): {"actor"},
     KEYS.label_answer("l0"): {"labeller", "gateway"},
     KEYS.selector_control: {"operator", "gateway"},
+    KEYS.actor_control: {"operator", "gateway"},
 }
 #: key -> the identities that may serve it (declare a queryable and reply)
 MAY_SERVE = {
@@ -37,6 +38,7 @@ MAY_SERVE = {
     KEYS.breadcrumb: {"selector"},
     KEYS.selector_distance(3): {"selector"},
     KEYS.selector_versions: {"selector"},
+    KEYS.actor_state("a0"): {"actor"},
 }
 #: liveliness: an identity declares tokens of its own role only (operator and observer: none)
 MAY_BE_ALIVE_AS = {who: ({who} if who in ROLES else set()) for who in IDENTITIES}

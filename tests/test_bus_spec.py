@@ -10,6 +10,8 @@ from fewhug.builder import env_info, make_env, make_policy, run_spec
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     MESSAGES,
+    ActorControl,
+    ActorState,
     BreadcrumbReply,
     BreadcrumbRequest,
     DistanceReply,
@@ -60,6 +62,8 @@ def good_messages(cfg, info) -> list:
         SelectorVersions([0, 1, 2], 2, False),
         SelectorControl("pin", 1),
         SelectorControl("weight", labeller_id="user-a", weight=0.0),
+        ActorControl("estop", "*", "operator@laptop"),
+        ActorState("actor-0", "paused", 19.8, 20.0, 3),
     ]
 
 

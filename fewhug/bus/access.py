@@ -10,7 +10,8 @@ deny, lets each do only what its role does:
 - only the selector serves breadcrumbs, distances and its version list, and publishes label
   requests and snapshots;
 - only actors publish trajectories, only labellers and the gateway answer;
-- only an operator (and the gateway, whose admin page is one) sends selector control;
+- only an operator (and the gateway, whose admin page is one) sends selector and actor control
+  (pause, resume, emergency stop, reset done); only actors answer for their state;
 - each role declares liveliness only under its own ``alive/<role>/``.
 
 ``fewhug run`` writes a credentials file per run (``OUT/credentials.json``, mode 0600) and its router
@@ -56,12 +57,12 @@ def authorities(keys: KeySpace) -> dict[str, Authority]:
         "learner": Authority(publish=(keys.policy, keys.learner_status), serve=(keys.policy_latest,)),
         "selector": Authority(publish=(keys.all_selector_snapshots, keys.all_label_requests),
                               serve=(keys.breadcrumb, keys.all_selector_distances, keys.selector_versions)),
-        "actor": Authority(reliable=(keys.all_trajectories,)),
+        "actor": Authority(reliable=(keys.all_trajectories,), serve=(keys.all_actor_states,)),
         "labeller": Authority(reliable=(keys.all_label_answers,)),
-        "gateway": Authority(reliable=(keys.all_label_answers,), publish=(keys.selector_control,)),
+        "gateway": Authority(reliable=(keys.all_label_answers,), publish=(keys.selector_control, keys.actor_control)),
         "recorder": Authority(),
         "launcher": Authority(),
-        "operator": Authority(publish=(keys.selector_control,), alive=False),
+        "operator": Authority(publish=(keys.selector_control, keys.actor_control), alive=False),
         "observer": Authority(alive=False),
     }
 

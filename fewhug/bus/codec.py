@@ -171,6 +171,33 @@ class SelectorControl:
     """For ``weight``: 0 excludes the labeller's answers from training, 1 is normal."""
 
 
+ACTOR_ACTIONS = ("pause", "resume", "estop", "clear", "reset_done")
+
+
+@message("actor_control")
+class ActorControl:
+    action: str
+    """pause / resume (stepping), estop (every actor halts at once, latched) / clear, or reset_done (a person
+    has reset the robot an actor waits for)."""
+    actor_id: str = "*"
+    """The actor it is for ('*': every actor of the run)."""
+    operator: str = ""
+    """Who sent it (recorded with it)."""
+
+
+@message("actor_state")
+class ActorState:
+    actor_id: str
+    state: str
+    """running, paused, estopped (latched until cleared) or waiting_for_reset (a person must reset the robot)."""
+    control_hz: float
+    """Steps per second over the last steps of an episode (0 before the first)."""
+    target_hz: float
+    """The env's declared control rate (0: none declared, the actor steps as fast as it can)."""
+    late_steps: int
+    """Steps that came more than 5 % after their tick."""
+
+
 # -- encoding -----------------------------------------------------------------------
 
 def _default(obj):

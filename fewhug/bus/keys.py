@@ -10,6 +10,8 @@
     fewhug/<run>/labels/answer/<labeller>          answers (sequence-numbered)
     fewhug/<run>/control/selector                  promote / pin / rollback / latest
     fewhug/<run>/control/selector/versions         queryable: versions held, active, pinned
+    fewhug/<run>/control/actor                     pause / resume / estop / clear / reset_done (operator)
+    fewhug/<run>/control/actor/<id>/state          queryable: an actor's state and control rate
     fewhug/<run>/learner/status                    learner progress, backlog and stop flag
     fewhug/<run>/alive/<role>/<id>                 liveliness tokens (carry the metrics port)
 """
@@ -96,6 +98,17 @@ class KeySpace:
     def selector_control(self) -> str:
         return f"{self.prefix}/control/selector"
 
+    @property
+    def actor_control(self) -> str:
+        return f"{self.prefix}/control/actor"
+
+    def actor_state(self, actor: str) -> str:
+        return f"{self.prefix}/control/actor/{_seg('actor', actor)}/state"
+
+    @property
+    def all_actor_states(self) -> str:
+        return f"{self.prefix}/control/actor/*/state"
+
     # labels
     def label_request(self, question: str) -> str:
         return f"{self.prefix}/labels/request/{_seg('question', question)}"
@@ -145,7 +158,7 @@ class KeySpace:
             return f"{self.prefix}/{parts[0]}/{parts[1]}"
         if len(parts) == 3 and parts[0] == "selector" and parts[1].isdigit() and parts[2] == "snapshot":
             return f"{self.prefix}/selector/snapshot"
-        if key in (self.policy, self.learner_status, self.selector_control):
+        if key in (self.policy, self.learner_status, self.selector_control, self.actor_control):
             return key
         return f"{self.prefix}/other"
 
@@ -162,6 +175,8 @@ class KeySpace:
             shape = f"labels/{parts[1]}/<id>"
         elif len(parts) == 3 and parts[0] == "selector" and parts[1].isdigit():
             shape = f"selector/<v>/{parts[2]}"
+        elif len(parts) == 4 and parts[:2] == ["control", "actor"] and parts[3] == "state":
+            shape = "control/actor/<id>/state"
         return _MESSAGE_TYPES.get(shape, {}).get(part)
 
     def parse_alive(self, key: str) -> tuple[str, str, int | None]:
@@ -184,5 +199,7 @@ _MESSAGE_TYPES: dict[str, dict[str, type]] = {
     "labels/answer/<id>": {"put": codec.LabelAnswer},
     "control/selector": {"put": codec.SelectorControl},
     "control/selector/versions": {"reply": codec.SelectorVersions},
+    "control/actor": {"put": codec.ActorControl},
+    "control/actor/<id>/state": {"reply": codec.ActorState},
     "learner/status": {"put": codec.LearnerStatus},
 }

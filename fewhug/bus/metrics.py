@@ -57,6 +57,11 @@ GATEWAY_QUEUE = _gauge("fewhug_gateway_queue_depth", "Questions waiting for an a
 GATEWAY_OUTBOX = _gauge("fewhug_gateway_outbox_pending", "Committed answers not yet published to the bus")
 GATEWAY_ANNOTATORS = _gauge("fewhug_gateway_active_annotators", "Annotators who answered in the last 2 minutes")
 # "of_role", not "role": Prometheus's target label "role" (the exporting process's) would clash
+ACTOR_CONTROL_HZ = _gauge("fewhug_actor_control_rate_hz", "Steps per second an actor's env achieves within episodes")
+ACTOR_TARGET_HZ = _gauge("fewhug_actor_control_target_hz", "The control rate the actor's env declares (0: none)")
+ACTOR_LATE_STEPS = _counter("fewhug_actor_late_steps_total", "Steps more than 5 % after their tick")
+ACTOR_STATE = _gauge("fewhug_actor_state", "1 for the actor's state: running, paused, estopped, waiting_for_reset",
+                     ["state"])
 ALIVE = _gauge("fewhug_alive_processes", "Processes alive on the bus, by role", ["of_role"])
 RESTARTS = _counter("fewhug_supervisor_restarts_total", "Roles restarted by the fewhug run supervisor", ["child"])
 HEARTBEAT = _gauge("fewhug_heartbeat_timestamp_seconds", "Unix time of this process's last loop iteration")
@@ -80,7 +85,7 @@ BY_ROLE = {
     "learner": (ENV_STEPS, EPISODES, STEPS_PER_SECOND, TRAIN_SAMPLES_PER_SECOND, SUCCESS_RATE, POLICY_VERSION,
                 LEARNER_BACKLOG, MEAN_POLICY_LAG, REPLAY_RATIO),
     "actor": (ENV_STEPS, EPISODES, POLICY_VERSION, POLICY_LAG, SELECTOR_VERSION, BREADCRUMB_LATENCY,
-              BREADCRUMB_FALLBACKS),
+              BREADCRUMB_FALLBACKS, ACTOR_CONTROL_HZ, ACTOR_TARGET_HZ, ACTOR_LATE_STEPS, ACTOR_STATE),
     "selector": (SELECTOR_VERSION, LABELS_RECEIVED, LABELS_USED, ALIVE),
     "labeller": (),
     "gateway": (GATEWAY_REQUESTS, GATEWAY_LATENCY, GATEWAY_ANSWERS, GATEWAY_LATE, GATEWAY_REJECTED, GATEWAY_QUEUE,
@@ -105,6 +110,8 @@ def _known_labels() -> None:
         BUS_DUPLICATES.labels(kind)
     for answer in ("left", "right", "dont_know"):
         GATEWAY_ANSWERS.labels(answer)
+    for state in ("running", "paused", "estopped", "waiting_for_reset"):  # fewhug.actors.robot.RobotControls
+        ACTOR_STATE.labels(state)
     for reason in DROP_REASONS:
         BUS_MALFORMED.labels(reason)
     for status in ("403", "404", "409", "410", "422"):  # labeller_gateway.store.AnswerRejected's

@@ -178,7 +178,9 @@ class Bus:
                 data = encode(reply)
                 metrics.BUS_MESSAGES_OUT.labels(reply.TYPE).inc()
                 metrics.BUS_BYTES_OUT.inc(len(data))
-                query.reply(query.key_expr, data)
+                # on its own key when the query was for many (control/actor/*/state): Zenoh keeps one reply
+                # per key, so every answerer must use its own
+                query.reply(key_expr if "*" not in key_expr else query.key_expr, data)
 
         self._entities.append(self.session.declare_queryable(key_expr, on_query))
 
@@ -191,6 +193,17 @@ class Bus:
                 if out is not None:
                     return out
         return None
+
+    def query_all(self, key_expr: str, msg=None, timeout: float = 1.0) -> list:
+        """Every good reply to a get (every queryable matching ``key_expr`` answers once)."""
+        payload = encode(msg) if msg is not None else None
+        out = []
+        for reply in self.session.get(key_expr, payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                decoded = self._decode(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), "reply")
+                if decoded is not None:
+                    out.append(decoded)
+        return out
 
     # -- liveliness ----------------------------------------------------------------
     def declare_alive(self, role: str, ident: str, metrics_port: int | None = None) -> None:

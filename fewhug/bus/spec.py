@@ -11,11 +11,15 @@ messages that fail the same checks.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from fewhug.bus.codec import (
+    ACTOR_ACTIONS,
+    ActorControl,
+    ActorState,
     BreadcrumbReply,
     BreadcrumbRequest,
     DistanceReply,
@@ -31,6 +35,7 @@ from fewhug.bus.codec import (
 )
 from fewhug.types import ANSWERS
 
+_KEY_SEGMENT = re.compile(r"^[A-Za-z0-9_.-]+$")
 MAX_VERSION = 10**12
 """No version or sequence number of a real run gets near this (10^6 gradient steps a day for 3,000 years)."""
 MAX_COUNT = 10**10
@@ -152,6 +157,17 @@ class RunSpec:
             for v in msg.versions:
                 _int(v, "versions")
             _int(msg.active, "active")
+        elif isinstance(msg, ActorControl):
+            if msg.action not in ACTOR_ACTIONS:
+                raise SpecError("out_of_range", f"actor control action {msg.action!r}")
+            if msg.actor_id != "*" and not _KEY_SEGMENT.match(msg.actor_id):
+                raise SpecError("out_of_range", f"actor id {msg.actor_id!r}")
+        elif isinstance(msg, ActorState):
+            for name in ("control_hz", "target_hz"):
+                value = getattr(msg, name)
+                if not (np.isfinite(value) and 0.0 <= value <= 1e6):
+                    raise SpecError("out_of_range", f"{name} {value}")
+            _int(msg.late_steps, "late_steps", hi=MAX_COUNT)
         elif isinstance(msg, SelectorControl):
             if msg.action not in ("promote", "pin", "rollback", "latest", "weight"):
                 raise SpecError("out_of_range", f"selector control action {msg.action!r}")
