@@ -47,6 +47,8 @@ class BusLinks(Protocol):
     def weight(self, annotator_id: str, weight: float) -> None: ...
     def learning_curve(self) -> list[dict]: ...
     def heatmap_png(self) -> bytes | None: ...
+    def actors(self) -> list[dict]: ...
+    def actor_control(self, action: str, actor_id: str) -> None: ...
 
 
 class ImageSource(Protocol):
@@ -98,6 +100,12 @@ class AnswerReply(BaseModel):
 class ControlRequest(BaseModel):
     action: Literal["promote", "pin", "rollback", "latest"]
     version: int | None = Field(default=None, ge=0)
+
+
+class ActorControlRequest(BaseModel):
+    action: Literal["pause", "resume", "estop", "clear", "reset_done"]
+    actor_id: str = Field(default="*", pattern=r"^(\*|[A-Za-z0-9_.-]{1,100})$")
+    """'*': every actor (reset_done needs one actor's id)."""
 
 
 class WeightRequest(BaseModel):
@@ -359,6 +367,7 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
         stats = annotator_stats(store.rows(), oracle)
         return {"counts": counts, "annotators": stats, "invites": store.invites(),
                 "selector": links.versions() if links else None,
+                "actors": links.actors() if links else [],
                 "learning_curve": links.learning_curve() if links else []}
 
     @app.get("/admin/api/heatmap.png", dependencies=[Depends(admin)], response_class=Response,
@@ -376,6 +385,14 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
             raise HTTPException(422, f"{body.action} needs a version")
         bus.control(body.action, body.version)
         return {"sent": body.action, "version": body.version}
+
+    @app.post("/admin/api/actors", dependencies=[Depends(admin)])
+    def actor_control(body: ActorControlRequest) -> dict:
+        bus = need_links()
+        if body.action == "reset_done" and body.actor_id == "*":
+            raise HTTPException(422, "reset_done needs the actor_id of the robot that was reset")
+        bus.actor_control(body.action, body.actor_id)
+        return {"sent": body.action, "actor_id": body.actor_id}
 
     @app.post("/admin/api/annotators/{annotator_id}/weight", dependencies=[Depends(admin)])
     def set_weight(annotator_id: str, body: WeightRequest) -> dict:

@@ -27,6 +27,8 @@ from fewhug.labeller_gateway.store import LabelStore
 from fewhug import atomic
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
+    ActorControl,
+    ActorState,
     DistanceReply,
     DistanceRequest,
     LabelAnswer,
@@ -69,6 +71,14 @@ class GatewayBus:
     def weight(self, annotator_id: str, weight: float) -> None:
         self.bus.publish(self.keys.selector_control, SelectorControl("weight", labeller_id=annotator_id,
                                                                      weight=weight), block=True)
+
+    def actors(self) -> list[dict]:
+        """Every actor's state and control rate (robot-time operation)."""
+        states = self.bus.query_all(self.keys.all_actor_states, timeout=0.5)
+        return sorted((s.__dict__ for s in states if isinstance(s, ActorState)), key=lambda s: s["actor_id"])
+
+    def actor_control(self, action: str, actor_id: str) -> None:
+        self.bus.publish(self.keys.actor_control, ActorControl(action, actor_id, "gateway-admin"), block=True)
 
     def learning_curve(self) -> list[dict]:
         # successive statuses repeat the last evaluation; keep the points where it changed

@@ -311,3 +311,45 @@ def test_admin_exports_weights_and_invites(gw):
     assert invite["url"].endswith(f"/?invite={invite['invite']}")
     assert c.post("/api/join", json={"invite": invite["invite"], "params": {"annotator": "z"}}).status_code == 200
     assert c.post("/admin/api/selector", json={"action": "rollback"}, headers=ADMIN).status_code == 503  # no bus
+
+
+def test_the_admin_page_shows_the_robots_and_sends_their_controls(gw):
+    """The robots table (actors' state and control rate) and its buttons: pause / resume / emergency stop /
+    clear for every actor, "reset done" for one; bad requests are refused with a reason."""
+
+    class Links:
+        sent: list = []
+
+        def versions(self):
+            return None
+
+        def learning_curve(self):
+            return []
+
+        def heatmap_png(self):
+            return None
+
+        def actors(self):
+            return [{"actor_id": "actor-0", "state": "waiting_for_reset", "control_hz": 19.9, "target_hz": 20.0,
+                     "late_steps": 1}]
+
+        def actor_control(self, action, actor_id):
+            self.sent.append((action, actor_id))
+
+    links = Links()
+    client = TestClient(create_app(gw.cfg, gw.store, gw.intake, "admin-secret", "instructions", links=links,
+                                   code_secret="s3cret"))
+    overview = client.get("/admin/api/overview", headers=ADMIN).json()
+    assert overview["actors"][0]["state"] == "waiting_for_reset"
+    for action in ("pause", "resume", "estop", "clear"):
+        assert client.post("/admin/api/actors", json={"action": action}, headers=ADMIN).status_code == 200
+    assert client.post("/admin/api/actors", json={"action": "reset_done", "actor_id": "actor-0"},
+                       headers=ADMIN).status_code == 200
+    assert links.sent == [("pause", "*"), ("resume", "*"), ("estop", "*"), ("clear", "*"), ("reset_done", "actor-0")]
+    refused = [client.post("/admin/api/actors", json=body, headers=ADMIN) for body in (
+        {"action": "reset_done"}, {"action": "explode"}, {"action": "pause", "actor_id": "../x"})]
+    assert [r.status_code for r in refused] == [422, 422, 422] and all(r.json()["detail"] for r in refused)
+    assert client.post("/admin/api/actors", json={"action": "estop"}).status_code == 401  # operators only
+    assert len(links.sent) == 5
+    page = client.get("/admin").text + client.get("/static/admin.js").text
+    assert "EMERGENCY STOP" in page and "/admin/api/actors" in page

@@ -42,6 +42,10 @@ async function refresh() {
       <td>${a.timeouts}</td><td>${a.late}</td><td>${fmt(a.median_latency_ms, 0)}</td><td>${fmt(a.left_rate)}</td>
       <td>${fmt(a.gold_accuracy)}</td><td>${fmt(a.oracle_agreement)}</td><td>${a.weight}</td>
       <td><button data-annotator="${a.annotator_id}" data-weight="${a.weight > 0 ? 0 : 1}">${a.weight > 0 ? "Exclude" : "Include"}</button></td></tr>`).join("");
+    $("robots").querySelector("tbody").innerHTML = (data.actors || []).map((r) => `<tr><td>${r.actor_id}</td>
+      <td>${r.state.replaceAll("_", " ")}</td><td>${fmt(r.control_hz, 1)}</td><td>${r.target_hz ? fmt(r.target_hz, 1) : "-"}</td>
+      <td>${r.late_steps}</td><td>${r.state === "waiting_for_reset" ? `<button data-robot="reset_done" data-actor="${r.actor_id}">Reset done</button>` : ""}</td></tr>`).join("")
+      || `<tr><td colspan="6">no actor answering</td></tr>`;
     drawCurve(data.learning_curve);
     $("status").textContent = `Updated ${new Date().toLocaleTimeString()}`;
     const png = await fetch("/admin/api/heatmap.png", { headers: auth });
@@ -58,6 +62,8 @@ document.addEventListener("click", async (e) => {
     if (t.dataset.action) {
       const v = $("version").value;
       await api("/admin/api/selector", { method: "POST", body: JSON.stringify({ action: t.dataset.action, version: v === "" ? null : Number(v) }) });
+    } else if (t.dataset.robot) {
+      await api("/admin/api/actors", { method: "POST", body: JSON.stringify({ action: t.dataset.robot, actor_id: t.dataset.actor || "*" }) });
     } else if (t.dataset.annotator) {
       await api(`/admin/api/annotators/${encodeURIComponent(t.dataset.annotator)}/weight`, { method: "POST", body: JSON.stringify({ weight: Number(t.dataset.weight) }) });
     } else if (t.id === "csv" || t.id === "jsonl") {
