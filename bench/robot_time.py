@@ -92,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"runs": results, "machine": machine_info()}, indent=2) + "\n")
     lines = ["# Robot time: four rooms, 2 actors, every step on a 20 Hz clock", "",
-             "| seed | status | env steps to 0.9 | labels to 0.9 | wall s | steps/s median (min) | samples within 5 % |",
+             "| seed | status | env steps to 0.9 | labels to 0.9 | wall s | steps/s median (min) "
+             "| samples within 5 % |",
              "|---|---|---|---|---|---|---|"]
     lines += [f"| {r['seed']} | {r['status']} | {r['env_steps_to_target']} | {r['labels_to_target']} | {r['wall_s']} | "
               f"{r['control_hz_median']} ({r['control_hz_min']}) of {r['target_hz']:.0f} | {r['within_5_percent']} |"
