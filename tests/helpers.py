@@ -26,6 +26,18 @@ def wait_until(cond, timeout: float) -> bool:
     return False
 
 
+def stop_process(proc, grace_s: float = 60.0) -> None:
+    """SIGTERM a process we started (a launcher stops its children on it), SIGKILL after ``grace_s``."""
+    if proc is None or proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout=grace_s)
+    except Exception:  # subprocess.TimeoutExpired
+        proc.kill()  # (a launcher's children die with it: its own guard)
+        proc.wait()
+
+
 @contextlib.contextmanager
 def selector_on_a_router(out_dir, run_id: str, *flags: str):
     """A real router and a selector service (in a thread) on a free port, and a client bus.

@@ -4,7 +4,6 @@ work. Each is refused by the router (nothing it sends reaches any role) or harml
 their state), and the run goes on. Without credentials it cannot even connect."""
 
 import json
-import signal
 import subprocess
 import sys
 import threading
@@ -12,7 +11,7 @@ import threading
 import numpy as np
 import pytest
 import zenoh
-from helpers import free_endpoint, wait_until
+from helpers import free_endpoint, stop_process, wait_until
 
 from fewhug.bus.access import read_credentials, username
 from fewhug.bus.codec import (
@@ -136,13 +135,7 @@ def test_a_stranger_with_an_actors_credentials_changes_nothing(tmp_path):
     finally:
         for bus in buses:
             bus.close()
-        if launcher.poll() is None:
-            launcher.send_signal(signal.SIGINT)
-            try:
-                launcher.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                launcher.kill()  # (its children die with it: the launcher's own guard)
-                launcher.wait()
+        stop_process(launcher)
 
 
 #: which processes of a ``fewhug run`` decode what arrives on each kind of key (liveliness ids; the
@@ -258,10 +251,4 @@ def test_a_fuzz_of_every_message_type_sent_to_live_roles_crashes_none_and_each_r
     finally:
         for bus in buses:
             bus.close()
-        if launcher.poll() is None:
-            launcher.send_signal(signal.SIGINT)
-            try:
-                launcher.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                launcher.kill()
-                launcher.wait()
+        stop_process(launcher)

@@ -5,7 +5,6 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import urllib.parse
@@ -13,7 +12,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from helpers import free_endpoint, free_port, wait_until
+from helpers import free_endpoint, free_port, stop_process, wait_until
 
 from fewhug.bus.session import bus_from_config
 from fewhug.cli import parse_train_args
@@ -185,11 +184,5 @@ def test_every_dashboard_expression_returns_the_owning_roles_series_in_a_live_ru
                 role = re.search(r'role="([a-z]+)"', matchers)
                 assert role is None or role[1] in roles_seen, (title, name, "the panel's role exports none")
     finally:
-        for proc in (launcher, prom):
-            if proc is not None and proc.poll() is None:
-                proc.send_signal(signal.SIGINT if proc is launcher else signal.SIGTERM)
-                try:
-                    proc.wait(timeout=60)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+        stop_process(launcher)
+        stop_process(prom)
