@@ -148,3 +148,34 @@ def test_every_drop_reason_is_known_to_the_metrics_from_the_start():
     source = "".join(p.read_text() for p in (Path(metrics.__file__).parent).glob("*.py"))
     reasons = set(re.findall(r'(?:CodecError|SpecError)\("([a-z_]+)"', source))
     assert reasons and reasons == set(metrics.DROP_REASONS), reasons ^ set(metrics.DROP_REASONS)
+
+
+def test_an_oversize_message_is_counted_where_it_arrives_and_never_sent_by_a_fewhug_process(tmp_path):
+    """Over the bus limit: a stranger's (sent with congestion control BLOCK, so Zenoh delivers it) is counted
+    as oversize by the receiver and dropped; one of our own processes does not send it and counts it."""
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = KeySpace("big")
+    router = Bus(keys, zenoh_config("router", listen=endpoint))
+    small = 1 << 20
+    receiver = Bus(keys, zenoh_config("client", connect=endpoint), max_message_bytes=small)
+    sender = Bus(keys, zenoh_config("client", connect=endpoint), max_message_bytes=small)
+    try:
+        got = []
+        receiver.subscribe(keys.selector_control, lambda k, m: got.append(m))
+        oversize = metrics.BUS_MALFORMED.labels("oversize")._value.get
+        before = oversize()
+        big = SelectorControl("weight", labeller_id="x" * (2 * small), weight=1.0)
+        sender.publish(keys.selector_control, big, block=True)  # ours: refused before it leaves
+        assert oversize() == before + 1
+        stranger = sender.session  # the same bytes through plain Zenoh, as a stranger would
+        from fewhug.bus.codec import encode
+
+        assert wait_until(lambda: (stranger.put(keys.selector_control, encode(big),
+                                                congestion_control=zenoh.CongestionControl.BLOCK),
+                                   oversize() >= before + 2)[1], 60)
+        assert got == []
+    finally:
+        for bus in (sender, receiver, router):
+            bus.close()

@@ -72,14 +72,29 @@ class Bus:
         self.max_message_bytes = max_message_bytes
         self.session = zenoh.open(config)
         self._entities: list = []
-        self._warned: set[str] = set()
+        self._warned: set = set()
         self._lock = threading.Lock()
         Bus._open.add(self)
 
     # -- publishing ----------------------------------------------------------------
+    def _sendable(self, key: str, data: bytes) -> bool:
+        """Whether a message is within the size every receiver takes; one that is not is counted (reason
+        ``oversize``, as its receivers would), logged once per key and not sent."""
+        if len(data) <= self.max_message_bytes:
+            return True
+        metrics.BUS_MALFORMED.labels("oversize").inc()
+        with self._lock:
+            first = ("out", key) not in self._warned
+            self._warned.add(("out", key))
+        if first:
+            log.error("not sending a %d-byte message on %s: over bus limit %d", len(data), key, self.max_message_bytes)
+        return False
+
     def publish(self, key: str, msg, block: bool = False) -> None:
         """Encode and put. ``block=True`` (congestion control BLOCK) for what must not be dropped."""
         data = encode(msg)
+        if not self._sendable(key, data):
+            return
         cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         self.session.put(key, data, congestion_control=cc)
         metrics.BUS_MESSAGES_OUT.labels(msg.TYPE).inc()
@@ -95,7 +110,7 @@ class Bus:
             sample_miss_detection=zext.MissDetectionConfig(heartbeat=0.5),  # type: ignore[call-arg]
             publisher_detection=True)
         self._entities.append(pub)
-        return ReliablePublisher(pub)
+        return ReliablePublisher(pub, lambda data: self._sendable(key, data))
 
     # -- receiving -----------------------------------------------------------------
     def _decode(self, key: str, data: bytes, part: str = "put"):
@@ -246,11 +261,13 @@ def close_all() -> None:
 
 
 class ReliablePublisher:
-    def __init__(self, publisher):
-        self._publisher = publisher
+    def __init__(self, publisher, sendable: Callable[[bytes], bool]):
+        self._publisher, self._sendable = publisher, sendable
 
     def publish(self, msg) -> None:
         data = encode(msg)
+        if not self._sendable(data):
+            return
         self._publisher.put(data)
         metrics.BUS_MESSAGES_OUT.labels(msg.TYPE).inc()
         metrics.BUS_BYTES_OUT.inc(len(data))
