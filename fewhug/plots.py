@@ -14,6 +14,15 @@ import numpy as np
 from fewhug import atomic
 
 
+def _save(fig, path) -> None:
+    """A file is written whole (fewhug.atomic); a buffer (the gateway's heatmap) directly."""
+    if isinstance(path, (str, Path)):
+        atomic.replace_whole(Path(path), lambda tmp: fig.savefig(tmp, dpi=110, format=Path(path).suffix[1:] or "png"))
+    else:
+        buf = path
+        fig.savefig(buf, dpi=110, format="png")
+
+
 def learning_curve(rows: list[dict], path: Path, title: str, target: float = 0.9) -> None:
     """Success vs env steps and vs labels used, from metrics.jsonl rows."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
@@ -29,7 +38,7 @@ def learning_curve(rows: list[dict], path: Path, title: str, target: float = 0.9
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    atomic.replace_whole(path, lambda tmp: fig.savefig(tmp, dpi=110, format=Path(path).suffix[1:] or "png"))
+    _save(fig, path)
     plt.close(fig)
 
 
@@ -59,5 +68,5 @@ def distance_heatmap(env, distance_fn: Callable[[np.ndarray, np.ndarray], np.nda
     ax.legend(loc="upper left", fontsize=7)
     ax.set_title(title)
     fig.tight_layout()
-    atomic.replace_whole(path, lambda tmp: fig.savefig(tmp, dpi=110, format=Path(path).suffix[1:] or "png"))
+    _save(fig, path)
     plt.close(fig)
