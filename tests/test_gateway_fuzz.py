@@ -45,6 +45,12 @@ class RecordingLinks:
     def heatmap_png(self):
         return None
 
+    def actors(self):
+        return [{"actor_id": "actor-0", "state": "running", "control_hz": 20.0, "target_hz": 20.0, "late_steps": 0}]
+
+    def actor_control(self, action, actor_id):
+        self.sent.append((action, actor_id))
+
 
 app = create_app(GatewayConfig(rate_per_s=1e6, rate_burst=10**6), store, intake, "admin-token", "instructions",
                  links=RecordingLinks())
