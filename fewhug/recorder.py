@@ -36,7 +36,7 @@ from fewhug.bus.metrics import RECORDER_SKIPPED_WEIGHTS as SKIPPED_WEIGHTS
 from fewhug.bus.metrics import RECORDER_UNRECOVERED as UNRECOVERED
 from fewhug.bus.session import Bus
 from fewhug.service import EXIT_FATAL
-from fewhug.views import SCHEMAS, VIEW_SUFFIX, view_of
+from fewhug.views import SCHEMAS, VIEW_SUFFIX, VIEWED, view_of
 
 log = logging.getLogger("fewhug.recorder")
 # A chunk is compressed and indexed as one. It is closed every FLUSH_S (the size is only a ceiling), so a
@@ -202,7 +202,8 @@ class Recorder:
                     if topic not in channels:
                         channels[topic] = writer.register_channel(topic, "msgpack", 0)
                     writer.add_message(channels[topic], t, data, t)
-                    view = _view(data) if self.views else None
+                    # decoded only on the streams that have a view (never weights or snapshots)
+                    view = _view(data) if self.views and self.bus.keys.message_type(key) in VIEWED else None
                     if view is not None:  # the same message as JSON with a schema, for a person's viewer
                         name, body = view
                         vtopic = topic + VIEW_SUFFIX

@@ -92,6 +92,10 @@ _OF_TYPE = {codec.TrajectoryMsg: "trajectory", codec.LabelRequest: "label_reques
             codec.ActorControl: "actor_control"}
 
 
+VIEWED = frozenset(_OF_TYPE)
+"""The message types that have a view (the recorder decodes only these)."""
+
+
 def _plain(value):
     if isinstance(value, np.ndarray):
         return value.tolist()

@@ -34,6 +34,25 @@ def prom_query(port: int, expr: str) -> list:
         return []
 
 
+def _start_prometheus(tmp_path: Path, targets: Path):
+    """Debian's Prometheus on a free port with the shipped config, only its targets file pointed at
+    ``targets`` and 1 s intervals (the alert rules beside it loaded too). Returns (process, port)."""
+    import yaml
+
+    port = free_port()
+    deploy = Path(__file__).parents[1] / "deploy"
+    shipped = yaml.safe_load((deploy / "prometheus.yml").read_text())
+    shipped["global"].update(scrape_interval="1s", evaluation_interval="1s")
+    shipped["rule_files"] = [str(deploy / "alerts.yml")]  # beside the shipped file
+    (job,) = shipped["scrape_configs"]
+    job["file_sd_configs"][0].update(files=[str(targets)], refresh_interval="1s")
+    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(shipped))
+    prom = subprocess.Popen([PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}",
+                             f"--web.listen-address=127.0.0.1:{port}", f"--storage.tsdb.path={tmp_path / 'tsdb'}"],
+                            stdout=open(tmp_path / "prometheus.log", "w"), stderr=subprocess.STDOUT)
+    return prom, port
+
+
 def test_prometheus_scrapes_the_gateway_found_by_liveliness(tmp_path):
     endpoint = free_endpoint()
     flags = ["--bus.connect", endpoint, "--bus.run-id", "prom", "--out", str(tmp_path)]
@@ -47,19 +66,7 @@ def test_prometheus_scrapes_the_gateway_found_by_liveliness(tmp_path):
         launcher = Launcher(cfg)
         assert wait_until(lambda: launcher.write_scrape_targets(client) or "gateway" in
                           (tmp_path / "prometheus_targets.json").read_text(), 30)
-        port = free_port()
-        # the shipped config, with only its targets file pointed at this run (and faster intervals)
-        import yaml
-
-        shipped = yaml.safe_load((Path(__file__).parents[1] / "deploy" / "prometheus.yml").read_text())
-        shipped["global"]["scrape_interval"] = "1s"
-        shipped["rule_files"] = [str(Path(__file__).parents[1] / "deploy" / "alerts.yml")]  # beside the shipped file
-        (job,) = shipped["scrape_configs"]
-        job["file_sd_configs"][0].update(files=[str(tmp_path / "prometheus_targets.json")], refresh_interval="1s")
-        (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(shipped))
-        prom = subprocess.Popen([PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}",
-                                 f"--web.listen-address=127.0.0.1:{port}", f"--storage.tsdb.path={tmp_path / 'tsdb'}"],
-                                stdout=open(tmp_path / "prometheus.log", "w"), stderr=subprocess.STDOUT)
+        prom, port = _start_prometheus(tmp_path, tmp_path / "prometheus_targets.json")
         # the gateway's own series, labelled with its role by the discovery file, scraped for real
         assert wait_until(lambda: prom_query(port, 'fewhug_heartbeat_timestamp_seconds{role="gateway"}'), 60), \
             Path(tmp_path / "prometheus.log").read_text()[-2000:]
@@ -128,7 +135,6 @@ def test_every_dashboard_expression_returns_the_owning_roles_series_in_a_live_ru
     a live ``fewhug run`` with the label gateway and a synthetic annotator. Every expression of the shipped
     dashboard returns data, and every metric selector that names a role returns series of that role only,
     of a metric that role's registry serves (no zeros exported by other roles)."""
-    import yaml
 
     from fewhug.bus import metrics
 
@@ -141,16 +147,7 @@ def test_every_dashboard_expression_returns_the_owning_roles_series_in_a_live_ru
         stdout=subprocess.DEVNULL, stderr=open(tmp_path / "run.log", "w"))
     prom = None
     try:
-        port = free_port()
-        shipped = yaml.safe_load((Path(__file__).parents[1] / "deploy" / "prometheus.yml").read_text())
-        shipped["global"].update(scrape_interval="1s", evaluation_interval="1s")
-        shipped["rule_files"] = [str(Path(__file__).parents[1] / "deploy" / "alerts.yml")]
-        (job,) = shipped["scrape_configs"]
-        job["file_sd_configs"][0].update(files=[str(out / "prometheus_targets.json")], refresh_interval="1s")
-        (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(shipped))
-        prom = subprocess.Popen([PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}",
-                                 f"--web.listen-address=127.0.0.1:{port}", f"--storage.tsdb.path={tmp_path / 'tsdb'}"],
-                                stdout=open(tmp_path / "prometheus.log", "w"), stderr=subprocess.STDOUT)
+        prom, port = _start_prometheus(tmp_path, out / "prometheus_targets.json")
         roles = {"learner", "selector", "actor", "gateway", "recorder", "launcher"}
         assert wait_until(lambda: {s["metric"].get("role") for s in prom_query(port, f'up{{run="{run_id}"}}')
                                    if s["value"][1] == "1"} >= roles, 240), (tmp_path / "run.log").read_text()[-3000:]
