@@ -3,9 +3,12 @@
     python -m bench.run --suite main --envs four_rooms --seeds 0 1 2
     python -m bench.run --suite robustness --seeds 0 1 2
     python -m bench.run --suite demos --envs four_rooms maze --seeds 0 1 2
+    python -m bench.run --runner run --jobs 1 --envs examples.three_rooms:ThreeRooms \
+        --methods fewhug oracle uniform --name three_rooms     # your own env, through `fewhug run`
 
 Each run is its own ``fewhug train`` process (one torch thread each, ``--jobs`` at
-a time). Results go to ``--out``: ``<suite>.json`` (every run's summary plus the
+a time), or with ``--runner run`` its own ``fewhug run --actors K`` (a router and a process per
+role: run those one at a time). Results go to ``--out``: ``<suite>.json`` (every run's summary plus the
 medians), ``<suite>.md`` (the table) and ``<suite>_<env>.png`` (learning curves).
 Finished runs are reused unless ``--rerun``; the runs folder itself is not committed.
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import subprocess
@@ -88,17 +92,22 @@ def machine_info() -> dict:
         cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    import os
-
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()}
 
 
-def run_one(row: Row, seed: int, budget: int, runs_dir: Path, rerun: bool, extra: list[str]) -> dict:
-    out = runs_dir / row.env / row.name / f"seed{seed}"
+def env_folder(env: str) -> str:
+    """A folder / file name for an env name (``package.module:Class`` has characters a name should not)."""
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in env)
+
+
+def run_one(row: Row, seed: int, budget: int, runs_dir: Path, rerun: bool, extra: list[str],
+            runner: list[str] = ("train",)) -> dict:
+    """One ``fewhug train`` (or, with ``runner=["run", "--actors", K]``, one ``fewhug run``) to its end."""
+    out = runs_dir / env_folder(row.env) / row.name / f"seed{seed}"
     summary_path = out / "summary.json"
     if summary_path.exists() and not rerun:
         return json.loads(summary_path.read_text())
-    cmd = [sys.executable, "-m", "fewhug.cli", "train", "--env", row.env, "--method", row.method,
+    cmd = [sys.executable, "-m", "fewhug.cli", *runner, "--env", row.env, "--method", row.method,
            "--seed", str(seed), "--budget-steps", str(budget), "--labeller", row.labeller,
            "--out", str(out), "--no-progress", *row.flags, *extra]
     out.mkdir(parents=True, exist_ok=True)
@@ -146,9 +155,10 @@ def fmt(v, spec="{:.0f}") -> str:
     return "never" if v is None else spec.format(v)
 
 
-def markdown(suite: str, rows: list[dict], machine: dict, target: float) -> str:
+def markdown(suite: str, rows: list[dict], machine: dict, target: float, runner: list[str] | None = None) -> str:
+    how = f"`fewhug {' '.join(runner or ['train'])}`"
     lines = [f"# Benchmark `{suite}`", "",
-             f"Machine: {machine['cpu']}, {machine['cores']} cores, one torch thread per run. "
+             f"Machine: {machine['cpu']}, {machine['cores']} cores, one torch thread per process; runs by {how}. "
              f"Target: success >= {target} (fraction of 10 greedy episodes commanding the true goal). "
              "Medians over seeds; a seed that never reached the target counts as never. "
              "Env steps are true training steps (evaluation steps are not counted).", "",
@@ -178,7 +188,7 @@ def plot_curves(rows: list[dict], runs_dir: Path, path: Path, env: str, target: 
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for k, a in enumerate(r for r in rows if r["env"] == env):
         for j, run in enumerate(a["runs"]):
-            metrics = runs_dir / env / a["name"] / f"seed{run['seed']}" / "metrics.jsonl"
+            metrics = runs_dir / env_folder(env) / a["name"] / f"seed{run['seed']}" / "metrics.jsonl"
             data = [json.loads(line) for line in metrics.read_text().splitlines()]
             kw = {"color": colors[k % len(colors)], "alpha": 0.8, "lw": 1.2, "label": a["name"] if j == 0 else None}
             axes[0].plot([d["env_steps"] for d in data], [d["success_rate"] for d in data], **kw)
@@ -208,6 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget", type=int, default=None,
                         help="env steps per run (default: the env preset's budget_steps)")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one core each)")
+    parser.add_argument("--runner", default="train", choices=["train", "run"],
+                        help="train: `fewhug train` (one process); run: `fewhug run --actors K` (distributed)")
+    parser.add_argument("--actors", type=int, default=2, help="actor processes per run with --runner run")
     parser.add_argument("--out", type=Path, default=Path("bench/results"))
     parser.add_argument("--runs-dir", type=Path, default=Path("runs/bench"))
     parser.add_argument("--rerun", action="store_true", help="ignore finished runs in --runs-dir")
@@ -219,25 +232,30 @@ def main(argv: list[str] | None = None) -> int:
     if args.render:
         for path in args.render:
             d = json.loads(path.read_text())
-            path.with_suffix(".md").write_text(markdown(d["suite"], d["rows"], d["machine"], d["target_success"]))
+            path.with_suffix(".md").write_text(markdown(d["suite"], d["rows"], d["machine"], d["target_success"],
+                                                           d.get("runner")))
         return 0
 
     rows = suite_rows(args.suite, args.envs, args.methods)
 
     budgets = [run_budget(row, args.budget) for row in rows]  # once per row: it builds the env's config
     jobs = [(row, budget, seed) for row, budget in zip(rows, budgets) for seed in args.seeds]
+    runner = ["train"] if args.runner == "train" else ["run", "--actors", str(args.actors)]
     t0 = time.perf_counter()
     done = 0
+    loads: list[float] = []  # the 1-minute load average as each run ended
 
     def task(job):
         nonlocal done
         row, budget, seed = job
-        result = run_one(row, seed, budget, args.runs_dir, args.rerun, args.extra)
+        result = run_one(row, seed, budget, args.runs_dir, args.rerun, args.extra, runner)
         done += 1
         hit = result["env_steps_to_target"]
+        load = os.getloadavg()[0]
+        loads.append(load)
         print(f"[{done}/{len(jobs)} {time.perf_counter() - t0:6.0f}s] {row.env} {row.name} seed {seed}: "
               f"success {result['final_success_rate']:.2f}, steps to target {fmt(hit)}, "
-              f"labels {result['labels_used']}, {result['wall_s']:.0f}s", flush=True)
+              f"labels {result['labels_used']}, {result['wall_s']:.0f}s, load {load:.1f}", flush=True)
         return result
 
     with ThreadPoolExecutor(args.jobs) as pool:
@@ -247,14 +265,15 @@ def main(argv: list[str] | None = None) -> int:
               for row, budget in zip(rows, budgets)]
     machine = machine_info()
     args.out.mkdir(parents=True, exist_ok=True)
-    payload = {"suite": args.suite, "machine": machine, "target_success": 0.9, "rows": by_row,
+    payload = {"suite": args.suite, "runner": runner, "machine": machine, "target_success": 0.9, "rows": by_row,
+               "load_average_at_run_ends": [round(x, 2) for x in loads],
                "command": " ".join(["python -m bench.run", *(argv if argv is not None else sys.argv[1:])]),
                "total_wall_s": round(time.perf_counter() - t0, 1)}
     name = args.name or args.suite
     (args.out / f"{name}.json").write_text(json.dumps(payload, indent=2))
-    (args.out / f"{name}.md").write_text(markdown(args.suite, by_row, machine, 0.9))
+    (args.out / f"{name}.md").write_text(markdown(args.suite, by_row, machine, 0.9, runner))
     for env in sorted({r.env for r in rows}):
-        plot_curves(by_row, args.runs_dir, args.out / f"{name}_{env}.png", env, 0.9)
+        plot_curves(by_row, args.runs_dir, args.out / f"{name}_{env_folder(env)}.png", env, 0.9)
     print((args.out / f"{name}.md").read_text())
     return 0
 
