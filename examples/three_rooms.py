@@ -3,14 +3,13 @@
 Layout (y up), a point in [-0.6, 0.6]^2::
 
     +-------+-------+-------+
-    |       A       |     g |     two walls, at x = -0.2 and x = +0.2, with one door each:
-    |       |       |       |       A: at y = +0.3 in the left wall   (left <-> middle)
-    |   L   |   M   B   R   |       B: at y = -0.3 in the right wall  (middle <-> right)
-    | s     |       |       |     so the start s (-0.4, -0.4) reaches the goal g (0.4, 0.4)
+    |       |       |     g |     two walls, at x = -0.2 and x = +0.2, with one door each:
+    |   L   A   M   |   R   |       A: at y = +0.15 in the left wall   (left <-> middle)
+    |       |       B       |       B: at y = -0.15 in the right wall  (middle <-> right)
+    | s     |       |       |     so the start s (-0.4, -0.3) reaches the goal g (0.4, 0.3)
     +-------+-------+-------+     only by zig-zagging: up, down across the middle, up again.
 
-The geodesic from the start to the goal is about 2.18 (four rooms: 1.52): at least 40 moves, with
-T = 80 per episode. Everything else (moves, rendering, heatmaps, demos) comes from
+The geodesic from the start to the goal is about 1.48 (four rooms: 1.52), T = 70 per episode. Everything else (moves, rendering, heatmaps, demos) comes from
 ``PlanarWallEnv``; this file gives the walls, the rooms and the oracle distance.
 
     fewhug train --env examples.three_rooms:ThreeRooms
@@ -25,7 +24,7 @@ from fewhug.envs.planar import PlanarWallEnv
 
 ARENA, WALL_HALF, DOOR_HALF = 0.6, 0.01, 0.08
 WALLS_X = (-0.2, 0.2)
-DOORS = np.array([(-0.2, 0.3), (0.2, -0.3)])  # door k joins room k and room k + 1
+DOORS = np.array([(-0.2, 0.15), (0.2, -0.15)])  # door k joins room k and room k + 1
 
 
 def walls() -> list[tuple[float, float, float, float]]:
@@ -40,10 +39,10 @@ def walls() -> list[tuple[float, float, float, float]]:
 class ThreeRooms(PlanarWallEnv):
     """Kwargs: ``goal``, ``start``, ``start_jitter``, ``render_mode``."""
 
-    max_episode_steps = 80
+    max_episode_steps = 70
     goal_dim = 2
 
-    def __init__(self, goal=(0.4, 0.4), start=(-0.4, -0.4), start_jitter: float = 0.03,
+    def __init__(self, goal=(0.4, 0.3), start=(-0.4, -0.3), start_jitter: float = 0.03,
                  render_mode: str | None = None):
         super().__init__(bounds=(-ARENA, -ARENA, ARENA, ARENA), walls=walls(), goal=goal, start=start,
                          start_jitter=start_jitter, render_mode=render_mode, bucket_size=0.3)
