@@ -228,8 +228,15 @@ class BusConfig:
     """Envs each actor steps in lockstep with one batched policy forward."""
     weights_every_s: float = 0.5
     """The learner publishes policy weights at most this often."""
+    collection: Literal["held", "decoupled"] = "held"
+    """held: actors pause while the learner's backlog is over ``max_backlog_steps``, so every env step is
+    trained on at the replay ratio (real robots: their steps are dear). decoupled: actors never wait; the
+    learner takes in everything as it arrives and trains flat out, its untrained credit capped at
+    ``max_backlog_steps`` steps' worth (the rest is skipped and counted), so the replay ratio is a ceiling
+    it meets only when it keeps up (simulators: wall clock)."""
     max_backlog_steps: int = 300
-    """Actors pause while the learner has more than this many collected steps not yet trained on."""
+    """held: actors pause while the learner has more than this many collected steps not yet trained on;
+    decoupled: the most untrained env steps the learner carries (its freshest)."""
     breadcrumb_timeout_s: float = 0.5
     """An actor falls back (last good breadcrumb, else the true goal) when the selector is slower."""
     record: bool = True

@@ -11,6 +11,10 @@ from fewhug.config import ConfigError, PolicyConfig
 from fewhug.nets import as_tensor
 
 
+SAMPLE_CHUNK = 25
+"""Gradient steps whose batches are sampled together (vector states)."""
+
+
 class GCSLLearner:
     """Owns the policy's optimiser; ``step`` is one gradient step, ``version`` counts them.
 
@@ -29,6 +33,7 @@ class GCSLLearner:
         self.device = next(policy.parameters()).device
         # fused Adam is ~15% faster on CPU for these small nets
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr, fused=True)
+        self._params = list(policy.parameters())
         self.rng = np.random.default_rng(seed)
         self.version = 0
         self.sample_credit = 0.0
@@ -42,17 +47,22 @@ class GCSLLearner:
         the action is pushed down at that state, for any goal, and nothing else is asked)."""
         d = self.device
         act = torch.as_tensor(actions, device=d) if self.policy.discrete else as_tensor(actions, d)
-        loss = -self.policy.log_prob(as_tensor(obs, d), as_tensor(goals, d), act).mean()
+        return float(self._step(as_tensor(obs, d), as_tensor(goals, d), act, blocked))
+
+    def _step(self, obs: torch.Tensor, goals: torch.Tensor, actions: torch.Tensor, blocked=None) -> torch.Tensor:
+        """``step`` on tensors already on the device; returns the loss without waiting for it (a GPU
+        would otherwise stop at every step to hand one number back)."""
+        loss = -self.policy.log_prob(obs, goals, actions).mean()
         if blocked is not None and self.cfg.blocked_weight > 0:
             p = self._discrete_probability(*blocked)
             loss = loss - self.cfg.blocked_weight * torch.log1p(-p.clamp(max=1 - 1e-6)).mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(self._params, self.cfg.max_grad_norm)
         self.optimizer.step()
         self.version += 1
         self.samples_trained += len(obs)
-        return float(loss.detach())
+        return loss.detach()
 
     @torch.no_grad()
     def blocked_probability(self, buffer: TrajectoryBuffer, n: int = 256) -> float | None:
@@ -77,12 +87,24 @@ class GCSLLearner:
             steps = min(steps, max_steps)
         if len(buffer) == 0:
             return 0
-        for _ in range(steps):
-            blocked = None
-            if self.cfg.blocked_weight > 0:  # a quarter batch: blocked pairs are few and the term is cheap
-                blocked = buffer.sample_blocked(max(1, self.cfg.batch_size // 4), self.rng)
-            self.step(*buffer.sample_relabelled(self.cfg.batch_size, self.rng), blocked=blocked)
-        self.sample_credit -= steps * self.cfg.batch_size
+        bs, d = self.cfg.batch_size, self.device
+        # Vector states: the batches of up to SAMPLE_CHUNK steps are drawn in one vectorised call and
+        # moved to the device once (per-step sampling and conversion were a fifth of a step's time).
+        chunk = 1 if buffer.images else SAMPLE_CHUNK
+        done = 0
+        while done < steps:
+            n = min(chunk, steps - done)
+            obs, goals, actions = buffer.sample_relabelled(n * bs, self.rng)
+            obs_t, goals_t = as_tensor(obs, d), as_tensor(goals, d)
+            act_t = torch.as_tensor(actions, device=d) if self.policy.discrete else as_tensor(actions, d)
+            for k in range(n):
+                rows = slice(k * bs, (k + 1) * bs)
+                blocked = None
+                if self.cfg.blocked_weight > 0:  # a quarter batch: blocked pairs are few and the term is cheap
+                    blocked = buffer.sample_blocked(max(1, bs // 4), self.rng)
+                self._step(obs_t[rows], goals_t[rows], act_t[rows], blocked)
+            done += n
+        self.sample_credit -= steps * bs
         return steps
 
     def state_dict(self) -> dict:

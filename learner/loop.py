@@ -40,6 +40,7 @@ class LearnerLoop:
         self.learner = GCSLLearner(self.policy, cfg.policy, seed=cfg.seed)
         self.buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
         self.env_steps = self.episodes = self.demo_steps = 0
+        self.samples_skipped = 0  # replay-ratio credit given up in decoupled collection (cap_credit)
         self.frontier = float("inf")  # closest any visited state got to the goal (oracle units)
         self.next_eval = cfg.eval_every_steps
         # what each trajectory was collected with, relative to what the learner had when it took it in
@@ -77,17 +78,27 @@ class LearnerLoop:
         """Spend the earned credit (at most ``max_steps`` gradient steps); returns the steps taken."""
         return self.learner.train(self.buffer, max_steps)
 
+    def cap_credit(self, max_steps_behind: int) -> int:
+        """Decoupled collection: keep at most ``max_steps_behind`` env steps' worth of untrained credit (the
+        newest: the buffer holds the freshest data), skip the rest; returns the samples skipped now."""
+        cap = max_steps_behind * self.cfg.policy.replay_ratio
+        skipped = int(max(self.learner.sample_credit - cap, 0.0))
+        self.learner.sample_credit -= skipped
+        self.samples_skipped += skipped
+        return skipped
+
     @property
     def backlog_steps(self) -> int:
         """Env steps taken in whose gradient samples are not trained yet."""
         return int(self.learner.sample_credit / max(self.cfg.policy.replay_ratio, 1e-9))
 
     # -- 3. evaluation and checkpoints -------------------------------------------------------
-    def evaluation_due(self) -> bool:
-        """Every ``eval_every_steps`` env steps taken in, and at the budget; only once what was taken
-        in is trained on (as ``fewhug train`` does), so both runners evaluate the same policy."""
-        return (self.env_steps >= self.next_eval or self.at_budget) and self.learner.sample_credit < \
-            self.cfg.policy.batch_size
+    def evaluation_due(self, trained_first: bool = True) -> bool:
+        """Every ``eval_every_steps`` env steps taken in, and at the budget; with ``trained_first`` only once
+        what was taken in is trained on (as ``fewhug train`` does), so both runners evaluate the same policy
+        (decoupled collection evaluates on schedule, however far training is behind)."""
+        due = self.env_steps >= self.next_eval or self.at_budget
+        return due and (not trained_first or self.learner.sample_credit < self.cfg.policy.batch_size)
 
     def evaluate(self, labels_used: int, selector_version: int, extra: dict | None = None,
                  checkpoint_extra: dict | None = None) -> bool:
@@ -105,7 +116,10 @@ class LearnerLoop:
             "mean_policy_lag": mean(self.policy_lags, 1), "mean_selector_lag": mean(self.selector_lags, 2),
             "breadcrumb_fallback_fraction": mean(self.fallbacks, 4),
             "breadcrumb_reached_fraction": mean(self.reached, 4),
-            "blocked_action_prob": self.learner.blocked_probability(self.buffer), **(extra or {})})
+            "blocked_action_prob": self.learner.blocked_probability(self.buffer),
+            # gradient samples per env step actually trained (the replay ratio met), and what was skipped
+            "replay_ratio": round(self.learner.samples_trained / max(self.env_steps + self.demo_steps, 1), 1),
+            "samples_skipped": self.samples_skipped, **(extra or {})})
         self.reached.clear()
         self.report.checkpoint({"learner": self.learner.state_dict(), "counters": {
             "env_steps": self.env_steps, "episodes": self.episodes, "frontier_distance": self.frontier,

@@ -106,8 +106,8 @@ class GoalConditionedPolicy(nn.Module):
     def log_prob(self, obs: torch.Tensor, goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(action | obs, goal) for a batch; actions in env units."""
         out = self(obs, goal)
-        if self.discrete:
-            return Categorical(logits=out).log_prob(action.long())
+        if self.discrete:  # = Categorical(logits=out).log_prob(action), without the distribution's checks
+            return -nn.functional.cross_entropy(out, action.long(), reduction="none")
         if self.bins:
             return Categorical(logits=out).log_prob(self._cell(action))
         u = self._from_env(action)

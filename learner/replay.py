@@ -61,7 +61,8 @@ class TrajectoryBuffer:
         return len(self.trajectories)
 
     @property
-    def _images(self) -> bool:
+    def images(self) -> bool:
+        """Whether the stored states are images (kept per trajectory, gathered row by row)."""
         return bool(self.trajectories) and self.trajectories[0].observations.ndim > 2
 
     @property
@@ -78,7 +79,7 @@ class TrajectoryBuffer:
         lengths = self._lengths[idx]
         t1 = (rng.random(batch_size) * lengths).astype(np.int64)
         t2 = t1 + 1 + (rng.random(batch_size) * (lengths - t1)).astype(np.int64)
-        if self._images:
+        if self.images:
             trajs = self.trajectories
             return (np.stack([trajs[i].observations[t] for i, t in zip(idx, t1)]),
                     np.stack([trajs[i].achieved_goals[t] for i, t in zip(idx, t2)]),
@@ -89,7 +90,7 @@ class TrajectoryBuffer:
 
     def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Up to ``n`` visited achieved goals, uniformly over all stored states (breadcrumb candidates)."""
-        if self._images:
+        if self.images:
             rows = rng.choice(self.num_states, size=min(n, self.num_states), replace=False)
             starts = np.concatenate([[0], np.cumsum(self._lengths + 1)])
             traj = np.searchsorted(starts, rows, side="right") - 1

@@ -50,6 +50,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     policy = learning.policy
 
     inbox: collections.deque[TrajectoryMsg] = collections.deque()
+    decoupled = cfg.bus.collection == "decoupled"  # actors never wait; the replay ratio is a ceiling
     dedup = Deduplicator("trajectory")
     latest_selector: dict = {"version": 0, "labels_used": 0, "weights": None}
     weights_lock = threading.Lock()
@@ -111,6 +112,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         env step received and not trained on yet, in the inbox or as unspent credit."""
         backlog = learning.backlog_steps + sum(m.env_steps for m in list(inbox))
         metrics.LEARNER_BACKLOG.set(backlog)
+        metrics.REPLAY_RATIO_MET.set(learning.learner.samples_trained / max(learning.env_steps, 1))
         bus.publish(keys.learner_status, LearnerStatus(
             policy_version=learning.learner.version, env_steps=learning.env_steps, episodes=learning.episodes,
             backlog_steps=backlog, success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0,
@@ -133,12 +135,15 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         if demos and not cfg.bus.resume:
             stop = log_evaluation()  # what behaviour cloning alone achieves, at 0 env steps
         while not stop and service.running():
-            # 1. Take in what the actors sent (not past an evaluation that is due: it sees what was taken in).
-            while inbox and not learning.at_budget and learning.env_steps < learning.next_eval:
+            # 1. Take in what the actors sent (held: not past an evaluation that is due, which sees what was
+            # taken in trained on; decoupled: everything, at once).
+            while inbox and not learning.at_budget and (decoupled or learning.env_steps < learning.next_eval):
                 traj = trajectory_from_msg(inbox.popleft())
                 learning.take_in(traj, latest_selector["version"])
                 metrics.ENV_STEPS.inc(traj.env_steps)
                 metrics.EPISODES.inc()
+            if decoupled:
+                metrics.LEARNER_SKIPPED_SAMPLES.inc(learning.cap_credit(cfg.bus.max_backlog_steps))
             # 2. Train a slice at the replay ratio (small slices keep the loop responsive).
             trained = learning.train(max_steps=25)
             if not trained and not inbox:
@@ -151,7 +156,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                 publish_status(learning.at_budget)  # at the budget, actors stop at once
                 last_status = now
             # 3. Evaluate every eval_every_steps received steps, once they are trained on.
-            if learning.evaluation_due():
+            if learning.evaluation_due(trained_first=not decoupled):
                 stop = log_evaluation()
         publish_weights()
         publish_status(True)  # tells actors to stop

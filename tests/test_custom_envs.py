@@ -138,3 +138,26 @@ def test_fewhug_run_trains_an_outside_env_through_the_gateway(user_module, tmp_p
     assert summary["env_steps_to_target"] is not None, summary  # learned to the target
     assert summary["labels_used"] > 0 and summary["status"] == "completed"
     assert "labeller" not in json.loads((out / "pids.json").read_text())  # labels came through the gateway
+
+
+def test_the_readme_example_layout_has_a_consistent_oracle_and_solvable_demos():
+    """examples/three_rooms.py: the oracle is 0 only at the goal, never grows along a greedy demo, and
+    the greedy demo reaches the goal from every start; a point behind a wall is no success."""
+    import numpy as np
+
+    env = envs.make("examples.three_rooms:ThreeRooms")
+    task = env.unwrapped
+    rng = np.random.default_rng(0)
+    for seed in range(5):
+        env.reset(seed=seed)
+        path = [task._achieved()]
+        for a in task.scripted_demo(rng, noise=0.0):
+            obs, _, _, _, info = env.step(a)
+            path.append(task._achieved())
+        assert info["is_success"]
+        d = task.oracle_distance(np.array(path), task._goal)
+        assert np.all(np.diff(d) <= 1e-9) and d[0] == pytest.approx(1.48, abs=0.05)
+    # the same point on the two sides of the right wall: one step apart, not both at the goal's side
+    left, right = np.array([0.19, 0.3]), np.array([0.21, 0.3])
+    assert not task.is_success(left, right) and task.is_success(right, right)
+    assert task.oracle_distance(left, task._goal) > task.oracle_distance(right, task._goal) + 0.3

@@ -47,6 +47,8 @@ def test_fewhug_run_trains_records_and_leaves_no_process(tmp_path):
     assert summary["status"] == "completed" and summary["restarts"] == {}
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["policy_version"] > 0 and rows[-1]["selector_version"] > 0
+    # held collection (the default): every env step was trained on at the replay ratio, none skipped
+    assert rows[-1]["replay_ratio"] >= 19.9 and rows[-1]["samples_skipped"] == 0
     pids = json.loads((out / "pids.json").read_text())
     assert set(pids) >= {"router", "learner", "selector", "actor-0", "actor-1", "labeller", "recorder"}
     assert not [n for n, pid in pids.items() if alive(pid)]
@@ -70,6 +72,26 @@ def test_fewhug_run_trains_records_and_leaves_no_process(tmp_path):
     result = json.loads((tmp_path / "replay" / "replay_summary.json").read_text())
     assert result["trajectories"] == types["trajectory"] and result["answers"] == types["label_answer"]
     assert result["selector_label_agreement"] > 0.8 and result["policy_gradient_steps"] > 0
+
+
+def test_decoupled_collection_never_waits_for_a_learner_that_cannot_keep_up(tmp_path):
+    """A replay ratio no learner meets (2000 samples per env step): held, the actor would wait for ever
+    behind a backlog of 300 steps; decoupled, it collects to the budget and the learner's skipped credit
+    is counted, so the replay ratio it met is reported below the target."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "1", "--seed", "0",
+           "--budget-steps", "3000", "--full-budget", "--eval-every-steps", "1500", "--out", str(out),
+           "--bus.connect", free_endpoint(), "--no-progress", "--bus.collection", "decoupled", *SMALL,
+           "--policy.replay-ratio", "2000"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["env_steps"] >= 3000
+    last = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()][-1]
+    assert last["samples_skipped"] > 0 and last["replay_ratio"] < 2000
+    # what was trained plus what was skipped is what the steps earned, less at most the capped credit
+    earned = last["env_steps"] * 2000
+    assert earned - 300 * 2000 - 100 <= last["grad_samples"] + last["samples_skipped"] <= earned
 
 
 def test_resume_continues_from_the_checkpoint_and_recording(tmp_path):

@@ -8,7 +8,8 @@ from gymnasium.utils.env_checker import check_env
 
 from fewhug import envs
 
-ALL = sorted(envs.ENVS)
+# and the outside example envs/README.md points to (a module of the repository, not of the package)
+ALL = sorted(envs.ENVS) + ["examples.three_rooms:ThreeRooms"]
 
 
 @pytest.mark.parametrize("name", ALL)

@@ -69,6 +69,9 @@ LEARNER_BACKLOG = _gauge("fewhug_learner_backlog_steps", "Env steps the learner 
 MEAN_POLICY_LAG = _gauge("fewhug_learner_mean_policy_lag_versions",
                          "Mean policy version lag of the last 200 trajectories taken in")
 REPLAY_RATIO = _gauge("fewhug_learner_replay_ratio", "Relabelled gradient samples per env step (policy.replay_ratio)")
+REPLAY_RATIO_MET = _gauge("fewhug_learner_replay_ratio_met", "Gradient samples trained per env step taken in, so far")
+LEARNER_SKIPPED_SAMPLES = _counter("fewhug_learner_skipped_samples_total",
+                                   "Replay-ratio samples given up by decoupled collection (the learner was behind)")
 RECORDED = _counter("fewhug_recorder_messages_total", "Messages written to MCAP")
 RECORDED_BYTES = _counter("fewhug_recorder_bytes_total", "Payload bytes written to MCAP")
 RECORDER_LOST = _counter("fewhug_recorder_lost_total", "Messages dropped because the ring was full")
@@ -83,7 +86,7 @@ RECORDER_DISK_FREE = _gauge("fewhug_recorder_disk_free_bytes", "Free bytes where
 COMMON = (BUS_MESSAGES_IN, BUS_MESSAGES_OUT, BUS_BYTES_IN, BUS_BYTES_OUT, BUS_MALFORMED, BUS_DUPLICATES, HEARTBEAT)
 BY_ROLE = {
     "learner": (ENV_STEPS, EPISODES, STEPS_PER_SECOND, TRAIN_SAMPLES_PER_SECOND, SUCCESS_RATE, POLICY_VERSION,
-                LEARNER_BACKLOG, MEAN_POLICY_LAG, REPLAY_RATIO),
+                LEARNER_BACKLOG, MEAN_POLICY_LAG, REPLAY_RATIO, REPLAY_RATIO_MET, LEARNER_SKIPPED_SAMPLES),
     "actor": (ENV_STEPS, EPISODES, POLICY_VERSION, POLICY_LAG, SELECTOR_VERSION, BREADCRUMB_LATENCY,
               BREADCRUMB_FALLBACKS, ACTOR_CONTROL_HZ, ACTOR_TARGET_HZ, ACTOR_LATE_STEPS, ACTOR_STATE),
     "selector": (SELECTOR_VERSION, LABELS_RECEIVED, LABELS_USED, ALIVE),

@@ -1,0 +1,376 @@
+"""The bus's costs, measured with FewHug's own router, codec and services (issue 3's benchmark).
+
+    python -m bench.bus --out bench/results/bus.json          # all sections, ~15 minutes
+    python -m bench.bus --sections breadcrumb weights --out /tmp/bus.json
+
+Sections (each process has one torch thread; the router is ``fewhug router`` on a free loopback port):
+
+- ``trajectory``: an actor's episodes in four rooms with the policy (``ExplorationActor``, as the actor
+  service steps them) against publishing each trajectory on the bus (``trajectory_to_msg``, encode,
+  the reliable publisher the actors use, a live subscriber): publish time as a percent of episode time.
+  The episodes' own rate is the one actor's rate with no learner running.
+- ``breadcrumb``: a real selector service (``fewhug selector serve``) fed 200 recorded-like trajectories;
+  round trips of ``BreadcrumbRequest`` from a client, p50 / p99, at the default candidates (the recent
+  tail, 267 states here) and at 1000 (``--selector.candidates all``).
+- ``weights``: ``PolicyWeights`` of the 256-256 and the paper's 400-600-600-300 net, one every 50 ms,
+  to 1, 2 and 4 subscriber processes that decode each (as an actor does): latency from before encoding
+  to after decoding, p50 / p99 over every (message, subscriber).
+- ``env_steps``: ``fewhug run --actors K --bus.envs-per-actor E`` for ``--run-s`` seconds each, held and
+  decoupled collection, and ``fewhug train`` beside it: env steps/s between the first and the last
+  evaluation row (startup excluded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ENV = "four_rooms"
+RUN_ID = "benchbus"
+NETS = {"256-256": ["256", "256"], "400-600-600-300": ["400", "600", "600", "300"]}
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def pct(values, q: float) -> float:
+    return float(np.percentile(np.asarray(values), q))
+
+
+def summary_ms(seconds: list[float]) -> dict:
+    ms = [1000 * s for s in seconds]
+    return {"n": len(ms), "p50_ms": round(pct(ms, 50), 3), "p99_ms": round(pct(ms, 99), 3),
+            "max_ms": round(max(ms), 3)}
+
+
+def config(endpoint: str, *flags: str):
+    from fewhug.cli import parse_train_args
+
+    return parse_train_args(["--env", ENV, "--bus.connect", endpoint, "--bus.run-id", RUN_ID, *flags])
+
+
+class Processes:
+    """Child processes that are stopped (SIGINT, then SIGKILL) however the benchmark ends."""
+
+    def __init__(self):
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, args: list[str], log: Path | None = None, **kw) -> subprocess.Popen:
+        out = open(log, "w") if log is not None else subprocess.DEVNULL
+        p = subprocess.Popen([sys.executable, *args], stdout=kw.pop("stdout", out), stderr=subprocess.STDOUT,
+                             env=dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1"), **kw)
+        self.procs.append(p)
+        return p
+
+    def stop(self, p: subprocess.Popen, grace_s: float = 30.0) -> None:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            self.stop(p)
+
+
+def start_router(procs: Processes, endpoint: str, tmp: Path):
+    from fewhug.bus.session import bus_from_config
+
+    procs.start(["-m", "fewhug.cli", "router", "--listen", endpoint, "--bus.connect", endpoint,
+                 "--bus.run-id", RUN_ID], tmp / "router.log")
+    bus = bus_from_config(config(endpoint).bus)  # waits until the router answers
+    return bus
+
+
+def random_walks(n: int, rng: np.random.Generator):
+    """Four-rooms trajectories of a random walk from the start (what the first episodes of a run look like)."""
+    from fewhug import envs
+    from fewhug.types import Trajectory
+
+    env = envs.make(ENV)
+    out = []
+    for i in range(n):
+        obs, _ = env.reset(seed=i)
+        states, actions = [obs["achieved_goal"]], []
+        for _ in range(70):
+            a = int(rng.integers(9))
+            obs, *_ = env.step(a)
+            states.append(obs["achieved_goal"])
+            actions.append(a)
+        s = np.asarray(states, np.float32)
+        out.append(Trajectory(observations=s, achieved_goals=s.copy(), actions=np.asarray(actions),
+                              commanded_goal=np.float32(env.unwrapped._goal), env_steps=70))
+    return out
+
+
+# -- trajectory ------------------------------------------------------------------------------
+
+def bench_trajectory(tmp: Path, episodes: int) -> dict:
+    import torch
+
+    from fewhug.actors.rollout import ExplorationActor, run_lockstep
+    from fewhug.builder import env_info, make_actor_env, make_env, make_policy
+    from fewhug.bus.codec import trajectory_to_msg
+
+    torch.set_num_threads(1)
+    procs, endpoint = Processes(), free_endpoint()
+    try:
+        bus = start_router(procs, endpoint, tmp)
+        cfg = config(endpoint)
+        got = []
+        bus.subscribe(bus.keys.all_trajectories, lambda k, m: got.append(m), reliable=True)
+        pub = bus.reliable_publisher(bus.keys.trajectory("actor-0"))
+        info = env_info(make_env(cfg), 0)
+        policy = make_policy(cfg, info)
+        rng = np.random.default_rng(0)
+        actor = ExplorationActor(make_actor_env(cfg), cfg.exploration, rng, seed=0)
+        rollout_s, publish_s, steps = [], [], 0
+        for i in range(episodes):
+            t0 = time.perf_counter()
+            (traj,) = run_lockstep([actor], lambda o, g: policy.act(o, g), [None], 70)
+            t1 = time.perf_counter()
+            pub.publish(trajectory_to_msg(traj, "actor-0@1", i))
+            t2 = time.perf_counter()
+            rollout_s.append(t1 - t0)
+            publish_s.append(t2 - t1)
+            steps += traj.env_steps
+        deadline = time.monotonic() + 30
+        while len(got) < episodes and time.monotonic() < deadline:
+            time.sleep(0.05)
+        bus.close()
+    finally:
+        procs.close()
+    return {"episodes": episodes, "env_steps": steps, "received": len(got),
+            "episode_ms_mean": round(1000 * statistics.mean(rollout_s), 3),
+            "publish_ms_mean": round(1000 * statistics.mean(publish_s), 3),
+            "publish": summary_ms(publish_s),
+            "publish_percent_of_episode": round(100 * sum(publish_s) / sum(rollout_s), 3),
+            "actor_env_steps_per_s_no_learner": round(steps / sum(rollout_s), 1)}
+
+
+# -- breadcrumb -----------------------------------------------------------------------------
+
+def bench_breadcrumb(tmp: Path, requests: int) -> list[dict]:
+    from fewhug.builder import breadcrumb_candidates, env_info, make_env
+    from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, trajectory_to_msg
+    from fewhug.learner.replay import TrajectoryBuffer
+    from fewhug.selector.loop import candidate_buffer
+
+    rows = []
+    for name, flags in (("default (recent)", []),
+                        ("1000 (all)", ["--selector.candidates", "all", "--selector.num-candidates", "1000"])):
+        procs, endpoint = Processes(), free_endpoint()
+        try:
+            bus = start_router(procs, endpoint, tmp)
+            cfg = config(endpoint, *flags)
+            info = env_info(make_env(cfg), 0)
+            procs.start(["-m", "fewhug.cli", "selector", "serve", "--env", ENV, "--bus.connect", endpoint,
+                         "--bus.run-id", RUN_ID, "--out", str(tmp / f"selector{len(rows)}"), *flags],
+                        tmp / f"selector{len(rows)}.log")
+            trajs = random_walks(200, np.random.default_rng(1))
+            pub = bus.reliable_publisher(bus.keys.trajectory("actor-0"))
+            for i, t in enumerate(trajs):
+                pub.publish(trajectory_to_msg(t, "actor-0@1", i))
+            # the same candidates the selector draws from, counted here from the same trajectories
+            mirror: TrajectoryBuffer = candidate_buffer(cfg)
+            for t in trajs:
+                mirror.add(t)
+            n_candidates = len(breadcrumb_candidates(mirror, cfg.selector, np.random.default_rng(0)))
+            request = BreadcrumbRequest(actor_id="actor-0", goal=info.goal)
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:  # until the selector holds every trajectory
+                reply = bus.query(bus.keys.breadcrumb, request, timeout=2.0)
+                if isinstance(reply, BreadcrumbReply) and reply.breadcrumb is not None and \
+                        _selector_has(bus, len(trajs)):
+                    break
+                time.sleep(0.1)
+            for _ in range(50):  # warm-up
+                bus.query(bus.keys.breadcrumb, request, timeout=2.0)
+            times, failures = [], 0
+            for _ in range(requests):
+                t = time.perf_counter()
+                reply = bus.query(bus.keys.breadcrumb, request, timeout=2.0)
+                times.append(time.perf_counter() - t)
+                failures += not isinstance(reply, BreadcrumbReply) or reply.breadcrumb is None
+            bus.close()
+        finally:
+            procs.close()
+        rows.append({"candidates": name, "num_candidates": n_candidates, "failures": failures, **summary_ms(times)})
+        print(f"  breadcrumb {name}: {n_candidates} candidates, p50 {rows[-1]['p50_ms']} ms, "
+              f"p99 {rows[-1]['p99_ms']} ms", flush=True)
+    return rows
+
+
+def _selector_has(bus, n: int) -> bool:
+    """Whether the selector has taken in ``n`` trajectories (its own counter, read off its metrics port)."""
+    import urllib.request
+
+    for role, _ident, port in bus.alive():
+        if role == "selector" and port:
+            text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2).read().decode()
+            for line in text.splitlines():
+                if line.startswith('fewhug_bus_messages_in_total{type="trajectory"}'):
+                    return float(line.split()[-1]) >= n
+    return False
+
+
+# -- weights --------------------------------------------------------------------------------
+
+SUBSCRIBER = r'''
+import json, sys, time, threading
+import torch
+torch.set_num_threads(1)
+from fewhug.cli import parse_train_args
+from fewhug.bus.session import bus_from_config
+from fewhug.bus.codec import PolicyWeights, numpy_to_state_dict
+endpoint, run_id, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+cfg = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", run_id])
+bus = bus_from_config(cfg.bus)
+got, done = [], threading.Event()
+def on(key, msg):
+    if isinstance(msg, PolicyWeights):
+        got.append((msg.version, time.time()))
+        numpy_to_state_dict(msg.weights)  # what an actor does before loading them
+        if len(got) >= n:
+            done.set()
+bus.subscribe(bus.keys.policy, on)
+print("ready", flush=True)
+done.wait(120)
+bus.close()
+print(json.dumps(got), flush=True)
+'''
+
+
+def bench_weights(tmp: Path, messages: int) -> list[dict]:
+    from fewhug.builder import env_info, make_env, make_policy
+    from fewhug.bus.codec import PolicyWeights, encode, state_dict_to_numpy
+
+    rows = []
+    for net, hidden in NETS.items():
+        for subscribers in (1, 2, 4):
+            procs, endpoint = Processes(), free_endpoint()
+            try:
+                bus = start_router(procs, endpoint, tmp)
+                cfg = config(endpoint, "--policy.net.hidden-sizes", *hidden)
+                policy = make_policy(cfg, env_info(make_env(cfg), 0))
+                weights = state_dict_to_numpy(policy.state_dict())
+                size = len(encode(PolicyWeights(version=0, weights=weights, samples_trained=0, incarnation="x")))
+                subs = [procs.start(["-c", SUBSCRIBER, endpoint, RUN_ID, str(messages)], stdout=subprocess.PIPE,
+                                    text=True) for _ in range(subscribers)]
+                for s in subs:
+                    assert s.stdout.readline().strip() == "ready"
+                # until every subscriber's subscription is live (version -1 messages are not counted)
+                time.sleep(2.0)
+                sent = {}
+                for v in range(messages):
+                    sent[v] = time.time()
+                    bus.publish(bus.keys.policy, PolicyWeights(version=v, weights=weights, samples_trained=v,
+                                                               incarnation="bench"))
+                    time.sleep(0.05)
+                latencies, received = [], 0
+                for s in subs:
+                    out, _ = s.communicate(timeout=180)
+                    for version, t in json.loads(out.strip().splitlines()[-1]):
+                        latencies.append(t - sent[version])
+                        received += 1
+                bus.close()
+            finally:
+                procs.close()
+            rows.append({"net": net, "bytes": size, "subscribers": subscribers, "sent": messages,
+                         "received": received, **summary_ms(latencies)})
+            print(f"  weights {net} ({size / 1e6:.2f} MB) to {subscribers}: p50 {rows[-1]['p50_ms']} ms, "
+                  f"p99 {rows[-1]['p99_ms']} ms, {received}/{messages * subscribers} received", flush=True)
+    return rows
+
+
+# -- env steps ----------------------------------------------------------------------------------
+
+def rate_from_metrics(path: Path) -> tuple[float | None, int]:
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    if len(rows) < 2:
+        return None, rows[-1]["env_steps"] if rows else 0
+    a, b = rows[0], rows[-1]
+    return (b["env_steps"] - a["env_steps"]) / max(b["wall_s"] - a["wall_s"], 1e-9), b["env_steps"]
+
+
+def bench_env_steps(tmp: Path, run_s: float) -> list[dict]:
+    cases = [("train", 0, 1, "held"), ("run", 1, 1, "held"), ("run", 2, 1, "held"), ("run", 4, 1, "held"),
+             ("run", 1, 4, "held"), ("run", 1, 1, "decoupled"), ("run", 2, 1, "decoupled")]
+    rows = []
+    for runner, actors, envs_per_actor, collection in cases:
+        out = tmp / f"{runner}-{actors}x{envs_per_actor}-{collection}"
+        cmd = ["-m", "fewhug.cli", runner, "--env", ENV, "--seed", "0", "--budget-steps", "10000000",
+               "--full-budget", "--eval-every-steps", "1000", "--eval-episodes", "2", "--out", str(out),
+               "--no-progress"]
+        if runner == "run":
+            cmd += ["--actors", str(actors), "--bus.envs-per-actor", str(envs_per_actor),
+                    "--bus.collection", collection, "--bus.connect", free_endpoint()]
+        procs = Processes()
+        try:
+            procs.start(cmd, tmp / f"{out.name}.log")
+            time.sleep(run_s)
+        finally:
+            procs.close()
+        rate, steps = rate_from_metrics(out / "metrics.jsonl")
+        rows.append({"runner": runner, "actors": actors, "envs_per_actor": envs_per_actor,
+                     "collection": collection if runner == "run" else "alternating (one process)",
+                     "env_steps": steps, "env_steps_per_s": None if rate is None else round(rate, 1),
+                     "load_average": round(os.getloadavg()[0], 2)})
+        print(f"  {runner} {actors}x{envs_per_actor} {collection}: {rows[-1]['env_steps_per_s']} env steps/s", flush=True)
+    return rows
+
+
+SECTIONS = {"trajectory": bench_trajectory, "breadcrumb": bench_breadcrumb, "weights": bench_weights,
+            "env_steps": bench_env_steps}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.bus", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=list(SECTIONS))
+    p.add_argument("--episodes", type=int, default=300, help="trajectory section: episodes")
+    p.add_argument("--requests", type=int, default=1000, help="breadcrumb section: round trips per setting")
+    p.add_argument("--messages", type=int, default=100, help="weights section: messages per setting")
+    p.add_argument("--run-s", type=float, default=75.0, help="env_steps section: seconds per configuration")
+    p.add_argument("--out", type=Path, default=Path("bench/results/bus.json"))
+    args = p.parse_args(argv)
+    from bench.run import machine_info
+
+    result: dict = {"machine": machine_info(), "load_average_start": round(os.getloadavg()[0], 2),
+                    "command": " ".join(["python -m bench.bus", *(argv if argv is not None else sys.argv[1:])])}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.sections:
+            print(f"{name} (load {os.getloadavg()[0]:.1f})", flush=True)
+            t = time.perf_counter()
+            arg = {"trajectory": args.episodes, "breadcrumb": args.requests, "weights": args.messages,
+                   "env_steps": args.run_s}[name]
+            result[name] = SECTIONS[name](Path(tmp), arg)
+            result[f"{name}_wall_s"] = round(time.perf_counter() - t, 1)
+            if name == "trajectory":
+                print(f"  publish {result[name]['publish_percent_of_episode']} % of episode time; one actor alone "
+                      f"{result[name]['actor_env_steps_per_s_no_learner']} env steps/s", flush=True)
+    result["load_average_end"] = round(os.getloadavg()[0], 2)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

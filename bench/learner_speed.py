@@ -1,0 +1,130 @@
+"""GCSL learner speed: gradient samples per second on one core, this tree against an older commit.
+
+    python -m bench.learner_speed --baseline-rev 9023903 --out bench/results/learner_speed.json
+
+Each measurement is its own process with one torch thread (samples/s per core): a replay buffer of
+1000 random four-rooms trajectories (70 steps), then ``GCSLLearner.train`` timed over a fixed number
+of gradient steps after a warm-up. The baseline's code is a ``git worktree`` of ``--baseline-rev``
+put first on ``sys.path``; baseline and current measurements alternate, ``--reps`` times each, so both
+see the same machine and the same load. Nets: the default 256-256 and the paper's 400-600-600-300.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# folder in the repository -> the package it is installed as (pyproject's package-dir)
+PACKAGES = {"envs": "envs", "actors": "actors", "learner": "learner", "selector": "selector",
+            "labeller_gateway": "labeller_gateway"}
+NETS = {"256-256": ["256", "256"], "400-600-600-300": ["400", "600", "600", "300"]}
+
+MEASURE = r'''
+import json, sys, time
+import numpy as np, torch
+torch.set_num_threads(1)
+import fewhug
+from fewhug.cli import parse_train_args
+from fewhug import builder
+from fewhug.learner.gcsl import GCSLLearner
+from fewhug.learner.replay import TrajectoryBuffer
+from fewhug.types import Trajectory
+hidden, batch, steps = sys.argv[1].split(), int(sys.argv[2]), int(sys.argv[3])
+cfg = parse_train_args(["--policy.net.hidden-sizes", *hidden, "--policy.batch-size", str(batch)])
+info = builder.env_info(builder.make_env(cfg), 0)
+rng = np.random.default_rng(0)
+buf = TrajectoryBuffer(cfg.policy.buffer_trajectories)
+for _ in range(1000):
+    s = rng.uniform(-0.6, 0.6, (71, 2)).astype(np.float32)
+    buf.add(Trajectory(observations=s, achieved_goals=s, actions=rng.integers(9, size=70), commanded_goal=s[-1]))
+learner = GCSLLearner(builder.make_policy(cfg, info), cfg.policy)
+learner.sample_credit = 20 * batch
+learner.train(buf)  # warm-up
+learner.sample_credit = steps * batch
+t = time.perf_counter()
+learner.train(buf)
+dt = time.perf_counter() - t
+print(json.dumps({"samples_per_s": steps * batch / dt, "fewhug": fewhug.__file__}))
+'''
+
+
+def package_farm(tree: Path, farm: Path) -> Path:
+    """A folder that imports as FewHug from ``tree``: ``fewhug/`` with the mapped packages linked inside."""
+    pkg = farm / "fewhug"
+    pkg.mkdir(parents=True)
+    for item in (tree / "fewhug").iterdir():
+        (pkg / item.name).symlink_to(item)
+    for folder, name in PACKAGES.items():
+        (pkg / name).symlink_to(tree / folder)
+    return farm
+
+
+def measure(pythonpath: Path | None, hidden: list[str], batch: int, steps: int) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    if pythonpath is not None:  # ahead of the editable install's finder
+        env["PYTHONPATH"] = str(pythonpath)
+    out = subprocess.run([sys.executable, "-c", MEASURE, " ".join(hidden), str(batch), str(steps)], env=env,
+                         capture_output=True, text=True, check=True, cwd=tempfile.gettempdir())
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.learner_speed", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--baseline-rev", required=True, help="the commit to compare against (git rev)")
+    p.add_argument("--batches", nargs="+", type=int, default=[100, 400])
+    p.add_argument("--reps", type=int, default=3)
+    p.add_argument("--samples", type=int, default=60_000, help="gradient samples per measurement")
+    p.add_argument("--out", type=Path, default=Path("bench/results/learner_speed.json"))
+    args = p.parse_args(argv)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = Path(tmp) / "baseline"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), args.baseline_rev],
+                       check=True, capture_output=True)
+        try:
+            farm = package_farm(tree, Path(tmp) / "farm")
+            rows = []
+            for net, hidden in NETS.items():
+                for batch in args.batches:
+                    steps = max(20, args.samples // batch)
+                    got: dict[str, list[float]] = {"baseline": [], "current": []}
+                    for _ in range(args.reps):
+                        for name, path in (("baseline", farm), ("current", None)):
+                            r = measure(path, hidden, batch, steps)
+                            expected = str(farm) if path is not None else str(ROOT)
+                            if not r["fewhug"].startswith(expected):
+                                raise RuntimeError(f"{name} imported FewHug from {r['fewhug']}, not {expected}")
+                            got[name].append(r["samples_per_s"])
+                    row = {"net": net, "batch_size": batch, "load_average": round(os.getloadavg()[0], 2),
+                           **{f"{k}_samples_per_s": [round(v) for v in vs] for k, vs in got.items()},
+                           **{f"{k}_median": round(statistics.median(vs)) for k, vs in got.items()}}
+                    row["speedup"] = round(row["current_median"] / row["baseline_median"], 2)
+                    rows.append(row)
+                    print(f"{net} batch {batch}: baseline {row['baseline_median']}, current {row['current_median']} "
+                          f"samples/s ({row['speedup']}x), load {row['load_average']}", flush=True)
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
+    from bench.run import machine_info
+
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    payload = {"machine": machine_info(), "baseline_rev": args.baseline_rev, "current": head.stdout.strip(),
+               "current_has_uncommitted_changes": bool(subprocess.run(
+                   ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                   capture_output=True, text=True).stdout.strip()),
+               "rows": rows, "when": time.strftime("%Y-%m-%d %H:%M:%S")}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(payload, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
