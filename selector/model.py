@@ -45,7 +45,7 @@ def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, left_closer:
     return losses.mean() if weight is None else (losses * weight).sum() / weight.sum().clamp_min(1e-8)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def net_distance(net: nn.Module, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """f(s, g) of a selector net for a batch of states and one goal (or a batch of goals)."""
     device = next(net.parameters()).device

@@ -176,8 +176,9 @@ class AnswerInbox:
 def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
     torch.set_num_threads(1)
     rng = np.random.default_rng(cfg.seed + 7)  # the main loop's (query pairs)
-    # breadcrumbs are served on Zenoh's callback threads: their own seeded generator, one request at a time
-    breadcrumb_rng, breadcrumb_lock = np.random.default_rng(cfg.seed + 11), threading.Lock()
+    # breadcrumbs are served on Zenoh's callback threads, several at once: each thread draws from its own
+    # generator (spawned in turn from one seed), so no lock is held while a request is scored
+    breadcrumb_seeds, breadcrumb_rngs = np.random.SeedSequence(cfg.seed + 11), threading.local()
     device = pick_device(cfg.device)
     env = make_env(cfg)
     task = env.unwrapped
@@ -213,19 +214,26 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
             with candidates_lock:
                 selecting.observe(trajectory_from_msg(msg))
 
+    def breadcrumb_rng() -> np.random.Generator:
+        if not hasattr(breadcrumb_rngs, "rng"):
+            with candidates_lock:  # spawn() is not thread-safe
+                breadcrumb_rngs.rng = np.random.default_rng(breadcrumb_seeds.spawn(1)[0])
+        return breadcrumb_rngs.rng
+
     def serve_breadcrumb(request) -> BreadcrumbReply:
         version, net = versions.serving()
         if not isinstance(request, BreadcrumbRequest):
             raise ValueError("expected a breadcrumb_request")
-        with breadcrumb_lock:
-            with candidates_lock:
-                candidates = selecting.draw_candidates(breadcrumb_rng)
-            if len(candidates) == 0:
-                return BreadcrumbReply(breadcrumb=None, selector_version=version)
-            if version not in samplers:
-                samplers.clear()  # only the served version's is kept
-                samplers[version] = selecting.sampler(lambda s, g: net_distance(net, s, g))
-            idx = samplers[version].choose(candidates, request.goal, breadcrumb_rng)
+        rng = breadcrumb_rng()
+        with candidates_lock:  # only while drawing: actors' trajectories change the pool
+            candidates = selecting.draw_candidates(rng)
+            sampler = samplers.get(version)
+            if sampler is None:  # built once per served version; only that one is kept
+                samplers.clear()
+                sampler = samplers[version] = selecting.sampler(lambda s, g: net_distance(net, s, g))
+        if len(candidates) == 0:
+            return BreadcrumbReply(breadcrumb=None, selector_version=version)
+        idx = sampler.choose(candidates, request.goal, rng)  # one batched forward over every candidate
         return BreadcrumbReply(breadcrumb=None if idx is None else candidates[idx], selector_version=version)
 
     def serve_distances(query_key: str, request) -> DistanceReply:
