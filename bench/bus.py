@@ -329,12 +329,61 @@ def bench_env_steps(tmp: Path, run_s: float) -> list[dict]:
         finally:
             procs.close()
         rate, steps = rate_from_metrics(out / "metrics.jsonl")
+        summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
         rows.append({"runner": runner, "actors": actors, "envs_per_actor": envs_per_actor,
                      "collection": collection if runner == "run" else "alternating (one process)",
                      "env_steps": steps, "env_steps_per_s": None if rate is None else round(rate, 1),
+                     # the whole run's, startup included (what is left when fewer than two evaluations ran)
+                     "env_steps_per_s_with_startup": summary.get("steps_per_s"),
                      "load_average": round(os.getloadavg()[0], 2)})
         print(f"  {runner} {actors}x{envs_per_actor} {collection}: {rows[-1]['env_steps_per_s']} env steps/s", flush=True)
     return rows
+
+
+def plot(result: dict, path: Path) -> None:
+    """One panel per section that ran: breadcrumb and weight latencies (p50 / p99), env steps/s."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [k for k in ("breadcrumb", "weights", "env_steps") if k in result]
+    fig, axes = plt.subplots(1, max(len(panels), 1), figsize=(5 * max(len(panels), 1), 4), squeeze=False)
+    for ax, name in zip(axes[0], panels):
+        rows = result[name]
+        if name == "breadcrumb":
+            labels = [f"{r['num_candidates']} candidates" for r in rows]
+            x = np.arange(len(rows))
+            ax.bar(x - 0.2, [r["p50_ms"] for r in rows], 0.4, label="p50")
+            ax.bar(x + 0.2, [r["p99_ms"] for r in rows], 0.4, label="p99")
+            ax.axhline(5, color="grey", ls="--", lw=1, label="target p99 (1000)")
+            ax.set_xticks(x, labels)
+            ax.set_ylabel("round trip, ms")
+        elif name == "weights":
+            for net in NETS:
+                mine = [r for r in rows if r["net"] == net]
+                ax.plot([r["subscribers"] for r in mine], [r["p99_ms"] for r in mine], "o-", label=f"{net} p99")
+                ax.plot([r["subscribers"] for r in mine], [r["p50_ms"] for r in mine], "o:", label=f"{net} p50")
+            ax.axhline(20, color="grey", ls="--", lw=1, label="target p99 (paper net, 4)")
+            ax.set_xlabel("subscribers")
+            ax.set_ylabel("publish to decoded, ms")
+        else:
+            labels = [("train" if r["runner"] == "train" else f"{r['actors']}x{r['envs_per_actor']} {r['collection']}")
+                      for r in rows]
+            ax.barh(np.arange(len(rows)), [r["env_steps_per_s"] or 0 for r in rows])
+            if "trajectory" in result:
+                ax.axvline(result["trajectory"]["actor_env_steps_per_s_no_learner"], color="grey", ls="--", lw=1,
+                           label="one actor, no learner")
+            ax.set_yticks(np.arange(len(rows)), labels, fontsize=8)
+            ax.set_xlabel("env steps / s")
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"bench.bus on {result['machine']['cpu']} ({result['machine']['cores']} cores), "
+                 f"load {result['load_average_start']} -> {result['load_average_end']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 SECTIONS = {"trajectory": bench_trajectory, "breadcrumb": bench_breadcrumb, "weights": bench_weights,
@@ -369,6 +418,7 @@ def main(argv: list[str] | None = None) -> int:
     result["load_average_end"] = round(os.getloadavg()[0], 2)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
+    plot(result, args.out.with_suffix(".png"))
     return 0
 
 

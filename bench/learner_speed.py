@@ -1,6 +1,8 @@
 """GCSL learner speed: gradient samples per second on one core, this tree against an older commit.
 
     python -m bench.learner_speed --baseline-rev 9023903 --out bench/results/learner_speed.json
+    python -m bench.learner_speed --baseline-rev 9023903 --device cuda --batches 100 400 1000 \
+        --out bench/results/learner_speed_gpu.json                        # on a GPU machine
 
 Each measurement is its own process with one torch thread (samples/s per core): a replay buffer of
 1000 random four-rooms trajectories (70 steps), then ``GCSLLearner.train`` timed over a fixed number
@@ -37,20 +39,24 @@ from fewhug import builder
 from fewhug.learner.gcsl import GCSLLearner
 from fewhug.learner.replay import TrajectoryBuffer
 from fewhug.types import Trajectory
-hidden, batch, steps = sys.argv[1].split(), int(sys.argv[2]), int(sys.argv[3])
+hidden, batch, steps, device = sys.argv[1].split(), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 cfg = parse_train_args(["--policy.net.hidden-sizes", *hidden, "--policy.batch-size", str(batch)])
+device = torch.device(device)
+sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
 info = builder.env_info(builder.make_env(cfg), 0)
 rng = np.random.default_rng(0)
 buf = TrajectoryBuffer(cfg.policy.buffer_trajectories)
 for _ in range(1000):
     s = rng.uniform(-0.6, 0.6, (71, 2)).astype(np.float32)
     buf.add(Trajectory(observations=s, achieved_goals=s, actions=rng.integers(9, size=70), commanded_goal=s[-1]))
-learner = GCSLLearner(builder.make_policy(cfg, info), cfg.policy)
+learner = GCSLLearner(builder.make_policy(cfg, info, device), cfg.policy)
 learner.sample_credit = 20 * batch
 learner.train(buf)  # warm-up
+sync()
 learner.sample_credit = steps * batch
 t = time.perf_counter()
 learner.train(buf)
+sync()
 dt = time.perf_counter() - t
 print(json.dumps({"samples_per_s": steps * batch / dt, "fewhug": fewhug.__file__}))
 '''
@@ -67,11 +73,11 @@ def package_farm(tree: Path, farm: Path) -> Path:
     return farm
 
 
-def measure(pythonpath: Path | None, hidden: list[str], batch: int, steps: int) -> dict:
+def measure(pythonpath: Path | None, hidden: list[str], batch: int, steps: int, device: str) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     if pythonpath is not None:  # ahead of the editable install's finder
         env["PYTHONPATH"] = str(pythonpath)
-    out = subprocess.run([sys.executable, "-c", MEASURE, " ".join(hidden), str(batch), str(steps)], env=env,
+    out = subprocess.run([sys.executable, "-c", MEASURE, " ".join(hidden), str(batch), str(steps), device], env=env,
                          capture_output=True, text=True, check=True, cwd=tempfile.gettempdir())
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -82,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--baseline-rev", required=True, help="the commit to compare against (git rev)")
     p.add_argument("--batches", nargs="+", type=int, default=[100, 400])
     p.add_argument("--reps", type=int, default=3)
+    p.add_argument("--device", default="cpu", help="cpu, or cuda on a GPU machine (both trees on it)")
     p.add_argument("--samples", type=int, default=60_000, help="gradient samples per measurement")
     p.add_argument("--out", type=Path, default=Path("bench/results/learner_speed.json"))
     args = p.parse_args(argv)
@@ -99,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
                     got: dict[str, list[float]] = {"baseline": [], "current": []}
                     for _ in range(args.reps):
                         for name, path in (("baseline", farm), ("current", None)):
-                            r = measure(path, hidden, batch, steps)
+                            r = measure(path, hidden, batch, steps, args.device)
                             expected = str(farm) if path is not None else str(ROOT)
                             if not r["fewhug"].startswith(expected):
                                 raise RuntimeError(f"{name} imported FewHug from {r['fewhug']}, not {expected}")
@@ -116,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     from bench.run import machine_info
 
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-    payload = {"machine": machine_info(), "baseline_rev": args.baseline_rev, "current": head.stdout.strip(),
+    payload = {"machine": machine_info(), "device": args.device, "baseline_rev": args.baseline_rev, "current": head.stdout.strip(),
                "current_has_uncommitted_changes": bool(subprocess.run(
                    ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
                    capture_output=True, text=True).stdout.strip()),
