@@ -151,9 +151,9 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
             paused_for_learner = False
             # Wait rather than outrun the learner (that would silently lower its replay ratio):
             # its last reported backlog plus what we sent since, counted for every actor.
-            # (Decoupled collection: never; the learner caps its own backlog.)
+            # (Decoupled collection: the learner counts as backlog only what is below its replay-ratio floor.)
             backlog = (status.backlog_steps if status is not None else 0) + unseen * cfg.bus.actors
-            if cfg.bus.collection == "held" and backlog > cfg.bus.max_backlog_steps:
+            if backlog > cfg.bus.max_backlog_steps:
                 time.sleep(0.002)
                 continue
             if weights is not None and (weights.version, weights.incarnation) != (policy_version, policy_incarnation):

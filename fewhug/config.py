@@ -230,13 +230,17 @@ class BusConfig:
     """The learner publishes policy weights at most this often."""
     collection: Literal["held", "decoupled"] = "held"
     """held: actors pause while the learner's backlog is over ``max_backlog_steps``, so every env step is
-    trained on at the replay ratio (real robots: their steps are dear). decoupled: actors never wait; the
-    learner takes in everything as it arrives and trains flat out, its untrained credit capped at
-    ``max_backlog_steps`` steps' worth (the rest is skipped and counted), so the replay ratio is a ceiling
-    it meets only when it keeps up (simulators: wall clock)."""
+    trained on at the replay ratio (real robots: their steps are dear). decoupled: the learner takes in
+    everything as it arrives and trains flat out on its freshest data (untrained credit capped at
+    ``max_backlog_steps`` steps' worth, the rest skipped and counted); actors pause only when the replay
+    ratio met falls below ``min_replay_ratio`` (simulators: wall clock)."""
+    min_replay_ratio: float = 30.0
+    """decoupled: actors pause while the learner has trained fewer gradient samples per env step taken in
+    than this (0: never; the target is ``policy.replay_ratio``)."""
     max_backlog_steps: int = 300
     """held: actors pause while the learner has more than this many collected steps not yet trained on;
-    decoupled: the most untrained env steps the learner carries (its freshest)."""
+    decoupled: the most untrained env steps the learner carries, and how far below the ratio floor
+    collection may run before actors pause."""
     breadcrumb_timeout_s: float = 0.5
     """An actor falls back (last good breadcrumb, else the true goal) when the selector is slower."""
     record: bool = True
@@ -576,6 +580,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(b.envs_per_actor >= 1, "bus.envs_per_actor", "must be >= 1")
     _check(b.weights_every_s > 0, "bus.weights_every_s", "must be > 0")
     _check(b.max_backlog_steps >= 1, "bus.max_backlog_steps", "must be >= 1")
+    _check(b.min_replay_ratio >= 0, "bus.min_replay_ratio", "must be >= 0")
     _check(b.breadcrumb_timeout_s > 0, "bus.breadcrumb_timeout_s", "must be > 0")
     _check(b.restart_limit >= 0, "bus.restart_limit", "must be >= 0 (0: a role that dies fails the run)")
     _check(b.restart_window_s > 0, "bus.restart_window_s", "must be > 0")

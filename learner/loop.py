@@ -92,6 +92,13 @@ class LearnerLoop:
         """Env steps taken in whose gradient samples are not trained yet."""
         return int(self.learner.sample_credit / max(self.cfg.policy.replay_ratio, 1e-9))
 
+    def steps_below_ratio(self, min_ratio: float) -> int:
+        """Env steps taken in beyond what the samples trained so far cover at ``min_ratio`` per step (decoupled
+        collection's backlog: 0 while the replay ratio met is at least ``min_ratio``)."""
+        if min_ratio <= 0:
+            return 0
+        return max(int(self.env_steps - self.learner.samples_trained / min_ratio), 0)
+
     # -- 3. evaluation and checkpoints -------------------------------------------------------
     def evaluation_due(self, trained_first: bool = True) -> bool:
         """Every ``eval_every_steps`` env steps taken in, and at the budget; with ``trained_first`` only once

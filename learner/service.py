@@ -50,7 +50,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     policy = learning.policy
 
     inbox: collections.deque[TrajectoryMsg] = collections.deque()
-    decoupled = cfg.bus.collection == "decoupled"  # actors never wait; the replay ratio is a ceiling
+    decoupled = cfg.bus.collection == "decoupled"  # the replay ratio is a ceiling, min_replay_ratio a floor
     dedup = Deduplicator("trajectory")
     latest_selector: dict = {"version": 0, "labels_used": 0, "weights": None}
     weights_lock = threading.Lock()
@@ -109,8 +109,11 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
 
     def publish_status(stop_flag: bool) -> None:
         """Small and frequent: actors pause on the backlog, so it must be fresh. The backlog is every
-        env step received and not trained on yet, in the inbox or as unspent credit."""
-        backlog = learning.backlog_steps + sum(m.env_steps for m in list(inbox))
+        env step received and not trained on yet, in the inbox or as unspent credit (decoupled: those
+        below the ratio floor, ``bus.min_replay_ratio``)."""
+        # held: every untrained step counts; decoupled: only the steps below the replay-ratio floor
+        untrained = learning.steps_below_ratio(cfg.bus.min_replay_ratio) if decoupled else learning.backlog_steps
+        backlog = untrained + sum(m.env_steps for m in list(inbox))
         metrics.LEARNER_BACKLOG.set(backlog)
         metrics.REPLAY_RATIO_MET.set(learning.learner.samples_trained / max(learning.env_steps, 1))
         bus.publish(keys.learner_status, LearnerStatus(

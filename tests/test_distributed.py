@@ -74,15 +74,16 @@ def test_fewhug_run_trains_records_and_leaves_no_process(tmp_path):
     assert result["selector_label_agreement"] > 0.8 and result["policy_gradient_steps"] > 0
 
 
-def test_decoupled_collection_never_waits_for_a_learner_that_cannot_keep_up(tmp_path):
+@pytest.mark.parametrize("floor", [0, 20])
+def test_decoupled_collection_runs_ahead_of_a_learner_that_cannot_keep_up(tmp_path, floor):
     """A replay ratio no learner meets (2000 samples per env step): held, the actor would wait for ever
-    behind a backlog of 300 steps; decoupled, it collects to the budget and the learner's skipped credit
-    is counted, so the replay ratio it met is reported below the target."""
+    behind a backlog of 300 steps; decoupled, it collects to the budget, the learner's skipped credit is
+    counted and the replay ratio met is reported below the target, but never far below the floor."""
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "1", "--seed", "0",
            "--budget-steps", "3000", "--full-budget", "--eval-every-steps", "1500", "--out", str(out),
-           "--bus.connect", free_endpoint(), "--no-progress", "--bus.collection", "decoupled", *SMALL,
-           "--policy.replay-ratio", "2000"]
+           "--bus.connect", free_endpoint(), "--no-progress", "--bus.collection", "decoupled",
+           "--bus.min-replay-ratio", str(floor), *SMALL, "--policy.replay-ratio", "2000"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
@@ -92,6 +93,8 @@ def test_decoupled_collection_never_waits_for_a_learner_that_cannot_keep_up(tmp_
     # what was trained plus what was skipped is what the steps earned, less at most the capped credit
     earned = last["env_steps"] * 2000
     assert earned - 300 * 2000 - 100 <= last["grad_samples"] + last["samples_skipped"] <= earned
+    # actors paused whenever more than 300 steps (plus the episode in flight) ran below the floor
+    assert last["replay_ratio"] >= floor * (1 - 370 / last["env_steps"]) - 0.1
 
 
 def test_resume_continues_from_the_checkpoint_and_recording(tmp_path):
