@@ -124,8 +124,8 @@ def random_walks(n: int, rng: np.random.Generator):
 
 def bench_trajectory(tmp: Path, episodes: int) -> dict:
     import torch
-
     from fewhug.actors.rollout import ExplorationActor, run_lockstep
+
     from fewhug.builder import env_info, make_actor_env, make_env, make_policy
     from fewhug.bus.codec import trajectory_to_msg
 
@@ -168,10 +168,11 @@ def bench_trajectory(tmp: Path, episodes: int) -> dict:
 # -- breadcrumb -----------------------------------------------------------------------------
 
 def bench_breadcrumb(tmp: Path, requests: int) -> list[dict]:
-    from fewhug.builder import breadcrumb_candidates, env_info, make_env
-    from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, trajectory_to_msg
     from fewhug.learner.replay import TrajectoryBuffer
     from fewhug.selector.loop import candidate_buffer
+
+    from fewhug.builder import breadcrumb_candidates, env_info, make_env
+    from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, trajectory_to_msg
 
     rows = []
     for name, flags in (("default (recent)", []),
@@ -336,7 +337,8 @@ def bench_env_steps(tmp: Path, run_s: float) -> list[dict]:
                      # the whole run's, startup included (what is left when fewer than two evaluations ran)
                      "env_steps_per_s_with_startup": summary.get("steps_per_s"),
                      "load_average": round(os.getloadavg()[0], 2)})
-        print(f"  {runner} {actors}x{envs_per_actor} {collection}: {rows[-1]['env_steps_per_s']} env steps/s", flush=True)
+        print(f"  {runner} {actors}x{envs_per_actor} {collection}: {rows[-1]['env_steps_per_s']} env steps/s",
+              flush=True)
     return rows
 
 

@@ -123,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     from bench.run import machine_info
 
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-    payload = {"machine": machine_info(), "device": args.device, "baseline_rev": args.baseline_rev, "current": head.stdout.strip(),
+    payload = {"machine": machine_info(), "device": args.device, "baseline_rev": args.baseline_rev,
+               "current": head.stdout.strip(),
                "current_has_uncommitted_changes": bool(subprocess.run(
                    ["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
                    capture_output=True, text=True).stdout.strip()),

@@ -9,8 +9,9 @@ Layout (y up), a point in [-0.6, 0.6]^2::
     | s     |       |       |     so the start s (-0.4, -0.3) reaches the goal g (0.4, 0.3)
     +-------+-------+-------+     only by zig-zagging: up, down across the middle, up again.
 
-The geodesic from the start to the goal is about 1.48 (four rooms: 1.52), T = 70 per episode. Everything else (moves, rendering, heatmaps, demos) comes from
-``PlanarWallEnv``; this file gives the walls, the rooms and the oracle distance.
+The geodesic from the start to the goal is about 1.48 (four rooms: 1.52), T = 70 per episode.
+Everything else (moves, rendering, heatmaps, demos) comes from ``PlanarWallEnv``; this file gives
+the walls, the rooms and the oracle distance.
 
     fewhug train --env examples.three_rooms:ThreeRooms
     fewhug run --env examples.three_rooms:ThreeRooms --actors 2     # from the repository's root
@@ -19,7 +20,6 @@ The geodesic from the start to the goal is about 1.48 (four rooms: 1.52), T = 70
 from __future__ import annotations
 
 import numpy as np
-
 from fewhug.envs.planar import PlanarWallEnv
 
 ARENA, WALL_HALF, DOOR_HALF = 0.6, 0.01, 0.08

@@ -10,7 +10,6 @@ from fewhug.learner.replay import TrajectoryBuffer
 from fewhug.config import ConfigError, PolicyConfig
 from fewhug.nets import as_tensor
 
-
 SAMPLE_CHUNK = 25
 """Gradient steps whose batches are sampled together (vector states)."""
 
