@@ -50,7 +50,8 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     policy = learning.policy
 
     inbox: collections.deque[TrajectoryMsg] = collections.deque()
-    decoupled = cfg.bus.collection == "decoupled"  # the replay ratio is a ceiling, min_replay_ratio a floor
+    # decoupled collection: the replay ratio is a ceiling and bus.min_replay_ratio a floor
+    decoupled, ratio_floor = cfg.bus.collection == "decoupled", cfg.bus.min_replay_ratio
     dedup = Deduplicator("trajectory")
     latest_selector: dict = {"version": 0, "labels_used": 0, "weights": None}
     weights_lock = threading.Lock()
@@ -112,7 +113,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         env step received and not trained on yet, in the inbox or as unspent credit (decoupled: those
         below the ratio floor, ``bus.min_replay_ratio``)."""
         # held: every untrained step counts; decoupled: only the steps below the replay-ratio floor
-        untrained = learning.steps_below_ratio(cfg.bus.min_replay_ratio) if decoupled else learning.backlog_steps
+        untrained = learning.steps_below_ratio(ratio_floor) if decoupled else learning.backlog_steps
         backlog = untrained + sum(m.env_steps for m in list(inbox))
         metrics.LEARNER_BACKLOG.set(backlog)
         metrics.REPLAY_RATIO_MET.set(learning.learner.samples_trained / max(learning.env_steps, 1))
