@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import os
 import sys
 from pathlib import Path
@@ -119,6 +120,9 @@ def check_out_dir(cfg: TrainConfig) -> None:
 def cmd_train(argv: list[str]) -> int:
     from fewhug.train import train  # heavy imports only when training
 
+    # Ctrl-C (SIGINT) stops training with the summary and plots written, also in a process started in the
+    # background, which inherits SIGINT ignored and would then get no KeyboardInterrupt from Python
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         cfg = parse_train_args(argv)
         check_out_dir(cfg)

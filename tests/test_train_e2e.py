@@ -98,10 +98,9 @@ def test_ctrl_c_still_writes_the_summary_and_the_plots(tmp_path):
                              "--selector.net.hidden-sizes", "32"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
-        # generous limits, not waits: at load 13 on two cores (CI beside benchmarks) 120 s was too little
-        assert wait_until(lambda: (out / "metrics.jsonl").exists() and (out / "metrics.jsonl").read_text(), 300)
+        assert wait_until(lambda: (out / "metrics.jsonl").exists() and (out / "metrics.jsonl").read_text(), 120)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=300)
+        _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
