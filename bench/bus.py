@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -36,15 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.distributed import free_endpoint
+
 ENV = "four_rooms"
 RUN_ID = "benchbus"
 NETS = {"256-256": ["256", "256"], "400-600-600-300": ["400", "600", "600", "300"]}
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def pct(values, q: float) -> float:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import os
+import signal
 import sys
 from pathlib import Path
 

@@ -44,9 +44,13 @@ class GCSLLearner:
         ``blocked``: (states, goals, actions) of actions that changed nothing; with
         ``blocked_weight`` > 0 the loss adds ``-log(1 - pi(a | s, g))`` for them (unlikelihood:
         the action is pushed down at that state, for any goal, and nothing else is asked)."""
+        return float(self._step(*self._tensors(obs, goals, actions), blocked))
+
+    def _tensors(self, obs: np.ndarray, goals: np.ndarray, actions: np.ndarray):
+        """A batch on the learner's device: discrete actions stay integers, everything else float32."""
         d = self.device
         act = torch.as_tensor(actions, device=d) if self.policy.discrete else as_tensor(actions, d)
-        return float(self._step(as_tensor(obs, d), as_tensor(goals, d), act, blocked))
+        return as_tensor(obs, d), as_tensor(goals, d), act
 
     def _step(self, obs: torch.Tensor, goals: torch.Tensor, actions: torch.Tensor, blocked=None) -> torch.Tensor:
         """``step`` on tensors already on the device; returns the loss without waiting for it (a GPU
@@ -72,8 +76,7 @@ class GCSLLearner:
 
     def _discrete_probability(self, obs: np.ndarray, goals: np.ndarray, actions: np.ndarray) -> torch.Tensor:
         """pi(a | s, g) for a batch of discrete actions."""
-        d = self.device
-        return self.policy.log_prob(as_tensor(obs, d), as_tensor(goals, d), torch.as_tensor(actions, device=d)).exp()
+        return self.policy.log_prob(*self._tensors(obs, goals, actions)).exp()
 
     def earn(self, env_steps: int) -> None:
         """Credit newly collected env steps towards gradient samples."""
@@ -86,16 +89,14 @@ class GCSLLearner:
             steps = min(steps, max_steps)
         if len(buffer) == 0:
             return 0
-        bs, d = self.cfg.batch_size, self.device
+        bs = self.cfg.batch_size
         # Vector states: the batches of up to SAMPLE_CHUNK steps are drawn in one vectorised call and
         # moved to the device once (per-step sampling and conversion were a fifth of a step's time).
         chunk = 1 if buffer.images else SAMPLE_CHUNK
         done = 0
         while done < steps:
             n = min(chunk, steps - done)
-            obs, goals, actions = buffer.sample_relabelled(n * bs, self.rng)
-            obs_t, goals_t = as_tensor(obs, d), as_tensor(goals, d)
-            act_t = torch.as_tensor(actions, device=d) if self.policy.discrete else as_tensor(actions, d)
+            obs_t, goals_t, act_t = self._tensors(*buffer.sample_relabelled(n * bs, self.rng))
             for k in range(n):
                 rows = slice(k * bs, (k + 1) * bs)
                 blocked = None

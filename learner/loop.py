@@ -92,6 +92,11 @@ class LearnerLoop:
         """Env steps taken in whose gradient samples are not trained yet."""
         return int(self.learner.sample_credit / max(self.cfg.policy.replay_ratio, 1e-9))
 
+    @property
+    def replay_ratio_met(self) -> float:
+        """Gradient samples trained per env step taken in (demo steps included), so far."""
+        return self.learner.samples_trained / max(self.env_steps + self.demo_steps, 1)
+
     def steps_below_ratio(self, min_ratio: float) -> int:
         """Env steps taken in beyond what the samples trained so far cover at ``min_ratio`` per step (decoupled
         collection's backlog: 0 while the replay ratio met is at least ``min_ratio``)."""
@@ -125,12 +130,13 @@ class LearnerLoop:
             "breadcrumb_reached_fraction": mean(self.reached, 4),
             "blocked_action_prob": self.learner.blocked_probability(self.buffer),
             # gradient samples per env step actually trained (the replay ratio met), and what was skipped
-            "replay_ratio": round(self.learner.samples_trained / max(self.env_steps + self.demo_steps, 1), 1),
+            "replay_ratio": round(self.replay_ratio_met, 1),
             "samples_skipped": self.samples_skipped, **(extra or {})})
         self.reached.clear()
         self.report.checkpoint({"learner": self.learner.state_dict(), "counters": {
             "env_steps": self.env_steps, "episodes": self.episodes, "frontier_distance": self.frontier,
-            "selector_version": selector_version, "labels_used": labels_used}, **(checkpoint_extra or {})})
+            "selector_version": selector_version, "labels_used": labels_used,
+            "samples_skipped": self.samples_skipped}, **(checkpoint_extra or {})})
         return done or self.at_budget
 
     def counters(self, labels_used: int) -> dict:
@@ -186,7 +192,10 @@ class LearnerLoop:
                         "checkpoint (exact only with the recorder on)", self.env_steps, counters["env_steps"])
             self.env_steps, self.episodes = counters["env_steps"], counters["episodes"]
             self.frontier = min(self.frontier, counters.get("frontier_distance", float("inf")))
-        self.learner.sample_credit = max(self.env_steps * cfg.policy.replay_ratio - self.learner.samples_trained, 0.0)
+        # credit skipped by decoupled collection before the checkpoint stays skipped (and counted once)
+        self.samples_skipped = counters.get("samples_skipped", 0)
+        self.learner.sample_credit = max(self.env_steps * cfg.policy.replay_ratio - self.learner.samples_trained
+                                         - self.samples_skipped, 0.0)
         # The former learner may have published (and reported) versions past its last checkpoint: continue
         # above all of them, so a version number never names two nets.
         last_row = _last_metrics_row(out)

@@ -116,7 +116,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         untrained = learning.steps_below_ratio(ratio_floor) if decoupled else learning.backlog_steps
         backlog = untrained + sum(m.env_steps for m in list(inbox))
         metrics.LEARNER_BACKLOG.set(backlog)
-        metrics.REPLAY_RATIO_MET.set(learning.learner.samples_trained / max(learning.env_steps, 1))
+        metrics.REPLAY_RATIO_MET.set(learning.replay_ratio_met)
         bus.publish(keys.learner_status, LearnerStatus(
             policy_version=learning.learner.version, env_steps=learning.env_steps, episodes=learning.episodes,
             backlog_steps=backlog, success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0,
