@@ -11,10 +11,13 @@ Sections (each process has one torch thread; the router is ``fewhug router`` on 
   The episodes' own rate is the one actor's rate with no learner running.
 - ``breadcrumb``: a real selector service (``fewhug selector serve``) fed 200 recorded-like trajectories;
   round trips of ``BreadcrumbRequest`` from a client, p50 / p99, at the default candidates (the recent
-  tail, 267 states here) and at 1000 (``--selector.candidates all``).
+  tail, 400 states here) and at 1000 (``--selector.candidates all``).
 - ``weights``: ``PolicyWeights`` of the 256-256 and the paper's 400-600-600-300 net, one every 50 ms,
   to 1, 2 and 4 subscriber processes that decode each (as an actor does): latency from before encoding
-  to after decoding, p50 / p99 over every (message, subscriber).
+  to after decoding, p50 / p99 over every (message, subscriber), after 5 warm-up messages (a new
+  subscriber's first two take 20-60 ms).
+- breadcrumbs and weights are measured on the code as it is: f is remembered per served version and
+  arrays travel as views of one blob (``fewhug.bus.codec``).
 - ``env_steps``: ``fewhug run --actors K --bus.envs-per-actor E`` for ``--run-s`` seconds each, held and
   decoupled collection, and ``fewhug train`` beside it: env steps/s between the first and the last
   evaluation row (startup excluded).
@@ -241,7 +244,7 @@ cfg = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", run_id])
 bus = bus_from_config(cfg.bus)
 got, done = [], threading.Event()
 def on(key, msg):
-    if isinstance(msg, PolicyWeights):
+    if isinstance(msg, PolicyWeights) and msg.version >= 0:  # (negative: the warm-up)
         got.append((msg.version, time.time()))
         numpy_to_state_dict(msg.weights)  # what an actor does before loading them
         if len(got) >= n:
@@ -252,6 +255,9 @@ done.wait(120)
 bus.close()
 print(json.dumps(got), flush=True)
 '''
+
+
+WARMUP_MESSAGES = 5
 
 
 def bench_weights(tmp: Path, messages: int) -> list[dict]:
@@ -272,8 +278,12 @@ def bench_weights(tmp: Path, messages: int) -> list[dict]:
                                     text=True) for _ in range(subscribers)]
                 for s in subs:
                     assert s.stdout.readline().strip() == "ready"
-                # until every subscriber's subscription is live (version -1 messages are not counted)
+                # until every subscriber's subscription is live; then the warm-up (negative versions, not counted:
+                # a subscriber's first two messages take 20-60 ms, its buffers and code paths being set up)
                 time.sleep(2.0)
+                for v in range(-WARMUP_MESSAGES, 0):
+                    bus.publish(bus.keys.policy, PolicyWeights(version=v, weights=weights, incarnation="bench"))
+                    time.sleep(0.05)
                 sent = {}
                 for v in range(messages):
                     sent[v] = time.time()
@@ -289,8 +299,8 @@ def bench_weights(tmp: Path, messages: int) -> list[dict]:
                 bus.close()
             finally:
                 procs.close()
-            rows.append({"net": net, "bytes": size, "subscribers": subscribers, "sent": messages,
-                         "received": received, **summary_ms(latencies)})
+            rows.append({"net": net, "bytes": size, "subscribers": subscribers, "warmup": WARMUP_MESSAGES,
+                         "sent": messages, "received": received, **summary_ms(latencies)})
             print(f"  weights {net} ({size / 1e6:.2f} MB) to {subscribers}: p50 {rows[-1]['p50_ms']} ms, "
                   f"p99 {rows[-1]['p99_ms']} ms, {received}/{messages * subscribers} received", flush=True)
     return rows

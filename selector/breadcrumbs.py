@@ -7,6 +7,7 @@ true goal".
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from typing import Protocol
 
@@ -28,6 +29,45 @@ def softmax_probs(distances: np.ndarray, temperature: float) -> np.ndarray:
     logits -= logits.max()
     p = np.exp(logits)
     return p / p.sum()
+
+
+class RememberedDistance:
+    """f(s, g) of one immutable selector version, each (state, goal) row scored once.
+
+    Breadcrumb candidates are the recent visited states, nearly the same from one request to the
+    next: remembering their scores leaves one small forward pass per request (for the states that
+    arrived since) instead of one over every candidate. Safe from several threads at once (a race
+    only scores a row twice). Holds at most ``capacity`` rows, then starts again.
+    """
+
+    def __init__(self, distance_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], capacity: int = 100_000):
+        self.distance_fn = distance_fn
+        self.capacity = capacity
+        self._scores: dict[bytes, dict[bytes, float]] = {}  # goal -> state row -> f
+        self._rows = 0
+
+    @staticmethod
+    def _keys(states: np.ndarray) -> list[bytes]:
+        if states[0].nbytes <= 64:  # vector states: the row's own bytes
+            return states.view(np.dtype((np.void, states[0].nbytes))).ravel().tolist()
+        return [hashlib.blake2b(r.tobytes(), digest_size=16).digest() for r in states]  # images: a digest
+
+    def __call__(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        states, goal = np.ascontiguousarray(states), np.ascontiguousarray(goal)
+        if len(states) == 0 or goal.shape != states.shape[1:]:  # no rows, or a goal per row: not remembered
+            return self.distance_fn(states, goal)
+        keys = self._keys(states)
+        if self._rows + len(keys) > self.capacity:
+            self._scores, self._rows = {}, 0
+        scores = self._scores.setdefault(self._keys(goal[None])[0], {})
+        known = [scores.get(k) for k in keys]
+        missing = [i for i, v in enumerate(known) if v is None]
+        if missing:
+            fresh = self.distance_fn(states[missing], goal)
+            for i, v in zip(missing, fresh.tolist()):
+                known[i] = scores[keys[i]] = v
+            self._rows += len(missing)
+        return np.asarray(known, dtype=np.float32)
 
 
 class SelectorSampler:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from fewhug.selector.breadcrumbs import RememberedDistance
 from fewhug.selector.loop import SelectorLoop, candidate_buffer
 from fewhug.selector.model import GoalSelector, net_distance
 from fewhug.selector.store import SelectorStore
@@ -176,6 +177,7 @@ class AnswerInbox:
 def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
     torch.set_num_threads(1)
     rng = np.random.default_rng(cfg.seed + 7)  # the main loop's (query pairs)
+    ahead_rng = np.random.default_rng(cfg.seed + 13)  # candidates scored ahead of the actors' requests
     # breadcrumbs are served on Zenoh's callback threads, several at once: each thread draws from its own
     # generator (spawned in turn from one seed), so no lock is held while a request is scored
     breadcrumb_seeds, breadcrumb_rngs = np.random.SeedSequence(cfg.seed + 11), threading.local()
@@ -207,7 +209,23 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
               f"(serving v{versions.active}) from {store.path}", flush=True)
     metrics.LABELS_USED.set(selecting.labels_used)
     traj_dedup = Deduplicator("trajectory")
-    samplers: dict[int, object] = {}  # one breadcrumb sampler per served version, built on first use
+    samplers: dict[int, tuple] = {}  # (breadcrumb sampler, its remembered f) of the served version
+
+    def sampler_for(version: int, net) -> tuple:
+        """The served version's sampler, built once (call with candidates_lock held); only that one is kept."""
+        if version not in samplers:
+            samplers.clear()
+            distance = RememberedDistance(lambda s, g: net_distance(net, s, g))
+            samplers[version] = (selecting.sampler(distance), distance)
+        return samplers[version]
+
+    def score_ahead() -> None:
+        """Score the candidates under a newly served version here, before an actor asks for a breadcrumb."""
+        with candidates_lock:
+            candidates = selecting.draw_candidates(ahead_rng)
+            _, distance = sampler_for(*versions.serving())
+        if len(candidates):
+            distance(candidates, goal)
 
     def on_trajectory(key, msg) -> None:
         if isinstance(msg, TrajectoryMsg) and traj_dedup.first_time(msg.actor_id, msg.seq):
@@ -227,10 +245,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
         rng = breadcrumb_rng()
         with candidates_lock:  # only while drawing: actors' trajectories change the pool
             candidates = selecting.draw_candidates(rng)
-            sampler = samplers.get(version)
-            if sampler is None:  # built once per served version; only that one is kept
-                samplers.clear()
-                sampler = samplers[version] = selecting.sampler(lambda s, g: net_distance(net, s, g))
+            sampler, _ = sampler_for(version, net)
         if len(candidates) == 0:
             return BreadcrumbReply(breadcrumb=None, selector_version=version)
         idx = sampler.choose(candidates, request.goal, rng)  # one batched forward over every candidate
@@ -296,6 +311,8 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
                 versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
                 publish_snapshot()
                 metrics.LABELS_USED.set(selecting.labels_used)
+                if cfg.method == "fewhug":
+                    score_ahead()
             elif not new:
                 time.sleep(0.01)
     finally:

@@ -11,11 +11,12 @@ from fewhug.learner.replay import TrajectoryBuffer
 from fewhug.selector.breadcrumbs import (
     LowDensitySampler,
     OracleSampler,
+    RememberedDistance,
     SelectorSampler,
     SometimesTrueGoal,
     softmax_probs,
 )
-from fewhug.selector.model import GoalSelector, bradley_terry_loss
+from fewhug.selector.model import GoalSelector, bradley_terry_loss, net_distance
 from fewhug.selector.queries import choose_pairs
 from scipy import stats
 
@@ -112,6 +113,37 @@ def test_selector_sampler_frequencies_match_softmax():
     assert p[0] > p[-1] and np.isclose(p.sum(), 1.0)
     chi2 = stats.chisquare(counts, 20000 * p)
     assert chi2.pvalue > 0.001, (counts, 20000 * p)
+
+
+def test_remembered_distance_scores_each_row_once_per_goal_and_matches_the_net():
+    net = GoalSelector(2, SelectorConfig(), torch.device("cpu")).net
+    scored = []
+
+    def f(states, goal):
+        scored.append(len(states))
+        return net_distance(net, states, goal)
+
+    remembered, rng = RememberedDistance(f, capacity=500), np.random.default_rng(0)
+    pool, goal = rng.normal(size=(300, 2)).astype(np.float32), np.array([0.5, 0.5], np.float32)
+    first = remembered(pool[:200], goal)
+    np.testing.assert_allclose(first, net_distance(net, pool[:200], goal), rtol=1e-5, atol=1e-6)
+    # the next request: most candidates seen before, in another order, some new
+    order = rng.permutation(np.arange(100, 300))
+    again = remembered(pool[order], goal)
+    np.testing.assert_allclose(again, net_distance(net, pool[order], goal), rtol=1e-5, atol=1e-6)
+    assert scored == [200, 100]  # only the 100 new rows went through the net
+    remembered(pool[:10], -goal)  # another goal is another score
+    assert scored[-1] == 10
+    remembered(pool[:250], goal)  # past the capacity it starts again rather than grow
+    assert scored[-1] == 250 and remembered._rows == 250
+
+
+def test_remembered_distance_keys_images_by_digest():
+    rng = np.random.default_rng(1)
+    images = rng.integers(0, 255, size=(20, 8, 8, 3), dtype=np.uint8)
+    f = RememberedDistance(lambda s, g: s.reshape(len(s), -1).mean(1).astype(np.float32))
+    np.testing.assert_allclose(f(images, images[0]), images.reshape(20, -1).mean(1), rtol=1e-6)
+    assert len(next(iter(f._scores.values()))) == 20 and all(len(k) == 16 for k in next(iter(f._scores.values())))
 
 
 def test_oracle_and_density_samplers():

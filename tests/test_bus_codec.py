@@ -37,6 +37,56 @@ def test_round_trip_keeps_arrays_and_fields():
     assert w.version == 4 and np.array_equal(w.weights["w"], np.eye(3))
 
 
+def test_arrays_are_views_of_the_received_bytes_one_contiguous_blob():
+    weights = {f"w{i}": np.full((300, 7 + i), i, np.float32) for i in range(3)} | {
+        "b": np.arange(5, dtype=np.int64), "scalar": np.array(3.0), "empty": np.zeros((0, 3), np.float32),
+        "strided": np.arange(20, dtype=np.int16)[::3], "mask": np.ones(3, bool)}
+    data = encode(PolicyWeights(version=1, weights=weights))
+    whole = np.frombuffer(data, np.uint8)
+    out = decode(data)
+    for k, v in weights.items():
+        got = out.weights[k]
+        assert np.array_equal(got, v) and got.dtype == v.dtype and got.shape == v.shape
+        assert np.shares_memory(got, whole) or got.size == 0
+        assert got.flags.aligned and not got.flags.writeable  # read-only: consumers copy what they change
+    assert len(data) < sum(v.nbytes for v in weights.values()) + 400  # the bytes once (8-aligned), a small envelope
+    # what has no arrays stays a plain msgpack envelope
+    assert msgpack.unpackb(encode(SelectorControl("pin", 3)))["type"] == "selector_control"
+
+
+def test_inline_arrays_of_older_recordings_still_decode():
+    legacy = msgpack.packb({"type": "policy_weights", "v": 1, "body": {"version": 2, "weights": {
+        "w": msgpack.ExtType(1, msgpack.packb(["float32", [2], np.array([1, 2], np.float32).tobytes()]))}}})
+    assert decode(legacy).weights["w"].tolist() == [1.0, 2.0]
+
+
+def _with_blob(blob: bytes, envelope: dict, length: int | None = None) -> bytes:
+    return b"\x92\xc6" + (len(blob) if length is None else length).to_bytes(4, "big") + blob + msgpack.packb(envelope)
+
+
+def _weights_ref(*ref):
+    return {"type": "policy_weights", "v": 1, "body": {"version": 1, "weights": {
+        "w": msgpack.ExtType(2, msgpack.packb(list(ref)))}}}
+
+
+@pytest.mark.parametrize("data,reason", [
+    (_with_blob(b"\x00" * 8, _weights_ref("float32", [2], 0), length=100), "malformed"),  # blob past the end
+    (_with_blob(b"\x00" * 8, _weights_ref("float32", [3], 0)), "bad_array"),  # array past the blob
+    (_with_blob(b"\x00" * 8, _weights_ref("float32", [2], 4)), "bad_array"),
+    (_with_blob(b"\x00" * 8, _weights_ref("float32", [1], -1)), "bad_array"),
+    (_with_blob(b"\x00" * 8, _weights_ref("float32", [1], "0")), "bad_array"),
+    (_with_blob(b"\x00" * 8, _weights_ref("object", [1], 0)), "bad_array"),
+    (_with_blob(b"\x00" * 8, _weights_ref("float32", [-1], 0)), "bad_array"),
+    (_with_blob(b"\x00" * 8, _weights_ref("float32", [1])), "bad_array"),
+    (msgpack.packb(_weights_ref("float32", [1], 0)), "bad_extension"),  # a reference with no blob
+    (_with_blob(b"", [1, 2]), "bad_envelope"),
+])
+def test_bad_blob_framing_is_a_codec_error_with_a_reason(data, reason):
+    with pytest.raises(CodecError) as e:
+        decode(data)
+    assert e.value.reason == reason
+
+
 @pytest.mark.parametrize("data,reason", [
     (b"\xc1\xff\x00", "malformed"),
     (encode(SelectorControl("promote", 3))[:-1], "malformed"),
@@ -73,7 +123,7 @@ def test_fuzzed_bytes_never_raise_anything_but_codec_error():
         for i in rng.integers(len(data), size=rng.integers(1, 6)):
             data[i] = rng.integers(256)
         data = bytes(data[: rng.integers(1, len(data) + 1)])
-        try:
+        try:  # (arrays travel in a blob: its length, the references and the envelope are all fuzzed)
             decode(data)
         except CodecError:
             pass

@@ -3,16 +3,22 @@
     bytes = encode(msg)          # msg is one of the dataclasses below
     msg = decode(bytes)          # raises CodecError with a reason on bad input
 
-Envelope: ``{"type": name, "v": schema version, "body": {field: value}}``. numpy
-arrays travel as a msgpack extension holding (dtype, shape, raw bytes). decode
-checks the size limit, the envelope, the type name and version, that the body
-has exactly the declared fields with the declared kinds, and that every array's
-bytes match its dtype and shape. Consumers count and drop what fails.
+Envelope: ``{"type": name, "v": schema version, "body": {field: value}}``. A message with numpy
+arrays is the msgpack array ``[blob, envelope]``: ``blob`` (bin 32) holds every array's bytes back to
+back and each array in the body is an extension (type 2) holding ``[dtype, shape, offset]`` into it.
+So encoding copies each array once, and decoding copies nothing: the arrays are read-only views of
+the received bytes (paper-size policy weights, 3.4 MB, to 4 subscribers: see bench/results/bus.json).
+A plain envelope is a message too (what has no arrays is sent so), and so is one whose arrays are
+inline extensions (type 1, ``[dtype, shape, raw bytes]``: recordings made before the blob).
+decode checks the size limit, the framing, the envelope, the type name and version, that the body
+has exactly the declared fields with the declared kinds, and that every array lies inside the
+blob and its bytes match its dtype and shape. Consumers count and drop what fails.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import struct
 import types
 import typing
 from dataclasses import dataclass, field
@@ -22,7 +28,10 @@ import msgpack
 import numpy as np
 
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
-_ARRAY_EXT = 1
+_ARRAY_INLINE = 1  # [dtype, shape, raw bytes]: what recordings made before the blob hold
+_ARRAY_IN_BLOB = 2  # [dtype, shape, offset into the blob]
+_ALIGN = 8  # arrays start 8-aligned in the received bytes (the blob itself starts 6 bytes in)
+_BLOB_HEADER = struct.Struct(">BBI")  # fixarray of 2, bin32, blob length
 _ALLOWED_DTYPES = {"bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
                    "float16", "float32", "float64"}
 
@@ -200,38 +209,64 @@ class ActorState:
 
 # -- encoding -----------------------------------------------------------------------
 
-def _default(obj):
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.name not in _ALLOWED_DTYPES:
-            raise TypeError(f"array dtype {obj.dtype} cannot travel on the bus")
-        arr = np.ascontiguousarray(obj)
-        return msgpack.ExtType(_ARRAY_EXT, msgpack.packb([arr.dtype.name, list(arr.shape), arr.tobytes()]))
-    if isinstance(obj, np.generic):
-        return obj.item()
-    raise TypeError(f"cannot encode {type(obj).__name__}")
-
-
 def encode(msg) -> bytes:
     if type(msg).__name__ not in {c.__name__ for c in MESSAGES.values()}:
         raise TypeError(f"{type(msg).__name__} is not a registered message type")
     body = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
-    return msgpack.packb({"type": msg.TYPE, "v": msg.VERSION, "body": body}, default=_default, use_bin_type=True)
+    chunks: list = []  # the blob: (offset, bytes) of each array, in order
+    size = 0  # of the blob so far
+
+    def to_wire(obj):
+        nonlocal size
+        if isinstance(obj, np.ndarray):
+            if obj.dtype.name not in _ALLOWED_DTYPES:
+                raise TypeError(f"array dtype {obj.dtype} cannot travel on the bus")
+            arr = obj if obj.flags.c_contiguous else obj.copy(order="C")  # (ascontiguousarray makes 0-d 1-d)
+            size += -(_BLOB_HEADER.size + size) % _ALIGN  # aligned in the message, not just in the blob
+            ref = msgpack.ExtType(_ARRAY_IN_BLOB, msgpack.packb([arr.dtype.name, list(arr.shape), size]))
+            chunks.append((size, arr.reshape(-1).view(np.uint8).data))
+            size += arr.nbytes
+            return ref
+        if isinstance(obj, np.generic):
+            return obj.item()
+        raise TypeError(f"cannot encode {type(obj).__name__}")
+
+    envelope = msgpack.packb({"type": msg.TYPE, "v": msg.VERSION, "body": body}, default=to_wire, use_bin_type=True)
+    if not chunks:
+        return envelope
+    parts, at = [_BLOB_HEADER.pack(0x92, 0xC6, size)], 0
+    for offset, data in chunks:
+        parts += [bytes(offset - at), data] if offset > at else [data]
+        at = offset + data.nbytes
+    parts.append(envelope)
+    return b"".join(parts)
 
 
-def _ext_hook(code: int, data: bytes):
-    if code != _ARRAY_EXT:
-        raise CodecError("bad_extension", f"unknown extension type {code}")
-    try:
-        dtype, shape, raw = msgpack.unpackb(data, raw=False)
-        if dtype not in _ALLOWED_DTYPES or not isinstance(shape, list) or not all(
-                isinstance(s, int) and s >= 0 for s in shape):
-            raise CodecError("bad_array", f"dtype {dtype!r} shape {shape!r}")
-        arr = np.frombuffer(raw, dtype=np.dtype(dtype))
-        return arr.reshape(shape)
-    except CodecError:
-        raise
-    except Exception as e:  # wrong sizes, wrong types inside the extension
-        raise CodecError("bad_array", str(e)) from None
+def _array(dtype, shape) -> tuple[np.dtype, int]:
+    if dtype not in _ALLOWED_DTYPES or not isinstance(shape, list) or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
+        raise CodecError("bad_array", f"dtype {dtype!r} shape {shape!r}")
+    return np.dtype(dtype), int(np.prod(shape, dtype=np.int64))
+
+
+def _ext_hook(blob: memoryview | None):
+    def hook(code: int, data: bytes):
+        if code not in (_ARRAY_INLINE, _ARRAY_IN_BLOB) or (code == _ARRAY_IN_BLOB and blob is None):
+            raise CodecError("bad_extension", f"unknown extension type {code}")
+        try:
+            dtype, shape, where = msgpack.unpackb(data, raw=False)
+            dt, count = _array(dtype, shape)
+            if code == _ARRAY_INLINE:
+                return np.frombuffer(where, dtype=dt).reshape(shape)
+            end = len(blob) - count * dt.itemsize
+            if not (isinstance(where, int) and not isinstance(where, bool) and 0 <= where <= end):
+                raise CodecError("bad_array", f"{count} x {dtype} at {where!r}: outside the {len(blob)}-byte blob")
+            return np.frombuffer(blob, dtype=dt, count=count, offset=where).reshape(shape)
+        except CodecError:
+            raise
+        except Exception as e:  # wrong sizes, wrong types inside the extension
+            raise CodecError("bad_array", str(e)) from None
+    return hook
 
 
 def _kind_ok(value, hint) -> bool:
@@ -261,8 +296,14 @@ def decode(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES):
     """Bytes to a message dataclass; any problem raises CodecError (never anything else)."""
     if len(data) > max_bytes:
         raise CodecError("oversize", f"{len(data)} bytes > limit {max_bytes}")
+    view, blob = memoryview(data), None
+    if len(view) >= _BLOB_HEADER.size and view[0] == 0x92 and view[1] == 0xC6:  # [blob, envelope]
+        (_, _, n) = _BLOB_HEADER.unpack_from(view)
+        if _BLOB_HEADER.size + n > len(view):
+            raise CodecError("malformed", f"a {n}-byte blob in a {len(view)}-byte message")
+        blob, view = view[_BLOB_HEADER.size:_BLOB_HEADER.size + n], view[_BLOB_HEADER.size + n:]
     try:
-        env = msgpack.unpackb(data, raw=False, ext_hook=_ext_hook, strict_map_key=True)
+        env = msgpack.unpackb(view, raw=False, ext_hook=_ext_hook(blob), strict_map_key=True)
     except CodecError:
         raise
     except Exception as e:  # truncated or garbage bytes
