@@ -36,6 +36,8 @@ import numpy as np
 from fewhug.config import defaults_for
 
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
+BASELINES = ("ppo_sparse", "ppo_dense")
+"""Asked for by name (``--methods``); ``fewhug train`` only (learner/ppo.py)."""
 DEMOS = {"kitchen": 50}
 """Scripted demonstrations per run in the ``demos`` suite, per env (``DEFAULT_DEMOS`` elsewhere): BC on 20
 kitchen demos reached 0.7 success even with 40000 pretraining steps, on 50 it reached 1.0
@@ -212,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", default="main", choices=["main", "robustness", "demos"])
     parser.add_argument("--envs", nargs="+", default=["four_rooms"])
-    parser.add_argument("--methods", nargs="+", default=None, choices=METHODS,
+    parser.add_argument("--methods", nargs="+", default=None, choices=METHODS + BASELINES,
                         help="main suite: the rows (default: all); demos suite: the bc+ rows (default: fewhug)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--budget", type=int, default=None,

@@ -438,6 +438,8 @@ def _check_run_builds(cfg: TrainConfig) -> None:
     from fewhug.builder import env_info, make_env, make_policy, run_spec
     from fewhug.learner.gcsl import GCSLLearner
 
+    if cfg.method in ("ppo_sparse", "ppo_dense"):
+        raise ConfigError(f"method: {cfg.method} is a baseline of fewhug train only (SB3's own loop, no bus)")
     try:
         info = env_info(make_env(cfg), cfg.seed)
         run_spec(cfg, info)

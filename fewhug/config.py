@@ -224,6 +224,8 @@ class BusConfig:
     """``fewhug run`` without credentials or access rules: any local process may join its bus (not advised)."""
     actors: int = 2
     """Actor processes started by ``fewhug run``."""
+    learners: int = 1
+    """Learner processes (data-parallel GCSL, started by torchrun on this machine; see learner/group.py)."""
     envs_per_actor: int = 1
     """Envs each actor steps in lockstep with one batched policy forward."""
     weights_every_s: float = 0.5
@@ -328,8 +330,9 @@ class TrainConfig:
 
     env: str = "four_rooms"
     """Registered env name (see ``fewhug envs``), or your own: ``package.module:ClassName`` / ``module:name``."""
-    method: Literal["fewhug", "oracle", "gcsl", "uniform"] = "fewhug"
-    """Breadcrumb choice: learned selector, true distance, always the true goal, or lowest density."""
+    method: Literal["fewhug", "oracle", "gcsl", "uniform", "ppo_sparse", "ppo_dense"] = "fewhug"
+    """Breadcrumb choice: learned selector, true distance, always the true goal, or lowest density; or a PPO
+    baseline on the env's sparse reward or its oracle distance (learner/ppo.py; fewhug train only)."""
     seed: int = 0
     """Seeds the env, torch and every sampler."""
     budget_steps: int = 100_000
@@ -517,6 +520,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(0.0 < cfg.target_success <= 1.0, "target_success", "must be in (0, 1]")
     _check(cfg.eval_every_steps > 0, "eval_every_steps", "must be > 0")
     _check(cfg.eval_episodes >= 1, "eval_episodes", "must be >= 1")
+    _check(not (cfg.method.startswith("ppo") and cfg.demos.num_demos), "demos.num_demos",
+           "the PPO baselines take no demonstrations")
     _check(1 <= cfg.policy.mixture_components <= 32, "policy.mixture_components", "must be in [1, 32]")
     _check(cfg.policy.mixture_components == 1 or cfg.policy.action_bins == 0, "policy.mixture_components",
            "a mixture and a grid head (policy.action_bins) exclude each other")
@@ -577,6 +582,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(lab.silent_after >= 0, "labeller_params.silent_after", "must be >= 0")
     b = cfg.bus
     _check(b.actors >= 1, "bus.actors", "must be >= 1")
+    _check(b.learners >= 1, "bus.learners", "must be >= 1")
     _check(b.envs_per_actor >= 1, "bus.envs_per_actor", "must be >= 1")
     _check(b.weights_every_s > 0, "bus.weights_every_s", "must be > 0")
     _check(b.max_backlog_steps >= 1, "bus.max_backlog_steps", "must be >= 1")

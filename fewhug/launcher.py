@@ -40,7 +40,8 @@ log = logging.getLogger("fewhug.launcher")
 PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
+    """SIGTERM to this process when its parent dies (Linux), so no child outlives its launcher."""
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except OSError:
@@ -90,8 +91,8 @@ def _describe_exit(code: int) -> str:
 class Child:
     """One supervised role: how to start it, its process, and its recent restarts."""
 
-    def __init__(self, name: str, args: list[str]):
-        self.name, self.args = name, args
+    def __init__(self, name: str, args: list[str], module: str = "fewhug.cli"):
+        self.name, self.args, self.module = name, args, module  # python -m MODULE ARGS
         self.proc: subprocess.Popen | None = None
         self.restart_times: collections.deque[float] = collections.deque()
         self.restarts = 0
@@ -108,15 +109,15 @@ class Launcher:
         self.reason: str | None = None
 
     # -- processes -------------------------------------------------------------------
-    def spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+    def spawn(self, name: str, args: list[str], module: str = "fewhug.cli") -> subprocess.Popen:
         restart = name in self.children
-        child = self.children[name] if restart else Child(name, args)
+        child = self.children[name] if restart else Child(name, args, module)
         self.children[name] = child
         metrics.RESTARTS.labels(name)  # 0 from the start, so the dashboard's restarts panel has a series
         # a restart appends, so the log keeps what the role's previous life wrote (why it died)
         log = open(self.logs / f"{name}.log", "a" if restart else "w")
-        child.proc = subprocess.Popen([sys.executable, "-m", "fewhug.cli", *child.args], stdout=log,
-                                      stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
+        child.proc = subprocess.Popen([sys.executable, "-m", child.module, *child.args], stdout=log,
+                                      stderr=subprocess.STDOUT, preexec_fn=die_with_parent)
         log.close()
         write_json(self.out / "pids.json", {n: c.proc.pid for n, c in self.children.items() if c.proc})
         return child.proc
@@ -170,7 +171,7 @@ class Launcher:
                 metrics.RESTARTS.labels(child.name).inc()
                 if child.name == "learner" and "--bus.resume" not in child.args:
                     child.args = [*child.args, "--bus.resume"]  # back from its checkpoint and the recording
-                self.spawn(child.name, child.args)
+                self.spawn(child.name, child.args, child.module)
 
     # -- the run ---------------------------------------------------------------------
     def run(self) -> dict:
@@ -208,8 +209,12 @@ class Launcher:
             self._check_own_router(nonce)
             if cfg.bus.record:
                 self.spawn("recorder", ["record", *common, "--dir", str(self.out / "mcap")])
-            learner_args = ["learner", *common]
-            self.spawn("learner", learner_args)
+            if cfg.bus.learners > 1:  # data-parallel (learner/group.py): torchrun starts, watches and stops the
+                # group as one role; a member that dies ends the group, and the supervisor restarts it whole
+                self.spawn("learner", ["--standalone", "--nproc-per-node", str(cfg.bus.learners), "--max-restarts",
+                                       "0", "-m", "fewhug.cli", "learner", *common], module="torch.distributed.run")
+            else:
+                self.spawn("learner", ["learner", *common])
             self.spawn("selector", ["selector", "serve", *common])
             if cfg.gateway.enabled:  # labels come through the web gateway (people and/or synthetic annotators)
                 (self.out / "gateway.json").unlink(missing_ok=True)  # not a previous run's URLs

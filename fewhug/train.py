@@ -44,6 +44,10 @@ def train(cfg: TrainConfig) -> dict:
     info = env_info(env, cfg.seed)
     goal = info.goal
     report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device)  # wall clock starts here
+    if cfg.method in ("ppo_sparse", "ppo_dense"):  # the paper's PPO baselines: their own loop (SB3's)
+        from fewhug.learner.ppo import train_ppo
+
+        return train_ppo(cfg, report, device)
     learning = LearnerLoop(cfg, info, task, report, device, rng)
     selecting = SelectorLoop(cfg, info, task, device, candidates=learning.buffer)  # one process: one buffer
     sampler = selecting.sampler(selecting.selector.distance)

@@ -6,12 +6,24 @@ import numpy as np
 import torch
 from fewhug.learner.policy import GoalConditionedPolicy
 from fewhug.learner.replay import TrajectoryBuffer
+from torch.nn.parallel import DistributedDataParallel
 
 from fewhug.config import ConfigError, PolicyConfig
 from fewhug.nets import as_tensor
 
 SAMPLE_CHUNK = 25
 """Gradient steps whose batches are sampled together (vector states)."""
+
+
+class _LogProb(torch.nn.Module):
+    """The policy's log-likelihood as a module's forward: what DistributedDataParallel synchronises."""
+
+    def __init__(self, policy: GoalConditionedPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, obs, goals, actions):
+        return self.policy.log_prob(obs, goals, actions)
 
 
 class GCSLLearner:
@@ -21,7 +33,10 @@ class GCSLLearner:
     ``replay_ratio`` relabelled samples, spent ``batch_size`` at a time.
     """
 
-    def __init__(self, policy: GoalConditionedPolicy, cfg: PolicyConfig, seed: int = 0):
+    def __init__(self, policy: GoalConditionedPolicy, cfg: PolicyConfig, seed: int = 0, group=None):
+        """``group``: a ``learner.group.LearnerGroup`` this learner is one member of (data-parallel: each
+        step averages the members' gradients, so a step trains ``group.size`` batches and each env step
+        earns each member ``replay_ratio / group.size`` samples)."""
         if cfg.blocked_weight > 0 and not policy.discrete:
             raise ConfigError("policy.blocked_weight: needs a discrete action space (it lowers the probability "
                               "of one action; a continuous action has a density, not a probability)")
@@ -33,7 +48,11 @@ class GCSLLearner:
         # fused Adam is ~15% faster on CPU for these small nets
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr, fused=True)
         self._params = list(policy.parameters())
-        self.rng = np.random.default_rng(seed)
+        self.members = 1 if group is None else group.size
+        self._log_prob = policy.log_prob
+        if group is not None:  # DDP broadcasts rank 0's weights now and averages every step's gradients
+            self._log_prob = DistributedDataParallel(_LogProb(policy))
+        self.rng = np.random.default_rng(seed + (0 if group is None else 7919 * group.rank))  # own batches
         self.version = 0
         self.sample_credit = 0.0
         self.samples_trained = 0
@@ -55,7 +74,7 @@ class GCSLLearner:
     def _step(self, obs: torch.Tensor, goals: torch.Tensor, actions: torch.Tensor, blocked=None) -> torch.Tensor:
         """``step`` on tensors already on the device; returns the loss without waiting for it (a GPU
         would otherwise stop at every step to hand one number back)."""
-        loss = -self.policy.log_prob(obs, goals, actions).mean()
+        loss = -self._log_prob(obs, goals, actions).mean()
         if blocked is not None and self.cfg.blocked_weight > 0:
             p = self._discrete_probability(*blocked)
             loss = loss - self.cfg.blocked_weight * torch.log1p(-p.clamp(max=1 - 1e-6)).mean()
@@ -64,7 +83,7 @@ class GCSLLearner:
         torch.nn.utils.clip_grad_norm_(self._params, self.cfg.max_grad_norm)
         self.optimizer.step()
         self.version += 1
-        self.samples_trained += len(obs)
+        self.samples_trained += len(obs) * self.members
         return loss.detach()
 
     @torch.no_grad()
@@ -80,11 +99,16 @@ class GCSLLearner:
 
     def earn(self, env_steps: int) -> None:
         """Credit newly collected env steps towards gradient samples."""
-        self.sample_credit += env_steps * self.cfg.replay_ratio
+        self.sample_credit += env_steps * self.cfg.replay_ratio / self.members
 
-    def train(self, buffer: TrajectoryBuffer, max_steps: int | None = None) -> int:
-        """Spend the earned credit on gradient steps; returns how many were taken."""
-        steps = int(self.sample_credit // self.cfg.batch_size)
+    def steps_available(self) -> int:
+        """Gradient steps the earned credit pays for."""
+        return int(self.sample_credit // self.cfg.batch_size)
+
+    def train(self, buffer: TrajectoryBuffer, max_steps: int | None = None, exactly: int | None = None) -> int:
+        """Spend the earned credit on gradient steps (at most ``max_steps``); returns how many were taken.
+        ``exactly``: that many, whatever the credit (a group member takes the steps its leader takes)."""
+        steps = self.steps_available() if exactly is None else exactly
         if max_steps is not None:
             steps = min(steps, max_steps)
         if len(buffer) == 0:
@@ -104,7 +128,7 @@ class GCSLLearner:
                     blocked = buffer.sample_blocked(max(1, bs // 4), self.rng)
                 self._step(obs_t[rows], goals_t[rows], act_t[rows], blocked)
             done += n
-        self.sample_credit -= steps * bs
+        self.sample_credit = max(self.sample_credit - steps * bs, 0.0)
         return steps
 
     def state_dict(self) -> dict:

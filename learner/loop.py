@@ -34,10 +34,12 @@ STALENESS_WINDOW = 200  # trajectories the staleness means in a metrics row are 
 class LearnerLoop:
     """Replay buffer, GCSL learner, counters and the evaluation schedule of one run."""
 
-    def __init__(self, cfg: TrainConfig, info: EnvInfo, task, report: RunReport, device, rng: np.random.Generator):
+    def __init__(self, cfg: TrainConfig, info: EnvInfo, task, report: RunReport | None, device,
+                 rng: np.random.Generator, group=None):
+        """``report``: None in a data-parallel member that does not evaluate (``group``: ``learner.group``)."""
         self.cfg, self.info, self.task, self.report, self.rng = cfg, info, task, report, rng
         self.policy = make_policy(cfg, info, device)
-        self.learner = GCSLLearner(self.policy, cfg.policy, seed=cfg.seed)
+        self.learner = GCSLLearner(self.policy, cfg.policy, seed=cfg.seed, group=group)
         self.buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
         self.env_steps = self.episodes = self.demo_steps = 0
         self.samples_skipped = 0  # replay-ratio credit given up in decoupled collection (cap_credit)
@@ -74,23 +76,25 @@ class LearnerLoop:
             self.reached.append(bool(traj.reached_breadcrumb))
         self.frontier = min(self.frontier, float(self.task.oracle_distance(traj.achieved_goals, self.info.goal).min()))
 
-    def train(self, max_steps: int | None = None) -> int:
-        """Spend the earned credit (at most ``max_steps`` gradient steps); returns the steps taken."""
-        return self.learner.train(self.buffer, max_steps)
+    def train(self, max_steps: int | None = None, exactly: int | None = None) -> int:
+        """Spend the earned credit (at most ``max_steps`` gradient steps; ``exactly``: that many, whatever the
+        credit); returns the steps taken."""
+        return self.learner.train(self.buffer, max_steps, exactly)
 
     def cap_credit(self, max_steps_behind: int) -> int:
         """Decoupled collection: keep at most ``max_steps_behind`` env steps' worth of untrained credit (the
         newest: the buffer holds the freshest data), skip the rest; returns the samples skipped now."""
-        cap = max_steps_behind * self.cfg.policy.replay_ratio
+        members = self.learner.members  # credit is each member's share of the samples (learner.group)
+        cap = max_steps_behind * self.cfg.policy.replay_ratio / members
         skipped = int(max(self.learner.sample_credit - cap, 0.0))
         self.learner.sample_credit -= skipped
-        self.samples_skipped += skipped
-        return skipped
+        self.samples_skipped += skipped * members
+        return skipped * members
 
     @property
     def backlog_steps(self) -> int:
         """Env steps taken in whose gradient samples are not trained yet."""
-        return int(self.learner.sample_credit / max(self.cfg.policy.replay_ratio, 1e-9))
+        return int(self.learner.sample_credit * self.learner.members / max(self.cfg.policy.replay_ratio, 1e-9))
 
     @property
     def replay_ratio_met(self) -> float:
@@ -116,6 +120,7 @@ class LearnerLoop:
                  checkpoint_extra: dict | None = None) -> bool:
         """Evaluate, write a metrics row (``extra``: more columns) and a checkpoint (``checkpoint_extra``:
         more state, e.g. the selector's in one process); True when it is time to stop."""
+        assert self.report is not None, "only the member that reports evaluates"
         self.next_eval = (self.env_steps // self.cfg.eval_every_steps + 1) * self.cfg.eval_every_steps
 
         def mean(xs, digits):
@@ -195,7 +200,7 @@ class LearnerLoop:
         # credit skipped by decoupled collection before the checkpoint stays skipped (and counted once)
         self.samples_skipped = counters.get("samples_skipped", 0)
         self.learner.sample_credit = max(self.env_steps * cfg.policy.replay_ratio - self.learner.samples_trained
-                                         - self.samples_skipped, 0.0)
+                                         - self.samples_skipped, 0.0) / self.learner.members
         # The former learner may have published (and reported) versions past its last checkpoint: continue
         # above all of them, so a version number never names two nets.
         last_row = _last_metrics_row(out)

@@ -2,7 +2,9 @@
 
 Drives the same ``LearnerLoop`` as ``fewhug train`` (``learner/loop.py``): this file only adapts
 it to the bus. Trains at the configured replay ratio on the env steps it *received*; publishes its
-backlog so actors pause rather than outrun it (which would silently lower the ratio).
+backlog so actors pause rather than outrun it (which would silently lower the ratio). Started by
+torchrun, it is one member of a data-parallel group (``learner/group.py``): every member takes in
+and trains, rank 0 alone evaluates, checkpoints and publishes.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import uuid
 
 import numpy as np
 import torch
+from fewhug.learner.group import LearnerGroup
 from fewhug.learner.loop import LearnerLoop
 from fewhug.selector.model import GoalSelectorNet, net_distance
 
@@ -40,13 +43,24 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    device = pick_device(cfg.device)
+    device = LearnerGroup.member_device(cfg.device, pick_device(cfg.device))
+    group = LearnerGroup.join(device)  # None: the only learner
+    try:
+        return _run_learner(cfg, stop_event, rng, device, group)
+    finally:
+        if group is not None:
+            group.close()
+
+
+def _run_learner(cfg: TrainConfig, stop_event, rng, device, group: LearnerGroup | None) -> dict:
+    leads = group is None or group.leads  # evaluates, checkpoints, publishes (rank 0 of a group)
     env = make_env(cfg)
     task = env.unwrapped
     info = env_info(env, cfg.seed)
     goal = info.goal
-    report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device, resume=cfg.bus.resume)
-    learning = LearnerLoop(cfg, info, task, report, device, rng)
+    report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device,
+                       resume=cfg.bus.resume) if leads else None
+    learning = LearnerLoop(cfg, info, task, report, device, rng, group)
     policy = learning.policy
 
     inbox: collections.deque[TrajectoryMsg] = collections.deque()
@@ -87,17 +101,22 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         learning.pretrain(demos)
         print(f"[learner] behaviour cloning: {len(demos)} demos ({learning.demo_steps} env steps), "
               f"{cfg.demos.pretrain_steps} steps", flush=True)
+    if group is not None:  # every member from rank 0's resumed state (its optimiser's moments too)
+        learning.learner.load_state_dict(group.share_state(learning.learner.state_dict() if leads else None))
+        print(f"[learner] rank {group.rank} of {group.size} data-parallel learners", flush=True)
 
     def weights_msg() -> PolicyWeights:
         return PolicyWeights(version=learning.learner.version, weights=state_dict_to_numpy(policy.state_dict()),
                              samples_trained=learning.learner.samples_trained, incarnation=incarnation)
 
     published["msg"] = weights_msg()
-    service = Service(cfg, "learner", "learner", spec=spec, stop_event=stop_event)
+    ident = "learner" if group is None or leads else f"learner-rank{group.rank}"
+    service = Service(cfg, "learner", ident, spec=spec, stop_event=stop_event)
     bus, keys = service.bus, service.keys
     bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
-    bus.subscribe(keys.all_selector_snapshots, on_snapshot)
-    bus.queryable(keys.policy_latest, latest_weights)
+    if leads:
+        bus.subscribe(keys.all_selector_snapshots, on_snapshot)
+        bus.queryable(keys.policy_latest, latest_weights)
     service.announce()
     metrics.REPLAY_RATIO.set(cfg.policy.replay_ratio)
 
@@ -136,22 +155,34 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     last_publish = last_status = 0.0
     stop = False
     try:
-        if demos and not cfg.bus.resume:
+        if demos and not cfg.bus.resume and leads:
             stop = log_evaluation()  # what behaviour cloning alone achieves, at 0 env steps
-        while not stop and service.running():
+        while True:
+            stop = stop or not service.running()
             # 1. Take in what the actors sent (held: not past an evaluation that is due, which sees what was
-            # taken in trained on; decoupled: everything, at once).
-            while inbox and not learning.at_budget and (decoupled or learning.env_steps < learning.next_eval):
+            # taken in trained on; decoupled, or a member that does not evaluate: everything, at once).
+            while not stop and inbox and not learning.at_budget and (
+                    decoupled or not leads or learning.env_steps < learning.next_eval):
                 traj = trajectory_from_msg(inbox.popleft())
                 learning.take_in(traj, latest_selector["version"])
-                metrics.ENV_STEPS.inc(traj.env_steps)
-                metrics.EPISODES.inc()
+                if leads:
+                    metrics.ENV_STEPS.inc(traj.env_steps)
+                    metrics.EPISODES.inc()
             if decoupled:
                 metrics.LEARNER_SKIPPED_SAMPLES.inc(learning.cap_credit(cfg.bus.max_backlog_steps))
-            # 2. Train a slice at the replay ratio (small slices keep the loop responsive).
-            trained = learning.train(max_steps=25)
+            # 2. Train a slice at the replay ratio (small slices keep the loop responsive). A group takes the
+            # steps its leader's credit pays for once every member holds data to sample, and stops when any
+            # member stops (the leader's credit: a member that missed a trajectory must not hold the group back).
+            steps = min(learning.learner.steps_available() if leads else 25 * (len(learning.buffer) > 0), 25)
+            if group is not None:
+                steps, stop = group.agree(steps, stop)
+            if stop:
+                break
+            trained = learning.train(max_steps=steps) if leads else learning.train(exactly=steps)
             if not trained and not inbox:
                 time.sleep(0.002)
+            if not leads:
+                continue
             now = time.perf_counter()
             if now - last_publish >= cfg.bus.weights_every_s:
                 publish_weights()
@@ -162,6 +193,9 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
             # 3. Evaluate every eval_every_steps received steps, once they are trained on.
             if learning.evaluation_due(trained_first=not decoupled):
                 stop = log_evaluation()
+        if not leads:
+            return {"rank": group.rank if group else 0, "env_steps": learning.env_steps,
+                    "grad_samples": learning.learner.samples_trained}
         publish_weights()
         publish_status(True)  # tells actors to stop
         # 4. Summary and plots, with the latest selector version for the heatmap.

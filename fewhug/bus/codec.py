@@ -256,7 +256,7 @@ def _ext_hook(blob: memoryview | None):
         try:
             dtype, shape, where = msgpack.unpackb(data, raw=False)
             dt, count = _array(dtype, shape)
-            if code == _ARRAY_INLINE:
+            if code == _ARRAY_INLINE or blob is None:
                 return np.frombuffer(where, dtype=dt).reshape(shape)
             end = len(blob) - count * dt.itemsize
             if not (isinstance(where, int) and not isinstance(where, bool) and 0 <= where <= end):
