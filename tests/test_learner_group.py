@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from fewhug.learner.gcsl import GCSLLearner
-from helpers import free_endpoint, free_port, wait_until
+from helpers import free_endpoint, free_port, stop_process, wait_until
 
 from fewhug.builder import env_info, make_env, make_policy
 from fewhug.config import TrainConfig
@@ -118,9 +118,7 @@ def test_fewhug_run_with_two_learners_trains_at_the_ratio_and_survives_a_member_
         os.kill(members[1], signal.SIGKILL)
         output, _ = run.communicate(timeout=400)
     finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
+        stop_process(run)  # (a launcher stops its children, the learner group with them)
     assert run.returncode == 0, output[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["env_steps"] >= 4000
