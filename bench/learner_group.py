@@ -125,6 +125,41 @@ def bench_four_rooms(member_counts: list[int], seed: int, budget: int, runs_dir:
     return rows
 
 
+def plot(result: dict, path: Path) -> None:
+    """Samples/s per net by group size and, when run, four rooms' wall clock and env steps to 0.9."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [k for k in ("samples", "four_rooms") if result.get(k)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
+    for ax, name in zip(axes[0], panels):
+        if name == "samples":
+            nets = sorted({r["net"] for r in result["samples"]})
+            for i, net in enumerate(nets):
+                rows = [r for r in result["samples"] if r["net"] == net]
+                ax.bar([i + 0.4 * j for j in range(len(rows))], [r["median"] for r in rows], width=0.38,
+                       color=["tab:blue", "tab:orange", "tab:green"][: len(rows)])
+                for j, r in enumerate(rows):
+                    ax.text(i + 0.4 * j, r["median"], f"x{r['members']}\n{r['speedup']}x", ha="center", va="bottom")
+            ax.set_xticks([i + 0.2 for i in range(len(nets))], nets)
+            ax.set_ylabel("gradient samples/s (group)")
+            ax.set_title(f"batch {result['samples'][0]['batch_per_member']} per member")
+        else:
+            rows = result["four_rooms"]
+            ax.bar([str(r["members"]) for r in rows], [r["wall_s_to_0.9"] or 0 for r in rows], color="tab:gray")
+            for i, r in enumerate(rows):
+                ax.text(i, r["wall_s_to_0.9"] or 0, f"{r['env_steps_to_0.9']} env steps\n"
+                        f"{r['grad_samples_per_s_median']} samples/s", ha="center", va="bottom")
+            ax.set_xlabel("learner processes")
+            ax.set_ylabel("wall s to 0.9 (four rooms, seed %d)" % rows[0]["seed"])
+    fig.suptitle(f"data-parallel learners, {result['machine']['cores']} cores")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.learner_group", description=__doc__.split("\n\n")[0])
     p.add_argument("--members", nargs="+", type=int, default=[1, 2])
@@ -150,8 +185,10 @@ def main(argv: list[str] | None = None) -> int:
         result["four_rooms"] = bench_four_rooms(args.members, args.seed, args.budget, args.runs_dir)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     previous = json.loads(args.out.read_text()) if args.out.exists() else {}
-    args.out.write_text(json.dumps(previous | result, indent=2) + "\n")  # a part run alone keeps the other
-    print(f"wrote {args.out}", flush=True)
+    result = previous | result  # a part run alone keeps the other
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    plot(result, args.out.with_suffix(".png"))
+    print(f"wrote {args.out} and {args.out.with_suffix('.png')}", flush=True)
     return 0
 
 

@@ -33,11 +33,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from fewhug.config import defaults_for
+from fewhug.config import BASELINES, defaults_for  # (baselines: asked for by name, --methods)
 
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
-BASELINES = ("ppo_sparse", "ppo_dense")
-"""Asked for by name (``--methods``); ``fewhug train`` only (learner/ppo.py)."""
 DEMOS = {"kitchen": 50}
 """Scripted demonstrations per run in the ``demos`` suite, per env (``DEFAULT_DEMOS`` elsewhere): BC on 20
 kitchen demos reached 0.7 success even with 40000 pretraining steps, on 50 it reached 1.0

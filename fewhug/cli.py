@@ -11,7 +11,7 @@ from pathlib import Path
 
 import tyro
 
-from fewhug.config import ConfigError, TrainConfig, defaults_for, load_file, validate
+from fewhug.config import BASELINES, ConfigError, TrainConfig, defaults_for, load_file, validate
 
 USAGE = """usage: fewhug <command> [options]
 
@@ -438,7 +438,7 @@ def _check_run_builds(cfg: TrainConfig) -> None:
     from fewhug.builder import env_info, make_env, make_policy, run_spec
     from fewhug.learner.gcsl import GCSLLearner
 
-    if cfg.method in ("ppo_sparse", "ppo_dense"):
+    if cfg.method in BASELINES:
         raise ConfigError(f"method: {cfg.method} is a baseline of fewhug train only (SB3's own loop, no bus)")
     try:
         info = env_info(make_env(cfg), cfg.seed)

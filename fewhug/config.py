@@ -25,6 +25,8 @@ import tyro
 import yaml
 
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
+BASELINES = ("ppo_sparse", "ppo_dense", "human_preferences")
+"""The PPO baselines (learner/ppo.py): methods of fewhug train only, with SB3's own loop."""
 LABELLER_PROFILES = ("perfect", "noisy", "dont_know", "flip", "left_bias", "adversarial", "silent")
 
 
@@ -330,9 +332,10 @@ class TrainConfig:
 
     env: str = "four_rooms"
     """Registered env name (see ``fewhug envs``), or your own: ``package.module:ClassName`` / ``module:name``."""
-    method: Literal["fewhug", "oracle", "gcsl", "uniform", "ppo_sparse", "ppo_dense"] = "fewhug"
+    method: Literal["fewhug", "oracle", "gcsl", "uniform", "ppo_sparse", "ppo_dense", "human_preferences"] = "fewhug"
     """Breadcrumb choice: learned selector, true distance, always the true goal, or lowest density; or a PPO
-    baseline on the env's sparse reward or its oracle distance (learner/ppo.py; fewhug train only)."""
+    baseline on the env's sparse reward, its oracle distance or a reward learned from the comparisons
+    (learner/ppo.py; fewhug train only)."""
     seed: int = 0
     """Seeds the env, torch and every sampler."""
     budget_steps: int = 100_000
@@ -520,8 +523,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(0.0 < cfg.target_success <= 1.0, "target_success", "must be in (0, 1]")
     _check(cfg.eval_every_steps > 0, "eval_every_steps", "must be > 0")
     _check(cfg.eval_episodes >= 1, "eval_episodes", "must be >= 1")
-    _check(not (cfg.method.startswith("ppo") and cfg.demos.num_demos), "demos.num_demos",
-           "the PPO baselines take no demonstrations")
+    _check(not (cfg.method in BASELINES and cfg.demos.num_demos),
+           "demos.num_demos", "the PPO baselines take no demonstrations")
     _check(1 <= cfg.policy.mixture_components <= 32, "policy.mixture_components", "must be in [1, 32]")
     _check(cfg.policy.mixture_components == 1 or cfg.policy.action_bins == 0, "policy.mixture_components",
            "a mixture and a grid head (policy.action_bins) exclude each other")

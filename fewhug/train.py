@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from fewhug.actors.rollout import ExplorationActor
 from fewhug.builder import env_info, go_steps, make_actor_env, make_env, plot_inputs, random_episodes
-from fewhug.config import TrainConfig, validate
+from fewhug.config import BASELINES, TrainConfig, validate
 from fewhug.demos import demo_trajectories
 from fewhug.labeller_gateway.synthetic import SyntheticLabeller
 from fewhug.learner.loop import LearnerLoop
@@ -44,7 +44,7 @@ def train(cfg: TrainConfig) -> dict:
     info = env_info(env, cfg.seed)
     goal = info.goal
     report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device)  # wall clock starts here
-    if cfg.method in ("ppo_sparse", "ppo_dense"):  # the paper's PPO baselines: their own loop (SB3's)
+    if cfg.method in BASELINES:  # the PPO baselines: SB3's own loop
         from fewhug.learner.ppo import train_ppo
 
         return train_ppo(cfg, report, device)

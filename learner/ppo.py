@@ -1,14 +1,21 @@
-"""The PPO baselines of the paper's comparison (Fig. C.3), with Stable-Baselines3's PPO.
+"""The on-policy baselines of the paper's comparison (Fig. C.3), with Stable-Baselines3's PPO.
 
-``fewhug train --method ppo_sparse`` or ``ppo_dense`` trains an on-policy, goal-conditioned PPO agent
+``fewhug train --method ppo_sparse | ppo_dense | human_preferences`` trains a goal-conditioned PPO agent
 (SB3's defaults, its ``MultiInputPolicy`` on the observation and the goal) on the same env, budget,
-evaluation and metrics rows as every other method; it asks no labels (labels_used stays 0).
+evaluation and metrics rows as every other method.
 
 - ``ppo_sparse``: the env's own reward, 1 at the goal, 0 elsewhere (what fewhug is given, less the people).
 - ``ppo_dense``: minus the env's oracle distance to the goal at every step: the shaped reward a person
   would have to write, and what fewhug's comparisons stand in for.
+- ``human_preferences`` (Christiano et al. 2017): a reward model learned from the same binary comparisons
+  fewhug asks ("which of these two visited states is closer to the goal?", the same labeller, schedule
+  and label accounting: ``queries.*``, ``selector.*``), with the same Bradley-Terry loss, and PPO on its
+  reward, minus f(s', g) at every step. The task's goal is fixed, so f(., g) is a reward of the state
+  alone (goal-agnostic, as in the paper's baseline); what it lacks against fewhug is GCSL's relabelling and
+  the breadcrumbs: the learned reward is the only guidance.
 
-Either way an episode ends at the goal, as an evaluation episode does.
+ppo_sparse and ppo_dense episodes end at the goal, as an evaluation episode does; human_preferences'
+only at the time limit (it is told nothing but the comparisons).
 """
 
 from __future__ import annotations
@@ -16,35 +23,85 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import torch
+from fewhug.labeller_gateway.synthetic import SyntheticLabeller
+from fewhug.selector.loop import SelectorLoop, candidate_buffer
 
 from fewhug.builder import env_info, make_env, plot_inputs
 from fewhug.config import TrainConfig
 from fewhug.reporting import RunReport
+from fewhug.types import Comparison, Trajectory
 
 KEYS = ("observation", "desired_goal")  # what the policy sees, as fewhug's does
 
 
 class GoalReward(gym.Wrapper):
-    """The baseline's reward; an episode ends at the goal. Keeps the closest the agent got (the frontier)."""
+    """The baseline's reward (``reward_fn(achieved goal, goal)``, or the env's success). Keeps the closest the
+    agent got (the frontier) and hands each finished episode to ``on_episode`` (a Trajectory)."""
 
-    def __init__(self, env: gym.Env, dense: bool):
+    def __init__(self, env: gym.Env, reward_fn=None, end_at_goal: bool = True, on_episode=None):
         super().__init__(env)
-        self.dense = dense
+        self.reward_fn, self.end_at_goal, self.on_episode = reward_fn, end_at_goal, on_episode
         self.frontier = float("inf")
         self.observation_space = gym.spaces.Dict({k: env.observation_space[k] for k in KEYS})
+        self._achieved: list[np.ndarray] = []
+        self._observations: list[np.ndarray] = []
+        self._actions: list = []
+
+    def _keep(self, obs) -> dict:
+        self._achieved.append(np.asarray(obs["achieved_goal"], np.float32))
+        self._observations.append(np.asarray(obs["observation"], np.float32))
+        return {k: obs[k] for k in KEYS}
 
     def reset(self, **kw):
         obs, info = self.env.reset(**kw)
-        return {k: obs[k] for k in KEYS}, info
+        self._achieved, self._observations, self._actions = [], [], []
+        return self._keep(obs), info
 
     def step(self, action):
         obs, _, terminated, truncated, info = self.env.step(action)
         task = self.env.unwrapped
-        distance = float(task.oracle_distance(obs["achieved_goal"][None], obs["desired_goal"][None])[0])
-        self.frontier = min(self.frontier, distance)
-        success = bool(task.is_success(obs["achieved_goal"], obs["desired_goal"]))
-        reward = -distance if self.dense else float(success)
-        return {k: obs[k] for k in KEYS}, reward, terminated or success, truncated, info
+        achieved, goal = obs["achieved_goal"], obs["desired_goal"]
+        self.frontier = min(self.frontier, float(task.oracle_distance(achieved[None], goal[None])[0]))
+        success = bool(task.is_success(achieved, goal))
+        reward = float(success) if self.reward_fn is None else float(self.reward_fn(achieved, goal))
+        done = terminated or truncated or (self.end_at_goal and success)
+        self._actions.append(action)
+        kept = self._keep(obs)
+        if done and self.on_episode is not None:
+            self.on_episode(Trajectory(observations=np.stack(self._observations),
+                                       achieved_goals=np.stack(self._achieved), actions=np.asarray(self._actions),
+                                       commanded_goal=np.asarray(goal), env_steps=len(self._actions)))
+        return kept, reward, terminated or (self.end_at_goal and success), truncated, info
+
+
+class Preferences:
+    """human_preferences' reward model: fewhug's selector loop (labels, schedule, Bradley-Terry rounds) on the
+    PPO agent's own episodes, asked of the run's synthetic labeller."""
+
+    def __init__(self, cfg: TrainConfig, device: torch.device):
+        env = make_env(cfg)
+        self.info, self.task = env_info(env, cfg.seed), env.unwrapped
+        self.rng = np.random.default_rng(cfg.seed)
+        self.selecting = SelectorLoop(cfg, self.info, self.task, device, candidates=candidate_buffer(cfg))
+        self.labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, self.task.oracle_distance, self.rng,
+                                          default_wrong_goal=self.info.start)
+
+    def reward(self, achieved: np.ndarray, goal: np.ndarray) -> float:
+        return -float(self.selecting.selector.distance(np.asarray(achieved, np.float32)[None], goal)[0])
+
+    def episode(self, traj: Trajectory) -> None:
+        """Store the episode; every ``queries.every_episodes`` ask, take the answers and train a round."""
+        selecting, goal = self.selecting, self.info.goal
+        selecting.observe(traj)
+        if not selecting.questions_due():
+            return
+        new = 0
+        for left, right in selecting.questions(self.rng, selecting.selector.distance):
+            answer = self.labeller.answer(left, right, goal)
+            if answer is not None:  # a silent annotator: nothing stored, nothing counted
+                new += selecting.add_label(Comparison(left, right, goal, answer, self.labeller.labeller_id))
+        if new:
+            selecting.train_round()
 
 
 class GreedyPPO:
@@ -63,14 +120,22 @@ def train_ppo(cfg: TrainConfig, report: RunReport, device: torch.device) -> dict
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
-    env = GoalReward(make_env(cfg), dense=cfg.method == "ppo_dense")
+    prefs = Preferences(cfg, device) if cfg.method == "human_preferences" else None
+    if prefs is not None:
+        env = GoalReward(make_env(cfg), prefs.reward, end_at_goal=False, on_episode=prefs.episode)
+    elif cfg.method == "ppo_dense":
+        task = make_env(cfg).unwrapped
+        env = GoalReward(make_env(cfg), lambda a, g: -float(task.oracle_distance(a[None], g[None])[0]))
+    else:
+        env = GoalReward(make_env(cfg))
     model = PPO("MultiInputPolicy", env, seed=cfg.seed, device=device, verbose=0)
     state = {"next_eval": cfg.eval_every_steps, "stop": False, "episodes": 0, "rollouts": 0, "trained": 0}
 
     def counters() -> dict:
         # each trained rollout is n_epochs passes over its n_steps samples
-        return {"env_steps": model.num_timesteps, "episodes": state["episodes"], "labels_used": 0,
-                "frontier_distance": env.frontier, "policy_version": state["trained"], "selector_version": 0,
+        labels = (prefs.selecting.labels_used, prefs.selecting.version) if prefs else (0, 0)
+        return {"env_steps": model.num_timesteps, "episodes": state["episodes"], "labels_used": labels[0],
+                "frontier_distance": env.frontier, "policy_version": state["trained"], "selector_version": labels[1],
                 "grad_samples": state["trained"] * model.n_epochs * model.n_steps * model.n_envs}
 
     class Evaluate(BaseCallback):
@@ -90,6 +155,7 @@ def train_ppo(cfg: TrainConfig, report: RunReport, device: torch.device) -> dict
     if not report.rows or report.rows[-1]["env_steps"] < model.num_timesteps:
         report.evaluate(GreedyPPO(model), counters())
     info = env_info(make_env(cfg), cfg.seed)
-    goal, visited, _ = plot_inputs(env.unwrapped, info, info.goal, None)
-    return report.finish(counters(), env.unwrapped, goal, visited, None, 0,
+    goal, visited, distance = plot_inputs(env.unwrapped, info, info.goal, None,
+                                          prefs.selecting.selector.distance if prefs else None)
+    return report.finish(counters(), env.unwrapped, goal, visited, distance, counters()["selector_version"],
                          extra={"demo_env_steps": 0, "status": "completed"})

@@ -66,8 +66,8 @@ class SelectorLoop:
         self.episodes += 1
 
     def questions_due(self) -> bool:
-        """fewhug only (the other methods use no labels), every ``queries.every_episodes`` episodes."""
-        return (self.cfg.method == "fewhug" and not self.frozen
+        """fewhug and human_preferences only (the others use no labels), every ``queries.every_episodes`` episodes."""
+        return (self.cfg.method in ("fewhug", "human_preferences") and not self.frozen
                 and self.episodes - self._asked_at >= self.cfg.queries.every_episodes)
 
     def questions(self, rng: np.random.Generator, distance_fn) -> list[tuple[np.ndarray, np.ndarray]]:
