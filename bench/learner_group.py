@@ -27,6 +27,7 @@ from pathlib import Path
 
 from bench.distributed import free_endpoint
 from bench.learner_speed import NETS
+from bench.run import machine_info
 
 MEASURE = r'''
 import json, os, sys, time
@@ -172,10 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs-dir", type=Path, default=Path("runs/bench_learner_group"))
     p.add_argument("--out", type=Path, default=Path("bench/results/learner_group.json"))
     args = p.parse_args(argv)
-    import platform
-
-    result: dict = {"machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                                "python": platform.python_version()},
+    result: dict = {"machine": machine_info(),
                     "command": "python -m bench.learner_group " + " ".join(argv if argv is not None else sys.argv[1:])}
     if "samples" in args.parts:
         print("gradient samples/s", flush=True)

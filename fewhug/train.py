@@ -22,7 +22,6 @@ from fewhug.learner.loop import LearnerLoop
 from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
 from fewhug.selector.loop import SelectorLoop
-from fewhug.types import Comparison
 
 
 def oracle_rank(distances: np.ndarray, chosen: int) -> float:
@@ -101,14 +100,7 @@ def train(cfg: TrainConfig) -> dict:
 
             # 3. Every N episodes ask M comparisons; answers train the selector.
             if selecting.questions_due():
-                new = 0
-                for left, right in selecting.questions(rng, selecting.selector.distance):
-                    answer = labeller.answer(left, right, goal)
-                    if answer is None:
-                        continue  # the annotator is silent: nothing to store, nothing counted
-                    new += selecting.add_label(Comparison(left, right, goal, answer, labeller.labeller_id))
-                if new:
-                    selecting.train_round()
+                selecting.ask(labeller, rng)
 
             # 4. Evaluate on the true goal every eval_every_steps env steps.
             if learning.evaluation_due() and log_evaluation():

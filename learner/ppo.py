@@ -29,79 +29,75 @@ from fewhug.selector.loop import SelectorLoop, candidate_buffer
 from fewhug.builder import env_info, make_env, plot_inputs
 from fewhug.config import TrainConfig
 from fewhug.reporting import RunReport
-from fewhug.types import Comparison, Trajectory
+from fewhug.types import Trajectory
 
 KEYS = ("observation", "desired_goal")  # what the policy sees, as fewhug's does
 
 
 class GoalReward(gym.Wrapper):
-    """The baseline's reward (``reward_fn(achieved goal, goal)``, or the env's success). Keeps the closest the
-    agent got (the frontier) and hands each finished episode to ``on_episode`` (a Trajectory)."""
+    """The baseline's reward: ``reward_fn(achieved goal, goal)`` if given, else minus the oracle distance
+    (``dense``) or the env's success. Keeps the closest the agent got (the frontier) and, with
+    ``on_episode``, hands it each finished episode (a Trajectory)."""
 
-    def __init__(self, env: gym.Env, reward_fn=None, end_at_goal: bool = True, on_episode=None):
+    def __init__(self, env: gym.Env, dense: bool = False, reward_fn=None, end_at_goal: bool = True,
+                 on_episode=None):
         super().__init__(env)
-        self.reward_fn, self.end_at_goal, self.on_episode = reward_fn, end_at_goal, on_episode
+        self.dense, self.reward_fn, self.end_at_goal, self.on_episode = dense, reward_fn, end_at_goal, on_episode
         self.frontier = float("inf")
         self.observation_space = gym.spaces.Dict({k: env.observation_space[k] for k in KEYS})
-        self._achieved: list[np.ndarray] = []
-        self._observations: list[np.ndarray] = []
-        self._actions: list = []
+        self._episode: list = []  # (observation, achieved goal, action) rows, only for on_episode
 
-    def _keep(self, obs) -> dict:
-        self._achieved.append(np.asarray(obs["achieved_goal"], np.float32))
-        self._observations.append(np.asarray(obs["observation"], np.float32))
+    def _keep(self, obs, action=None) -> dict:
+        if self.on_episode is not None:
+            self._episode.append((obs["observation"], obs["achieved_goal"], action))
         return {k: obs[k] for k in KEYS}
 
     def reset(self, **kw):
         obs, info = self.env.reset(**kw)
-        self._achieved, self._observations, self._actions = [], [], []
+        self._episode = []
         return self._keep(obs), info
 
     def step(self, action):
         obs, _, terminated, truncated, info = self.env.step(action)
         task = self.env.unwrapped
         achieved, goal = obs["achieved_goal"], obs["desired_goal"]
-        self.frontier = min(self.frontier, float(task.oracle_distance(achieved[None], goal[None])[0]))
+        distance = float(task.oracle_distance(achieved[None], goal[None])[0])
+        self.frontier = min(self.frontier, distance)
         success = bool(task.is_success(achieved, goal))
-        reward = float(success) if self.reward_fn is None else float(self.reward_fn(achieved, goal))
-        done = terminated or truncated or (self.end_at_goal and success)
-        self._actions.append(action)
-        kept = self._keep(obs)
-        if done and self.on_episode is not None:
-            self.on_episode(Trajectory(observations=np.stack(self._observations),
-                                       achieved_goals=np.stack(self._achieved), actions=np.asarray(self._actions),
-                                       commanded_goal=np.asarray(goal), env_steps=len(self._actions)))
-        return kept, reward, terminated or (self.end_at_goal and success), truncated, info
+        if self.reward_fn is not None:
+            reward = float(self.reward_fn(achieved, goal))
+        else:
+            reward = -distance if self.dense else float(success)
+        terminated = terminated or (self.end_at_goal and success)
+        kept = self._keep(obs, action)
+        if (terminated or truncated) and self.on_episode is not None:
+            observations, achieved_goals, actions = zip(*self._episode)
+            self.on_episode(Trajectory(observations=np.asarray(observations, np.float32),
+                                       achieved_goals=np.asarray(achieved_goals, np.float32),
+                                       actions=np.asarray(actions[1:]), commanded_goal=np.asarray(goal),
+                                       env_steps=len(actions) - 1))
+        return kept, reward, terminated, truncated, info
 
 
 class Preferences:
     """human_preferences' reward model: fewhug's selector loop (labels, schedule, Bradley-Terry rounds) on the
     PPO agent's own episodes, asked of the run's synthetic labeller."""
 
-    def __init__(self, cfg: TrainConfig, device: torch.device):
-        env = make_env(cfg)
-        self.info, self.task = env_info(env, cfg.seed), env.unwrapped
+    def __init__(self, cfg: TrainConfig, info, task, device: torch.device):
+        self.info, self.task = info, task
         self.rng = np.random.default_rng(cfg.seed)
-        self.selecting = SelectorLoop(cfg, self.info, self.task, device, candidates=candidate_buffer(cfg))
-        self.labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, self.task.oracle_distance, self.rng,
-                                          default_wrong_goal=self.info.start)
+        self.selecting = SelectorLoop(cfg, info, task, device, candidates=candidate_buffer(cfg))
+        self.labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance, self.rng,
+                                          default_wrong_goal=info.start)
 
     def reward(self, achieved: np.ndarray, goal: np.ndarray) -> float:
         return -float(self.selecting.selector.distance(np.asarray(achieved, np.float32)[None], goal)[0])
 
     def episode(self, traj: Trajectory) -> None:
         """Store the episode; every ``queries.every_episodes`` ask, take the answers and train a round."""
-        selecting, goal = self.selecting, self.info.goal
-        selecting.observe(traj)
-        if not selecting.questions_due():
-            return
-        new = 0
-        for left, right in selecting.questions(self.rng, selecting.selector.distance):
-            answer = self.labeller.answer(left, right, goal)
-            if answer is not None:  # a silent annotator: nothing stored, nothing counted
-                new += selecting.add_label(Comparison(left, right, goal, answer, self.labeller.labeller_id))
-        if new:
-            selecting.train_round()
+        self.selecting.observe(traj)
+        if self.selecting.questions_due():
+            self.selecting.ask(self.labeller, self.rng)
 
 
 class GreedyPPO:
@@ -120,14 +116,13 @@ def train_ppo(cfg: TrainConfig, report: RunReport, device: torch.device) -> dict
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
-    prefs = Preferences(cfg, device) if cfg.method == "human_preferences" else None
+    base = make_env(cfg)
+    info = env_info(base, cfg.seed)
+    prefs = Preferences(cfg, info, base.unwrapped, device) if cfg.method == "human_preferences" else None
     if prefs is not None:
-        env = GoalReward(make_env(cfg), prefs.reward, end_at_goal=False, on_episode=prefs.episode)
-    elif cfg.method == "ppo_dense":
-        task = make_env(cfg).unwrapped
-        env = GoalReward(make_env(cfg), lambda a, g: -float(task.oracle_distance(a[None], g[None])[0]))
+        env = GoalReward(base, reward_fn=prefs.reward, end_at_goal=False, on_episode=prefs.episode)
     else:
-        env = GoalReward(make_env(cfg))
+        env = GoalReward(base, dense=cfg.method == "ppo_dense")
     model = PPO("MultiInputPolicy", env, seed=cfg.seed, device=device, verbose=0)
     state = {"next_eval": cfg.eval_every_steps, "stop": False, "episodes": 0, "rollouts": 0, "trained": 0}
 
@@ -154,7 +149,6 @@ def train_ppo(cfg: TrainConfig, report: RunReport, device: torch.device) -> dict
     model.learn(total_timesteps=cfg.budget_steps, callback=Evaluate())
     if not report.rows or report.rows[-1]["env_steps"] < model.num_timesteps:
         report.evaluate(GreedyPPO(model), counters())
-    info = env_info(make_env(cfg), cfg.seed)
     goal, visited, distance = plot_inputs(env.unwrapped, info, info.goal, None,
                                           prefs.selecting.selector.distance if prefs else None)
     return report.finish(counters(), env.unwrapped, goal, visited, distance, counters()["selector_version"],

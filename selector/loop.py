@@ -76,6 +76,19 @@ class SelectorLoop:
         focus = SelectorSampler(distance_fn, self.cfg.selector.temperature)
         return choose_pairs(self.candidates, self.cfg.queries, rng, lambda pool: focus.probs(pool, self.info.goal))
 
+    def ask(self, labeller, rng: np.random.Generator) -> int:
+        """Ask a synthetic ``labeller`` the next questions (drawn with the current f), store the answers and
+        train a round if any came; returns the labels added."""
+        goal, new = self.info.goal, 0
+        for left, right in self.questions(rng, self.selector.distance):
+            answer = labeller.answer(left, right, goal)
+            if answer is None:
+                continue  # the annotator is silent: nothing to store, nothing counted
+            new += self.add_label(Comparison(left, right, goal, answer, labeller.labeller_id))
+        if new:
+            self.train_round()
+        return new
+
     def add_label(self, c: Comparison) -> bool:
         """Take in one answered comparison; False once frozen (it is not used)."""
         if self.frozen:

@@ -10,7 +10,7 @@ import torch
 from fewhug.learner.ppo import Preferences
 from scipy import stats
 
-from fewhug.builder import make_env
+from fewhug.builder import env_info, make_env
 from fewhug.config import ConfigError, QueryConfig, TrainConfig, validate
 from fewhug.types import Trajectory
 
@@ -59,8 +59,8 @@ def test_human_preferences_reward_model_learns_the_distance_from_comparisons():
     """Its reward, minus f(s, g), ranks the visited states as the oracle distance does after 100 labels on
     random-walk episodes (what PPO then climbs)."""
     cfg = TrainConfig(env="four_rooms", queries=QueryConfig(every_episodes=1, pairs_per_round=10))  # labels sooner
-    prefs = Preferences(cfg, torch.device("cpu"))
     env, rng = make_env(cfg), np.random.default_rng(0)
+    prefs = Preferences(cfg, env_info(env, cfg.seed), env.unwrapped, torch.device("cpu"))
     visited = []
     while prefs.selecting.labels_used < 100:
         obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
