@@ -19,7 +19,7 @@ import argparse
 import json
 from pathlib import Path
 
-METHOD_ORDER = ("fewhug", "oracle", "gcsl", "uniform", "ppo_sparse", "ppo_dense", "human_preferences")
+METHOD_ORDER = ("fewhug", "oracle", "gcsl", "uniform", "ppo_sparse", "ppo_dense", "human_preferences", "ddl")
 #: the paper's rows (its methods, and behaviour cloning alone and followed by each); variants stay in their own tables
 PAPER_ROWS = (*METHOD_ORDER, "bc", "bc+fewhug", "bc+oracle", "bc+gcsl")
 

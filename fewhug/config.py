@@ -25,8 +25,8 @@ import tyro
 import yaml
 
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
-BASELINES = ("ppo_sparse", "ppo_dense", "human_preferences")
-"""The PPO baselines (learner/ppo.py): methods of fewhug train only, with SB3's own loop."""
+BASELINES = ("ppo_sparse", "ppo_dense", "human_preferences", "ddl")
+"""The PPO baselines (learner/ppo.py, learner/ddl.py): methods of fewhug train only, with SB3's own loop."""
 LABELLER_PROFILES = ("perfect", "noisy", "dont_know", "flip", "left_bias", "adversarial", "silent")
 
 
@@ -129,6 +129,22 @@ class SelectorConfig:
     """... their last this many states."""
     freeze_after_labels: int | None = None
     """Stop training the selector once this many labels were used (robustness ablation)."""
+
+
+@dataclass
+class DDLConfig:
+    """The ddl baseline's dynamical distance (learner/ddl.py; paper Table B.2); its net is selector.net's."""
+
+    lr: float = 5e-4
+    """Adam learning rate."""
+    batch_size: int = 256
+    """State pairs per regression step."""
+    buffer_states: int = 20_000
+    """States of the most recent episodes regressed on (the distance is the recent policy's)."""
+    train_every_episodes: int = 20
+    """Train a round after every this many episodes ..."""
+    steps_per_round: int = 250
+    """... of this many regression steps."""
 
 
 @dataclass
@@ -332,10 +348,11 @@ class TrainConfig:
 
     env: str = "four_rooms"
     """Registered env name (see ``fewhug envs``), or your own: ``package.module:ClassName`` / ``module:name``."""
-    method: Literal["fewhug", "oracle", "gcsl", "uniform", "ppo_sparse", "ppo_dense", "human_preferences"] = "fewhug"
+    method: Literal["fewhug", "oracle", "gcsl", "uniform", "ppo_sparse", "ppo_dense", "human_preferences",
+                    "ddl"] = "fewhug"
     """Breadcrumb choice: learned selector, true distance, always the true goal, or lowest density; or a PPO
-    baseline on the env's sparse reward, its oracle distance or a reward learned from the comparisons
-    (learner/ppo.py; fewhug train only)."""
+    baseline on the env's sparse reward, its oracle distance, a reward learned from the comparisons or a
+    dynamical distance to the labeller's pick (learner/ppo.py, learner/ddl.py; fewhug train only)."""
     seed: int = 0
     """Seeds the env, torch and every sampler."""
     budget_steps: int = 100_000
@@ -366,6 +383,8 @@ class TrainConfig:
     """Rollout and exploration."""
     queries: QueryConfig = field(default_factory=QueryConfig)
     """Comparison queries."""
+    ddl: DDLConfig = field(default_factory=DDLConfig)
+    """The ddl baseline's dynamical distance."""
     labeller_params: LabellerConfig = field(default_factory=LabellerConfig)
     """Synthetic labeller parameters."""
     demos: DemoConfig = field(default_factory=DemoConfig)
@@ -577,6 +596,12 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(q.pairs_per_round >= 0, "queries.pairs_per_round", "must be >= 0")
     _check(q.last_trajectories >= 1, "queries.last_trajectories", "must be >= 1")
     _check(q.last_steps >= 2, "queries.last_steps", "must be >= 2")
+    d = cfg.ddl
+    _check(d.lr > 0, "ddl.lr", "must be > 0")
+    _check(d.batch_size >= 1, "ddl.batch_size", "must be >= 1")
+    _check(d.buffer_states >= 1, "ddl.buffer_states", "must be >= 1")
+    _check(d.train_every_episodes >= 1, "ddl.train_every_episodes", "must be >= 1")
+    _check(d.steps_per_round >= 0, "ddl.steps_per_round", "must be >= 0")
     lab = cfg.labeller_params
     _check(lab.sigma >= 0, "labeller_params.sigma", "must be >= 0")
     _check(lab.dont_know_margin >= 0, "labeller_params.dont_know_margin", "must be >= 0")

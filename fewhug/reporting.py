@@ -136,7 +136,11 @@ class RunReport:
             task.heatmap_grid(2)
         except (NotImplementedError, AttributeError):
             return  # not a 2-D env
-        if selector_distance is not None:
+        if selector_distance is not None and cfg.method == "ddl":  # its learned distance is to the pick, in steps
+            plots.distance_heatmap(task, selector_distance, goal, out / "selector_heatmap.png",
+                                   f"dynamical distance to the labeller's pick, round {selector_version} ({cfg.env})",
+                                   visited, units="learned env steps to the pick")
+        elif selector_distance is not None:
             plots.distance_heatmap(task, selector_distance, goal, out / "selector_heatmap.png",
                                    f"learned selector v{selector_version} ({cfg.env})", visited,
                                    units="learned f(s, g): unitless, only its order matters")

@@ -14,8 +14,12 @@ evaluation and metrics rows as every other method.
   alone (goal-agnostic, as in the paper's baseline); what it lacks against fewhug is GCSL's relabelling and
   the breadcrumbs: the learned reward is the only guidance.
 
-ppo_sparse and ppo_dense episodes end at the goal, as an evaluation episode does; human_preferences'
-only at the time limit (it is told nothing but the comparisons).
+- ``ddl`` (Hartikainen et al. 2020, ``learner/ddl.py``): PPO on minus a dynamical distance (learned from
+  the time between states of one episode) to the state the labeller picked as closest to the goal, by the
+  same comparisons on the same schedule; no goal selector.
+
+ppo_sparse and ppo_dense episodes end at the goal, as an evaluation episode does; human_preferences' and
+ddl's only at the time limit (they are told nothing but the comparisons).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from fewhug.labeller_gateway.synthetic import SyntheticLabeller
+from fewhug.learner.ddl import ClosestPick, DynamicalDistance
 from fewhug.selector.loop import SelectorLoop, candidate_buffer
 
 from fewhug.builder import env_info, make_env, plot_inputs
@@ -100,6 +105,43 @@ class Preferences:
             self.selecting.ask(self.labeller, self.rng)
 
 
+class DDL:
+    """ddl's reward: minus the dynamical distance to the labeller's pick, over the horizon (0 before a pick)."""
+
+    def __init__(self, cfg: TrainConfig, info, task, device: torch.device):
+        self.cfg, self.info, self.task = cfg, info, task
+        self.rng = np.random.default_rng(cfg.seed)
+        self.distance = DynamicalDistance(info.net_goal, cfg.ddl, cfg.selector.net, device, seed=cfg.seed)
+        self.pick = ClosestPick()
+        self.candidates = candidate_buffer(cfg)
+        self.labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance, self.rng,
+                                          default_wrong_goal=info.start)
+        self.labels_used = self.episodes = self._asked_at = 0
+
+    def reward(self, achieved: np.ndarray, goal: np.ndarray) -> float:
+        if self.pick.state is None:
+            return 0.0
+        d = self.distance(np.asarray(achieved, np.float32)[None], self.pick.state)[0]
+        return -float(d) / self.info.horizon
+
+    def to_pick(self, states: np.ndarray, _goal: np.ndarray) -> np.ndarray:
+        """d(s, pick) for the heatmap (the goal the policy is rewarded for reaching)."""
+        return self.distance(states, self.pick.state if self.pick.state is not None else self.info.goal)
+
+    def episode(self, traj: Trajectory) -> None:
+        """Store the episode; train the distance every ``ddl.train_every_episodes``; ask on fewhug's schedule."""
+        self.candidates.add(traj)
+        self.distance.add(traj.achieved_goals)
+        self.episodes += 1
+        if self.episodes % self.cfg.ddl.train_every_episodes == 0:
+            self.distance.train_round()
+        q = self.cfg.queries
+        if self.episodes - self._asked_at >= q.every_episodes:
+            self._asked_at = self.episodes
+            pool = self.candidates.recent_states(q.last_trajectories, q.last_steps)
+            self.labels_used += len(self.pick.ask(pool, q.pairs_per_round, self.labeller, self.info.goal, self.rng))
+
+
 class GreedyPPO:
     """The ``act(observations, goals, greedy)`` fewhug's evaluation asks of a policy."""
 
@@ -119,8 +161,10 @@ def train_ppo(cfg: TrainConfig, report: RunReport, device: torch.device) -> dict
     base = make_env(cfg)
     info = env_info(base, cfg.seed)
     prefs = Preferences(cfg, info, base.unwrapped, device) if cfg.method == "human_preferences" else None
-    if prefs is not None:
-        env = GoalReward(base, reward_fn=prefs.reward, end_at_goal=False, on_episode=prefs.episode)
+    ddl = DDL(cfg, info, base.unwrapped, device) if cfg.method == "ddl" else None
+    if prefs is not None or ddl is not None:
+        learned = prefs or ddl
+        env = GoalReward(base, reward_fn=learned.reward, end_at_goal=False, on_episode=learned.episode)
     else:
         env = GoalReward(base, dense=cfg.method == "ppo_dense")
     model = PPO("MultiInputPolicy", env, seed=cfg.seed, device=device, verbose=0)
@@ -128,7 +172,8 @@ def train_ppo(cfg: TrainConfig, report: RunReport, device: torch.device) -> dict
 
     def counters() -> dict:
         # each trained rollout is n_epochs passes over its n_steps samples
-        labels = (prefs.selecting.labels_used, prefs.selecting.version) if prefs else (0, 0)
+        labels = ((prefs.selecting.labels_used, prefs.selecting.version) if prefs
+                  else (ddl.labels_used, ddl.distance.rounds) if ddl else (0, 0))
         return {"env_steps": model.num_timesteps, "episodes": state["episodes"], "labels_used": labels[0],
                 "frontier_distance": env.frontier, "policy_version": state["trained"], "selector_version": labels[1],
                 "grad_samples": state["trained"] * model.n_epochs * model.n_steps * model.n_envs}
@@ -150,6 +195,6 @@ def train_ppo(cfg: TrainConfig, report: RunReport, device: torch.device) -> dict
     if not report.rows or report.rows[-1]["env_steps"] < model.num_timesteps:
         report.evaluate(GreedyPPO(model), counters())
     goal, visited, distance = plot_inputs(env.unwrapped, info, info.goal, None,
-                                          prefs.selecting.selector.distance if prefs else None)
+                                          prefs.selecting.selector.distance if prefs else ddl.to_pick if ddl else None)
     return report.finish(counters(), env.unwrapped, goal, visited, distance, counters()["selector_version"],
                          extra={"demo_env_steps": 0, "status": "completed"})

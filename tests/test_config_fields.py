@@ -31,6 +31,8 @@ PATH_ONLY = {
     "labeller_params.dont_know_margin": "the unsure profile",
     "exploration.random_episodes": "runs without demos (fewhug.builder.random_episodes)",
     "full_budget": "read once the target is reached twice in a row",
+    **{f"ddl.{f}": "the ddl baseline (fewhug train only; tests/test_ppo_baselines.py)"
+       for f in ("lr", "batch_size", "buffer_states", "train_every_episodes", "steps_per_round")},
 }
 # Fields of the distributed runner the launcher alone reads (it is not run in-process here; the test
 # checks its source reads each one).

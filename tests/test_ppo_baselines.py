@@ -7,17 +7,18 @@ import sys
 import numpy as np
 import pytest
 import torch
-from fewhug.learner.ppo import Preferences
+from fewhug.learner.ddl import ClosestPick, DynamicalDistance
+from fewhug.learner.ppo import DDL, Preferences
 from scipy import stats
 
 from fewhug.builder import env_info, make_env
-from fewhug.config import ConfigError, QueryConfig, TrainConfig, validate
+from fewhug.config import ConfigError, DDLConfig, NetworkConfig, QueryConfig, TrainConfig, validate
 from fewhug.types import Trajectory
 
 GOAL = [0.15, -0.2]  # in the start's room: a budget a test can afford (the default goal is three rooms away)
 
 
-@pytest.mark.parametrize("method", ["ppo_sparse", "ppo_dense", "human_preferences"])
+@pytest.mark.parametrize("method", ["ppo_sparse", "ppo_dense", "human_preferences", "ddl"])
 def test_ppo_baseline_trains_through_fewhug_train_and_counts_its_labels(tmp_path, method):
     out = tmp_path / method
     proc = subprocess.run([sys.executable, "-m", "fewhug.cli", "train", "--env", "four_rooms", "--method", method,
@@ -31,7 +32,7 @@ def test_ppo_baseline_trains_through_fewhug_train_and_counts_its_labels(tmp_path
     # evaluated on fewhug's schedule, and once more where SB3 ends (its last rollout of 2048 steps, past the budget)
     assert [r["env_steps"] for r in rows] == [4000, 8000, 12000, 12288]
     assert rows[-1]["grad_samples"] > 0 and rows[-1]["frontier_distance"] is not None
-    if method != "human_preferences":
+    if method not in ("human_preferences", "ddl"):
         assert summary["labels_used"] == 0 and all(r["labels_used"] == 0 for r in rows)
         # the PPO rows learn: some evaluation's greedy policy ends within half the start's distance of the goal
         env = make_env(TrainConfig(env="four_rooms", env_kwargs={"goal": GOAL}))
@@ -39,12 +40,12 @@ def test_ppo_baseline_trains_through_fewhug_train_and_counts_its_labels(tmp_path
         start = float(env.unwrapped.oracle_distance(obs["achieved_goal"][None], obs["desired_goal"][None])[0])
         assert min(r["mean_final_distance"] for r in rows) < 0.5 * start, (start, rows)
         return
-    # human_preferences asks fewhug's questions on fewhug's schedule: pairs_per_round every 20 episodes
+    # human_preferences and ddl ask fewhug's questions on fewhug's schedule: pairs_per_round every 20 episodes
     q = TrainConfig().queries
     labels = [r["labels_used"] for r in rows]
     assert labels == sorted(labels) and 0 < labels[-1] == summary["labels_used"]
     assert labels[-1] <= q.pairs_per_round * (rows[-1]["episodes"] // q.every_episodes + 1)
-    assert rows[-1]["selector_version"] > 0
+    assert rows[-1]["selector_version"] > 0  # selector rounds; ddl: dynamical-distance rounds
 
 
 def test_ppo_baselines_are_refused_where_they_do_not_belong(tmp_path):
@@ -79,3 +80,76 @@ def test_human_preferences_reward_model_learns_the_distance_from_comparisons():
     oracle = prefs.task.oracle_distance(grid, np.broadcast_to(prefs.info.goal, grid.shape))
     rho = stats.spearmanr(rewards, -oracle).statistic
     assert rho > 0.5, rho
+
+
+def random_walks(env, rng, episodes: int, steps: int = 70) -> list[Trajectory]:
+    walks = []
+    for _ in range(episodes):
+        obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
+        states, actions = [obs["achieved_goal"]], []
+        for _ in range(steps):
+            actions.append(int(rng.integers(9)))
+            obs, *_ = env.step(actions[-1])
+            states.append(obs["achieved_goal"])
+        s = np.asarray(states, np.float32)
+        walks.append(Trajectory(observations=s, achieved_goals=s, actions=np.asarray(actions),
+                                commanded_goal=obs["desired_goal"], env_steps=steps))
+    return walks
+
+
+def test_dynamical_distance_learns_steps_between_states_of_one_episode():
+    """On episodes that walk straight along a line at 0.01 a step, d(s, s') regressed on the steps between
+    two states of one episode orders pairs by their gap and gets its size right (DDL's distance evaluation)."""
+    line = np.stack([np.linspace(-0.4, 0.4, 81), np.zeros(81)], axis=1).astype(np.float32)  # 80 steps end to end
+    dd = DynamicalDistance(2, DDLConfig(lr=1e-3), NetworkConfig(), torch.device("cpu"), seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(40):  # episodes of 30 steps starting anywhere on the line, always moving right
+        start = int(rng.integers(0, 51))
+        dd.add(line[start:start + 31])
+    for _ in range(6):
+        dd.train_round(200)
+    i, j = rng.integers(0, 51, 300), rng.integers(0, 31, 300)
+    predicted = dd(line[i], line[i + j])
+    assert stats.spearmanr(predicted, j).statistic > 0.9
+    assert np.median(np.abs(predicted - j)) < 3.0, np.median(np.abs(predicted - j))  # in steps, gaps 0-30
+    assert dd.rounds == 6 and dd.states == 40 * 31
+
+
+def test_dynamical_distance_keeps_only_the_recent_episodes():
+    dd = DynamicalDistance(2, DDLConfig(buffer_states=100), NetworkConfig(), torch.device("cpu"))
+    for k in range(10):
+        dd.add(np.full((31, 2), k, np.float32))
+    assert dd.states <= 100 and len(dd.episodes) == 3 and dd.episodes[-1][0, 0] == 9
+
+
+def test_ddl_pick_is_the_closest_state_asked_about_and_its_labels_are_counted():
+    """The pick only moves closer (a perfect labeller); each answered comparison is one label; a silent
+    labeller's are not counted; the pick ends among the closest states of the pool."""
+    cfg = TrainConfig(env="four_rooms")
+    env, rng = make_env(cfg), np.random.default_rng(1)
+    ddl = DDL(cfg, env_info(env, cfg.seed), env.unwrapped, torch.device("cpu"))
+    goal, oracle = ddl.info.goal, ddl.task.oracle_distance
+    pool = np.concatenate([t.achieved_goals for t in random_walks(env, rng, 10)])
+    pick, picked = ClosestPick(), []
+    for _ in range(25):
+        asked = pick.ask(pool, 4, ddl.labeller, goal, rng)
+        assert len(asked) == 4
+        picked.append(float(oracle(pick.state[None], goal[None])[0]))
+    assert picked == sorted(picked, reverse=True)  # never further
+    assert np.mean(oracle(pool, np.broadcast_to(goal, pool.shape)) < picked[-1]) < 0.05  # top 5 % of 100 asked
+
+    class Silent:
+        labeller_id = "silent"
+
+        def answer(self, *_):
+            return None
+
+    assert ClosestPick().ask(pool, 4, Silent(), goal, rng) == []
+    # the run's schedule: pairs_per_round per every_episodes episodes, rewards towards the pick once there is one
+    assert ddl.reward(pool[0], goal) == 0.0
+    for t in random_walks(env, rng, 40):
+        ddl.episode(t)
+    q = cfg.queries
+    assert ddl.labels_used == q.pairs_per_round * (40 // q.every_episodes)
+    assert ddl.distance.rounds == 40 // cfg.ddl.train_every_episodes and ddl.pick.state is not None
+    assert ddl.reward(ddl.pick.state, goal) > ddl.reward(pool[0], goal)  # d(pick, pick) < d(start, pick)

@@ -1,0 +1,109 @@
+"""DDL, the paper's baseline (Hartikainen et al. 2020, "Dynamical Distance Learning", its version with a person
+in the loop): a distance learned from time, a goal chosen by the person, no goal selector.
+
+- **Dynamical distance** d(s, s'): how many env steps the recent policy takes from s to s', regressed on
+  ``j - i`` for states i <= j of the same episode (DDL's distance evaluation; paper Table B.2: 256-256 net,
+  batch 256, lr 5e-4, 2e4 states). It needs no labels.
+- **The person's pick**: the visited state they judge closest to the goal, kept as it is (non-parametric:
+  nothing generalises from it). Each question pits the current pick against a state from the pool fewhug
+  asks about (the last k states of the last K episodes) and the closer one stays: one binary comparison per
+  question, asked on fewhug's schedule (``queries.*``) of the same labeller, counted as fewhug counts labels.
+- **The policy** climbs minus d(s', pick) / T with PPO (``learner/ppo.py``), as the paper's DDL climbs its
+  learned reward to the selected state.
+
+What it lacks against fewhug: the comparisons are not generalised by a model (each one moves the pick or
+not), and there is no relabelling: a policy on a reward, not GCSL.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+from fewhug.selector.model import GoalSelectorNet, net_distance
+
+from fewhug.config import DDLConfig, NetworkConfig
+from fewhug.nets import as_tensor
+from fewhug.types import Comparison
+
+
+class DynamicalDistance:
+    """d(s, s') regressed on the steps between two states of one recent episode (same net class as f(s, g))."""
+
+    def __init__(self, goal_dim: int | tuple[int, ...], cfg: DDLConfig, net: NetworkConfig, device: torch.device,
+                 seed: int = 0):
+        self.cfg, self.device = cfg, device
+        torch.manual_seed(seed)
+        self.net = GoalSelectorNet(goal_dim, net).to(device)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+        self.rng = np.random.default_rng(seed)
+        self.episodes: deque[np.ndarray] = deque()  # achieved goals of each recent episode
+        self.states = 0
+        self.rounds = 0
+        self.last_loss = float("nan")
+
+    def add(self, achieved_goals: np.ndarray) -> None:
+        """Keep one episode's states; the oldest episodes go once more than ``buffer_states`` are kept."""
+        self.episodes.append(np.asarray(achieved_goals, np.float32))
+        self.states += len(achieved_goals)
+        while self.states > self.cfg.buffer_states and len(self.episodes) > 1:
+            self.states -= len(self.episodes.popleft())
+
+    def sample(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """n pairs (s_i, s_j, j - i), i uniform over the kept states and j uniform over i's episode from i on."""
+        lengths = np.array([len(e) for e in self.episodes])
+        which = self.rng.choice(len(lengths), size=n, p=lengths / lengths.sum())
+        i = (self.rng.random(n) * lengths[which]).astype(np.int64)
+        j = i + (self.rng.random(n) * (lengths[which] - i)).astype(np.int64)
+        first = np.stack([self.episodes[e][k] for e, k in zip(which, i)])
+        second = np.stack([self.episodes[e][k] for e, k in zip(which, j)])
+        return first, second, (j - i).astype(np.float32)
+
+    def train_round(self, steps: int | None = None) -> bool:
+        """Regression steps on the kept episodes; False if there is nothing to learn from yet."""
+        if not self.episodes:
+            return False
+        for _ in range(self.cfg.steps_per_round if steps is None else steps):
+            first, second, gap = (as_tensor(x, self.device) for x in self.sample(self.cfg.batch_size))
+            loss = torch.nn.functional.mse_loss(self.net(first, second), gap)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            self.last_loss = float(loss.detach())
+        self.rounds += 1
+        return True
+
+    def __call__(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """d(s, goal) for a batch of states and one goal (or one goal per state)."""
+        return net_distance(self.net, states, goal)
+
+
+class ClosestPick:
+    """The state the labeller judged closest to the goal so far, found one binary comparison at a time."""
+
+    def __init__(self):
+        self.state: np.ndarray | None = None
+        self.changes = 0  # how often a challenger won (or the first pick was made)
+
+    def ask(self, pool: np.ndarray, questions: int, labeller, goal: np.ndarray,
+            rng: np.random.Generator) -> list[Comparison]:
+        """``questions`` comparisons of the pick against states of ``pool`` (the first, with no pick yet, of
+        two pool states); returns the answered ones (a silent labeller's questions are not counted)."""
+        asked: list[Comparison] = []
+        if len(pool) < 2:
+            return asked
+        for _ in range(questions):
+            if self.state is None:
+                i, j = rng.choice(len(pool), size=2, replace=False)
+                left, right = pool[i].copy(), pool[j].copy()
+            else:
+                left, right = self.state, pool[rng.integers(len(pool))].copy()
+            answer = labeller.answer(left, right, goal)
+            if answer is None:
+                continue
+            asked.append(Comparison(left, right, goal, answer, labeller.labeller_id))
+            if self.state is None or answer == "right":  # "don't know" keeps the pick it has
+                self.state = right if answer == "right" else left
+                self.changes += 1
+        return asked
