@@ -3,6 +3,7 @@
     python -m bench.run --suite main --envs four_rooms --seeds 0 1 2
     python -m bench.run --suite robustness --seeds 0 1 2
     python -m bench.run --suite demos --envs four_rooms maze --seeds 0 1 2
+    python -m bench.run --suite query_period --seeds 0 1 2   # Fig. 3.6 top-left: asking every 15, 100, 500 episodes
     python -m bench.run --runner run --jobs 1 --envs examples.three_rooms:ThreeRooms \
         --methods fewhug oracle uniform --name three_rooms     # your own env, through `fewhug run`
 
@@ -59,6 +60,9 @@ class Row:
         self.name = self.name or f"{self.method}" + ("" if self.labeller == "perfect" else f"-{self.labeller}")
 
 
+QUERY_PERIODS = (15, 100, 500)  # episodes between rounds of questions (paper Fig. 3.6 top-left)
+
+
 def suite_rows(suite: str, envs: list[str], methods: list[str] | None) -> list[Row]:
     if suite == "main":
         return [Row(env, m) for env in envs for m in methods or METHODS]
@@ -83,7 +87,19 @@ def suite_rows(suite: str, envs: list[str], methods: list[str] | None) -> list[R
             rows.append(Row(env, "gcsl", flags=demos, name="bc", budget=0))
             rows += [Row(env, m, flags=demos, name=f"bc+{m}") for m in methods or ["fewhug"]]
         return rows
-    raise SystemExit(f"unknown suite {suite!r} (main, robustness, demos)")
+    if suite == "query_period":
+        # paper Fig. 3.6 top-left: labels to the target with a learned selector (fewhug) against the labeller's
+        # pick used as it is (closest_pick: the breadcrumb; ddl: PPO's reward goal), asking every P episodes
+        rows = []
+        for env in envs:
+            for period in QUERY_PERIODS:
+                every = ["--queries.every-episodes", str(period)]
+                rows += [Row(env, "fewhug", flags=every, name=f"fewhug-every{period}"),
+                         Row(env, "fewhug", flags=[*every, "--selector.goal-choice", "closest_pick"],
+                             name=f"closest_pick-every{period}"),
+                         Row(env, "ddl", flags=every, name=f"ddl-every{period}")]
+        return [r for r in rows if methods is None or r.name.split("-")[0] in methods]
+    raise SystemExit(f"unknown suite {suite!r} (main, robustness, demos, query_period)")
 
 
 def machine_info() -> dict:
@@ -210,10 +226,11 @@ def plot_curves(rows: list[dict], runs_dir: Path, path: Path, env: str, target: 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--suite", default="main", choices=["main", "robustness", "demos"])
+    parser.add_argument("--suite", default="main", choices=["main", "robustness", "demos", "query_period"])
     parser.add_argument("--envs", nargs="+", default=["four_rooms"])
-    parser.add_argument("--methods", nargs="+", default=None, choices=METHODS + BASELINES,
-                        help="main suite: the rows (default: all); demos suite: the bc+ rows (default: fewhug)")
+    parser.add_argument("--methods", nargs="+", default=None, choices=METHODS + BASELINES + ("closest_pick",),
+                        help="main suite: the rows (default: all); demos suite: the bc+ rows (default: fewhug); "
+                             "query_period suite: some of fewhug, closest_pick, ddl (default: all three)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--budget", type=int, default=None,
                         help="env steps per run (default: the env preset's budget_steps)")

@@ -440,6 +440,9 @@ def _check_run_builds(cfg: TrainConfig) -> None:
 
     if cfg.method in BASELINES:
         raise ConfigError(f"method: {cfg.method} is a baseline of fewhug train only (SB3's own loop, no bus)")
+    if cfg.selector.goal_choice != "learned":
+        raise ConfigError("selector.goal_choice: closest_pick is an ablation of fewhug train only (the selector "
+                          "service serves versions of a learned f)")
     try:
         info = env_info(make_env(cfg), cfg.seed)
         run_spec(cfg, info)

@@ -129,6 +129,8 @@ class SelectorConfig:
     """... their last this many states."""
     freeze_after_labels: int | None = None
     """Stop training the selector once this many labels were used (robustness ablation)."""
+    goal_choice: Literal["learned", "closest_pick"] = "learned"
+    """fewhug: breadcrumbs from a 'learned' f, or 'closest_pick': the state the labeller judged closest (Fig. 3.6)."""
 
 
 @dataclass

@@ -109,7 +109,8 @@ def train(cfg: TrainConfig) -> dict:
         stopped = True
     bar.close()
     plot_goal, visited, plot_distance = plot_inputs(task, info, goal, learning.visited_states(),
-                                                    selecting.selector.distance if cfg.method == "fewhug" else None)
+                                                    selecting.selector.distance
+                                                    if cfg.method == "fewhug" and selecting.closest is None else None)
     return report.finish(learning.counters(selecting.labels_used), task, plot_goal, visited, plot_distance,
                          selecting.version, extra={"demo_env_steps": learning.demo_steps,
                                                    "status": "stopped" if stopped else "completed"})

@@ -4,10 +4,9 @@ in the loop): a distance learned from time, a goal chosen by the person, no goal
 - **Dynamical distance** d(s, s'): how many env steps the recent policy takes from s to s', regressed on
   ``j - i`` for states i <= j of the same episode (DDL's distance evaluation; paper Table B.2: 256-256 net,
   batch 256, lr 5e-4, 2e4 states). It needs no labels.
-- **The person's pick**: the visited state they judge closest to the goal, kept as it is (non-parametric:
-  nothing generalises from it). Each question pits the current pick against a state from the pool fewhug
-  asks about (the last k states of the last K episodes) and the closer one stays: one binary comparison per
-  question, asked on fewhug's schedule (``queries.*``) of the same labeller, counted as fewhug counts labels.
+- **The person's pick** (``selector/pick.py: ClosestPick``): the visited state they judge closest to the
+  goal, kept as it is (non-parametric: nothing generalises from it), found one binary comparison at a time
+  on fewhug's schedule (``queries.*``) of the same labeller, counted as fewhug counts labels.
 - **The policy** climbs minus d(s', pick) / T with PPO (``learner/ppo.py``), as the paper's DDL climbs its
   learned reward to the selected state.
 
@@ -25,7 +24,6 @@ from fewhug.selector.model import GoalSelectorNet, net_distance
 
 from fewhug.config import DDLConfig, NetworkConfig
 from fewhug.nets import as_tensor
-from fewhug.types import Comparison
 
 
 class DynamicalDistance:
@@ -77,33 +75,3 @@ class DynamicalDistance:
     def __call__(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """d(s, goal) for a batch of states and one goal (or one goal per state)."""
         return net_distance(self.net, states, goal)
-
-
-class ClosestPick:
-    """The state the labeller judged closest to the goal so far, found one binary comparison at a time."""
-
-    def __init__(self):
-        self.state: np.ndarray | None = None
-        self.changes = 0  # how often a challenger won (or the first pick was made)
-
-    def ask(self, pool: np.ndarray, questions: int, labeller, goal: np.ndarray,
-            rng: np.random.Generator) -> list[Comparison]:
-        """``questions`` comparisons of the pick against states of ``pool`` (the first, with no pick yet, of
-        two pool states); returns the answered ones (a silent labeller's questions are not counted)."""
-        asked: list[Comparison] = []
-        if len(pool) < 2:
-            return asked
-        for _ in range(questions):
-            if self.state is None:
-                i, j = rng.choice(len(pool), size=2, replace=False)
-                left, right = pool[i].copy(), pool[j].copy()
-            else:
-                left, right = self.state, pool[rng.integers(len(pool))].copy()
-            answer = labeller.answer(left, right, goal)
-            if answer is None:
-                continue
-            asked.append(Comparison(left, right, goal, answer, labeller.labeller_id))
-            if self.state is None or answer == "right":  # "don't know" keeps the pick it has
-                self.state = right if answer == "right" else left
-                self.changes += 1
-        return asked

@@ -28,8 +28,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 from fewhug.labeller_gateway.synthetic import SyntheticLabeller
-from fewhug.learner.ddl import ClosestPick, DynamicalDistance
+from fewhug.learner.ddl import DynamicalDistance
 from fewhug.selector.loop import SelectorLoop, candidate_buffer
+from fewhug.selector.pick import ClosestPick
 
 from fewhug.builder import env_info, make_env, plot_inputs
 from fewhug.config import TrainConfig

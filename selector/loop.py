@@ -15,6 +15,7 @@ import numpy as np
 from fewhug.learner.replay import TrajectoryBuffer
 from fewhug.selector.breadcrumbs import SelectorSampler
 from fewhug.selector.model import GoalSelector
+from fewhug.selector.pick import ClosestPick
 from fewhug.selector.queries import choose_pairs
 
 from fewhug.builder import EnvInfo, breadcrumb_candidates, make_sampler
@@ -38,13 +39,16 @@ class SelectorLoop:
         self.cfg, self.info, self.task = cfg, info, task
         self.selector = GoalSelector(info.net_goal, cfg.selector, device, seed=cfg.seed)
         self.candidates = candidates
+        # selector.goal_choice closest_pick: the breadcrumb is the labeller's pick, f is never trained
+        self.closest = ClosestPick() if cfg.selector.goal_choice == "closest_pick" else None
         self.labels_used = 0
         self.episodes = 0  # seen, for the query schedule
         self._asked_at = 0
 
     @property
     def version(self) -> int:
-        return self.selector.version
+        """The selector's version (closest_pick: how often the pick changed)."""
+        return self.selector.version if self.closest is None else self.closest.changes
 
     @property
     def frozen(self) -> bool:
@@ -80,6 +84,10 @@ class SelectorLoop:
         """Ask a synthetic ``labeller`` the next questions (drawn with the current f), store the answers and
         train a round if any came; returns the labels added."""
         goal, new = self.info.goal, 0
+        if self.closest is not None:  # no model to train: each answer keeps the pick or replaces it
+            self._asked_at, q = self.episodes, self.cfg.queries
+            pool = self.candidates.recent_states(q.last_trajectories, q.last_steps)
+            return sum(self.add_label(c) for c in self.closest.ask(pool, q.pairs_per_round, labeller, goal, rng))
         for left, right in self.questions(rng, self.selector.distance):
             answer = labeller.answer(left, right, goal)
             if answer is None:
@@ -107,7 +115,11 @@ class SelectorLoop:
         return self.selector.train_round()
 
     def draw_candidates(self, rng: np.random.Generator) -> np.ndarray:
-        """Visited states a breadcrumb is drawn from (``selector.candidates``)."""
+        """Visited states a breadcrumb is drawn from (``selector.candidates``; closest_pick: the pick alone,
+        none before the first answer, so the true goal is commanded)."""
+        if self.closest is not None:
+            pick = self.closest.state
+            return np.zeros((0, *self.info.goal.shape), np.float32) if pick is None else pick[None]
         return breadcrumb_candidates(self.candidates, self.cfg.selector, rng)
 
     def sampler(self, distance_fn):

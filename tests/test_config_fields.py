@@ -40,8 +40,8 @@ LAUNCHER_ONLY = {"bus.actors", "bus.record", "bus.restart_limit", "bus.restart_w
                  "gateway.enabled", "gateway.synthetic_annotators", "progress"}
 # Fields the gateway alone reads (tests/test_gateway_*.py cover them); this test runs the bus labeller.
 GATEWAY = "gateway."
-# What fewhug run refuses (none today: every field of fewhug train is honoured).
-RUN_REJECTS: dict[str, list[str]] = {}
+# What fewhug run refuses: the field and flags that make it refuse.
+RUN_REJECTS: dict[str, list[str]] = {"selector.goal_choice": ["--selector.goal-choice", "closest_pick"]}
 
 FLAGS = ["--env", "four_rooms", "--budget-steps", "600", "--eval-every-steps", "300", "--eval-episodes", "2",
          "--policy.net.hidden-sizes", "32", "32", "--selector.net.hidden-sizes", "32", "32",

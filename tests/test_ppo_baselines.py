@@ -7,8 +7,9 @@ import sys
 import numpy as np
 import pytest
 import torch
-from fewhug.learner.ddl import ClosestPick, DynamicalDistance
+from fewhug.learner.ddl import DynamicalDistance
 from fewhug.learner.ppo import DDL, Preferences
+from fewhug.selector.pick import ClosestPick
 from scipy import stats
 
 from fewhug.builder import env_info, make_env
@@ -48,12 +49,18 @@ def test_ppo_baseline_trains_through_fewhug_train_and_counts_its_labels(tmp_path
     assert rows[-1]["selector_version"] > 0  # selector rounds; ddl: dynamical-distance rounds
 
 
-def test_ppo_baselines_are_refused_where_they_do_not_belong(tmp_path):
+@pytest.mark.parametrize("flags", [["--method", "ppo_sparse"], ["--method", "ddl"],
+                                   ["--selector.goal-choice", "closest_pick"]])
+def test_baselines_and_ablations_of_fewhug_train_are_refused_by_fewhug_run(tmp_path, flags):
+    proc = subprocess.run([sys.executable, "-m", "fewhug.cli", "run", *flags, "--out", str(tmp_path / "r")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "fewhug train only" in proc.stderr, proc.stderr[-2000:]
+    assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())  # refused before anything ran
+
+
+def test_ppo_baselines_take_no_demonstrations():
     with pytest.raises(ConfigError, match="demonstrations"):
         validate(TrainConfig(method="ppo_dense", demos=TrainConfig().demos.__class__(num_demos=5)))
-    proc = subprocess.run([sys.executable, "-m", "fewhug.cli", "run", "--method", "ppo_sparse", "--out",
-                           str(tmp_path / "r")], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "fewhug train only" in proc.stderr
 
 
 def test_human_preferences_reward_model_learns_the_distance_from_comparisons():
@@ -153,3 +160,39 @@ def test_ddl_pick_is_the_closest_state_asked_about_and_its_labels_are_counted():
     assert ddl.labels_used == q.pairs_per_round * (40 // q.every_episodes)
     assert ddl.distance.rounds == 40 // cfg.ddl.train_every_episodes and ddl.pick.state is not None
     assert ddl.reward(ddl.pick.state, goal) > ddl.reward(pool[0], goal)  # d(pick, pick) < d(start, pick)
+
+
+def test_closest_pick_commands_the_labellers_pick_and_counts_its_labels(tmp_path):
+    """selector.goal_choice closest_pick (Fig. 3.6's DDL): the true goal until the first answer, then the pick
+    as the only breadcrumb candidate; M comparisons every N episodes, each one label; f is never trained."""
+    from fewhug.labeller_gateway.synthetic import SyntheticLabeller
+    from fewhug.learner.replay import TrajectoryBuffer
+    from fewhug.selector.loop import SelectorLoop
+
+    cfg = TrainConfig(env="four_rooms")
+    cfg.selector.goal_choice = "closest_pick"
+    env, rng = make_env(cfg), np.random.default_rng(2)
+    info = env_info(env, cfg.seed)
+    loop = SelectorLoop(cfg, info, env.unwrapped, torch.device("cpu"), candidates=TrajectoryBuffer(100))
+    labeller = SyntheticLabeller("perfect", cfg.labeller_params, env.unwrapped.oracle_distance, rng)
+    assert loop.draw_candidates(rng).shape == (0, 2)  # no pick yet: command the true goal
+    picks = []
+    for t in random_walks(env, rng, 60):
+        loop.observe(t)
+        if loop.questions_due():
+            assert loop.ask(labeller, rng) == cfg.queries.pairs_per_round
+            (pick,) = loop.draw_candidates(rng)
+            picks.append(float(env.unwrapped.oracle_distance(pick[None], info.goal[None])[0]))
+    assert loop.labels_used == cfg.queries.pairs_per_round * 3 and len(picks) == 3
+    assert picks == sorted(picks, reverse=True) and loop.version >= 1 and loop.selector.version == 0
+    # end to end: fewhug train with it, labels in its metrics on the same schedule
+    out = tmp_path / "pick"
+    proc = subprocess.run([sys.executable, "-m", "fewhug.cli", "train", "--selector.goal-choice", "closest_pick",
+                           "--env-kwargs", json.dumps({"goal": GOAL}), "--budget-steps", "3000",
+                           "--eval-every-steps", "1500", "--full-budget", "--out", str(out), "--no-progress"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    q = cfg.queries
+    assert 0 < rows[-1]["labels_used"] <= q.pairs_per_round * (rows[-1]["episodes"] // q.every_episodes)
+    assert rows[-1]["selector_version"] >= 1
