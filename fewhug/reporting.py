@@ -138,7 +138,7 @@ class RunReport:
             return  # not a 2-D env
         if selector_distance is not None and cfg.method == "ddl":  # its learned distance is to the pick, in steps
             plots.distance_heatmap(task, selector_distance, goal, out / "selector_heatmap.png",
-                                   f"dynamical distance to the labeller's pick, round {selector_version} ({cfg.env})",
+                                   f"dynamical distance to the pick, round {selector_version} ({cfg.env})",
                                    visited, units="learned env steps to the pick")
         elif selector_distance is not None:
             plots.distance_heatmap(task, selector_distance, goal, out / "selector_heatmap.png",
