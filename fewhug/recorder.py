@@ -82,6 +82,33 @@ def is_complete(path: Path) -> bool:
         return f.read(8) == b"\x89MCAP0\r\n"
 
 
+class RecentDigests:
+    """Digests of the last ``capacity`` reliable payloads, for the recorder's write-once check.
+
+    A resend can only repeat what a publisher still caches (its last 10,000 samples), so a window of
+    many publishers' caches catches every resend while memory stays bounded on a long run (~100 bytes a
+    digest); a resend older than the window would be written twice, never lost."""
+
+    def __init__(self, capacity: int = 200_000):
+        self.capacity = capacity
+        self._digests: dict[bytes, None] = {}  # insertion order: the oldest first
+
+    def __len__(self) -> int:
+        return len(self._digests)
+
+    def __contains__(self, digest: bytes) -> bool:
+        return digest in self._digests
+
+    def add(self, digest: bytes) -> bool:
+        """Remember ``digest``; False if it was already there (a resend)."""
+        if digest in self._digests:
+            return False
+        self._digests[digest] = None
+        if len(self._digests) > self.capacity:
+            del self._digests[next(iter(self._digests))]
+        return True
+
+
 class Recorder:
     """``on_error``: what a write error does: ``warn`` (counted in ``fewhug_recorder_write_errors_total``,
     logged, retried every ``retry_s``; messages wait in the ring meanwhile, and those it cannot hold are
@@ -106,7 +133,7 @@ class Recorder:
         self.ring: collections.deque = collections.deque(maxlen=ring_size)
         self.rotate_bytes = rotate_bytes
         self.stop = threading.Event()
-        self._seen: set[bytes] = set()
+        self._seen = RecentDigests()
         keys = bus.keys  # key prefixes of the reliable streams (without the '*'), once: on_sample is the hot path
         self._reliable_prefixes = (keys.all_trajectories[:-1], keys.all_label_answers[:-1])
         # their recording channels (older recordings: one channel per key, under the same prefix)
@@ -115,11 +142,12 @@ class Recorder:
         self.thread = threading.Thread(target=self._write_loop, daemon=True)
 
 
-    def _seen_in_files(self) -> set[bytes]:
-        """Digests of the trajectories and answers already in this folder (a restarted recorder's)."""
+    def _seen_in_files(self) -> RecentDigests:
+        """Digests of the trajectories and answers already in this folder (a restarted recorder's; the newest
+        files last, so the window keeps the latest)."""
         from mcap.reader import make_reader
 
-        seen, prefixes = set(), self._reliable_topics
+        seen, prefixes = RecentDigests(self._seen.capacity), self._reliable_topics
         for path in sorted(self.dir.glob("*.mcap")):
             try:
                 with open(path, "rb") as f:
@@ -135,9 +163,8 @@ class Recorder:
         recorder, so each payload is written once (a resend has the same bytes)."""
         digest = hashlib.blake2b(data, digest_size=16).digest()
         with self._seen_lock:
-            if digest in self._seen:
+            if not self._seen.add(digest):
                 return
-            self._seen.add(digest)
         self._append(key, data)
 
     def on_sample(self, sample) -> None:

@@ -338,3 +338,13 @@ def test_what_people_look_at_decodes_with_only_its_declared_schema(tmp_path):
     assert len(views["fewhug.SelectorControl"]) == 2 and views["fewhug.LabelAnswer"][0]["answer"] == "left"
     # replay reads exactly what was sent, none of the views
     assert sorted(decode(d).TYPE for d in _payloads(path)) == sorted(m.TYPE for m in sent)
+
+
+def test_the_write_once_window_is_bounded_and_keeps_the_newest():
+    """A long run's recorder remembers the last N payload digests (what publishers can still resend), not all."""
+    from fewhug.recorder import RecentDigests
+
+    seen = RecentDigests(capacity=3)
+    assert [seen.add(d) for d in (b"a", b"b", b"a", b"c", b"d")] == [True, True, False, True, True]
+    assert len(seen) == 3 and b"a" not in seen and b"d" in seen  # the oldest went first
+    assert not seen.add(b"b") and seen.add(b"a")  # a recent resend is caught; an old one is written again
