@@ -489,3 +489,33 @@ def test_coordinate_scale_multiplies_each_state_coordinate_and_the_goals_same_on
     cfg.selector.net.coordinate_scale = (1.0, 0.0)
     with pytest.raises(ConfigError, match="selector.net.coordinate_scale"):
         validate(cfg)
+
+
+def test_replay_buffer_flat_rows_match_the_stored_trajectories_through_eviction_and_growth():
+    """Vector states are written in place into flat arrays (moved down or grown at the end): every sampled
+    (s, g, a) must be the stored trajectories' own, with g reached after s, whatever the lengths."""
+    rng = np.random.default_rng(0)
+    buffer = TrajectoryBuffer(capacity=9)
+    for k in range(600):
+        n = int(rng.integers(0, 120))  # 0 transitions: not stored
+        states = rng.random((n + 1, 3)).astype(np.float32)
+        buffer.add(Trajectory(observations=states, achieved_goals=states[:, :2] + 1.0,
+                              actions=rng.random((n, 2)).astype(np.float32), commanded_goal=states[-1, :2],
+                              env_steps=n))
+        if k % 5 or not len(buffer):
+            continue
+        draw = np.random.default_rng(k)
+        obs, goals, actions = buffer.sample_relabelled(50, draw)
+        draw = np.random.default_rng(k)  # the same draws, read off the trajectories themselves
+        idx = draw.integers(len(buffer), size=50)
+        lengths = np.array([len(buffer.trajectories[i]) for i in idx])
+        t1 = (draw.random(50) * lengths).astype(np.int64)
+        t2 = t1 + 1 + (draw.random(50) * (lengths - t1)).astype(np.int64)
+        trajs = [buffer.trajectories[i] for i in idx]
+        assert np.array_equal(obs, np.stack([t.observations[a] for t, a in zip(trajs, t1)]))
+        assert np.array_equal(goals, np.stack([t.achieved_goals[b] for t, b in zip(trajs, t2)]))
+        assert np.array_equal(actions, np.stack([t.actions[a] for t, a in zip(trajs, t1)]))
+        every = np.concatenate([t.achieved_goals for t in buffer.trajectories])
+        assert buffer.num_states == len(every)
+        drawn = buffer.sample_states(len(every), np.random.default_rng(k))
+        assert np.array_equal(np.sort(drawn, axis=0), np.sort(every, axis=0))  # all of them, once
