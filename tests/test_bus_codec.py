@@ -69,7 +69,20 @@ def _weights_ref(*ref):
         "w": msgpack.ExtType(2, msgpack.packb(list(ref)))}}}
 
 
+def test_a_blob_written_by_another_clients_msgpack_decodes_whatever_its_bin_size():
+    """Another client's msgpack writes the blob as the shortest bin (8, 16 or 32-bit length): all decode,
+    arrays at any offset (unaligned ones too)."""
+    for size in (8, 300, 70_000):  # bin 8, bin 16, bin 32
+        values = np.arange(size // 4, dtype=np.float32)
+        blob = b"\x01" + values.tobytes()  # the array 1 byte in: unaligned
+        data = msgpack.packb([blob, _weights_ref("float32", [len(values)], 1)], use_bin_type=True)
+        assert data[1] == {8: 0xC4, 300: 0xC5, 70_000: 0xC6}[size]
+        assert np.array_equal(decode(data).weights["w"], values)
+
+
 @pytest.mark.parametrize("data,reason", [
+    (b"\x92\xc5\x00", "malformed"),  # cut in the blob's length
+    (b"\x92\xc4\x09" + b"\x00" * 8, "malformed"),  # bin 8 blob past the end
     (_with_blob(b"\x00" * 8, _weights_ref("float32", [2], 0), length=100), "malformed"),  # blob past the end
     (_with_blob(b"\x00" * 8, _weights_ref("float32", [3], 0)), "bad_array"),  # array past the blob
     (_with_blob(b"\x00" * 8, _weights_ref("float32", [2], 4)), "bad_array"),

@@ -4,8 +4,9 @@
     msg = decode(bytes)          # raises CodecError with a reason on bad input
 
 Envelope: ``{"type": name, "v": schema version, "body": {field: value}}``. A message with numpy
-arrays is the msgpack array ``[blob, envelope]``: ``blob`` (bin 32) holds every array's bytes back to
-back and each array in the body is an extension (type 2) holding ``[dtype, shape, offset]`` into it.
+arrays is the msgpack array ``[blob, envelope]``: ``blob`` (bin 32 as written here; any bin is read)
+holds every array's bytes back to back and each array in the body is an extension (type 2) holding
+``[dtype, shape, offset]`` into it.
 So encoding copies each array once, and decoding copies nothing: the arrays are read-only views of
 the received bytes (paper-size policy weights, 3.4 MB, to 4 subscribers: see bench/results/bus.json).
 A plain envelope is a message too (what has no arrays is sent so), and so is one whose arrays are
@@ -31,7 +32,9 @@ MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 _ARRAY_INLINE = 1  # [dtype, shape, raw bytes]: what recordings made before the blob hold
 _ARRAY_IN_BLOB = 2  # [dtype, shape, offset into the blob]
 _ALIGN = 8  # arrays start 8-aligned in the received bytes (the blob itself starts 6 bytes in)
-_BLOB_HEADER = struct.Struct(">BBI")  # fixarray of 2, bin32, blob length
+_BLOB_HEADER = struct.Struct(">BBI")  # fixarray of 2, bin32, blob length (what encode writes)
+# what decode takes: the blob as any msgpack bin (another client's msgpack writes the shortest), by its length
+_BIN_LENGTH = {0xC4: struct.Struct(">B"), 0xC5: struct.Struct(">H"), 0xC6: struct.Struct(">I")}
 _ALLOWED_DTYPES = {"bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
                    "float16", "float32", "float64"}
 
@@ -297,11 +300,15 @@ def decode(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES):
     if len(data) > max_bytes:
         raise CodecError("oversize", f"{len(data)} bytes > limit {max_bytes}")
     view, blob = memoryview(data), None
-    if len(view) >= _BLOB_HEADER.size and view[0] == 0x92 and view[1] == 0xC6:  # [blob, envelope]
-        (_, _, n) = _BLOB_HEADER.unpack_from(view)
-        if _BLOB_HEADER.size + n > len(view):
+    if len(view) >= 2 and view[0] == 0x92 and view[1] in _BIN_LENGTH:  # [blob, envelope]
+        length = _BIN_LENGTH[view[1]]
+        head = 2 + length.size
+        if len(view) < head:
+            raise CodecError("malformed", f"a {len(view)}-byte message cut in its blob's length")
+        (n,) = length.unpack_from(view, 2)
+        if head + n > len(view):
             raise CodecError("malformed", f"a {n}-byte blob in a {len(view)}-byte message")
-        blob, view = view[_BLOB_HEADER.size:_BLOB_HEADER.size + n], view[_BLOB_HEADER.size + n:]
+        blob, view = view[head:head + n], view[head + n:]
     try:
         env = msgpack.unpackb(view, raw=False, ext_hook=_ext_hook(blob), strict_map_key=True)
     except CodecError:
