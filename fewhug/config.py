@@ -193,6 +193,8 @@ class QueryConfig:
     """... from their last k states (mostly the exploration tails)."""
     pair_choice: Literal["uniform", "breadcrumb"] = "uniform"
     """'uniform': both states at random from that pool (the paper); 'breadcrumb': one drawn as a breadcrumb would be."""
+    stop_at_goal: bool = False
+    """Ask no more once an explored trajectory has reached the true goal (the env's success test; vector goals)."""
 
 
 @dataclass

@@ -95,7 +95,7 @@ def train(cfg: TrainConfig) -> dict:
 
             # 2. Store and train the policy by hindsight relabelling at the replay ratio.
             learning.take_in(traj, selecting.version)
-            selecting.observe()  # the buffer it draws from is the learner's: already stored
+            selecting.observe(traj, store=False)  # the buffer it draws from is the learner's: already stored
             learning.train()
 
             # 3. Every N episodes ask M comparisons; answers train the selector.

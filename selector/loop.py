@@ -42,6 +42,7 @@ class SelectorLoop:
         # selector.goal_choice closest_pick: the breadcrumb is the labeller's pick, f is never trained
         self.closest = ClosestPick() if cfg.selector.goal_choice == "closest_pick" else None
         self.labels_used = 0
+        self.goal_reached = False  # by an explored trajectory (queries.stop_at_goal: then no more questions)
         self.episodes = 0  # seen, for the query schedule
         self._asked_at = 0
 
@@ -63,15 +64,19 @@ class SelectorLoop:
             self.selector.labels.add(c)
         return train and self.selector.train_round()
 
-    def observe(self, traj: Trajectory | None = None) -> None:
-        """One more episode; ``traj`` is stored as a candidate when the candidates buffer is this loop's own."""
-        if traj is not None:
+    def observe(self, traj: Trajectory, store: bool = True) -> None:
+        """One more episode; ``store``: keep it as a candidate (False where the buffer is the learner's, which
+        has it already)."""
+        if store:
             self.candidates.add(traj)
+        if self.cfg.queries.stop_at_goal and not self.goal_reached and not self.info.images:
+            self.goal_reached = bool(np.any(self.task.is_success(traj.achieved_goals, self.info.goal)))
         self.episodes += 1
 
     def questions_due(self) -> bool:
-        """fewhug and human_preferences only (the others use no labels), every ``queries.every_episodes`` episodes."""
-        return (self.cfg.method in ("fewhug", "human_preferences") and not self.frozen
+        """fewhug and human_preferences only (the others use no labels), every ``queries.every_episodes`` episodes
+        (with ``queries.stop_at_goal``, until exploration has reached the goal)."""
+        return (self.cfg.method in ("fewhug", "human_preferences") and not self.frozen and not self.goal_reached
                 and self.episodes - self._asked_at >= self.cfg.queries.every_episodes)
 
     def questions(self, rng: np.random.Generator, distance_fn) -> list[tuple[np.ndarray, np.ndarray]]:

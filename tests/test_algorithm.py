@@ -519,3 +519,29 @@ def test_replay_buffer_flat_rows_match_the_stored_trajectories_through_eviction_
         assert buffer.num_states == len(every)
         drawn = buffer.sample_states(len(every), np.random.default_rng(k))
         assert np.array_equal(np.sort(drawn, axis=0), np.sort(every, axis=0))  # all of them, once
+
+
+def test_stop_at_goal_ends_the_questions_once_exploration_reaches_the_goal():
+    """queries.stop_at_goal: questions are due on the schedule until an explored trajectory passes through
+    the goal (the env's own success test), then never again; off, they go on."""
+    from fewhug.selector.loop import SelectorLoop
+
+    from fewhug.builder import env_info, make_env
+    from fewhug.config import QueryConfig, TrainConfig
+
+    def walk(through_goal: bool, goal) -> Trajectory:
+        states = np.array([[0.4, -0.4], [0.3, -0.3], goal if through_goal else [0.2, -0.2]], np.float32)
+        return Trajectory(observations=states, achieved_goals=states, actions=np.zeros(2, np.int64),
+                          commanded_goal=np.asarray(goal, np.float32), env_steps=2)
+
+    for stop in (True, False):
+        cfg = TrainConfig(env="four_rooms", queries=QueryConfig(every_episodes=1, stop_at_goal=stop))
+        env = make_env(cfg)
+        info = env_info(env, cfg.seed)
+        loop = SelectorLoop(cfg, info, env.unwrapped, torch.device("cpu"), candidates=TrajectoryBuffer(10))
+        loop.observe(walk(False, info.goal))
+        assert loop.questions_due() and not loop.goal_reached
+        loop.observe(walk(True, info.goal))
+        assert loop.goal_reached == stop and loop.questions_due() == (not stop)
+        loop.observe(walk(False, info.goal))
+        assert loop.questions_due() == (not stop)  # it stays reached
