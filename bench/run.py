@@ -223,6 +223,37 @@ def plot_curves(rows: list[dict], runs_dir: Path, path: Path, env: str, target: 
     plt.close(fig)
 
 
+def plot_query_periods(rows: list[dict], path: Path, env: str) -> None:
+    """Paper Fig. 3.6 top-left: labels to the target against the query period, one marker per seed (a seed
+    that never got there: a cross at the labels it used), the median as a bar, per goal choice."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    kinds = sorted({r["name"].split("-every")[0] for r in rows if r["env"] == env})
+    for k, kind in enumerate(kinds):
+        for p, period in enumerate(QUERY_PERIODS):
+            row = next((r for r in rows if r["env"] == env and r["name"] == f"{kind}-every{period}"), None)
+            if row is None:
+                continue
+            x = p + (k - (len(kinds) - 1) / 2) * 0.25
+            hits = [r["labels_to_target"] for r in row["runs"] if r["labels_to_target"] is not None]
+            misses = [r["labels_used"] for r in row["runs"] if r["labels_to_target"] is None]
+            if row["median_labels_to_target"] is not None:
+                ax.bar(x, row["median_labels_to_target"], width=0.22, color=colors[k], alpha=0.35)
+            ax.scatter([x] * len(hits), hits, color=colors[k], s=18, zorder=3, label=kind)
+            ax.scatter([x] * len(misses), misses, color=colors[k], marker="x", s=30, zorder=3)
+            ax.text(x, 2, f"{row['reached']}/{len(row['runs'])}", ha="center", fontsize=7)
+    ax.set_xticks(range(len(QUERY_PERIODS)), [f"every {p} episodes" for p in QUERY_PERIODS])
+    ax.set_ylabel("labels to success >= 0.9 (x: never; labels used)")
+    handles, labels = ax.get_legend_handles_labels()
+    first = dict(zip(labels[::-1], handles[::-1]))  # one entry per goal choice
+    ax.legend(list(first.values()), list(first.keys()), fontsize=8)
+    ax.set_title(f"{env}: labels to 0.9 by query period (n/N: seeds at 0.9)")
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -291,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / f"{name}.md").write_text(markdown(args.suite, by_row, machine, 0.9, runner))
     for env in sorted({r.env for r in rows}):
         plot_curves(by_row, args.runs_dir, args.out / f"{name}_{env_folder(env)}.png", env, 0.9)
+        if args.suite == "query_period":
+            plot_query_periods(by_row, args.out / f"{name}_{env_folder(env)}_labels.png", env)
     print((args.out / f"{name}.md").read_text())
     return 0
 
