@@ -116,10 +116,14 @@ def env_folder(env: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in env)
 
 
+def run_dir(row: Row, seed: int, runs_dir: Path) -> Path:
+    return runs_dir / env_folder(row.env) / row.name / f"seed{seed}"
+
+
 def run_one(row: Row, seed: int, budget: int, runs_dir: Path, rerun: bool, extra: list[str],
             runner: list[str] = ("train",)) -> dict:
     """One ``fewhug train`` (or, with ``runner=["run", "--actors", K]``, one ``fewhug run``) to its end."""
-    out = runs_dir / env_folder(row.env) / row.name / f"seed{seed}"
+    out = run_dir(row, seed, runs_dir)
     summary_path = out / "summary.json"
     if summary_path.exists() and not rerun:
         return json.loads(summary_path.read_text())
@@ -272,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("bench/results"))
     parser.add_argument("--runs-dir", type=Path, default=Path("runs/bench"))
     parser.add_argument("--rerun", action="store_true", help="ignore finished runs in --runs-dir")
+    parser.add_argument("--only-finished", action="store_true",
+                        help="start nothing: table the finished runs of --runs-dir (rows with none are left out)")
     parser.add_argument("--name", default=None, help="results file name (default: the suite's name)")
     parser.add_argument("--render", nargs="+", type=Path, metavar="JSON",
                         help="only rewrite each results JSON's markdown table (after a table format change)")
@@ -288,6 +294,10 @@ def main(argv: list[str] | None = None) -> int:
 
     budgets = [run_budget(row, args.budget) for row in rows]  # once per row: it builds the env's config
     jobs = [(row, budget, seed) for row, budget in zip(rows, budgets) for seed in args.seeds]
+    if args.only_finished:
+        jobs = [j for j in jobs if (run_dir(j[0], j[2], args.runs_dir) / "summary.json").exists()]
+        rows = [r for r in rows if any(j[0] is r for j in jobs)]
+        budgets = [run_budget(row, args.budget) for row in rows]
     runner = ["train"] if args.runner == "train" else ["run", "--actors", str(args.actors)]
     t0 = time.perf_counter()
     done = 0

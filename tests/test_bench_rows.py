@@ -55,3 +55,32 @@ def test_budget_is_the_rows_then_the_flags_then_the_env_presets():
     assert run_budget(Row("maze", "fewhug"), 700_000) == 700_000
     assert run_budget(Row("maze", "fewhug"), None) == ENV_PRESETS["maze"]["budget_steps"] == 3_000_000
     assert run_budget(Row("four_rooms", "fewhug"), None) == 100_000  # no preset value: the dataclass default
+
+
+def test_query_period_suite_rows_and_only_finished_tables_without_starting_runs(tmp_path):
+    """The Fig. 3.6 suite: fewhug, closest_pick (the same method, the pick as breadcrumb) and ddl per period;
+    --only-finished tables what finished in the runs folder and starts nothing."""
+    import json
+
+    from bench.run import QUERY_PERIODS, main
+
+    rows = suite_rows("query_period", ["four_rooms"], None)
+    assert [r.name for r in rows[:3]] == ["fewhug-every15", "closest_pick-every15", "ddl-every15"]
+    assert len(rows) == 3 * len(QUERY_PERIODS) and rows[1].method == "fewhug"
+    assert rows[1].flags[-2:] == ["--selector.goal-choice", "closest_pick"]
+    assert [r.name for r in suite_rows("query_period", ["four_rooms"], ["ddl"])] == [
+        f"ddl-every{p}" for p in QUERY_PERIODS]
+    summary = {"seed": 1, "env_steps_to_target": 20000, "labels_to_target": 90, "wall_s_to_target": 50.0,
+               "final_success_rate": 1.0, "final_distance": 0.02, "wall_s": 60.0, "labels_used": 95}
+    done = tmp_path / "runs" / "four_rooms" / "closest_pick-every100" / "seed1"
+    done.mkdir(parents=True)
+    (done / "summary.json").write_text(json.dumps(summary))
+    (done / "metrics.jsonl").write_text(json.dumps({"env_steps": 20000, "success_rate": 1.0, "labels_used": 90}))
+    (tmp_path / "runs" / "four_rooms" / "fewhug-every15" / "seed0").mkdir(parents=True)  # started, unfinished
+    assert main(["--suite", "query_period", "--seeds", "0", "1", "--runs-dir", str(tmp_path / "runs"),
+                 "--out", str(tmp_path / "out"), "--name", "qp", "--only-finished"]) == 0
+    table = json.loads((tmp_path / "out" / "qp.json").read_text())
+    assert [(r["name"], r["seeds"], r["median_labels_to_target"]) for r in table["rows"]] == [
+        ("closest_pick-every100", [1], 90)]
+    assert (tmp_path / "out" / "qp_four_rooms_labels.png").stat().st_size > 0
+    assert not (tmp_path / "runs" / "four_rooms" / "fewhug-every15" / "seed0" / "log.txt").exists()
