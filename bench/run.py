@@ -296,8 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [(row, budget, seed) for row, budget in zip(rows, budgets) for seed in args.seeds]
     if args.only_finished:
         jobs = [j for j in jobs if (run_dir(j[0], j[2], args.runs_dir) / "summary.json").exists()]
-        rows = [r for r in rows if any(j[0] is r for j in jobs)]
-        budgets = [run_budget(row, args.budget) for row in rows]
+        kept = [(r, b) for r, b in zip(rows, budgets) if any(j[0] is r for j in jobs)]
+        rows, budgets = [r for r, _ in kept], [b for _, b in kept]
     runner = ["train"] if args.runner == "train" else ["run", "--actors", str(args.actors)]
     t0 = time.perf_counter()
     done = 0

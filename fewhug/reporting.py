@@ -136,13 +136,14 @@ class RunReport:
             task.heatmap_grid(2)
         except (NotImplementedError, AttributeError):
             return  # not a 2-D env
-        if selector_distance is not None and cfg.method == "ddl":  # its learned distance is to the pick, in steps
+        if selector_distance is not None:
+            if cfg.method == "ddl":  # its learned distance is to the pick, in steps
+                title = f"dynamical distance to the pick, round {selector_version}"
+                units = "learned env steps to the pick"
+            else:
+                title = f"learned selector v{selector_version}"
+                units = "learned f(s, g): unitless, only its order matters"
             plots.distance_heatmap(task, selector_distance, goal, out / "selector_heatmap.png",
-                                   f"dynamical distance to the pick, round {selector_version} ({cfg.env})",
-                                   visited, units="learned env steps to the pick")
-        elif selector_distance is not None:
-            plots.distance_heatmap(task, selector_distance, goal, out / "selector_heatmap.png",
-                                   f"learned selector v{selector_version} ({cfg.env})", visited,
-                                   units="learned f(s, g): unitless, only its order matters")
+                                   f"{title} ({cfg.env})", visited, units=units)
         plots.distance_heatmap(task, task.oracle_distance, goal, out / "oracle_heatmap.png",
                                f"oracle distance ({cfg.env})", visited, units="oracle distance to the goal")

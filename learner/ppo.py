@@ -30,7 +30,6 @@ import torch
 from fewhug.labeller_gateway.synthetic import SyntheticLabeller
 from fewhug.learner.ddl import DynamicalDistance
 from fewhug.selector.loop import SelectorLoop, candidate_buffer
-from fewhug.selector.pick import ClosestPick
 
 from fewhug.builder import env_info, make_env, plot_inputs
 from fewhug.config import TrainConfig
@@ -96,8 +95,17 @@ class Preferences:
         self.labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance, self.rng,
                                           default_wrong_goal=info.start)
 
+    @property
+    def version(self) -> int:
+        """What the metrics rows call the selector version."""
+        return self.selecting.version
+
     def reward(self, achieved: np.ndarray, goal: np.ndarray) -> float:
         return -float(self.selecting.selector.distance(np.asarray(achieved, np.float32)[None], goal)[0])
+
+    def heatmap_distance(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """The learned reward's distance, for the heatmap."""
+        return self.selecting.selector.distance(states, goal)
 
     def episode(self, traj: Trajectory) -> None:
         """Store the episode; every ``queries.every_episodes`` ask, take the answers and train a round."""
@@ -106,41 +114,41 @@ class Preferences:
             self.selecting.ask(self.labeller, self.rng)
 
 
-class DDL:
-    """ddl's reward: minus the dynamical distance to the labeller's pick, over the horizon (0 before a pick)."""
+class DDL(Preferences):
+    """ddl's reward: minus the dynamical distance to the labeller's pick, over the horizon (0 before a pick).
+    The same selector loop asks the questions; for ddl it keeps the pick (``SelectorLoop.closest``), no model."""
 
     def __init__(self, cfg: TrainConfig, info, task, device: torch.device):
-        self.cfg, self.info, self.task = cfg, info, task
-        self.rng = np.random.default_rng(cfg.seed)
+        super().__init__(cfg, info, task, device)
+        self.cfg = cfg
         self.distance = DynamicalDistance(info.net_goal, cfg.ddl, cfg.selector.net, device, seed=cfg.seed)
-        self.pick = ClosestPick()
-        self.candidates = candidate_buffer(cfg)
-        self.labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance, self.rng,
-                                          default_wrong_goal=info.start)
-        self.labels_used = self.episodes = self._asked_at = 0
+        self.episodes = 0
+
+    @property
+    def version(self) -> int:
+        return self.distance.rounds
+
+    @property
+    def pick(self) -> np.ndarray | None:
+        return self.selecting.closest.state
 
     def reward(self, achieved: np.ndarray, goal: np.ndarray) -> float:
-        if self.pick.state is None:
+        if self.pick is None:
             return 0.0
-        d = self.distance(np.asarray(achieved, np.float32)[None], self.pick.state)[0]
+        d = self.distance(np.asarray(achieved, np.float32)[None], self.pick)[0]
         return -float(d) / self.info.horizon
 
-    def to_pick(self, states: np.ndarray, _goal: np.ndarray) -> np.ndarray:
-        """d(s, pick) for the heatmap (the goal the policy is rewarded for reaching)."""
-        return self.distance(states, self.pick.state if self.pick.state is not None else self.info.goal)
+    def heatmap_distance(self, states: np.ndarray, _goal: np.ndarray) -> np.ndarray:
+        """d(s, pick) (the goal the policy is rewarded for reaching)."""
+        return self.distance(states, self.pick if self.pick is not None else self.info.goal)
 
     def episode(self, traj: Trajectory) -> None:
-        """Store the episode; train the distance every ``ddl.train_every_episodes``; ask on fewhug's schedule."""
-        self.candidates.add(traj)
+        """Train the distance every ``ddl.train_every_episodes``; store and ask as human_preferences does."""
         self.distance.add(traj.achieved_goals)
         self.episodes += 1
         if self.episodes % self.cfg.ddl.train_every_episodes == 0:
             self.distance.train_round()
-        q = self.cfg.queries
-        if self.episodes - self._asked_at >= q.every_episodes:
-            self._asked_at = self.episodes
-            pool = self.candidates.recent_states(q.last_trajectories, q.last_steps)
-            self.labels_used += len(self.pick.ask(pool, q.pairs_per_round, self.labeller, self.info.goal, self.rng))
+        super().episode(traj)
 
 
 class GreedyPPO:
@@ -161,10 +169,9 @@ def train_ppo(cfg: TrainConfig, report: RunReport, device: torch.device) -> dict
 
     base = make_env(cfg)
     info = env_info(base, cfg.seed)
-    prefs = Preferences(cfg, info, base.unwrapped, device) if cfg.method == "human_preferences" else None
-    ddl = DDL(cfg, info, base.unwrapped, device) if cfg.method == "ddl" else None
-    if prefs is not None or ddl is not None:
-        learned = prefs or ddl
+    learned = {"human_preferences": Preferences, "ddl": DDL}.get(cfg.method)  # a reward learned from labels
+    if learned is not None:
+        learned = learned(cfg, info, base.unwrapped, device)
         env = GoalReward(base, reward_fn=learned.reward, end_at_goal=False, on_episode=learned.episode)
     else:
         env = GoalReward(base, dense=cfg.method == "ppo_dense")
@@ -173,8 +180,7 @@ def train_ppo(cfg: TrainConfig, report: RunReport, device: torch.device) -> dict
 
     def counters() -> dict:
         # each trained rollout is n_epochs passes over its n_steps samples
-        labels = ((prefs.selecting.labels_used, prefs.selecting.version) if prefs
-                  else (ddl.labels_used, ddl.distance.rounds) if ddl else (0, 0))
+        labels = (learned.selecting.labels_used, learned.version) if learned else (0, 0)
         return {"env_steps": model.num_timesteps, "episodes": state["episodes"], "labels_used": labels[0],
                 "frontier_distance": env.frontier, "policy_version": state["trained"], "selector_version": labels[1],
                 "grad_samples": state["trained"] * model.n_epochs * model.n_steps * model.n_envs}
@@ -196,6 +202,6 @@ def train_ppo(cfg: TrainConfig, report: RunReport, device: torch.device) -> dict
     if not report.rows or report.rows[-1]["env_steps"] < model.num_timesteps:
         report.evaluate(GreedyPPO(model), counters())
     goal, visited, distance = plot_inputs(env.unwrapped, info, info.goal, None,
-                                          prefs.selecting.selector.distance if prefs else ddl.to_pick if ddl else None)
+                                          learned.heatmap_distance if learned else None)
     return report.finish(counters(), env.unwrapped, goal, visited, distance, counters()["selector_version"],
                          extra={"demo_env_steps": 0, "status": "completed"})

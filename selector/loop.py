@@ -39,8 +39,9 @@ class SelectorLoop:
         self.cfg, self.info, self.task = cfg, info, task
         self.selector = GoalSelector(info.net_goal, cfg.selector, device, seed=cfg.seed)
         self.candidates = candidates
-        # selector.goal_choice closest_pick: the breadcrumb is the labeller's pick, f is never trained
-        self.closest = ClosestPick() if cfg.selector.goal_choice == "closest_pick" else None
+        # selector.goal_choice closest_pick (the breadcrumb) and ddl (its reward's goal): the labeller's pick,
+        # f is never trained
+        self.closest = ClosestPick() if cfg.selector.goal_choice == "closest_pick" or cfg.method == "ddl" else None
         self.labels_used = 0
         self.goal_reached = False  # by an explored trajectory (queries.stop_at_goal: then no more questions)
         self.episodes = 0  # seen, for the query schedule
@@ -74,9 +75,9 @@ class SelectorLoop:
         self.episodes += 1
 
     def questions_due(self) -> bool:
-        """fewhug and human_preferences only (the others use no labels), every ``queries.every_episodes`` episodes
-        (with ``queries.stop_at_goal``, until exploration has reached the goal)."""
-        return (self.cfg.method in ("fewhug", "human_preferences") and not self.frozen and not self.goal_reached
+        """fewhug, human_preferences and ddl only (the others use no labels), every ``queries.every_episodes``
+        episodes (with ``queries.stop_at_goal``, until exploration has reached the goal)."""
+        return (self.cfg.method in ("fewhug", "human_preferences", "ddl") and not self.frozen and not self.goal_reached
                 and self.episodes - self._asked_at >= self.cfg.queries.every_episodes)
 
     def questions(self, rng: np.random.Generator, distance_fn) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -132,7 +132,7 @@ def test_dynamical_distance_keeps_only_the_recent_episodes():
 def test_ddl_pick_is_the_closest_state_asked_about_and_its_labels_are_counted():
     """The pick only moves closer (a perfect labeller); each answered comparison is one label; a silent
     labeller's are not counted; the pick ends among the closest states of the pool."""
-    cfg = TrainConfig(env="four_rooms")
+    cfg = TrainConfig(env="four_rooms", method="ddl")
     env, rng = make_env(cfg), np.random.default_rng(1)
     ddl = DDL(cfg, env_info(env, cfg.seed), env.unwrapped, torch.device("cpu"))
     goal, oracle = ddl.info.goal, ddl.task.oracle_distance
@@ -157,9 +157,9 @@ def test_ddl_pick_is_the_closest_state_asked_about_and_its_labels_are_counted():
     for t in random_walks(env, rng, 40):
         ddl.episode(t)
     q = cfg.queries
-    assert ddl.labels_used == q.pairs_per_round * (40 // q.every_episodes)
-    assert ddl.distance.rounds == 40 // cfg.ddl.train_every_episodes and ddl.pick.state is not None
-    assert ddl.reward(ddl.pick.state, goal) > ddl.reward(pool[0], goal)  # d(pick, pick) < d(start, pick)
+    assert ddl.selecting.labels_used == q.pairs_per_round * (40 // q.every_episodes)
+    assert ddl.distance.rounds == 40 // cfg.ddl.train_every_episodes and ddl.pick is not None
+    assert ddl.reward(ddl.pick, goal) > ddl.reward(pool[0], goal)  # d(pick, pick) < d(start, pick)
 
 
 def test_closest_pick_commands_the_labellers_pick_and_counts_its_labels(tmp_path):
