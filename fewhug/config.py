@@ -99,6 +99,8 @@ class PolicyConfig:
     """Box actions: K > 1 = a mixture of K tanh-Gaussians (multimodal; greedy = mean of the likeliest)."""
     blocked_weight: float = 0.0
     """Discrete actions: weight of a loss -log(1 - pi(a | s, g)) on actions that changed nothing at s (0: off)."""
+    precision: Literal["float32", "bfloat16"] = "float32"
+    """Training's matrix products: float32, or bfloat16 under autocast (weights, Fourier layer, loss stay float32)."""
 
 
 @dataclass

@@ -40,7 +40,9 @@ class FourierFeatures(nn.Module):
         nn.init.uniform_(self.linear.bias, -1.0, 1.0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.sin(math.pi * self.linear(x))
+        # float32 even under bfloat16 autocast: bfloat16's 8-bit mantissa would blur sin's argument by ~1 %
+        with torch.autocast(x.device.type, enabled=False):
+            return torch.sin(math.pi * self.linear(x.float()))
 
 
 class InputRange(nn.Module):

@@ -74,7 +74,9 @@ class GCSLLearner:
     def _step(self, obs: torch.Tensor, goals: torch.Tensor, actions: torch.Tensor, blocked=None) -> torch.Tensor:
         """``step`` on tensors already on the device; returns the loss without waiting for it (a GPU
         would otherwise stop at every step to hand one number back)."""
-        loss = -self._log_prob(obs, goals, actions).mean()
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.precision == "bfloat16"):
+            log_prob = self._log_prob(obs, goals, actions)
+        loss = -log_prob.float().mean()
         if blocked is not None and self.cfg.blocked_weight > 0:
             p = self._discrete_probability(*blocked)
             loss = loss - self.cfg.blocked_weight * torch.log1p(-p.clamp(max=1 - 1e-6)).mean()

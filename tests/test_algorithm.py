@@ -545,3 +545,37 @@ def test_stop_at_goal_ends_the_questions_once_exploration_reaches_the_goal():
         assert loop.goal_reached == stop and loop.questions_due() == (not stop)
         loop.observe(walk(False, info.goal))
         assert loop.questions_due() == (not stop)  # it stays reached
+
+
+def test_bfloat16_training_learns_what_float32_learns_and_keeps_float32_weights():
+    """``policy.precision bfloat16`` runs the trunk's matrix products in bfloat16 (autocast); the weights,
+    the Fourier layer and the loss stay float32, so the published policy and acting are unchanged."""
+    from fewhug.learner.gcsl import GCSLLearner
+
+    from fewhug.config import PolicyConfig
+
+    xs = np.linspace(-1, 1, 9, dtype=np.float32)[:, None]  # go right along a line: action 1 everywhere
+    buffer = TrajectoryBuffer(100)
+    for _ in range(5):
+        buffer.add(Trajectory(xs, xs, np.ones(8, np.int64), commanded_goal=xs[-1]))
+    probs, losses = {}, {}
+    for precision in ("float32", "bfloat16"):
+        torch.manual_seed(0)
+        policy = GoalConditionedPolicy(1, 1, gym.spaces.Discrete(2), NetworkConfig(hidden_sizes=(32, 32)))
+        learner = GCSLLearner(policy, PolicyConfig(batch_size=64, lr=1e-3, replay_ratio=64.0, precision=precision))
+        start = learner.step(*buffer.sample_relabelled(64, np.random.default_rng(1)))
+        learner.earn(200)
+        learner.train(buffer)
+        losses[precision] = (start, learner.step(*buffer.sample_relabelled(64, np.random.default_rng(2))))
+        assert all(p.dtype == torch.float32 for p in policy.parameters())
+        with torch.no_grad():
+            probs[precision] = torch.softmax(policy(torch.tensor(xs[:-1]), torch.tensor(xs[-1:]).expand(8, 1)), -1)
+    for precision, (start, end) in losses.items():
+        assert end < 0.2 * start, (precision, losses)
+    assert probs["bfloat16"][:, 1].min() > 0.9 and probs["float32"][:, 1].min() > 0.9
+
+    fourier = GoalConditionedPolicy(1, 1, gym.spaces.Discrete(2), NetworkConfig(hidden_sizes=(8,))).body
+    x = torch.linspace(-1, 1, 50)[:, None].repeat(1, 2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        under_autocast = fourier[0](x)
+    assert under_autocast.dtype == torch.float32 and torch.equal(under_autocast, fourier[0](x))
