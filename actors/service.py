@@ -3,11 +3,14 @@
 Wraps the same pieces as ``fewhug train`` (ExplorationActor, run_lockstep). Takes
 newer policy weights between episodes; asks the selector for one breadcrumb per
 episode and falls back (last good breadcrumb, else the true goal) if it does not
-answer in time; publishes each trajectory with a sequence number.
+answer in time; publishes each trajectory with a sequence number. The next episode's
+breadcrumbs are asked while this episode runs, so the envs never wait for the selector's
+round trip (a breadcrumb is then one episode older: it is drawn from the states visited before).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import logging
 import math
 import threading
@@ -133,6 +136,18 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
         metrics.BREADCRUMB_FALLBACKS.labels("last_good" if last_good[i] is not None else "true_goal").inc()
         return last_good[i], -1
 
+    asker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="breadcrumbs")  # one: last_good is its own
+    next_crumbs: concurrent.futures.Future | None = None
+
+    def ask_breadcrumbs():
+        """This episode's breadcrumbs (asked during the last one) and the next episode's, asked now."""
+        nonlocal next_crumbs
+        t = time.perf_counter()
+        crumbs = (next_crumbs or asker.submit(lambda: [breadcrumb(i) for i in range(k)])).result()
+        metrics.BREADCRUMB_WAIT.observe(time.perf_counter() - t)
+        next_crumbs = asker.submit(lambda: [breadcrumb(i) for i in range(k)])
+        return zip(*crumbs)
+
     try:
         while service.running():
             with lock:
@@ -167,7 +182,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
             if not warmup and weights is None:
                 time.sleep(0.05)  # act with the learner's policy, never with this process's random init
                 continue
-            crumbs, sel_versions = zip(*[breadcrumb(i) for i in range(k)]) if not warmup else ([None] * k, [0] * k)
+            crumbs, sel_versions = ask_breadcrumbs() if not warmup else ([None] * k, [0] * k)
             try:
                 trajs = run_lockstep(actors, lambda o, g: policy.act(o, g), list(crumbs),
                                      go_steps(cfg, global_episodes, info.horizon), use_policy=not warmup)
@@ -191,4 +206,5 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
         return steps
     finally:
         stopping.set()
+        asker.shutdown(wait=True, cancel_futures=True)  # a query in flight ends within its timeout
         service.close()

@@ -19,8 +19,9 @@ Sections (each process has one torch thread; the router is ``fewhug router`` on 
 - breadcrumbs and weights are measured on the code as it is: f is remembered per served version and
   arrays travel as views of one blob (``fewhug.bus.codec``).
 - ``env_steps``: ``fewhug run --actors K --bus.envs-per-actor E`` for ``--run-s`` seconds each, held and
-  decoupled collection, and ``fewhug train`` beside it: env steps/s between the first and the last
-  evaluation row (startup excluded).
+  decoupled collection (with and without the ratio floor, with the learner at niceness 0 and 10), and
+  ``fewhug train`` beside it: env steps/s and the learner's gradient samples/s between the first and the
+  last evaluation row (startup excluded); ``--cases`` picks some (``ENV_STEP_CASES``).
 """
 
 from __future__ import annotations
@@ -316,18 +317,40 @@ def rate_from_metrics(path: Path) -> tuple[float | None, int]:
     return (b["env_steps"] - a["env_steps"]) / max(b["wall_s"] - a["wall_s"], 1e-9), b["env_steps"]
 
 
+# name -> (runner, actors, envs per actor, collection, extra flags)
+ENV_STEP_CASES = {
+    "train": ("train", 0, 1, "held", []),
+    "held-1x1": ("run", 1, 1, "held", []), "held-2x1": ("run", 2, 1, "held", []),
+    "held-4x1": ("run", 4, 1, "held", []), "held-1x4": ("run", 1, 4, "held", []),
+    "decoupled-1x1": ("run", 1, 1, "decoupled", []), "decoupled-2x1": ("run", 2, 1, "decoupled", []),
+    # no ratio floor: the learner trains flat out and never holds the actor back (issue 21's 0.8x check)
+    "decoupled-nofloor-1x1": ("run", 1, 1, "decoupled", ["--bus.min-replay-ratio", "0"]),
+    "decoupled-nofloor-nice10-1x1": ("run", 1, 1, "decoupled", ["--bus.min-replay-ratio", "0",
+                                                                "--bus.learner-nice", "10"]),
+}
+CASES: list[str] = list(ENV_STEP_CASES)  # what the env_steps section runs (--cases)
+
+
+def grad_rate_from_metrics(path: Path) -> float | None:
+    """The learner's gradient samples/s between the first and the last evaluation row."""
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    if len(rows) < 2:
+        return None
+    a, b = rows[0], rows[-1]
+    return round((b["grad_samples"] - a["grad_samples"]) / max(b["wall_s"] - a["wall_s"], 1e-9), 1)
+
+
 def bench_env_steps(tmp: Path, run_s: float) -> list[dict]:
-    cases = [("train", 0, 1, "held"), ("run", 1, 1, "held"), ("run", 2, 1, "held"), ("run", 4, 1, "held"),
-             ("run", 1, 4, "held"), ("run", 1, 1, "decoupled"), ("run", 2, 1, "decoupled")]
+    cases = [(name, *ENV_STEP_CASES[name]) for name in CASES]
     rows = []
-    for runner, actors, envs_per_actor, collection in cases:
-        out = tmp / f"{runner}-{actors}x{envs_per_actor}-{collection}"
+    for name, runner, actors, envs_per_actor, collection, extra in cases:
+        out = tmp / name
         cmd = ["-m", "fewhug.cli", runner, "--env", ENV, "--seed", "0", "--budget-steps", "10000000",
                "--full-budget", "--eval-every-steps", "1000", "--eval-episodes", "2", "--out", str(out),
                "--no-progress"]
         if runner == "run":
             cmd += ["--actors", str(actors), "--bus.envs-per-actor", str(envs_per_actor),
-                    "--bus.collection", collection, "--bus.connect", free_endpoint()]
+                    "--bus.collection", collection, "--bus.connect", free_endpoint(), *extra]
         procs = Processes()
         try:
             procs.start(cmd, tmp / f"{out.name}.log")
@@ -336,13 +359,16 @@ def bench_env_steps(tmp: Path, run_s: float) -> list[dict]:
             procs.close()
         rate, steps = rate_from_metrics(out / "metrics.jsonl")
         summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
-        rows.append({"runner": runner, "actors": actors, "envs_per_actor": envs_per_actor,
+        rows.append({"case": name, "runner": runner, "actors": actors, "envs_per_actor": envs_per_actor,
+                     "flags": extra,
                      "collection": collection if runner == "run" else "alternating (one process)",
                      "env_steps": steps, "env_steps_per_s": None if rate is None else round(rate, 1),
                      # the whole run's, startup included (what is left when fewer than two evaluations ran)
                      "env_steps_per_s_with_startup": summary.get("steps_per_s"),
                      "load_average": round(os.getloadavg()[0], 2)})
-        print(f"  {runner} {actors}x{envs_per_actor} {collection}: {rows[-1]['env_steps_per_s']} env steps/s",
+        rows[-1]["grad_samples_per_s"] = grad_rate_from_metrics(out / "metrics.jsonl")
+        print(f"  {name}: {rows[-1]['env_steps_per_s']} env steps/s, {rows[-1]['grad_samples_per_s']} gradient "
+              "samples/s",
               flush=True)
     return rows
 
@@ -375,7 +401,8 @@ def plot(result: dict, path: Path) -> None:
             ax.set_xlabel("subscribers")
             ax.set_ylabel("publish to decoded, ms")
         else:
-            labels = [("train" if r["runner"] == "train" else f"{r['actors']}x{r['envs_per_actor']} {r['collection']}")
+            labels = [r.get("case") or ("train" if r["runner"] == "train" else
+                                        f"{r['actors']}x{r['envs_per_actor']} {r['collection']}")
                       for r in rows]
             ax.barh(np.arange(len(rows)), [r["env_steps_per_s"] or 0 for r in rows])
             if "trajectory" in result:
@@ -405,6 +432,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--requests", type=int, default=1000, help="breadcrumb section: round trips per setting")
     p.add_argument("--messages", type=int, default=100, help="weights section: messages per setting")
     p.add_argument("--run-s", type=float, default=75.0, help="env_steps section: seconds per configuration")
+    p.add_argument("--cases", nargs="+", default=list(ENV_STEP_CASES), choices=list(ENV_STEP_CASES),
+                   help="env_steps section: the configurations")
     p.add_argument("--out", type=Path, default=Path("bench/results/bus.json"))
     args = p.parse_args(argv)
     from bench.run import machine_info
@@ -416,7 +445,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name} (load {os.getloadavg()[0]:.1f})", flush=True)
             t = time.perf_counter()
             arg = {"trajectory": args.episodes, "breadcrumb": args.requests, "weights": args.messages,
-                   "env_steps": args.run_s}[name]
+                   "env_steps": (args.run_s, args.cases)}[name]
             result[name] = SECTIONS[name](Path(tmp), arg)
             result[f"{name}_wall_s"] = round(time.perf_counter() - t, 1)
             if name == "trajectory":

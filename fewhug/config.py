@@ -263,6 +263,9 @@ class BusConfig:
     min_replay_ratio: float = 30.0
     """decoupled: actors pause while the learner has trained fewer gradient samples per env step taken in
     than this (0: never; the target is ``policy.replay_ratio``)."""
+    learner_nice: int = 0
+    """Added to the learner processes' Unix niceness (0-19): with decoupled collection on a machine whose cores
+    the roles share, 10 lets the actors collect first and the learner train on the CPU left over."""
     max_backlog_steps: int = 300
     """held: actors pause while the learner has more than this many collected steps not yet trained on;
     decoupled: the most untrained env steps the learner carries, and how far below the ratio floor
@@ -621,6 +624,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(b.weights_every_s > 0, "bus.weights_every_s", "must be > 0")
     _check(b.max_backlog_steps >= 1, "bus.max_backlog_steps", "must be >= 1")
     _check(b.min_replay_ratio >= 0, "bus.min_replay_ratio", "must be >= 0")
+    _check(0 <= b.learner_nice <= 19, "bus.learner_nice", "must be 0-19 (a process may only lower its own priority)")
     _check(b.breadcrumb_timeout_s > 0, "bus.breadcrumb_timeout_s", "must be > 0")
     _check(b.restart_limit >= 0, "bus.restart_limit", "must be >= 0 (0: a role that dies fails the run)")
     _check(b.restart_window_s > 0, "bus.restart_window_s", "must be > 0")

@@ -10,6 +10,7 @@ and trains, rank 0 alone evaluates, checkpoints and publishes.
 from __future__ import annotations
 
 import collections
+import os
 import threading
 import time
 import uuid
@@ -41,6 +42,8 @@ from fewhug.service import Service
 
 def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> dict:
     torch.set_num_threads(1)
+    if cfg.bus.learner_nice:
+        os.nice(cfg.bus.learner_nice)  # bus.learner_nice: collection first where the roles share cores
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     device = LearnerGroup.member_device(cfg.device, pick_device(cfg.device))

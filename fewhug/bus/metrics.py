@@ -46,6 +46,9 @@ LABELS_USED = _gauge("fewhug_labels_used", "Answered comparisons in the selector
 BREADCRUMB_LATENCY = _histogram("fewhug_breadcrumb_latency_seconds", "Breadcrumb request round trip",
                                buckets=(1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5,
                                         1.0))
+BREADCRUMB_WAIT = _histogram("fewhug_breadcrumb_wait_seconds",
+                             "Time an actor's envs waited for their breadcrumbs (asked during the episode before)",
+                             buckets=(1e-5, 1e-4, 1e-3, 1e-2, 0.1, 0.5, 1.0))
 BREADCRUMB_FALLBACKS = _counter("fewhug_breadcrumb_fallbacks_total", "Breadcrumb requests that fell back", ["why"])
 GATEWAY_REQUESTS = _counter("fewhug_gateway_requests_total", "Gateway HTTP requests", ["route", "status"])
 GATEWAY_LATENCY = _histogram("fewhug_gateway_request_seconds", "Gateway HTTP request handling time", ["route"],
@@ -87,7 +90,7 @@ COMMON = (BUS_MESSAGES_IN, BUS_MESSAGES_OUT, BUS_BYTES_IN, BUS_BYTES_OUT, BUS_MA
 BY_ROLE = {
     "learner": (ENV_STEPS, EPISODES, STEPS_PER_SECOND, TRAIN_SAMPLES_PER_SECOND, SUCCESS_RATE, POLICY_VERSION,
                 LEARNER_BACKLOG, MEAN_POLICY_LAG, REPLAY_RATIO, REPLAY_RATIO_MET, LEARNER_SKIPPED_SAMPLES),
-    "actor": (ENV_STEPS, EPISODES, POLICY_VERSION, POLICY_LAG, SELECTOR_VERSION, BREADCRUMB_LATENCY,
+    "actor": (ENV_STEPS, EPISODES, POLICY_VERSION, POLICY_LAG, SELECTOR_VERSION, BREADCRUMB_LATENCY, BREADCRUMB_WAIT,
               BREADCRUMB_FALLBACKS, ACTOR_CONTROL_HZ, ACTOR_TARGET_HZ, ACTOR_LATE_STEPS, ACTOR_STATE),
     "selector": (SELECTOR_VERSION, LABELS_RECEIVED, LABELS_USED, ALIVE),
     "labeller": (),
