@@ -215,6 +215,7 @@ def _run_learner(cfg: TrainConfig, stop_event, rng, device, group: LearnerGroup 
                              selector_distance, latest_selector["version"], extra={
                                  "actors": cfg.bus.actors, "envs_per_actor": cfg.bus.envs_per_actor,
                                  "demo_env_steps": learning.demo_steps,
+                                 "learner_niceness": os.getpriority(os.PRIO_PROCESS, 0),  # read wall clocks with it
                                  # distinct trajectories that reached the learner: taken in, or queued at its stop
                                  "trajectories_received": learning.episodes + len(inbox),
                                  # stopped: by a signal before its target or budget

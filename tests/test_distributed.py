@@ -83,11 +83,12 @@ def test_decoupled_collection_runs_ahead_of_a_learner_that_cannot_keep_up(tmp_pa
     cmd = [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "1", "--seed", "0",
            "--budget-steps", "3000", "--full-budget", "--eval-every-steps", "1500", "--out", str(out),
            "--bus.connect", free_endpoint(), "--no-progress", "--bus.collection", "decoupled",
-           "--bus.min-replay-ratio", str(floor), *SMALL, "--policy.replay-ratio", "2000"]
+           "--bus.min-replay-ratio", str(floor), *SMALL, "--policy.replay-ratio", "2000", "--bus.learner-nice", "7"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["env_steps"] >= 3000
+    assert summary["learner_niceness"] == min(os.getpriority(os.PRIO_PROCESS, 0) + 7, 19)  # bus.learner_nice
     last = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()][-1]
     assert last["samples_skipped"] > 0 and last["replay_ratio"] < 2000
     # what was trained plus what was skipped is what the steps earned, less at most the capped credit
