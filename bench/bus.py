@@ -328,7 +328,6 @@ ENV_STEP_CASES = {
     "decoupled-nofloor-nice10-1x1": ("run", 1, 1, "decoupled", ["--bus.min-replay-ratio", "0",
                                                                 "--bus.learner-nice", "10"]),
 }
-CASES: list[str] = list(ENV_STEP_CASES)  # what the env_steps section runs (--cases)
 
 
 def grad_rate_from_metrics(path: Path) -> float | None:
@@ -340,8 +339,10 @@ def grad_rate_from_metrics(path: Path) -> float | None:
     return round((b["grad_samples"] - a["grad_samples"]) / max(b["wall_s"] - a["wall_s"], 1e-9), 1)
 
 
-def bench_env_steps(tmp: Path, run_s: float) -> list[dict]:
-    cases = [(name, *ENV_STEP_CASES[name]) for name in CASES]
+def bench_env_steps(tmp: Path, spec: tuple[float, list[str]]) -> list[dict]:
+    """``spec``: seconds per configuration and the ``ENV_STEP_CASES`` to run."""
+    run_s, names = spec
+    cases = [(name, *ENV_STEP_CASES[name]) for name in names]
     rows = []
     for name, runner, actors, envs_per_actor, collection, extra in cases:
         out = tmp / name
