@@ -330,6 +330,20 @@ ENV_STEP_CASES = {
 }
 
 
+def role_cpu_seconds(out: Path, main_pid: int) -> dict[str, float]:
+    """CPU seconds so far of each role of a ``fewhug run`` (its ``pids.json``) and of the command itself."""
+    pids = json.loads((out / "pids.json").read_text()) if (out / "pids.json").exists() else {}
+    pids["command"] = main_pid
+    got = {}
+    for role, pid in pids.items():
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # not running (yet, or any more)
+        got[role] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+    return got
+
+
 def grad_rate_from_metrics(path: Path) -> float | None:
     """The learner's gradient samples/s between the first and the last evaluation row."""
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
@@ -354,8 +368,14 @@ def bench_env_steps(tmp: Path, spec: tuple[float, list[str]]) -> list[dict]:
                     "--bus.collection", collection, "--bus.connect", free_endpoint(), *extra]
         procs = Processes()
         try:
-            procs.start(cmd, tmp / f"{out.name}.log")
-            time.sleep(run_s)
+            main = procs.start(cmd, tmp / f"{out.name}.log")
+            window = min(20.0, run_s / 2)  # where the CPU goes: each role's share over the run's last seconds
+            time.sleep(run_s - window)
+            before = role_cpu_seconds(out, main.pid)
+            time.sleep(window)
+            after = role_cpu_seconds(out, main.pid)
+            cpu_percent = {role: round(100 * (after[role] - before[role]) / window)
+                           for role in before if role in after}
         finally:
             procs.close()
         rate, steps = rate_from_metrics(out / "metrics.jsonl")
@@ -368,6 +388,7 @@ def bench_env_steps(tmp: Path, spec: tuple[float, list[str]]) -> list[dict]:
                      "env_steps_per_s_with_startup": summary.get("steps_per_s"),
                      "load_average": round(os.getloadavg()[0], 2)})
         rows[-1]["grad_samples_per_s"] = grad_rate_from_metrics(out / "metrics.jsonl")
+        rows[-1]["cpu_percent_by_role"] = cpu_percent
         print(f"  {name}: {rows[-1]['env_steps_per_s']} env steps/s, {rows[-1]['grad_samples_per_s']} gradient "
               "samples/s",
               flush=True)
