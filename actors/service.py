@@ -139,13 +139,16 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     asker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="breadcrumbs")  # one: last_good is its own
     next_crumbs: concurrent.futures.Future | None = None
 
+    def every_env():
+        return [breadcrumb(i) for i in range(k)]
+
     def ask_breadcrumbs():
         """This episode's breadcrumbs (asked during the last one) and the next episode's, asked now."""
         nonlocal next_crumbs
         t = time.perf_counter()
-        crumbs = (next_crumbs or asker.submit(lambda: [breadcrumb(i) for i in range(k)])).result()
+        crumbs = (next_crumbs or asker.submit(every_env)).result()
         metrics.BREADCRUMB_WAIT.observe(time.perf_counter() - t)
-        next_crumbs = asker.submit(lambda: [breadcrumb(i) for i in range(k)])
+        next_crumbs = asker.submit(every_env)
         return zip(*crumbs)
 
     try:

@@ -309,12 +309,13 @@ def bench_weights(tmp: Path, messages: int) -> list[dict]:
 
 # -- env steps ----------------------------------------------------------------------------------
 
-def rate_from_metrics(path: Path) -> tuple[float | None, int]:
+def rate_from_metrics(path: Path, field: str = "env_steps") -> tuple[float | None, int]:
+    """``field``'s rate between the first and the last evaluation row, and its last value."""
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
     if len(rows) < 2:
-        return None, rows[-1]["env_steps"] if rows else 0
+        return None, rows[-1][field] if rows else 0
     a, b = rows[0], rows[-1]
-    return (b["env_steps"] - a["env_steps"]) / max(b["wall_s"] - a["wall_s"], 1e-9), b["env_steps"]
+    return (b[field] - a[field]) / max(b["wall_s"] - a["wall_s"], 1e-9), b[field]
 
 
 # name -> (runner, actors, envs per actor, collection, extra flags)
@@ -342,15 +343,6 @@ def role_cpu_seconds(out: Path, main_pid: int) -> dict[str, float]:
             continue  # not running (yet, or any more)
         got[role] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
     return got
-
-
-def grad_rate_from_metrics(path: Path) -> float | None:
-    """The learner's gradient samples/s between the first and the last evaluation row."""
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
-    if len(rows) < 2:
-        return None
-    a, b = rows[0], rows[-1]
-    return round((b["grad_samples"] - a["grad_samples"]) / max(b["wall_s"] - a["wall_s"], 1e-9), 1)
 
 
 def bench_env_steps(tmp: Path, spec: tuple[float, list[str]]) -> list[dict]:
@@ -387,7 +379,8 @@ def bench_env_steps(tmp: Path, spec: tuple[float, list[str]]) -> list[dict]:
                      # the whole run's, startup included (what is left when fewer than two evaluations ran)
                      "env_steps_per_s_with_startup": summary.get("steps_per_s"),
                      "load_average": round(os.getloadavg()[0], 2)})
-        rows[-1]["grad_samples_per_s"] = grad_rate_from_metrics(out / "metrics.jsonl")
+        grad_rate, _ = rate_from_metrics(out / "metrics.jsonl", "grad_samples")
+        rows[-1]["grad_samples_per_s"] = None if grad_rate is None else round(grad_rate, 1)
         rows[-1]["cpu_percent_by_role"] = cpu_percent
         print(f"  {name}: {rows[-1]['env_steps_per_s']} env steps/s, {rows[-1]['grad_samples_per_s']} gradient "
               "samples/s",
