@@ -39,6 +39,15 @@ from fewhug.service import Service
 log = logging.getLogger("fewhug.actor")
 
 
+def learner_backlog(status: LearnerStatus | None, sent_since: int) -> int:
+    """The learner's backlog as an actor estimates it: the last reported one plus what was sent since (counted
+    for every actor). Decoupled collection: the learner counts as backlog only what is below its replay-ratio
+    floor, and what was sent since its status eats its headroom above that floor first."""
+    if status is None:
+        return sent_since
+    return status.backlog_steps + max(sent_since - status.headroom_steps, 0)
+
+
 def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threading.Event | None = None) -> int:
     """Returns the number of env steps this actor collected.
 
@@ -167,11 +176,8 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
                 time.sleep(0.05)
                 continue
             paused_for_learner = False
-            # Wait rather than outrun the learner (that would silently lower its replay ratio):
-            # its last reported backlog plus what we sent since, counted for every actor.
-            # (Decoupled collection: the learner counts as backlog only what is below its replay-ratio floor.)
-            backlog = (status.backlog_steps if status is not None else 0) + unseen * cfg.bus.actors
-            if backlog > cfg.bus.max_backlog_steps:
+            # Wait rather than outrun the learner (that would silently lower its replay ratio).
+            if learner_backlog(status, unseen * cfg.bus.actors) > cfg.bus.max_backlog_steps:
                 time.sleep(0.002)
                 continue
             if weights is not None and (weights.version, weights.incarnation) != (policy_version, policy_incarnation):

@@ -21,7 +21,9 @@ Sections (each process has one torch thread; the router is ``fewhug router`` on 
 - ``env_steps``: ``fewhug run --actors K --bus.envs-per-actor E`` for ``--run-s`` seconds each, held and
   decoupled collection (with and without the ratio floor, with the learner at niceness 0 and 10), and
   ``fewhug train`` beside it: env steps/s and the learner's gradient samples/s between the first and the
-  last evaluation row (startup excluded); ``--cases`` picks some (``ENV_STEP_CASES``).
+  last evaluation row (startup excluded); ``--cases`` picks some (``ENV_STEP_CASES``). Right before each
+  ``fewhug run`` case the actor-alone rate is measured again (150 episodes, as ``trajectory``): this VM's
+  speed drifts by a third within minutes, so each row's ratio is against its own neighbour in time.
 """
 
 from __future__ import annotations
@@ -345,19 +347,21 @@ def role_cpu_seconds(out: Path, main_pid: int) -> dict[str, float]:
     return got
 
 
-def bench_env_steps(tmp: Path, spec: tuple[float, list[str]]) -> list[dict]:
-    """``spec``: seconds per configuration and the ``ENV_STEP_CASES`` to run."""
-    run_s, names = spec
-    cases = [(name, *ENV_STEP_CASES[name]) for name in names]
+def bench_env_steps(tmp: Path, spec: tuple[float, list[str], int]) -> list[dict]:
+    """``spec``: seconds per configuration, the ``ENV_STEP_CASES`` to run and how often (the list in turn)."""
+    run_s, names, repeats = spec
+    cases = [(rep, name, *ENV_STEP_CASES[name]) for rep in range(repeats) for name in names]
     rows = []
-    for name, runner, actors, envs_per_actor, collection, extra in cases:
-        out = tmp / name
+    for rep, name, runner, actors, envs_per_actor, collection, extra in cases:
+        out = tmp / f"{name}-{rep}"
         cmd = ["-m", "fewhug.cli", runner, "--env", ENV, "--seed", "0", "--budget-steps", "10000000",
                "--full-budget", "--eval-every-steps", "1000", "--eval-episodes", "2", "--out", str(out),
                "--no-progress"]
         if runner == "run":
             cmd += ["--actors", str(actors), "--bus.envs-per-actor", str(envs_per_actor),
                     "--bus.collection", collection, "--bus.connect", free_endpoint(), *extra]
+        # the reference, measured next to the case (one actor, no learner, no other role)
+        alone = bench_trajectory(tmp, 150)["actor_env_steps_per_s_no_learner"] if runner == "run" else None
         procs = Processes()
         try:
             main = procs.start(cmd, tmp / f"{out.name}.log")
@@ -372,7 +376,7 @@ def bench_env_steps(tmp: Path, spec: tuple[float, list[str]]) -> list[dict]:
             procs.close()
         rate, steps = rate_from_metrics(out / "metrics.jsonl")
         summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
-        rows.append({"case": name, "runner": runner, "actors": actors, "envs_per_actor": envs_per_actor,
+        rows.append({"case": name, "repeat": rep, "runner": runner, "actors": actors, "envs_per_actor": envs_per_actor,
                      "flags": extra,
                      "collection": collection if runner == "run" else "alternating (one process)",
                      "env_steps": steps, "env_steps_per_s": None if rate is None else round(rate, 1),
@@ -382,9 +386,12 @@ def bench_env_steps(tmp: Path, spec: tuple[float, list[str]]) -> list[dict]:
         grad_rate, _ = rate_from_metrics(out / "metrics.jsonl", "grad_samples")
         rows[-1]["grad_samples_per_s"] = None if grad_rate is None else round(grad_rate, 1)
         rows[-1]["cpu_percent_by_role"] = cpu_percent
-        print(f"  {name}: {rows[-1]['env_steps_per_s']} env steps/s, {rows[-1]['grad_samples_per_s']} gradient "
-              "samples/s",
-              flush=True)
+        rows[-1]["actor_alone_env_steps_per_s"] = alone
+        # each actor's rate against one actor alone, measured just before
+        rows[-1]["per_actor_ratio_to_alone"] = (None if alone is None or rate is None else
+                                                round(rate / actors / alone, 3))
+        print(f"  {name}: {rows[-1]['env_steps_per_s']} env steps/s ({rows[-1]['per_actor_ratio_to_alone']} x one "
+              f"actor alone per actor, {alone}), {rows[-1]['grad_samples_per_s']} gradient samples/s", flush=True)
     return rows
 
 
@@ -416,10 +423,15 @@ def plot(result: dict, path: Path) -> None:
             ax.set_xlabel("subscribers")
             ax.set_ylabel("publish to decoded, ms")
         else:
-            labels = [r.get("case") or ("train" if r["runner"] == "train" else
-                                        f"{r['actors']}x{r['envs_per_actor']} {r['collection']}")
-                      for r in rows]
+            labels = [(r.get("case") or ("train" if r["runner"] == "train" else
+                                         f"{r['actors']}x{r['envs_per_actor']} {r['collection']}"))
+                      + (f" #{r['repeat']}" if r.get("repeat") else "") for r in rows]
             ax.barh(np.arange(len(rows)), [r["env_steps_per_s"] or 0 for r in rows])
+            alone = [(i, r["actor_alone_env_steps_per_s"]) for i, r in enumerate(rows)
+                     if r.get("actor_alone_env_steps_per_s")]
+            if alone:
+                ax.plot([a for _, a in alone], [i for i, _ in alone], "k|", ms=14, mew=2,
+                        label="one actor alone, just before")
             if "trajectory" in result:
                 ax.axvline(result["trajectory"]["actor_env_steps_per_s_no_learner"], color="grey", ls="--", lw=1,
                            label="one actor, no learner")
@@ -447,6 +459,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--requests", type=int, default=1000, help="breadcrumb section: round trips per setting")
     p.add_argument("--messages", type=int, default=100, help="weights section: messages per setting")
     p.add_argument("--run-s", type=float, default=75.0, help="env_steps section: seconds per configuration")
+    p.add_argument("--repeats", type=int, default=1, help="env_steps section: runs of each case (in turn)")
     p.add_argument("--cases", nargs="+", default=list(ENV_STEP_CASES), choices=list(ENV_STEP_CASES),
                    help="env_steps section: the configurations")
     p.add_argument("--out", type=Path, default=Path("bench/results/bus.json"))
@@ -460,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name} (load {os.getloadavg()[0]:.1f})", flush=True)
             t = time.perf_counter()
             arg = {"trajectory": args.episodes, "breadcrumb": args.requests, "weights": args.messages,
-                   "env_steps": (args.run_s, args.cases)}[name]
+                   "env_steps": (args.run_s, args.cases, args.repeats)}[name]
             result[name] = SECTIONS[name](Path(tmp), arg)
             result[f"{name}_wall_s"] = round(time.perf_counter() - t, 1)
             if name == "trajectory":

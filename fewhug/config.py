@@ -133,6 +133,8 @@ class SelectorConfig:
     """Stop training the selector once this many labels were used (robustness ablation)."""
     goal_choice: Literal["learned", "closest_pick"] = "learned"
     """fewhug: breadcrumbs from a 'learned' f, or 'closest_pick': the state the labeller judged closest (Fig. 3.6)."""
+    min_round_interval_s: float = 5.0
+    """Service: seconds at least between training rounds; answers meanwhile wait (fewhug train: a round per batch)."""
 
 
 @dataclass
@@ -584,6 +586,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(s.steps_per_round >= 0, "selector.steps_per_round", "must be >= 0")
     _check(s.label_buffer_size >= 1, "selector.label_buffer_size", "must be >= 1")
     _check(s.temperature > 0, "selector.temperature", "must be > 0")
+    _check(s.min_round_interval_s >= 0, "selector.min_round_interval_s", "must be >= 0")
     _check(0.0 <= s.true_goal_prob <= 1.0, "selector.true_goal_prob", "must be in [0, 1]")
     _check(s.num_candidates >= 1, "selector.num_candidates", "must be >= 1")
     _check(s.freeze_after_labels is None or s.freeze_after_labels >= 0, "selector.freeze_after_labels",

@@ -70,6 +70,7 @@ SCHEMAS: dict[str, dict] = {
         "env_steps": {"type": "integer", "description": "true env steps taken in"},
         "episodes": {"type": "integer"},
         "backlog_steps": {"type": "integer", "description": "received, not yet trained on"},
+        "headroom_steps": {"type": "integer", "description": "decoupled: steps before the ratio floor"},
         "success_rate": {"type": "number", "minimum": 0, "maximum": 1, "description": "last evaluation"},
         "labels_used": {"type": "integer"},
         "selector_version": {"type": "integer"},

@@ -108,6 +108,13 @@ class LearnerLoop:
             return 0
         return max(int(self.env_steps - self.learner.samples_trained / min_ratio), 0)
 
+    def steps_above_ratio(self, min_ratio: float, most: int) -> int:
+        """Env steps that may still be taken in before the replay ratio met falls to ``min_ratio`` (at most
+        ``most``; no floor: ``most``)."""
+        if min_ratio <= 0:
+            return most
+        return min(max(int(self.learner.samples_trained / min_ratio - self.env_steps), 0), most)
+
     # -- 3. evaluation and checkpoints -------------------------------------------------------
     def evaluation_due(self, trained_first: bool = True) -> bool:
         """Every ``eval_every_steps`` env steps taken in, and at the budget; with ``trained_first`` only once

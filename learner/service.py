@@ -33,6 +33,7 @@ from fewhug.bus.codec import (
     trajectory_from_msg,
 )
 from fewhug.bus.session import Deduplicator
+from fewhug.bus.spec import MAX_COUNT
 from fewhug.config import TrainConfig
 from fewhug.demos import demo_trajectories
 from fewhug.nets import pick_device
@@ -136,13 +137,18 @@ def _run_learner(cfg: TrainConfig, stop_event, rng, device, group: LearnerGroup 
         below the ratio floor, ``bus.min_replay_ratio``)."""
         # held: every untrained step counts; decoupled: only the steps below the replay-ratio floor
         untrained = learning.steps_below_ratio(ratio_floor) if decoupled else learning.backlog_steps
-        backlog = untrained + sum(m.env_steps for m in list(inbox))
+        in_inbox = sum(m.env_steps for m in list(inbox))
+        backlog = untrained + in_inbox
+        # decoupled: what actors send between two statuses eats this headroom first (a late status, say
+        # during an evaluation, must not pause actors while the learner is far above its floor)
+        headroom = max(learning.steps_above_ratio(ratio_floor, MAX_COUNT) - in_inbox, 0) if decoupled else 0
         metrics.LEARNER_BACKLOG.set(backlog)
         metrics.REPLAY_RATIO_MET.set(learning.replay_ratio_met)
         bus.publish(keys.learner_status, LearnerStatus(
             policy_version=learning.learner.version, env_steps=learning.env_steps, episodes=learning.episodes,
             backlog_steps=backlog, success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0,
-            stop=stop_flag, labels_used=latest_selector["labels_used"], selector_version=latest_selector["version"]),
+            stop=stop_flag, labels_used=latest_selector["labels_used"], selector_version=latest_selector["version"],
+            headroom_steps=headroom),
             block=stop_flag)
 
     def log_evaluation() -> bool:

@@ -85,7 +85,8 @@ class GoalSelector:
         self.cfg = cfg
         self.device = device
         self.net = GoalSelectorNet(goal_dim, cfg.net).to(device)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+        # fused Adam: one kernel for every parameter (the step is overhead-bound at these sizes)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, fused=True)
         self.labels = LabelBuffer(cfg.label_buffer_size)
         self.rng = np.random.default_rng(seed)
         self.version = 0
@@ -103,10 +104,12 @@ class GoalSelector:
         target = torch.tensor([1.0 if c.answer == "left" else 0.0 for c in data], device=d)
         weights = [self.labels.weight(c.labeller_id) for c in data]
         weight = None if all(w == 1.0 for w in weights) else torch.tensor(weights, device=d)
+        b = self.cfg.batch_size
         for _ in range(self.cfg.steps_per_round if steps is None else steps):
-            i = torch.as_tensor(self.rng.integers(len(data), size=self.cfg.batch_size), device=d)
-            loss = bradley_terry_loss(self.net(left[i], goal[i]), self.net(right[i], goal[i]), target[i],
-                                      None if weight is None else weight[i])
+            i = torch.as_tensor(self.rng.integers(len(data), size=b), device=d)
+            # left and right states in one forward pass (half the per-call overhead of two)
+            f = self.net(torch.cat([left[i], right[i]]), goal[i].repeat(2, *([1] * (goal.dim() - 1))))
+            loss = bradley_terry_loss(f[:b], f[b:], target[i], None if weight is None else weight[i])
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()

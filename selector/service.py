@@ -174,6 +174,22 @@ class AnswerInbox:
         return True
 
 
+class RoundPacer:
+    """At least ``interval_s`` between training rounds (``selector.min_round_interval_s``): with decoupled
+    collection or an instant labeller, answers come so fast that the selector would train back to back and
+    take a core from the actors; what arrives meanwhile goes into the next round."""
+
+    def __init__(self, interval_s: float, clock=time.monotonic):
+        self.interval_s, self.clock = interval_s, clock
+        self.last: float | None = None
+
+    def due(self) -> bool:
+        return self.last is None or self.clock() - self.last >= self.interval_s
+
+    def trained(self) -> None:
+        self.last = self.clock()
+
+
 def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
     torch.set_num_threads(1)
     rng = np.random.default_rng(cfg.seed + 7)  # the main loop's (query pairs)
@@ -289,6 +305,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
 
     if selecting.labels_used or selector.version:
         publish_snapshot()  # say at once what this selector holds (a restarted learner listens)
+    pacer = RoundPacer(cfg.selector.min_round_interval_s)
     try:
         while service.running():
             service.census()
@@ -303,11 +320,13 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
                 bus.publish(keys.label_request(qid), LabelRequest(
                     question_id=qid, env=cfg.env, goal=goal, state_a=a, state_b=b,
                     selector_version=selector.version, env_kwargs=cfg.env_kwargs), block=True)
-            # Train on whatever answers arrived (until the freeze); each round is a new version.
+            # Train on whatever answers arrived (until the freeze), a round at most every min_round_interval_s;
+            # each round is a new version.
             new = 0
-            while inbox.queue and selecting.add_label(_comparison(inbox.queue.popleft())):
+            while pacer.due() and inbox.queue and selecting.add_label(_comparison(inbox.queue.popleft())):
                 new += 1
             if new and selecting.train_round():
+                pacer.trained()
                 versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
                 publish_snapshot()
                 metrics.LABELS_USED.set(selecting.labels_used)

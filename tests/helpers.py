@@ -50,8 +50,9 @@ def selector_on_a_router(out_dir, run_id: str, *flags: str):
     from fewhug.cli import parse_train_args
 
     endpoint = free_endpoint()
+    # a round per answer unless a test asks for pacing (--selector.min-round-interval-s in flags wins)
     cfg = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", run_id, "--selector.steps-per-round", "5",
-                            "--out", str(out_dir), *flags])
+                            "--selector.min-round-interval-s", "0", "--out", str(out_dir), *flags])
     router = bus_from_config(cfg.bus, mode="router", listen=endpoint)
     stop = threading.Event()
     service = threading.Thread(target=run_selector, args=(cfg, stop), daemon=True)

@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -227,6 +228,68 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
         assert dist.distances[-1] < dist.distances[0]  # trained: the later state (answered closer) scores closer
         assert client.query(keys.selector_distance(999), DistanceRequest(xs, xs[0]), timeout=1.0) is None
         assert isinstance(client.query(keys.breadcrumb, request), BreadcrumbReply)  # still serving
+
+
+def test_the_selector_paces_its_rounds_and_trains_every_answer_that_came_meanwhile(tmp_path):
+    """selector.min_round_interval_s: the first answer trains at once; answers that arrive within the
+    interval wait and go into one round together, none lost."""
+    from fewhug.bus.codec import LabelAnswer, SelectorSnapshot, TrajectoryMsg
+
+    interval = 8.0
+    with selector_on_a_router(tmp_path, "pace", *SMALL, "--selector.min-round-interval-s", str(interval)) as (
+            cfg, client):
+        keys = client.keys
+        snapshots: list[tuple[float, SelectorSnapshot]] = []
+        client.subscribe(keys.all_selector_snapshots, lambda k, m: snapshots.append((time.monotonic(), m)),
+                         reliable=True)
+        xs = np.linspace([0.4, -0.4], [0.1, -0.3], 30).astype(np.float32)
+        client.reliable_publisher(keys.trajectory("a0")).publish(TrajectoryMsg(
+            "a0", 0, xs, xs, np.zeros(29, np.int64), np.array([0.25, 0.25], np.float32), None, 29, False, 0, 0))
+        answers = client.reliable_publisher(keys.label_answer("lab"))
+
+        def answer(seq: int) -> None:
+            answers.publish(LabelAnswer(f"q{seq}", "lab", seq, "left", True, np.array([0.25, 0.25], np.float32),
+                                        xs[-1], xs[0]))
+
+        answer(0)
+        assert wait_until(lambda: len(snapshots) >= 1, 60)
+        first_at, first = snapshots[0]
+        assert first.version == 1 and first.labels_used == 1
+        for seq in (1, 2, 3):  # within the interval: they wait for the next round
+            answer(seq)
+        assert wait_until(lambda: len(snapshots) >= 2, 60)
+        second_at, second = snapshots[1]
+        assert second.version == 2 and second.labels_used == 4  # one round took all three
+        assert second_at - first_at >= interval - 0.5  # not before the interval was up
+
+
+def test_an_actor_counts_what_it_sent_against_the_learners_headroom_first():
+    """Decoupled collection: a status names the steps the learner can still take in above its replay-ratio
+    floor; what the actors sent since then eats that first, and only the rest counts as backlog. Held
+    collection (no headroom): everything sent counts."""
+    from fewhug.actors.service import learner_backlog
+
+    from fewhug.bus.codec import LearnerStatus
+
+    held = LearnerStatus(1, 1000, 10, backlog_steps=120, success_rate=0.0, stop=False)
+    assert learner_backlog(held, 200) == 320 and learner_backlog(None, 200) == 200
+    ahead = LearnerStatus(1, 1000, 10, backlog_steps=0, success_rate=0.0, stop=False, headroom_steps=5000)
+    assert learner_backlog(ahead, 4000) == 0 and learner_backlog(ahead, 5400) == 400
+
+
+def test_the_learners_headroom_is_what_it_can_take_in_before_the_ratio_floor(tmp_path):
+    from fewhug.learner.loop import LearnerLoop
+
+    from fewhug.builder import env_info, make_env
+    from fewhug.cli import parse_train_args
+
+    cfg = parse_train_args(["--out", str(tmp_path), *SMALL])
+    env = make_env(cfg)
+    learning = LearnerLoop(cfg, env_info(env, 0), env.unwrapped, None, torch.device("cpu"), np.random.default_rng(0))
+    learning.env_steps, learning.learner.samples_trained = 1000, 60_000  # a replay ratio met of 60
+    assert learning.steps_above_ratio(30, 10**9) == 1000 and learning.steps_below_ratio(30) == 0
+    assert learning.steps_above_ratio(120, 10**9) == 0 and learning.steps_below_ratio(120) == 500
+    assert learning.steps_above_ratio(0, 10**9) == 10**9  # no floor: never a pause for it
 
 
 def test_two_runs_with_default_flags_at_once_never_mix(tmp_path):

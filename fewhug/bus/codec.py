@@ -137,6 +137,9 @@ class LearnerStatus:
     labels_used: int = 0
     """The newest selector's labels and version the learner knows of (for progress lines)."""
     selector_version: int = 0
+    headroom_steps: int = 0
+    """Decoupled collection: env steps the actors may still send before the replay ratio met falls to the
+    floor (what they sent since this status counts against it first, not as backlog); held: 0."""
 
 
 @message("label_request")

@@ -139,6 +139,7 @@ class RunSpec:
             _int(msg.env_steps, "env_steps", hi=MAX_COUNT)
             _int(msg.episodes, "episodes", hi=MAX_COUNT)
             _int(msg.backlog_steps, "backlog_steps", hi=MAX_COUNT)
+            _int(msg.headroom_steps, "headroom_steps", hi=MAX_COUNT)
             _int(msg.labels_used, "labels_used", hi=MAX_COUNT)
             _int(msg.selector_version, "selector_version", hi=MAX_COUNT)
             if not (0.0 <= msg.success_rate <= 1.0):
