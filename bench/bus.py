@@ -328,6 +328,7 @@ ENV_STEP_CASES = {
     "decoupled-1x1": ("run", 1, 1, "decoupled", []), "decoupled-2x1": ("run", 2, 1, "decoupled", []),
     # no ratio floor: the learner trains flat out and never holds the actor back (issue 21's 0.8x check)
     "decoupled-nofloor-1x1": ("run", 1, 1, "decoupled", ["--bus.min-replay-ratio", "0"]),
+    "decoupled-nofloor-2x1": ("run", 2, 1, "decoupled", ["--bus.min-replay-ratio", "0"]),
     "decoupled-nofloor-nice10-1x1": ("run", 1, 1, "decoupled", ["--bus.min-replay-ratio", "0",
                                                                 "--bus.learner-nice", "10"]),
 }
