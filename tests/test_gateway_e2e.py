@@ -6,6 +6,7 @@ import sqlite3
 import subprocess
 import sys
 
+from fewhug.selector.store import SelectorStore
 from helpers import free_endpoint
 from test_distributed import SMALL, alive
 
@@ -26,13 +27,18 @@ def test_fewhug_run_takes_its_labels_through_the_gateway_http_api(tmp_path):
     assert {"gateway", "annotate"} <= set(pids) and "labeller" not in pids  # no bus shortcut
     assert not [n for n, pid in pids.items() if alive(pid)]
     con = sqlite3.connect(out / "labels.sqlite")
-    rows = con.execute("SELECT annotator_id, answer, sent_at FROM answers WHERE publish=1").fetchall()
+    rows = con.execute("SELECT id, annotator_id, question_id FROM answers WHERE publish=1 ORDER BY id").fetchall()
     con.close()
-    assert rows and {a for a, _, _ in rows} <= {"user-synthetic-perfect-0", "user-synthetic-perfect-1"}
+    assert rows and {a for _, a, _ in rows} <= {"user-synthetic-perfect-0", "user-synthetic-perfect-1"}
     assert summary["labels_used"] > 0
-    # every label the selector trained on came through the web path (the selector saw no other source)
-    assert summary["labels_used"] <= len(rows)
-    assert all(sent is not None for _, _, sent in rows[: summary["labels_used"]])
+    # every label the selector took in came through the web path: each answer in the selector's own store is
+    # one the gateway stored (the bus message's seq is the gateway's answer id), and none came from elsewhere
+    store = SelectorStore(out / "selector.sqlite", keep_versions=1)
+    taken = store.answers()
+    store.close()
+    from_gateway = {(answer_id, annotator, question) for answer_id, annotator, question in rows}
+    assert taken and all((m.seq, m.labeller_id, m.question_id) in from_gateway for _, m, _ in taken)
+    assert summary["labels_used"] <= sum(used for _, _, used in taken)
 
 
 def test_sigkill_under_load_loses_no_acknowledged_answer(tmp_path):
