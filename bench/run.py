@@ -258,6 +258,38 @@ def plot_query_periods(rows: list[dict], path: Path, env: str) -> None:
     plt.close(fig)
 
 
+def merge(paths: list[Path], out: Path, name: str, argv: list[str] | None) -> int:
+    """Rows of the same (env, name) in several results JSONs, their runs pooled and aggregated again (a seed
+    that appears twice is an error); the table and, for query_period, the labels plot (the learning curves
+    stay in each JSON's own plot: the runs' directories may be gone)."""
+    parts = [json.loads(p.read_text()) for p in paths]
+    suites = {d["suite"] for d in parts}
+    if len(suites) != 1:
+        raise SystemExit(f"--merge: the JSONs are of different suites {sorted(suites)}")
+    pooled: dict[tuple[str, str], tuple[dict, list[dict]]] = {}
+    for d in parts:
+        for r in d["rows"]:
+            first, runs = pooled.setdefault((r["env"], r["name"]), (r, []))
+            if {x["seed"] for x in runs} & {x["seed"] for x in r["runs"]}:
+                raise SystemExit(f"--merge: {r['env']} {r['name']} has a seed twice")
+            runs.extend(r["runs"])
+    rows = [aggregate(Row(r["env"], r["method"], r["labeller"], r["flags"], r["name"]),
+                      sorted(runs, key=lambda x: x["seed"]), r["budget_steps"]) for r, runs in pooled.values()]
+    suite, machine, runner = parts[0]["suite"], parts[0]["machine"], parts[0].get("runner")
+    payload = {"suite": suite, "runner": runner, "machine": machine, "target_success": 0.9, "rows": rows,
+               "merged_from": [str(p) for p in paths],
+               "load_average_at_run_ends": [x for d in parts for x in d.get("load_average_at_run_ends", [])],
+               "command": " ".join(["python -m bench.run", *(argv if argv is not None else sys.argv[1:])])}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps(payload, indent=2))
+    (out / f"{name}.md").write_text(markdown(suite, rows, machine, 0.9, runner))
+    if suite == "query_period":
+        for env in sorted({r["env"] for r in rows}):
+            plot_query_periods(rows, out / f"{name}_{env_folder(env)}_labels.png", env)
+    print((out / f"{name}.md").read_text())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.run", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -281,6 +313,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--name", default=None, help="results file name (default: the suite's name)")
     parser.add_argument("--render", nargs="+", type=Path, metavar="JSON",
                         help="only rewrite each results JSON's markdown table (after a table format change)")
+    parser.add_argument("--merge", nargs="+", type=Path, metavar="JSON",
+                        help="one table over the seeds of several results JSONs of one suite (rows matched by env "
+                             "and name; --name names it), e.g. a seed run later beside the first ones")
     parser.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="flags passed to every run")
     args = parser.parse_args(argv)
     if args.render:
@@ -289,6 +324,9 @@ def main(argv: list[str] | None = None) -> int:
             path.with_suffix(".md").write_text(markdown(d["suite"], d["rows"], d["machine"], d["target_success"],
                                                            d.get("runner")))
         return 0
+
+    if args.merge:
+        return merge(args.merge, args.out, args.name or "merged", argv)
 
     rows = suite_rows(args.suite, args.envs, args.methods)
 

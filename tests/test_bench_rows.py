@@ -84,3 +84,29 @@ def test_query_period_suite_rows_and_only_finished_tables_without_starting_runs(
         ("closest_pick-every100", [1], 90)]
     assert (tmp_path / "out" / "qp_four_rooms_labels.png").stat().st_size > 0
     assert not (tmp_path / "runs" / "four_rooms" / "fewhug-every15" / "seed0" / "log.txt").exists()
+
+
+def test_merge_pools_the_seeds_of_two_results_files_and_refuses_a_seed_twice(tmp_path):
+    """A fourth seed run later: --merge tables every seed together, medians recomputed over all of them."""
+    import json
+
+    from bench.run import Row, aggregate, main
+
+    def run(seed, labels):
+        return {"seed": seed, "env_steps_to_target": None if labels is None else 1000 * labels,
+                "labels_to_target": labels, "wall_s_to_target": None, "final_success_rate": 1.0,
+                "final_distance": 0.1, "wall_s": 10.0, "labels_used": 40}
+
+    row = Row(env="four_rooms", name="fewhug-every15", method="fewhug", flags=["--queries.every-episodes", "15"])
+    paths = []
+    for name, runs in (("a", [run(0, 10), run(1, 30), run(2, None)]), ("b", [run(3, 20)])):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps({"suite": "query_period", "machine": {"cpu": "cpu", "cores": 2},
+                                         "target_success": 0.9, "rows": [aggregate(row, runs, 100000)]}))
+    assert main(["--merge", *map(str, paths), "--out", str(tmp_path), "--name", "both"]) == 0
+    (merged,) = json.loads((tmp_path / "both.json").read_text())["rows"]
+    assert merged["seeds"] == [0, 1, 2, 3] and merged["reached"] == 3
+    assert merged["median_labels_to_target"] == 25  # of 10, 20, 30, never
+    assert merged["flags"] == row.flags and (tmp_path / "both_four_rooms_labels.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="a seed twice"):
+        main(["--merge", str(paths[0]), str(paths[0]), "--out", str(tmp_path), "--name", "twice"])
