@@ -258,6 +258,18 @@ def plot_query_periods(rows: list[dict], path: Path, env: str) -> None:
     plt.close(fig)
 
 
+def write_results(out: Path, name: str, payload: dict) -> None:
+    """A results JSON, its markdown table and, for query_period, the labels plot per env; prints the table."""
+    suite, rows = payload["suite"], payload["rows"]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps(payload, indent=2))
+    (out / f"{name}.md").write_text(markdown(suite, rows, payload["machine"], 0.9, payload["runner"]))
+    if suite == "query_period":
+        for env in sorted({r["env"] for r in rows}):
+            plot_query_periods(rows, out / f"{name}_{env_folder(env)}_labels.png", env)
+    print((out / f"{name}.md").read_text())
+
+
 def merge(paths: list[Path], out: Path, name: str, argv: list[str] | None) -> int:
     """Rows of the same (env, name) in several results JSONs, their runs pooled and aggregated again (a seed
     that appears twice is an error); the table and, for query_period, the labels plot (the learning curves
@@ -269,24 +281,17 @@ def merge(paths: list[Path], out: Path, name: str, argv: list[str] | None) -> in
     pooled: dict[tuple[str, str], tuple[dict, list[dict]]] = {}
     for d in parts:
         for r in d["rows"]:
-            first, runs = pooled.setdefault((r["env"], r["name"]), (r, []))
+            _, runs = pooled.setdefault((r["env"], r["name"]), (r, []))
             if {x["seed"] for x in runs} & {x["seed"] for x in r["runs"]}:
                 raise SystemExit(f"--merge: {r['env']} {r['name']} has a seed twice")
             runs.extend(r["runs"])
     rows = [aggregate(Row(r["env"], r["method"], r["labeller"], r["flags"], r["name"]),
                       sorted(runs, key=lambda x: x["seed"]), r["budget_steps"]) for r, runs in pooled.values()]
-    suite, machine, runner = parts[0]["suite"], parts[0]["machine"], parts[0].get("runner")
-    payload = {"suite": suite, "runner": runner, "machine": machine, "target_success": 0.9, "rows": rows,
-               "merged_from": [str(p) for p in paths],
-               "load_average_at_run_ends": [x for d in parts for x in d.get("load_average_at_run_ends", [])],
-               "command": " ".join(["python -m bench.run", *(argv if argv is not None else sys.argv[1:])])}
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{name}.json").write_text(json.dumps(payload, indent=2))
-    (out / f"{name}.md").write_text(markdown(suite, rows, machine, 0.9, runner))
-    if suite == "query_period":
-        for env in sorted({r["env"] for r in rows}):
-            plot_query_periods(rows, out / f"{name}_{env_folder(env)}_labels.png", env)
-    print((out / f"{name}.md").read_text())
+    write_results(out, name, {
+        "suite": suites.pop(), "runner": parts[0].get("runner"), "machine": parts[0]["machine"], "target_success": 0.9,
+        "rows": rows, "merged_from": [str(p) for p in paths],
+        "load_average_at_run_ends": [x for d in parts for x in d.get("load_average_at_run_ends", [])],
+        "command": " ".join(["python -m bench.run", *(argv if argv is not None else sys.argv[1:])])})
     return 0
 
 
@@ -366,13 +371,9 @@ def main(argv: list[str] | None = None) -> int:
                "command": " ".join(["python -m bench.run", *(argv if argv is not None else sys.argv[1:])]),
                "total_wall_s": round(time.perf_counter() - t0, 1)}
     name = args.name or args.suite
-    (args.out / f"{name}.json").write_text(json.dumps(payload, indent=2))
-    (args.out / f"{name}.md").write_text(markdown(args.suite, by_row, machine, 0.9, runner))
     for env in sorted({r.env for r in rows}):
         plot_curves(by_row, args.runs_dir, args.out / f"{name}_{env_folder(env)}.png", env, 0.9)
-        if args.suite == "query_period":
-            plot_query_periods(by_row, args.out / f"{name}_{env_folder(env)}_labels.png", env)
-    print((args.out / f"{name}.md").read_text())
+    write_results(args.out, name, payload)
     return 0
 
 

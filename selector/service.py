@@ -179,15 +179,15 @@ class RoundPacer:
     collection or an instant labeller, answers come so fast that the selector would train back to back and
     take a core from the actors; what arrives meanwhile goes into the next round."""
 
-    def __init__(self, interval_s: float, clock=time.monotonic):
-        self.interval_s, self.clock = interval_s, clock
+    def __init__(self, interval_s: float):
+        self.interval_s = interval_s
         self.last: float | None = None
 
     def due(self) -> bool:
-        return self.last is None or self.clock() - self.last >= self.interval_s
+        return self.last is None or time.monotonic() - self.last >= self.interval_s
 
     def trained(self) -> None:
-        self.last = self.clock()
+        self.last = time.monotonic()
 
 
 def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
