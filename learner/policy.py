@@ -14,6 +14,13 @@ from fewhug.config import NetworkConfig
 from fewhug.nets import as_tensor, check_coordinate_scale, encode_pair, input_shape, make_encoder, trunk
 
 
+def _sample(logits: torch.Tensor) -> torch.Tensor:
+    """One draw per row, the same draws as ``Categorical(logits=logits).sample()`` at a quarter of its
+    cost: the distribution's construction and argument checks were ~20 % of an actor's step."""
+    probs = torch.softmax(logits.reshape(-1, logits.shape[-1]), -1)
+    return torch.multinomial(probs, 1, True).reshape(logits.shape[:-1])
+
+
 class GoalConditionedPolicy(nn.Module):
     """Maps (observation, goal) to an action distribution.
 
@@ -124,15 +131,15 @@ class GoalConditionedPolicy(nn.Module):
         device = next(self.parameters()).device
         out = self(as_tensor(obs, device), as_tensor(goal, device))
         if self.discrete:
-            a = out.argmax(-1) if greedy else Categorical(logits=out).sample()
+            a = out.argmax(-1) if greedy else _sample(out)
             return a.cpu().numpy()
         if self.bins:
-            cell = out.argmax(-1) if greedy else Categorical(logits=out).sample()
+            cell = out.argmax(-1) if greedy else _sample(out)
             return self._cell_action(cell, jitter=not greedy).cpu().numpy()
         if self.components > 1:
             log_w, comp = self._mixture(out)
             # greedy: the mean of the most likely component (not the mixture's mean, which may lie between modes)
-            k = log_w.argmax(-1) if greedy else Categorical(logits=log_w).sample()
+            k = log_w.argmax(-1) if greedy else _sample(log_w)
             pick = k[..., None, None].expand(*k.shape, 1, comp.mean.shape[-1])
             u = (comp.mean if greedy else comp.sample()).gather(-2, pick).squeeze(-2)
             return self._to_env(u).cpu().numpy()

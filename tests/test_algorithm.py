@@ -388,6 +388,24 @@ def test_policy_heads():
     assert torch.isfinite(lp).all()
 
 
+def test_the_policys_categorical_draws_are_the_distributions_own():
+    """The actor samples a categorical without building a torch distribution (a quarter of the cost):
+    the draws must be the ones ``Categorical(logits).sample()`` makes from the same random state, for a
+    batch and for one row."""
+    from torch.distributions import Categorical
+
+    from learner.policy import _sample
+
+    logits = torch.randn(64, 9) * 3
+    for batch in (logits, logits[:1]):
+        torch.manual_seed(7)
+        ours = torch.stack([_sample(batch) for _ in range(50)])
+        torch.manual_seed(7)
+        theirs = torch.stack([Categorical(logits=batch).sample() for _ in range(50)])
+        assert ours.shape == theirs.shape == (50, batch.shape[0]) and torch.equal(ours, theirs)
+    assert _sample(torch.tensor([0.0, -1e9, -1e9])).item() == 0
+
+
 def test_grid_and_mixture_heads_pick_one_mode_where_the_gaussian_averages_them():
     """Two equally likely targets for one input (pick this cube or that one): the Gaussian's mean lands
     between them, the grid head's argmax on one of them (within a cell), the mixture's likeliest
