@@ -356,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
         loads.append(load)
         print(f"[{done}/{len(jobs)} {time.perf_counter() - t0:6.0f}s] {row.env} {row.name} seed {seed}: "
               f"success {result['final_success_rate']:.2f}, steps to target {fmt(hit)}, "
-              f"labels {result['labels_used']}, {result['wall_s']:.0f}s, load {load:.1f}", flush=True)
+              f"labels to target {fmt(result['labels_to_target'])} ({result['labels_used']} used), "
+              f"{result['wall_s']:.0f}s, load {load:.1f}", flush=True)
         return result
 
     with ThreadPoolExecutor(args.jobs) as pool:
