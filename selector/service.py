@@ -217,6 +217,7 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     restored = inbox.restore()  # a restart: every label used so far is back in the buffer, none asked again
     for m in restored:
         selecting.restore_label(_comparison(m))
+    selecting.goal_reached = store.goal_reached()  # queries.stop_at_goal: its candidates are gone, the fact is not
     # paper D.1's warm start; after a restart too, but without a new version
     if demos and selecting.warm_start(demos, rng, train=not (restored or selector.version)):
         versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
@@ -246,7 +247,11 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     def on_trajectory(key, msg) -> None:
         if isinstance(msg, TrajectoryMsg) and traj_dedup.first_time(msg.actor_id, msg.seq):
             with candidates_lock:
+                reached_before = selecting.goal_reached
                 selecting.observe(trajectory_from_msg(msg))
+            if selecting.goal_reached and not reached_before:
+                store.mark_goal_reached()
+                log.warning("an explored trajectory reached the goal: no more questions (queries.stop_at_goal)")
 
     def breadcrumb_rng() -> np.random.Generator:
         if not hasattr(breadcrumb_rngs, "rng"):

@@ -3,8 +3,9 @@
 What a restarted selector must not lose: every answer it used (so ``labels_used`` never goes
 down and nobody is asked again), which (sender, seq) it has seen (so a resend is not a new
 label), annotator weights and exclusions, and its held versions with which one is active (so
-a version number never names two nets). Answers are kept as the bus message's own bytes: one
-codec, nothing to keep in step.
+a version number never names two nets), and whether exploration has reached the goal (with
+``queries.stop_at_goal`` no question is asked after that, restart or not). Answers are kept as
+the bus message's own bytes: one codec, nothing to keep in step.
 """
 
 from __future__ import annotations
@@ -88,6 +89,16 @@ class SelectorStore:
             active, pinned, history = self._meta("active"), self._meta("pinned"), self._meta("history")
         return (None if active is None else int(active), pinned == "1",
                 [int(v) for v in history.split(",") if v] if history else [])
+
+    # -- queries.stop_at_goal ---------------------------------------------------------------
+    def mark_goal_reached(self) -> None:
+        """An explored trajectory reached the goal: no more questions, for this selector and its restarts."""
+        with self._lock, self._db:
+            self._db.execute("INSERT OR REPLACE INTO meta VALUES ('goal_reached', '1')")
+
+    def goal_reached(self) -> bool:
+        with self._lock:
+            return self._meta("goal_reached") == "1"
 
     def _meta(self, key: str) -> str | None:
         row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()

@@ -565,6 +565,21 @@ def test_stop_at_goal_ends_the_questions_once_exploration_reaches_the_goal():
         assert loop.questions_due() == (not stop)  # it stays reached
 
 
+def test_the_selectors_store_keeps_the_goal_reached_through_a_restart(tmp_path):
+    """A restarted selector has no candidates left to see the goal in: with queries.stop_at_goal the fact
+    that exploration reached it is in its SQLite file, or it would start asking again."""
+    from fewhug.selector.store import SelectorStore
+
+    store = SelectorStore(tmp_path / "selector.sqlite", keep_versions=2)
+    assert not store.goal_reached()
+    store.mark_goal_reached()
+    store.close()
+    reopened = SelectorStore(tmp_path / "selector.sqlite", keep_versions=2)
+    assert reopened.goal_reached()
+    reopened.close()
+    assert not SelectorStore(tmp_path / "other.sqlite", keep_versions=2).goal_reached()
+
+
 def test_bfloat16_training_learns_what_float32_learns_and_keeps_float32_weights():
     """``policy.precision bfloat16`` runs the trunk's matrix products in bfloat16 (autocast); the weights,
     the Fourier layer and the loss stay float32, so the published policy and acting are unchanged."""
