@@ -121,6 +121,8 @@ class SelectorConfig:
     """Softmax temperature over z-scored selector distances when sampling breadcrumbs."""
     true_goal_prob: float = 0.0
     """Probability of commanding the true goal instead of a breadcrumb (every method; paper section 3)."""
+    true_goal_once_reached: bool = False
+    """Once an explored trajectory has reached the true goal (the env's success test; vector goals): command it."""
     num_candidates: int = 1000
     """Visited states scored per breadcrumb draw."""
     candidates: Literal["all", "recent"] = "recent"

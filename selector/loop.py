@@ -43,7 +43,10 @@ class SelectorLoop:
         # f is never trained
         self.closest = ClosestPick() if cfg.selector.goal_choice == "closest_pick" or cfg.method == "ddl" else None
         self.labels_used = 0
-        self.goal_reached = False  # by an explored trajectory (queries.stop_at_goal: then no more questions)
+        # by an explored trajectory (queries.stop_at_goal: then no more questions; selector.true_goal_once_reached:
+        # then no more breadcrumbs)
+        self.goal_reached = False
+        self._watch_goal = cfg.queries.stop_at_goal or cfg.selector.true_goal_once_reached
         self.episodes = 0  # seen, for the query schedule
         self._asked_at = 0
 
@@ -70,14 +73,15 @@ class SelectorLoop:
         has it already)."""
         if store:
             self.candidates.add(traj)
-        if self.cfg.queries.stop_at_goal and not self.goal_reached and not self.info.images:
+        if self._watch_goal and not self.goal_reached and not self.info.images:
             self.goal_reached = bool(np.any(self.task.is_success(traj.achieved_goals, self.info.goal)))
         self.episodes += 1
 
     def questions_due(self) -> bool:
         """fewhug, human_preferences and ddl only (the others use no labels), every ``queries.every_episodes``
         episodes (with ``queries.stop_at_goal``, until exploration has reached the goal)."""
-        return (self.cfg.method in ("fewhug", "human_preferences", "ddl") and not self.frozen and not self.goal_reached
+        stopped = self.goal_reached and self.cfg.queries.stop_at_goal
+        return (self.cfg.method in ("fewhug", "human_preferences", "ddl") and not self.frozen and not stopped
                 and self.episodes - self._asked_at >= self.cfg.queries.every_episodes)
 
     def questions(self, rng: np.random.Generator, distance_fn) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -122,7 +126,10 @@ class SelectorLoop:
 
     def draw_candidates(self, rng: np.random.Generator) -> np.ndarray:
         """Visited states a breadcrumb is drawn from (``selector.candidates``; closest_pick: the pick alone,
-        none before the first answer, so the true goal is commanded)."""
+        none before the first answer, so the true goal is commanded; none once the goal has been reached with
+        ``selector.true_goal_once_reached``)."""
+        if self.goal_reached and self.cfg.selector.true_goal_once_reached:
+            return np.zeros((0, *self.info.goal.shape), np.float32)
         if self.closest is not None:
             pick = self.closest.state
             return np.zeros((0, *self.info.goal.shape), np.float32) if pick is None else pick[None]

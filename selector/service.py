@@ -217,7 +217,8 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
     restored = inbox.restore()  # a restart: every label used so far is back in the buffer, none asked again
     for m in restored:
         selecting.restore_label(_comparison(m))
-    selecting.goal_reached = store.goal_reached()  # queries.stop_at_goal: its candidates are gone, the fact is not
+    # stop_at_goal, true_goal_once_reached: the candidates that reached the goal are gone, the fact is not
+    selecting.goal_reached = store.goal_reached()
     # paper D.1's warm start; after a restart too, but without a new version
     if demos and selecting.warm_start(demos, rng, train=not (restored or selector.version)):
         versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
@@ -251,7 +252,10 @@ def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) ->
                 selecting.observe(trajectory_from_msg(msg))
             if selecting.goal_reached and not reached_before:
                 store.mark_goal_reached()
-                log.warning("an explored trajectory reached the goal: no more questions (queries.stop_at_goal)")
+                log.warning("an explored trajectory reached the goal: %s",
+                            ", ".join(what for what, on in (("no more questions", cfg.queries.stop_at_goal),
+                                                            ("the true goal from now on",
+                                                             cfg.selector.true_goal_once_reached)) if on))
 
     def breadcrumb_rng() -> np.random.Generator:
         if not hasattr(breadcrumb_rngs, "rng"):

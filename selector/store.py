@@ -3,8 +3,8 @@
 What a restarted selector must not lose: every answer it used (so ``labels_used`` never goes
 down and nobody is asked again), which (sender, seq) it has seen (so a resend is not a new
 label), annotator weights and exclusions, and its held versions with which one is active (so
-a version number never names two nets), and whether exploration has reached the goal (with
-``queries.stop_at_goal`` no question is asked after that, restart or not). Answers are kept as
+a version number never names two nets), and whether exploration has reached the goal (what
+``queries.stop_at_goal`` and ``selector.true_goal_once_reached`` act on, restart or not). Answers are kept as
 the bus message's own bytes: one codec, nothing to keep in step.
 """
 
@@ -92,7 +92,7 @@ class SelectorStore:
 
     # -- queries.stop_at_goal ---------------------------------------------------------------
     def mark_goal_reached(self) -> None:
-        """An explored trajectory reached the goal: no more questions, for this selector and its restarts."""
+        """An explored trajectory reached the goal, for this selector and its restarts."""
         with self._lock, self._db:
             self._db.execute("INSERT OR REPLACE INTO meta VALUES ('goal_reached', '1')")
 

@@ -563,6 +563,30 @@ def test_stop_at_goal_ends_the_questions_once_exploration_reaches_the_goal():
         assert loop.goal_reached == stop and loop.questions_due() == (not stop)
         loop.observe(walk(False, info.goal))
         assert loop.questions_due() == (not stop)  # it stays reached
+        assert len(loop.draw_candidates(np.random.default_rng(0))) > 0  # breadcrumbs go on
+
+
+def test_true_goal_once_reached_commands_the_goal_and_keeps_asking():
+    """selector.true_goal_once_reached (without stop_at_goal): breadcrumbs until an explored trajectory
+    has passed through the goal, then no candidates (the true goal is commanded) while questions go on."""
+    from fewhug.selector.loop import SelectorLoop
+
+    from fewhug.builder import env_info, make_env
+    from fewhug.config import QueryConfig, SelectorConfig, TrainConfig
+
+    cfg = TrainConfig(env="four_rooms", queries=QueryConfig(every_episodes=1),
+                      selector=SelectorConfig(true_goal_once_reached=True))
+    env = make_env(cfg)
+    info = env_info(env, cfg.seed)
+    loop = SelectorLoop(cfg, info, env.unwrapped, torch.device("cpu"), candidates=TrajectoryBuffer(10))
+    rng = np.random.default_rng(0)
+    near = np.array([[0.4, -0.4], [0.3, -0.3]], np.float32)
+    to_goal = np.concatenate([near, info.goal[None].astype(np.float32)])
+    for states in (near, to_goal):
+        loop.observe(Trajectory(observations=states, achieved_goals=states, actions=np.zeros(len(states) - 1, np.int64),
+                                commanded_goal=info.goal.astype(np.float32), env_steps=len(states) - 1))
+        assert loop.questions_due()
+        assert (len(loop.draw_candidates(rng)) == 0) == (states is to_goal)
 
 
 def test_the_selectors_store_keeps_the_goal_reached_through_a_restart(tmp_path):
