@@ -406,6 +406,34 @@ def test_the_policys_categorical_draws_are_the_distributions_own():
     assert _sample(torch.tensor([0.0, -1e9, -1e9])).item() == 0
 
 
+def test_the_policys_gaussian_draws_are_the_distributions_own():
+    """The Gaussian and mixture heads sample with ``torch.normal`` instead of building ``Normal`` per
+    action: from the same random state the actions must be the ones the distributions' own ``sample()``
+    gives, squashed into the box."""
+    from torch.distributions import Categorical, Normal
+
+    box = gym.spaces.Box(low=np.array([-1.0, 0.0], np.float32), high=np.array([1.0, 2.0], np.float32))
+    obs, goal = np.random.default_rng(0).normal(size=(2, 5, 3)).astype(np.float32)
+    for components in (1, 3):
+        torch.manual_seed(0)
+        pi = GoalConditionedPolicy(3, 3, box, NetworkConfig(), mixture_components=components)
+        out = pi(torch.as_tensor(obs), torch.as_tensor(goal))
+        torch.manual_seed(11)
+        ours = pi.act(obs, goal)
+        torch.manual_seed(11)
+        if components == 1:
+            mean, log_std = out.chunk(2, dim=-1)
+            u = Normal(mean, log_std.clamp(-5.0, 2.0).exp()).sample()
+        else:
+            log_w, rest = out[..., :components], out[..., components:]
+            mean, log_std = rest.reshape(5, components, -1).chunk(2, dim=-1)
+            k = Categorical(logits=log_w).sample()
+            u = Normal(mean, log_std.clamp(-5.0, 2.0).exp()).sample()[torch.arange(5), k]
+        theirs = (box.low + (np.tanh(u.detach().numpy()) + 1.0) * 0.5 * (box.high - box.low))
+        assert ours.shape == (5, 2) and np.allclose(ours, theirs, atol=1e-6)
+        assert box.contains(ours[0]) and not np.allclose(ours, pi.act(obs, goal, greedy=True))
+
+
 def test_grid_and_mixture_heads_pick_one_mode_where_the_gaussian_averages_them():
     """Two equally likely targets for one input (pick this cube or that one): the Gaussian's mean lands
     between them, the grid head's argmax on one of them (within a cell), the mixture's likeliest
