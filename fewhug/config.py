@@ -119,6 +119,8 @@ class SelectorConfig:
     """Comparisons kept (FIFO); 'don't know' answers are kept but not trained on."""
     temperature: float = 1.0
     """Softmax temperature over z-scored selector distances when sampling breadcrumbs."""
+    score_scale: Literal["zscore", "rank"] = "zscore"
+    """Breadcrumb softmax over the z-scores of f, or of f's ranks among the candidates (outliers cannot flatten it)."""
     true_goal_prob: float = 0.0
     """Probability of commanding the true goal instead of a breadcrumb (every method; paper section 3)."""
     true_goal_once_reached: bool = False

@@ -12,18 +12,23 @@ from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
+from scipy.stats import rankdata
 
 
 class BreadcrumbSampler(Protocol):
     def choose(self, candidates: np.ndarray, goal: np.ndarray, rng: np.random.Generator) -> int | None: ...
 
 
-def softmax_probs(distances: np.ndarray, temperature: float) -> np.ndarray:
+def softmax_probs(distances: np.ndarray, temperature: float, scale: str = "zscore") -> np.ndarray:
     """p_i proportional to exp(-z_i / T) with z the z-scored distances (paper Eq. 2.4).
 
     z-scoring makes the temperature mean the same thing whatever scale the
-    selector's unnormalised outputs have drifted to.
+    selector's unnormalised outputs have drifted to. ``scale="rank"`` z-scores the distances' ranks
+    instead (``selector.score_scale``): a few candidates scored far out (a selector extrapolating to
+    states it has no labels for) then cannot squeeze the others' z-scores together into a near-uniform draw.
     """
+    if scale == "rank":
+        distances = rankdata(distances)
     z = (distances - distances.mean()) / (distances.std() + 1e-8)
     logits = -z / temperature
     logits -= logits.max()
@@ -73,13 +78,15 @@ class RememberedDistance:
 class SelectorSampler:
     """fewhug: sample by softmax over the learned selector's distances."""
 
-    def __init__(self, distance_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], temperature: float = 1.0):
+    def __init__(self, distance_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], temperature: float = 1.0,
+                 scale: str = "zscore"):
         self.distance_fn = distance_fn
         self.temperature = temperature
+        self.scale = scale
 
     def probs(self, candidates: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Each candidate's probability of being the breadcrumb."""
-        return softmax_probs(self.distance_fn(candidates, goal), self.temperature)
+        return softmax_probs(self.distance_fn(candidates, goal), self.temperature, self.scale)
 
     def choose(self, candidates, goal, rng):
         return int(rng.choice(len(candidates), p=self.probs(candidates, goal)))

@@ -115,6 +115,28 @@ def test_selector_sampler_frequencies_match_softmax():
     assert chi2.pvalue > 0.001, (counts, 20000 * p)
 
 
+def test_rank_scaled_breadcrumbs_keep_the_selectors_order_where_outliers_flatten_z_scores():
+    """selector.score_scale rank: a selector that scores a few unlabelled states far out (seed 303 of the
+    label-budget runs: f up to 2,700 beside -150..150 elsewhere) squeezes every other candidate's z-score
+    together, so the z-scored draw is near uniform among them; on ranks the best candidates keep their
+    weight, and any order-keeping change of f gives the same draw."""
+    from fewhug.builder import make_sampler
+    from fewhug.config import TrainConfig
+
+    rng = np.random.default_rng(0)
+    f = np.concatenate([np.linspace(-150.0, 150.0, 95), rng.uniform(1500.0, 2700.0, 5)])
+    rest = slice(0, 95)  # the candidates the selector actually ranks, best first
+    z, r = softmax_probs(f, 1.0), softmax_probs(f, 1.0, "rank")
+    assert np.isclose(z.sum(), 1.0) and np.isclose(r.sum(), 1.0)
+    assert z[rest].max() / z[rest].min() < 2.5  # near uniform over the ones that matter
+    assert r[rest].max() / r[rest].min() > 20  # the order kept
+    assert np.allclose(softmax_probs(np.exp(f / 500.0), 1.0, "rank"), r)
+    # without outliers the two draws are alike
+    assert np.allclose(softmax_probs(f[rest], 1.0, "rank"), softmax_probs(f[rest], 1.0), atol=0.01)
+    cfg = TrainConfig(env="four_rooms", selector=SelectorConfig(score_scale="rank"))
+    assert make_sampler(cfg, lambda c, g: f[c[:, 0].astype(int)], None).scale == "rank"
+
+
 def test_remembered_distance_scores_each_row_once_per_goal_and_matches_the_net():
     net = GoalSelector(2, SelectorConfig(), torch.device("cpu")).net
     scored = []
