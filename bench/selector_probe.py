@@ -5,8 +5,9 @@
 For each run: the checkpoint's selector f scored on uniform states of the achieved-goal space (vector
 goals), its Spearman correlation with the env's oracle distance (all states, and per room where the env
 has rooms), f's spread, and the expected oracle rank (0 = the closest state, 0.5 = chance) of a
-breadcrumb drawn from pools of such states with ``selector.score_scale`` zscore and rank. Uniform
-states are not the run's own candidates (those are not kept): the numbers say how f orders the space.
+breadcrumb drawn from pools of such states (``--pool-rooms``: from those rooms only) with
+``selector.score_scale`` zscore and rank. Uniform states are not the run's own candidates (those are not
+kept): the numbers say how f orders the space.
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ from fewhug.builder import env_info, make_env
 from fewhug.config import from_dict
 
 
-def probe(run_dir: Path, states: int = 4000, pools: int = 20, pool_size: int = 400, seed: int = 0) -> dict:
+def probe(run_dir: Path, states: int = 4000, pools: int = 20, pool_size: int = 400, seed: int = 0,
+          pool_rooms: tuple[int, ...] = ()) -> dict:
+    """``pool_rooms``: draw the breadcrumb pools from these rooms only (say, the ones the run explored)."""
     cfg = from_dict(json.loads((run_dir / "config.json").read_text()))
     env = make_env(cfg)
     info = env_info(env, cfg.seed)
@@ -38,15 +41,21 @@ def probe(run_dir: Path, states: int = 4000, pools: int = 20, pool_size: int = 4
     f, oracle = net_distance(net, pts, info.goal), task.oracle_distance(pts, info.goal)
     out = {"run": str(run_dir), "spearman": round(float(spearmanr(f, oracle)[0]), 3),
            "f_percentiles_0_50_100": [round(float(v), 1) for v in np.percentile(f, [0, 50, 100])]}
+    eligible = np.arange(states)
     if hasattr(task, "rooms"):
         room = task.rooms(pts)[0]
         out["spearman_per_room"] = {int(r): round(float(spearmanr(f[room == r], oracle[room == r])[0]), 3)
                                     for r in np.unique(room)}
+        if pool_rooms:
+            eligible = np.flatnonzero(np.isin(room, pool_rooms))
+            out["pool_rooms"] = list(pool_rooms)
+    elif pool_rooms:
+        raise SystemExit(f"{cfg.env} has no rooms: --pool-rooms does not apply")
     for scale in ("zscore", "rank"):
         ranks = []
         for _ in range(pools):
-            i = rng.choice(states, pool_size, replace=False)
-            oracle_rank = np.argsort(np.argsort(oracle[i])) / (pool_size - 1)
+            i = rng.choice(eligible, min(pool_size, len(eligible)), replace=False)
+            oracle_rank = np.argsort(np.argsort(oracle[i])) / (len(i) - 1)
             ranks.append(float(softmax_probs(f[i], cfg.selector.temperature, scale) @ oracle_rank))
         out[f"breadcrumb_oracle_rank_{scale}"] = round(float(np.mean(ranks)), 3)
     return out
@@ -55,8 +64,12 @@ def probe(run_dir: Path, states: int = 4000, pools: int = 20, pool_size: int = 4
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path)
-    for run in parser.parse_args().runs:
-        print(json.dumps(probe(run)))
+    parser.add_argument("--pool-rooms", type=int, nargs="*", default=[],
+                        help="breadcrumb pools from these rooms only (four rooms: 0 bottom-left, 1 bottom-right, "
+                             "2 top-left, 3 top-right)")
+    args = parser.parse_args()
+    for run in args.runs:
+        print(json.dumps(probe(run, pool_rooms=tuple(args.pool_rooms))))
 
 
 if __name__ == "__main__":
