@@ -19,6 +19,8 @@ import argparse
 import json
 from pathlib import Path
 
+from bench.run import extra_flags
+
 METHOD_ORDER = ("fewhug", "oracle", "gcsl", "uniform", "ppo_sparse", "ppo_dense", "human_preferences", "ddl")
 #: the paper's rows (its methods, and behaviour cloning alone and followed by each); variants stay in their own tables
 PAPER_ROWS = (*METHOD_ORDER, "bc", "bc+fewhug", "bc+oracle", "bc+gcsl")
@@ -27,15 +29,17 @@ PAPER_ROWS = (*METHOD_ORDER, "bc", "bc+fewhug", "bc+oracle", "bc+gcsl")
 def collect(results: Path) -> dict[tuple[str, str], dict]:
     """(env, row name) -> the aggregated row with the most seeds (ties: the first file by name).
 
-    Files whose command passed ``--extra`` flags to every run (a variant, e.g. another temperature)
-    are not the method's default configuration and are skipped, and so are files marked
+    Files whose command passed ``--extra`` flags to every run (a variant, e.g. another temperature), or
+    that merged such files' seeds, are not the method's default configuration and are skipped, and so are files marked
     ``superseded_by`` (runs of an env preset that has changed since; kept for their history).
     """
     cells: dict[tuple[str, str], dict] = {}
     for path in sorted(results.glob("*.json")):
         data = json.loads(path.read_text())
-        if not isinstance(data, dict) or "rows" not in data or "--extra" in data.get("command", ""):
-            continue  # not a bench.run result (gateway benchmarks, ...), or a variant
+        if not isinstance(data, dict) or "rows" not in data:
+            continue  # not a bench.run result (gateway benchmarks, ...)
+        if any(extra_flags(c) for c in [data.get("command", ""), *data.get("merged_commands", [])]):
+            continue  # a variant, or seeds of one merged
         if data.get("superseded_by"):
             continue
         for row in data["rows"]:

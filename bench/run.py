@@ -270,6 +270,11 @@ def write_results(out: Path, name: str, payload: dict) -> None:
     print((out / f"{name}.md").read_text())
 
 
+def extra_flags(command: str) -> str:
+    """What a results JSON's command passed to every run with ``--extra`` ('' for none)."""
+    return command.split("--extra", 1)[1].strip() if "--extra" in command else ""
+
+
 def merge(paths: list[Path], out: Path, name: str, argv: list[str] | None) -> int:
     """Rows of the same (env, name) in several results JSONs, their runs pooled and aggregated again (a seed
     that appears twice is an error); the table and, for query_period, the labels plot (the learning curves
@@ -278,6 +283,9 @@ def merge(paths: list[Path], out: Path, name: str, argv: list[str] | None) -> in
     suites = {d["suite"] for d in parts}
     if len(suites) != 1:
         raise SystemExit(f"--merge: the JSONs are of different suites {sorted(suites)}")
+    extras = {extra_flags(d.get("command", "")) for d in parts}
+    if len(extras) != 1:  # seeds of one configuration only
+        raise SystemExit(f"--merge: the JSONs' runs had different --extra flags {sorted(extras)}")
     pooled: dict[tuple[str, str], tuple[dict, list[dict]]] = {}
     for d in parts:
         for r in d["rows"]:
@@ -289,7 +297,7 @@ def merge(paths: list[Path], out: Path, name: str, argv: list[str] | None) -> in
                       sorted(runs, key=lambda x: x["seed"]), r["budget_steps"]) for r, runs in pooled.values()]
     write_results(out, name, {
         "suite": suites.pop(), "runner": parts[0].get("runner"), "machine": parts[0]["machine"], "target_success": 0.9,
-        "rows": rows, "merged_from": [str(p) for p in paths],
+        "rows": rows, "merged_from": [str(p) for p in paths], "merged_commands": [d.get("command", "") for d in parts],
         "load_average_at_run_ends": [x for d in parts for x in d.get("load_average_at_run_ends", [])],
         "command": " ".join(["python -m bench.run", *(argv if argv is not None else sys.argv[1:])])})
     return 0

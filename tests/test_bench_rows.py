@@ -110,3 +110,8 @@ def test_merge_pools_the_seeds_of_two_results_files_and_refuses_a_seed_twice(tmp
     assert merged["flags"] == row.flags and (tmp_path / "both_four_rooms_labels.png").stat().st_size > 0
     with pytest.raises(SystemExit, match="a seed twice"):
         main(["--merge", str(paths[0]), str(paths[0]), "--out", str(tmp_path), "--name", "twice"])
+    variant = json.loads(paths[1].read_text())
+    variant["command"] = "python -m bench.run --seeds 3 --extra --queries.stop-at-goal"
+    paths[1].write_text(json.dumps(variant))
+    with pytest.raises(SystemExit, match="different --extra flags"):  # seeds of one configuration only
+        main(["--merge", *map(str, paths), "--out", str(tmp_path), "--name", "mixed"])

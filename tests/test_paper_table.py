@@ -33,3 +33,13 @@ def test_superseded_results_are_skipped(tmp_path):
     (tmp_path / "a_old.json").write_text(json.dumps(old))
     cells = collect(tmp_path)
     assert set(cells) == {("block_stacking", "oracle")} and cells[("block_stacking", "oracle")]["source"] == "a.json"
+
+
+def test_seeds_of_variants_merged_into_one_file_are_skipped_too(tmp_path):
+    """A merge's own command has no --extra; the commands of the files it merged do."""
+    result(tmp_path / "a.json", "python -m bench.run", [row("four_rooms", "fewhug", [0, 1, 2], 0.1)])
+    merged = {"suite": "main", "command": "python -m bench.run --merge x.json y.json --name both",
+              "merged_commands": ["python -m bench.run --seeds 0 --extra --queries.stop-at-goal"] * 2,
+              "rows": [row("four_rooms", "fewhug", list(range(20)), 5.0)]}
+    (tmp_path / "both.json").write_text(json.dumps(merged))
+    assert collect(tmp_path)[("four_rooms", "fewhug")]["source"] == "a.json"
