@@ -283,7 +283,8 @@ def test_a_long_runs_recording_is_indexed_and_its_channels_stay_few(tmp_path):
         every = [m.log_time for _, _, m in reader.iter_messages(log_time_order=True)]
         assert len(every) >= 1050
         t0, t1 = every[len(every) // 3], every[2 * len(every) // 3]
-        window = [m.log_time for _, _, m in reader.iter_messages(start_time=t0, end_time=t1, log_time_order=True)]
+        window = [m.log_time for _, _, m in reader.iter_messages(starting_at=t0, ending_before=t1,
+                                                                 log_time_order=True)]
         assert window == [t for t in every if t0 <= t < t1]
 
 
