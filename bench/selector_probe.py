@@ -24,6 +24,7 @@ from scipy.stats import spearmanr
 
 from fewhug.builder import env_info, make_env
 from fewhug.config import from_dict
+from fewhug.train import oracle_rank
 
 
 def probe(run_dir: Path, states: int = 4000, pools: int = 20, pool_size: int = 400, seed: int = 0,
@@ -55,8 +56,9 @@ def probe(run_dir: Path, states: int = 4000, pools: int = 20, pool_size: int = 4
         ranks = []
         for _ in range(pools):
             i = rng.choice(eligible, min(pool_size, len(eligible)), replace=False)
-            oracle_rank = np.argsort(np.argsort(oracle[i])) / (len(i) - 1)
-            ranks.append(float(softmax_probs(f[i], cfg.selector.temperature, scale) @ oracle_rank))
+            # each candidate's oracle rank as the runs' breadcrumb_oracle_rank measures it (fewhug.train.oracle_rank)
+            each = np.array([oracle_rank(oracle[i], c) for c in range(len(i))])
+            ranks.append(float(softmax_probs(f[i], cfg.selector.temperature, scale) @ each))
         out[f"breadcrumb_oracle_rank_{scale}"] = round(float(np.mean(ranks)), 3)
     return out
 
