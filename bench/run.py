@@ -63,7 +63,8 @@ class Row:
 QUERY_PERIODS = (15, 100, 500)  # episodes between rounds of questions (paper Fig. 3.6 top-left)
 
 
-def suite_rows(suite: str, envs: list[str], methods: list[str] | None) -> list[Row]:
+def suite_rows(suite: str, envs: list[str], methods: list[str] | None,
+               periods: tuple[int, ...] = QUERY_PERIODS) -> list[Row]:
     if suite == "main":
         return [Row(env, m) for env in envs for m in methods or METHODS]
     if suite == "robustness":
@@ -92,7 +93,7 @@ def suite_rows(suite: str, envs: list[str], methods: list[str] | None) -> list[R
         # pick used as it is (closest_pick: the breadcrumb; ddl: PPO's reward goal), asking every P episodes
         rows = []
         for env in envs:
-            for period in QUERY_PERIODS:
+            for period in periods:
                 every = ["--queries.every-episodes", str(period)]
                 rows += [Row(env, "fewhug", flags=every, name=f"fewhug-every{period}"),
                          Row(env, "fewhug", flags=[*every, "--selector.goal-choice", "closest_pick"],
@@ -233,8 +234,9 @@ def plot_query_periods(rows: list[dict], path: Path, env: str) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     kinds = sorted({r["name"].split("-every")[0] for r in rows if r["env"] == env})
+    periods = sorted({int(r["name"].split("-every")[1]) for r in rows if r["env"] == env})  # the ones run
     for k, kind in enumerate(kinds):
-        for p, period in enumerate(QUERY_PERIODS):
+        for p, period in enumerate(periods):
             row = next((r for r in rows if r["env"] == env and r["name"] == f"{kind}-every{period}"), None)
             if row is None:
                 continue
@@ -246,7 +248,7 @@ def plot_query_periods(rows: list[dict], path: Path, env: str) -> None:
             ax.scatter([x] * len(hits), hits, color=colors[k], s=18, zorder=3, label=kind)
             ax.scatter([x] * len(misses), misses, color=colors[k], marker="x", s=30, zorder=3)
             ax.text(x, 2, f"{row['reached']}/{len(row['runs'])}", ha="center", fontsize=7)
-    ax.set_xticks(range(len(QUERY_PERIODS)), [f"every {p} episodes" for p in QUERY_PERIODS])
+    ax.set_xticks(range(len(periods)), [f"every {p} episodes" for p in periods])
     ax.set_ylabel("labels to success >= 0.9 (x: never; labels used)")
     handles, labels = ax.get_legend_handles_labels()
     first = dict(zip(labels[::-1], handles[::-1]))  # one entry per goal choice
@@ -312,6 +314,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="main suite: the rows (default: all); demos suite: the bc+ rows (default: fewhug); "
                              "query_period suite: some of fewhug, closest_pick, ddl (default: all three)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--query-periods", nargs="+", type=int, default=list(QUERY_PERIODS),
+                        help="query_period suite: the periods run, in episodes (default: the paper's 15 100 500)")
     parser.add_argument("--budget", type=int, default=None,
                         help="env steps per run (default: the env preset's budget_steps)")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one core each)")
@@ -341,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.merge:
         return merge(args.merge, args.out, args.name or "merged", argv)
 
-    rows = suite_rows(args.suite, args.envs, args.methods)
+    rows = suite_rows(args.suite, args.envs, args.methods, tuple(args.query_periods))
 
     budgets = [run_budget(row, args.budget) for row in rows]  # once per row: it builds the env's config
     jobs = [(row, budget, seed) for row, budget in zip(rows, budgets) for seed in args.seeds]

@@ -70,6 +70,8 @@ def test_query_period_suite_rows_and_only_finished_tables_without_starting_runs(
     assert rows[1].flags[-2:] == ["--selector.goal-choice", "closest_pick"]
     assert [r.name for r in suite_rows("query_period", ["four_rooms"], ["ddl"])] == [
         f"ddl-every{p}" for p in QUERY_PERIODS]
+    assert [r.name for r in suite_rows("query_period", ["four_rooms"], ["fewhug"], (100, 500))] == [
+        "fewhug-every100", "fewhug-every500"]  # --query-periods: a subset, in the order given
     summary = {"seed": 1, "env_steps_to_target": 20000, "labels_to_target": 90, "wall_s_to_target": 50.0,
                "final_success_rate": 1.0, "final_distance": 0.02, "wall_s": 60.0, "labels_used": 95}
     done = tmp_path / "runs" / "four_rooms" / "closest_pick-every100" / "seed1"
