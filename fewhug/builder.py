@@ -105,7 +105,7 @@ def make_sampler(cfg: TrainConfig, distance_fn, task):
     if cfg.method == "gcsl":
         return TrueGoalSampler()
     if cfg.method == "fewhug":
-        sampler = SelectorSampler(distance_fn, cfg.selector.temperature, cfg.selector.score_scale)
+        sampler = SelectorSampler.from_config(distance_fn, cfg.selector)
     elif cfg.method == "oracle":
         sampler = OracleSampler(task.oracle_distance)
     else:

@@ -550,8 +550,22 @@ def _check(cond: bool, name: str, why: str) -> None:
         raise ConfigError(f"{name}: {why}")
 
 
+def _check_literals(obj: Any, prefix: str = "") -> None:
+    """Every Literal field holds one of its values: the CLI and config files check them when parsing, a
+    config built or changed in Python (``dataclasses.replace``) is checked only here."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value, hint = getattr(obj, f.name), hints[f.name]
+        if dataclasses.is_dataclass(value):
+            _check_literals(value, f"{prefix}{f.name}.")
+        elif typing.get_origin(hint) is Literal:
+            allowed = ", ".join(map(str, typing.get_args(hint)))
+            _check(value in typing.get_args(hint), f"{prefix}{f.name}", f"must be one of {allowed}; got {value!r}")
+
+
 def validate(cfg: TrainConfig) -> TrainConfig:
     """Raise ConfigError naming the first invalid field; return cfg unchanged otherwise."""
+    _check_literals(cfg)
     _check(cfg.budget_steps > 0 or (cfg.budget_steps == 0 and cfg.demos.num_demos > 0), "budget_steps",
            "must be > 0 (0 only with demos.num_demos > 0: behaviour cloning alone, evaluated at 0 env steps)")
     _check(0.0 < cfg.target_success <= 1.0, "target_success", "must be in (0, 1]")

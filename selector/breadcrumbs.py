@@ -29,6 +29,8 @@ def softmax_probs(distances: np.ndarray, temperature: float, scale: str = "zscor
     """
     if scale == "rank":
         distances = rankdata(distances)
+    elif scale != "zscore":
+        raise ValueError(f"score scale must be zscore or rank, got {scale!r}")
     z = (distances - distances.mean()) / (distances.std() + 1e-8)
     logits = -z / temperature
     logits -= logits.max()
@@ -80,9 +82,15 @@ class SelectorSampler:
 
     def __init__(self, distance_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], temperature: float = 1.0,
                  scale: str = "zscore"):
+        softmax_probs(np.zeros(1), temperature, scale)  # an unknown scale fails here, not at the first draw
         self.distance_fn = distance_fn
         self.temperature = temperature
         self.scale = scale
+
+    @classmethod
+    def from_config(cls, distance_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], cfg) -> SelectorSampler:
+        """The softmax of ``cfg`` (a SelectorConfig): breadcrumbs and breadcrumb-focused questions draw alike."""
+        return cls(distance_fn, cfg.temperature, cfg.score_scale)
 
     def probs(self, candidates: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Each candidate's probability of being the breadcrumb."""

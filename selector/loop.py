@@ -87,7 +87,7 @@ class SelectorLoop:
     def questions(self, rng: np.random.Generator, distance_fn) -> list[tuple[np.ndarray, np.ndarray]]:
         """The next M pairs to ask; ``distance_fn`` is the f breadcrumbs are drawn with (pair_choice=breadcrumb)."""
         self._asked_at = self.episodes
-        focus = SelectorSampler(distance_fn, self.cfg.selector.temperature, self.cfg.selector.score_scale)
+        focus = SelectorSampler.from_config(distance_fn, self.cfg.selector)
         return choose_pairs(self.candidates, self.cfg.queries, rng, lambda pool: focus.probs(pool, self.info.goal))
 
     def ask(self, labeller, rng: np.random.Generator) -> int:

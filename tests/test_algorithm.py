@@ -135,6 +135,8 @@ def test_rank_scaled_breadcrumbs_keep_the_selectors_order_where_outliers_flatten
     assert np.allclose(softmax_probs(f[rest], 1.0, "rank"), softmax_probs(f[rest], 1.0), atol=0.01)
     cfg = TrainConfig(env="four_rooms", selector=SelectorConfig(score_scale="rank"))
     assert make_sampler(cfg, lambda c, g: f[c[:, 0].astype(int)], None).scale == "rank"
+    with pytest.raises(ValueError, match="zscore or rank"):  # an unknown scale is not z-scored quietly
+        SelectorSampler(lambda c, g: f, 1.0, "ranks")
 
 
 def test_remembered_distance_scores_each_row_once_per_goal_and_matches_the_net():

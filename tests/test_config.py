@@ -47,6 +47,10 @@ def test_file_errors_name_the_field(data, field):
     (lambda c: setattr(c.policy.net, "hidden_sizes", ()), "policy.net.hidden_sizes"),
     (lambda c: setattr(c, "budget_steps", -5), "budget_steps"),
     (lambda c: setattr(c, "budget_steps", 0), "budget_steps"),  # 0 is behaviour cloning alone: needs demos
+    # Literal fields set in Python (the CLI checks them when parsing): a typo is an error, not a default
+    (lambda c: setattr(c.selector, "score_scale", "ranks"), "selector.score_scale"),
+    (lambda c: setattr(c, "method", "gcls"), "method"),
+    (lambda c: setattr(c.bus, "collection", "hold"), "bus.collection"),
 ])
 def test_invalid_values_name_the_field(mutate, field):
     cfg = TrainConfig()
