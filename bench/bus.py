@@ -311,13 +311,13 @@ def bench_weights(tmp: Path, messages: int) -> list[dict]:
 
 # -- env steps ----------------------------------------------------------------------------------
 
-def rate_from_metrics(path: Path, field: str = "env_steps") -> tuple[float | None, int]:
-    """``field``'s rate between the first and the last evaluation row, and its last value."""
+def rates_from_metrics(path: Path, *fields: str) -> dict[str, tuple[float | None, int]]:
+    """Each field's rate between the first and the last evaluation row, and its last value (the file read once)."""
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
     if len(rows) < 2:
-        return None, rows[-1][field] if rows else 0
+        return {f: (None, rows[-1][f] if rows else 0) for f in fields}
     a, b = rows[0], rows[-1]
-    return (b[field] - a[field]) / max(b["wall_s"] - a["wall_s"], 1e-9), b[field]
+    return {f: ((b[f] - a[f]) / max(b["wall_s"] - a["wall_s"], 1e-9), b[f]) for f in fields}
 
 
 # name -> (runner, actors, envs per actor, collection, extra flags)
@@ -375,7 +375,8 @@ def bench_env_steps(tmp: Path, spec: tuple[float, list[str], int]) -> list[dict]
                            for role in before if role in after}
         finally:
             procs.close()
-        rate, steps = rate_from_metrics(out / "metrics.jsonl")
+        rates = rates_from_metrics(out / "metrics.jsonl", "env_steps", "grad_samples")
+        rate, steps = rates["env_steps"]
         summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
         rows.append({"case": name, "repeat": rep, "runner": runner, "actors": actors, "envs_per_actor": envs_per_actor,
                      "flags": extra,
@@ -384,7 +385,7 @@ def bench_env_steps(tmp: Path, spec: tuple[float, list[str], int]) -> list[dict]
                      # the whole run's, startup included (what is left when fewer than two evaluations ran)
                      "env_steps_per_s_with_startup": summary.get("steps_per_s"),
                      "load_average": round(os.getloadavg()[0], 2)})
-        grad_rate, _ = rate_from_metrics(out / "metrics.jsonl", "grad_samples")
+        grad_rate, _ = rates["grad_samples"]
         rows[-1]["grad_samples_per_s"] = None if grad_rate is None else round(grad_rate, 1)
         rows[-1]["cpu_percent_by_role"] = cpu_percent
         rows[-1]["actor_alone_env_steps_per_s"] = alone

@@ -117,3 +117,22 @@ def test_merge_pools_the_seeds_of_two_results_files_and_refuses_a_seed_twice(tmp
     paths[1].write_text(json.dumps(variant))
     with pytest.raises(SystemExit, match="different --extra flags"):  # seeds of one configuration only
         main(["--merge", *map(str, paths), "--out", str(tmp_path), "--name", "mixed"])
+
+
+def test_bus_benchmark_rates_are_between_the_first_and_last_evaluation(tmp_path):
+    """bench.bus's env steps/s and gradient samples/s come from one read of the run's metrics rows: the rate
+    between the first and the last row (startup left out), and the last value."""
+    import json
+
+    from bench.bus import rates_from_metrics
+
+    path = tmp_path / "metrics.jsonl"
+    assert rates_from_metrics(path, "env_steps") == {"env_steps": (None, 0)}  # no run yet
+    rows = [{"env_steps": 1000, "grad_samples": 5000, "wall_s": 10.0},
+            {"env_steps": 3000, "grad_samples": 25000, "wall_s": 20.0},
+            {"env_steps": 5000, "grad_samples": 45000, "wall_s": 30.0}]
+    path.write_text(json.dumps(rows[0]) + "\n")
+    assert rates_from_metrics(path, "env_steps") == {"env_steps": (None, 1000)}  # one row: no rate
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert rates_from_metrics(path, "env_steps", "grad_samples") == {"env_steps": (200.0, 5000),
+                                                                     "grad_samples": (2000.0, 45000)}
