@@ -343,3 +343,27 @@ def test_fewhug_run_refuses_a_bad_env_before_starting_anything(tmp_path, flags, 
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and says in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not (out / "pids.json").exists()  # no process started
+
+
+def test_the_selector_service_commands_the_true_goal_once_a_trajectory_on_the_bus_reached_it(tmp_path):
+    """selector.true_goal_once_reached in the service: breadcrumbs are visited states until an actor's
+    trajectory passes through the goal, then every reply says "the true goal" (breadcrumb None)."""
+    from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, TrajectoryMsg
+
+    goal = np.array([0.25, 0.25], np.float32)  # four rooms' goal
+    with selector_on_a_router(tmp_path, "truegoal", *SMALL, "--selector.true-goal-once-reached") as (cfg, client):
+        keys = client.keys
+        traj = client.reliable_publisher(keys.trajectory("a0"))
+        request = BreadcrumbRequest("a0", goal)
+
+        def breadcrumb():
+            reply = client.query(keys.breadcrumb, request, timeout=0.5)
+            return reply.breadcrumb if isinstance(reply, BreadcrumbReply) else "no reply"
+
+        short = np.linspace([0.4, -0.4], [0.1, -0.3], 30).astype(np.float32)  # two rooms short of the goal
+        traj.publish(TrajectoryMsg("a0", 0, short, short, np.zeros(29, np.int64), goal, None, 29, False, 0, 0))
+        assert wait_until(lambda: isinstance(breadcrumb(), np.ndarray), 60)  # a visited state, not the goal
+        there = np.linspace([-0.3, 0.3], [0.25, 0.24], 30).astype(np.float32)  # ends within 0.05 of the goal
+        traj.publish(TrajectoryMsg("a0", 1, there, there, np.zeros(29, np.int64), goal, None, 29, False, 0, 0))
+        assert wait_until(lambda: breadcrumb() is None, 60)
+        assert all(breadcrumb() is None for _ in range(5))  # from now on, whatever the draw
