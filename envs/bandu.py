@@ -339,40 +339,6 @@ class Bandu(SuctionEnv):
         """How many objects are in place in order (cylinder, prism, block, star): 0..4, batched."""
         return self.placed(achieved, goal)
 
-    # -- demonstrations ------------------------------------------------------------------------
-    def scripted_demo(self, rng: np.random.Generator, noise: float = 0.003) -> list[np.ndarray]:
-        """Pick the cylinder, place it at its goal, then the prism, the block and the star likewise.
-
-        Planned open-loop from the current state: an object already in place (in order) is skipped,
-        a held object is first put down (at its goal if it is next, else aside). ``noise`` is the std
-        (metres) of Gaussian noise on each commanded point (default 0.003: well inside the pick
-        reaches, the 1 cm gap in the castle and the in-place tolerance).
-        """
-        s = self._achieved()
-        g = self._goal
-        k = int(self.objects_placed(s, g))
-        pos = [s[object_slice(i)][:2].copy() for i in range(N_OBJECTS)]
-        actions = []
-
-        def go(xy):
-            xy = np.asarray(xy, np.float64) + (rng.normal(0.0, noise, 2) if noise > 0 else 0.0)
-            actions.append(self.xy_to_action(xy))
-
-        if self._held is not None:
-            if self._held == k:
-                go(g[object_slice(k)][:2])
-                k += 1
-            else:  # put it aside at the free workspace corner farthest from the goal and the objects
-                corners = [np.array(c) * (WORKSPACE_HALF - 0.03) for c in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
-                others = [pos[i] for i in range(N_OBJECTS) if i != self._held] + [g[object_slice(0)][:2]]
-                aside = max(corners, key=lambda c: min(np.linalg.norm(c - o) for o in others))
-                go(aside)
-                pos[self._held] = aside
-        for i in range(k, N_OBJECTS):
-            go(pos[i])
-            go(g[object_slice(i)][:2])
-        return actions
-
     # -- rendering -----------------------------------------------------------------------------
     def render_state(self, achieved: np.ndarray, goal: np.ndarray, size: int = 128) -> np.ndarray:
         """The state (objects upright, tool) rendered by TinyRenderer; the goal's objects drawn as

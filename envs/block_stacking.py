@@ -344,40 +344,6 @@ class BlockStacking(SuctionEnv):
         """How many cubes are in place in order (red, then green on it, then blue): 0..3, batched."""
         return self.placed(achieved, goal)
 
-    # -- demonstrations ------------------------------------------------------------------------
-    def scripted_demo(self, rng: np.random.Generator, noise: float = 0.003) -> list[np.ndarray]:
-        """Pick red, place it on its goal spot, pick green, place it there, pick blue, place it.
-
-        Planned open-loop from the current state: a cube already in place (in order) is skipped, a
-        held cube is first put down (on its goal spot if it is next, else aside). ``noise`` is the std
-        (metres) of Gaussian noise on each commanded point; well inside the pick reach and the
-        in-place tolerance at the default 0.003.
-        """
-        s = self._achieved()
-        g = self._goal
-        k = int(self.blocks_placed(s, g))
-        pos = [s[block_slice(i)][:2].copy() for i in range(3)]
-        actions = []
-
-        def go(xy):
-            xy = np.asarray(xy, np.float64) + (rng.normal(0.0, noise, 2) if noise > 0 else 0.0)
-            actions.append(self.xy_to_action(xy))
-
-        if self._held is not None:
-            if self._held == k:
-                go(g[block_slice(k)][:2])
-                k += 1
-            else:  # put it aside in the free workspace corner farthest from the goal and the cubes
-                corners = [np.array(c) * (WORKSPACE_HALF - 0.03) for c in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
-                others = [pos[i] for i in range(3) if i != self._held] + [g[block_slice(0)][:2]]
-                aside = max(corners, key=lambda c: min(np.linalg.norm(c - o) for o in others))
-                go(aside)
-                pos[self._held] = aside
-        for i in range(k, 3):
-            go(pos[i])
-            go(g[block_slice(i)][:2])
-        return actions
-
     # -- rendering -----------------------------------------------------------------------------
     def render_state(self, achieved: np.ndarray, goal: np.ndarray, size: int = 128) -> np.ndarray:
         """The state (cubes, tool) rendered by TinyRenderer; the goal's cubes drawn as outlines.

@@ -281,6 +281,40 @@ class SuctionEnv(GoalEnv):
             info["state"] = np.asarray(state, dtype=np.float32)
         return info
 
+    # -- demonstrations ------------------------------------------------------------------------
+    def scripted_demo(self, rng: np.random.Generator, noise: float = 0.003) -> list[np.ndarray]:
+        """Pick each object in state order and place it at its goal (block stacking: red, green, blue;
+        Bandu: cylinder, prism, block, star).
+
+        Planned open-loop from the current state: an object already in place (in order) is skipped, a
+        held object is first put down (at its goal if it is next, else aside). ``noise`` is the std
+        (metres) of Gaussian noise on each commanded point; the default 0.003 is well inside the pick
+        reach, the in-place tolerance and Bandu's 1 cm gap in the castle.
+        """
+        s, g, n = self._achieved(), self._goal, len(self.OBJECTS)
+        k = int(self.placed(s, g))
+        pos = [s[self.object_slice(i)][:2].copy() for i in range(n)]
+        actions = []
+
+        def go(xy):
+            xy = np.asarray(xy, np.float64) + (rng.normal(0.0, noise, 2) if noise > 0 else 0.0)
+            actions.append(self.xy_to_action(xy))
+
+        if self._held is not None:
+            if self._held == k:
+                go(g[self.object_slice(k)][:2])
+                k += 1
+            else:  # put it aside at the free workspace corner farthest from the goal and the objects
+                corners = [np.array(c) * (self.workspace_half - 0.03) for c in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+                others = [pos[i] for i in range(n) if i != self._held] + [g[self.object_slice(0)][:2]]
+                aside = max(corners, key=lambda c: min(np.linalg.norm(c - o) for o in others))
+                go(aside)
+                pos[self._held] = aside
+        for i in range(k, n):
+            go(pos[i])
+            go(g[self.object_slice(i)][:2])
+        return actions
+
     # -- batched task functions (the paper's staged distance, Eq. A.2 / A.3) ----------------------
     def _in_place(self, a: np.ndarray, g: np.ndarray) -> np.ndarray:
         """(..., n) booleans: object i within ``in_place_tol`` of the goal's object i (3-D)."""
