@@ -9,8 +9,8 @@
 
 Each run is its own ``fewhug train`` process (one torch thread each, ``--jobs`` at
 a time), or with ``--runner run`` its own ``fewhug run --actors K`` (a router and a process per
-role: run those one at a time). Results go to ``--out``: ``<suite>.json`` (every run's summary plus the
-medians), ``<suite>.md`` (the table) and ``<suite>_<env>.png`` (learning curves).
+role: run those one at a time). Results go to ``--out``: ``<suite>.json`` (every run's summary and
+learning curve plus the medians), ``<suite>.md`` (the table) and ``<suite>_<env>.png`` (learning curves).
 Finished runs are reused unless ``--rerun``; the runs folder itself is not committed.
 """
 
@@ -127,7 +127,7 @@ def run_one(row: Row, seed: int, budget: int, runs_dir: Path, rerun: bool, extra
     out = run_dir(row, seed, runs_dir)
     summary_path = out / "summary.json"
     if summary_path.exists() and not rerun:
-        return json.loads(summary_path.read_text())
+        return {**json.loads(summary_path.read_text()), "curve": learning_curve(out)}
     cmd = [sys.executable, "-m", "fewhug.cli", *runner, "--env", row.env, "--method", row.method,
            "--seed", str(seed), "--budget-steps", str(budget), "--labeller", row.labeller,
            "--out", str(out), "--no-progress", *row.flags, *extra]
@@ -136,7 +136,14 @@ def run_one(row: Row, seed: int, budget: int, runs_dir: Path, rerun: bool, extra
         proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT)
     if proc.returncode != 0:
         raise RuntimeError(f"run failed ({proc.returncode}): {' '.join(cmd)}; see {out / 'log.txt'}")
-    return json.loads(summary_path.read_text())
+    return {**json.loads(summary_path.read_text()), "curve": learning_curve(out)}
+
+
+def learning_curve(out: Path) -> list[list[float]]:
+    """[env steps, success rate, labels used] at each evaluation of the run in ``out``: kept in the results
+    JSON, so that its plots (and a merge's) need no runs folder."""
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    return [[r["env_steps"], r["success_rate"], r["labels_used"]] for r in rows]
 
 
 def run_budget(row: Row, cli_budget: int | None) -> int:
@@ -204,24 +211,32 @@ def markdown(suite: str, rows: list[dict], machine: dict, target: float, runner:
     return "\n".join(lines) + "\n"
 
 
-def plot_curves(rows: list[dict], runs_dir: Path, path: Path, env: str, target: float) -> None:
+def plot_curves(rows: list[dict], runs_dir: Path | None, path: Path, env: str, target: float) -> None:
+    """Success against env steps and labels, one line per seed: each run's ``curve`` (results written before
+    runs kept theirs: read from ``runs_dir`` where it still holds the run; a run found in neither is left out)."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for k, a in enumerate(r for r in rows if r["env"] == env):
         for j, run in enumerate(a["runs"]):
-            metrics = runs_dir / env_folder(env) / a["name"] / f"seed{run['seed']}" / "metrics.jsonl"
-            data = [json.loads(line) for line in metrics.read_text().splitlines()]
+            curve = run.get("curve")
+            folder = None if runs_dir is None else runs_dir / env_folder(env) / a["name"] / f"seed{run['seed']}"
+            if curve is None and folder is not None and (folder / "metrics.jsonl").exists():
+                curve = learning_curve(folder)
+            if not curve:
+                continue
+            steps, success, labels = zip(*curve)
             kw = {"color": colors[k % len(colors)], "alpha": 0.8, "lw": 1.2, "label": a["name"] if j == 0 else None}
-            axes[0].plot([d["env_steps"] for d in data], [d["success_rate"] for d in data], **kw)
+            axes[0].plot(steps, success, **kw)
             if a["method"] == "fewhug":
-                axes[1].plot([d["labels_used"] for d in data], [d["success_rate"] for d in data], **kw)
+                axes[1].plot(labels, success, **kw)
     for ax, xl in ((axes[0], "env steps"), (axes[1], "labels used (fewhug rows)")):
         ax.axhline(target, color="grey", ls="--", lw=1)
         ax.set_xlabel(xl)
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.03, 1.03)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=7)
     fig.suptitle(f"{env}: success vs env steps and labels, one line per seed")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -279,8 +294,8 @@ def extra_flags(command: str) -> str:
 
 def merge(paths: list[Path], out: Path, name: str, argv: list[str] | None) -> int:
     """Rows of the same (env, name) in several results JSONs, their runs pooled and aggregated again (a seed
-    that appears twice is an error); the table and, for query_period, the labels plot (the learning curves
-    stay in each JSON's own plot: the runs' directories may be gone)."""
+    that appears twice is an error); the table, the learning curves of the runs whose JSONs keep them, and,
+    for query_period, the labels plot."""
     parts = [json.loads(p.read_text()) for p in paths]
     suites = {d["suite"] for d in parts}
     if len(suites) != 1:
@@ -297,6 +312,8 @@ def merge(paths: list[Path], out: Path, name: str, argv: list[str] | None) -> in
             runs.extend(r["runs"])
     rows = [aggregate(Row(r["env"], r["method"], r["labeller"], r["flags"], r["name"]),
                       sorted(runs, key=lambda x: x["seed"]), r["budget_steps"]) for r, runs in pooled.values()]
+    for env in sorted({r["env"] for r in rows if any(run.get("curve") for run in r["runs"])}):
+        plot_curves(rows, None, out / f"{name}_{env_folder(env)}.png", env, 0.9)
     write_results(out, name, {
         "suite": suites.pop(), "runner": parts[0].get("runner"), "machine": parts[0]["machine"], "target_success": 0.9,
         "rows": rows, "merged_from": [str(p) for p in paths], "merged_commands": [d.get("command", "") for d in parts],

@@ -84,6 +84,7 @@ def test_query_period_suite_rows_and_only_finished_tables_without_starting_runs(
     table = json.loads((tmp_path / "out" / "qp.json").read_text())
     assert [(r["name"], r["seeds"], r["median_labels_to_target"]) for r in table["rows"]] == [
         ("closest_pick-every100", [1], 90)]
+    assert table["rows"][0]["runs"][0]["curve"] == [[20000, 1.0, 90]]  # the run's evaluations, in the JSON
     assert (tmp_path / "out" / "qp_four_rooms_labels.png").stat().st_size > 0
     assert not (tmp_path / "runs" / "four_rooms" / "fewhug-every15" / "seed0" / "log.txt").exists()
 
@@ -101,7 +102,8 @@ def test_merge_pools_the_seeds_of_two_results_files_and_refuses_a_seed_twice(tmp
 
     row = Row(env="four_rooms", name="fewhug-every15", method="fewhug", flags=["--queries.every-episodes", "15"])
     paths = []
-    for name, runs in (("a", [run(0, 10), run(1, 30), run(2, None)]), ("b", [run(3, 20)])):
+    late = {**run(3, 20), "curve": [[0, 0.0, 0], [20000, 1.0, 20]]}  # written since runs keep their curves
+    for name, runs in (("a", [run(0, 10), run(1, 30), run(2, None)]), ("b", [late])):
         paths.append(tmp_path / f"{name}.json")
         paths[-1].write_text(json.dumps({"suite": "query_period", "machine": {"cpu": "cpu", "cores": 2},
                                          "target_success": 0.9, "rows": [aggregate(row, runs, 100000)]}))
@@ -110,6 +112,10 @@ def test_merge_pools_the_seeds_of_two_results_files_and_refuses_a_seed_twice(tmp
     assert merged["seeds"] == [0, 1, 2, 3] and merged["reached"] == 3
     assert merged["median_labels_to_target"] == 25  # of 10, 20, 30, never
     assert merged["flags"] == row.flags and (tmp_path / "both_four_rooms_labels.png").stat().st_size > 0
+    assert merged["runs"][3]["curve"] == late["curve"]  # kept, and plotted without the runs folder
+    assert (tmp_path / "both_four_rooms.png").stat().st_size > 0
+    assert main(["--merge", str(paths[0]), "--out", str(tmp_path), "--name", "old"]) == 0
+    assert not (tmp_path / "old_four_rooms.png").exists()  # no run keeps a curve: no empty plot
     with pytest.raises(SystemExit, match="a seed twice"):
         main(["--merge", str(paths[0]), str(paths[0]), "--out", str(tmp_path), "--name", "twice"])
     variant = json.loads(paths[1].read_text())
