@@ -158,6 +158,17 @@ class DDLConfig:
 
 
 @dataclass
+class PreferencesConfig:
+    """The human_preferences baseline's reward (learner/ppo.py; Christiano et al. 2017)."""
+
+    normalise_reward: bool = True
+    """Scale the reward, minus f, to zero mean and unit std over visited states after each round (their
+    Sec. 2.2.3; off: raw minus f, whose scale the Bradley-Terry loss leaves free, as before session 22)."""
+    normalise_states: int = 1000
+    """Visited states (drawn uniformly from the episodes kept) the mean and std are taken over."""
+
+
+@dataclass
 class ExplorationConfig:
     """Rollout to a breadcrumb, then random exploration (paper Algorithm 2)."""
 
@@ -400,6 +411,8 @@ class TrainConfig:
     """Comparison queries."""
     ddl: DDLConfig = field(default_factory=DDLConfig)
     """The ddl baseline's dynamical distance."""
+    preferences: PreferencesConfig = field(default_factory=PreferencesConfig)
+    """The human_preferences baseline's reward."""
     labeller_params: LabellerConfig = field(default_factory=LabellerConfig)
     """Synthetic labeller parameters."""
     demos: DemoConfig = field(default_factory=DemoConfig)
@@ -632,6 +645,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(d.buffer_states >= 1, "ddl.buffer_states", "must be >= 1")
     _check(d.train_every_episodes >= 1, "ddl.train_every_episodes", "must be >= 1")
     _check(d.steps_per_round >= 0, "ddl.steps_per_round", "must be >= 0")
+    _check(cfg.preferences.normalise_states >= 2, "preferences.normalise_states", "must be >= 2")
     lab = cfg.labeller_params
     _check(lab.sigma >= 0, "labeller_params.sigma", "must be >= 0")
     _check(lab.dont_know_margin >= 0, "labeller_params.dont_know_margin", "must be >= 0")

@@ -1,5 +1,6 @@
 """The PPO baselines (learner/ppo.py): methods of fewhug train, same evaluation and label accounting."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -87,6 +88,14 @@ def test_human_preferences_reward_model_learns_the_distance_from_comparisons():
     oracle = prefs.task.oracle_distance(grid, np.broadcast_to(prefs.info.goal, grid.shape))
     rho = stats.spearmanr(rewards, -oracle).statistic
     assert rho > 0.5, rho
+    # scaled as Christiano et al. scale it: zero mean, unit std over the visited states it keeps
+    kept = prefs.selecting.candidates.sample_states(3000, rng)
+    scaled = np.array([prefs.reward(x, prefs.info.goal) for x in kept])
+    assert abs(scaled.mean()) < 0.2 and 0.8 < scaled.std() < 1.2, (scaled.mean(), scaled.std())
+    raw = prefs.selecting.selector.distance(kept, prefs.info.goal)
+    assert stats.spearmanr(scaled, -raw).statistic > 0.999  # the same order as minus f
+    prefs.prefs = dataclasses.replace(prefs.prefs, normalise_reward=False)
+    assert prefs.reward(kept[0], prefs.info.goal) == pytest.approx(-float(raw[0]), rel=1e-5)
 
 
 def random_walks(env, rng, episodes: int, steps: int = 70) -> list[Trajectory]:
