@@ -33,6 +33,8 @@ PATH_ONLY = {
     "full_budget": "read once the target is reached twice in a row",
     **{f"ddl.{f}": "the ddl baseline (fewhug train only; tests/test_ppo_baselines.py)"
        for f in ("lr", "batch_size", "buffer_states", "train_every_episodes", "steps_per_round")},
+    **{f"preferences.{f}": "the human_preferences baseline (fewhug train only; tests/test_ppo_baselines.py)"
+       for f in ("normalise_reward", "normalise_states")},
 }
 # Fields of the distributed runner the launcher alone reads (it is not run in-process here; the test
 # checks its source reads each one).
