@@ -1,8 +1,10 @@
 """One configuration system: defaults + env preset, then a file, then flags; errors name the field."""
 
+import dataclasses
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -20,6 +22,30 @@ def test_layers_preset_then_file_then_flags(tmp_path):
     assert cfg.policy.net.hidden_sizes == (64, 32)
     assert cfg.exploration.sticky_prob == 0.9  # maze preset
     assert cfg.budget_steps == 3_000_000
+
+
+def test_the_few_labels_file_sets_the_label_budget_schedule_and_nothing_else():
+    """deploy/few_labels.yaml (the schedule bench/results/README.md measured) loads, validates and changes only
+    its four fields."""
+    path = Path(__file__).resolve().parents[1] / "deploy" / "few_labels.yaml"
+    cfg, default = parse_train_args(["--config", str(path)]), parse_train_args([])
+    assert (cfg.queries.every_episodes, cfg.queries.stop_at_goal) == (40, True)
+    assert (cfg.selector.true_goal_once_reached, cfg.selector.score_scale) == (True, "rank")
+    changed = {k for k, v in flat(cfg).items() if flat(default)[k] != v}
+    assert changed == {"queries.every_episodes", "queries.stop_at_goal", "selector.true_goal_once_reached",
+                       "selector.score_scale"}
+
+
+def flat(cfg, prefix=""):
+    """Every leaf field of a config, by its dotted name."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out.update(flat(v, f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = v
+    return out
 
 
 def test_env_kwargs_from_the_command_line():
