@@ -31,7 +31,8 @@ def collect(results: Path) -> dict[tuple[str, str], dict]:
 
     Files whose command passed ``--extra`` flags to every run (a variant, e.g. another temperature), or
     that merged such files' seeds, are not the method's default configuration and are skipped, and so are files marked
-    ``superseded_by`` (runs of an env preset that has changed since; kept for their history).
+    ``superseded_by`` (runs of an env preset that has changed since; kept for their history) and the rows a
+    file's ``superseded_rows`` names (``{row name: why}``: one method of the file rerun since, on changed code).
     """
     cells: dict[tuple[str, str], dict] = {}
     for path in sorted(results.glob("*.json")):
@@ -44,6 +45,8 @@ def collect(results: Path) -> dict[tuple[str, str], dict]:
             continue
         for row in data["rows"]:
             if row.get("final_distance_mean") is None or row["name"] not in PAPER_ROWS:
+                continue
+            if row["name"] in data.get("superseded_rows", {}):
                 continue
             key = (row["env"], row["name"])
             if key not in cells or len(row["seeds"]) > len(cells[key]["seeds"]):

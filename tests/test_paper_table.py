@@ -35,6 +35,22 @@ def test_superseded_results_are_skipped(tmp_path):
     assert set(cells) == {("block_stacking", "oracle")} and cells[("block_stacking", "oracle")]["source"] == "a.json"
 
 
+def test_a_superseded_row_is_skipped_and_the_rest_of_its_file_kept(tmp_path):
+    """One method of a file rerun since (human_preferences, normalised): the new file's row even though it
+    sorts after the old one, and the old file's other rows stay."""
+    old = {"suite": "main", "command": "python -m bench.run",
+           "superseded_rows": {"human_preferences": "z_new.json (its reward is normalised since)"},
+           "rows": [row("pusher_walls", "human_preferences", [0, 1, 2, 3], 0.9),
+                    row("pusher_walls", "ppo_dense", [0, 1, 2, 3], 0.3)]}
+    (tmp_path / "a_ppo.json").write_text(json.dumps(old))
+    new = [row("pusher_walls", "human_preferences", [0, 1, 2, 3], 0.4)]
+    result(tmp_path / "z_new.json", "python -m bench.run", new)
+    cells = collect(tmp_path)
+    assert cells[("pusher_walls", "human_preferences")]["source"] == "z_new.json"
+    assert cells[("pusher_walls", "human_preferences")]["final_distance_mean"] == 0.4
+    assert cells[("pusher_walls", "ppo_dense")]["source"] == "a_ppo.json"
+
+
 def test_seeds_of_variants_merged_into_one_file_are_skipped_too(tmp_path):
     """A merge's own command has no --extra; the commands of the files it merged do."""
     result(tmp_path / "a.json", "python -m bench.run", [row("four_rooms", "fewhug", [0, 1, 2], 0.1)])
