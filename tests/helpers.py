@@ -1,6 +1,7 @@
-"""Shared by the tests: free loopback ports and condition polling (servers), stepping envs."""
+"""Shared by the tests: free loopback ports and condition polling (servers), stepping envs, config fields."""
 
 import contextlib
+import dataclasses
 import socket
 import threading
 import time
@@ -76,3 +77,17 @@ def run_actions(env, actions):
         env.step(a)
         states.append(env.unwrapped._achieved())
     return np.array(states)
+
+
+def all_fields(cls=None, prefix="") -> list[str]:
+    """Every leaf field of a config dataclass (default: TrainConfig), by its dotted name."""
+    from fewhug.config import TrainConfig
+
+    out = []
+    for f in dataclasses.fields(cls or TrainConfig):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if dataclasses.is_dataclass(default):
+            out += all_fields(type(default), f"{prefix}{f.name}.")
+        else:
+            out.append(prefix + f.name)
+    return out

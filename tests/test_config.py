@@ -1,9 +1,9 @@
 """One configuration system: defaults + env preset, then a file, then flags; errors name the field."""
 
-import dataclasses
 import json
 import subprocess
 import sys
+from operator import attrgetter
 from pathlib import Path
 
 import pytest
@@ -11,6 +11,7 @@ import pytest
 from fewhug.builder import make_env
 from fewhug.cli import main, parse_train_args
 from fewhug.config import ConfigError, TrainConfig, from_dict, validate
+from tests.helpers import all_fields
 
 
 def test_layers_preset_then_file_then_flags(tmp_path):
@@ -31,21 +32,9 @@ def test_the_few_labels_file_sets_the_label_budget_schedule_and_nothing_else():
     cfg, default = parse_train_args(["--config", str(path)]), parse_train_args([])
     assert (cfg.queries.every_episodes, cfg.queries.stop_at_goal) == (40, True)
     assert (cfg.selector.true_goal_once_reached, cfg.selector.score_scale) == (True, "rank")
-    changed = {k for k, v in flat(cfg).items() if flat(default)[k] != v}
+    changed = {name for name in all_fields() if attrgetter(name)(cfg) != attrgetter(name)(default)}
     assert changed == {"queries.every_episodes", "queries.stop_at_goal", "selector.true_goal_once_reached",
                        "selector.score_scale"}
-
-
-def flat(cfg, prefix=""):
-    """Every leaf field of a config, by its dotted name."""
-    out = {}
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(v):
-            out.update(flat(v, f"{prefix}{f.name}."))
-        else:
-            out[prefix + f.name] = v
-    return out
 
 
 def test_env_kwargs_from_the_command_line():

@@ -14,8 +14,7 @@ import threading
 from pathlib import Path
 
 from fewhug.cli import parse_train_args
-from fewhug.config import TrainConfig
-from tests.helpers import free_endpoint
+from tests.helpers import all_fields, free_endpoint
 
 # Read only on some paths: not by the four-rooms configuration tracked here (why, per field).
 PATH_ONLY = {
@@ -52,17 +51,6 @@ FLAGS = ["--env", "four_rooms", "--budget-steps", "600", "--eval-every-steps", "
          "--exploration.random-episodes", "0"]
 # serialising, validating, copying, and this test itself
 SKIP_READERS = {"fewhug.config", "dataclasses", "copy", "json", "tyro", "tests"}
-
-
-def all_fields(cls=TrainConfig, prefix="") -> list[str]:
-    out = []
-    for f in dataclasses.fields(cls):
-        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        if dataclasses.is_dataclass(default):
-            out += all_fields(type(default), f"{prefix}{f.name}.")
-        else:
-            out.append(prefix + f.name)
-    return out
 
 
 def tracked(cfg, reads: set, prefix: str = ""):
