@@ -102,6 +102,10 @@ def test_annotator_page_in_a_real_browser(tmp_path):
             page.clock.fast_forward(31_000)  # 3: nobody answers within 30 s
             wait_next(before)
             assert wait_until(lambda: len(rows(db)) == 3, 60)
+            # the server commits before the browser reads its reply: wait until the page has seen every ack,
+            # or an answer still in flight when the network goes would be counted as the offline one
+            page.wait_for_function("JSON.parse(localStorage.getItem('fewhug-outbox') || '[]').length === 0",
+                                   timeout=20_000)
             # 4: answered while offline: kept in the browser, resent after reconnecting, stored once
             context.set_offline(True)
             page.keyboard.press("ArrowDown")
