@@ -134,5 +134,8 @@ register_env("pusher_walls", "fewhug.envs.pusher_walls:PusherWalls", max_episode
 register_env("block_stacking", "fewhug.envs.block_stacking:BlockStacking", max_episode_steps=10)  # PyBullet
 # block stacking seen through 64x64 synthetic views (its own name: its own config preset)
 register_env("block_stacking_image", "fewhug.envs.block_stacking:BlockStacking", max_episode_steps=10, image_obs=True)
+# block stacking with a stepping tool and a divider between the cubes and the spot (T = 70)
+register_env("block_stacking_divider", "fewhug.envs.block_stacking_divider:BlockStackingDivider",
+             max_episode_steps=70)
 register_env("bandu", "fewhug.envs.bandu:Bandu", max_episode_steps=12)  # PyBullet
 register_env("kitchen", "fewhug.envs.kitchen:Kitchen", max_episode_steps=200)  # MuJoCo, gymnasium-robotics assets

@@ -522,6 +522,14 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "exploration": {**_STACKING_EXPLORATION, "reach_pixel_threshold": 4e-4},
         "queries": _STACKING_QUERIES,
     },
+    # block stacking with a stepping tool and a divider (envs/block_stacking_divider.py): 10 discrete actions,
+    # T = 70, the shortest solution 50 steps through the divider's gap
+    "block_stacking_divider": {
+        "budget_steps": 200_000,
+        "eval_every_steps": 5_000,
+        "policy": {"net": {"input_range": (-0.25, 0.25)}},
+        "selector": {"net": {"input_range": (-0.25, 0.25)}},
+    },
     "bandu": {
         "budget_steps": 30_000,
         "eval_every_steps": 1_000,
