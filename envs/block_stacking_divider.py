@@ -211,19 +211,8 @@ class BlockStackingDivider(BlockStacking):
         """Uniform over the 10 actions (there is nothing to aim: a pick is where the tool is)."""
         return int(rng.integers(N_ACTIONS))
 
-    # -- task functions: block stacking's, measured around the divider -----------------------
-    def oracle_distance(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """|arm - next| + |next - its goal| + BONUS * (cubes still to place - 1), each distance around the
-        divider; 0 when all are placed."""
-        a, g = np.broadcast_arrays(self.as_state(achieved), self.as_state(goal))
-        k = self.placed(a, g)
-        arm = np.concatenate([a[..., :2], np.full(a.shape[:-1] + (1,), CARRY_Z)], axis=-1)
-        d = np.zeros(a.shape[:-1])
-        for i in range(3):
-            o = block_slice(i)
-            stage = around_divider(arm, a[..., o]) + around_divider(a[..., o], g[..., o]) + BONUS * (2 - i)
-            d = np.where(k == i, stage, d)
-        return d
+    # -- task functions: block stacking's, with every distance measured around the divider -----------
+    path_distance = staticmethod(around_divider)
 
     # -- demonstrations ------------------------------------------------------------------------
     def _path(self, start: np.ndarray, target: np.ndarray) -> tuple[list[int], np.ndarray]:

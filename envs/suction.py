@@ -336,6 +336,11 @@ class SuctionEnv(GoalEnv):
         a, g = self.as_state(achieved), self.as_state(goal)
         return self._in_place(a, g).all(-1)
 
+    @staticmethod
+    def path_distance(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """How far the tool carries a point from p to q (..., 3): straight here (an env with obstacles overrides)."""
+        return np.linalg.norm(np.asarray(p, np.float64) - q, axis=-1)
+
     def oracle_distance(self, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """|arm - next| + |next - its goal| + stage_bonus * (objects still to place - 1); 0 when all are placed."""
         a, g = np.broadcast_arrays(self.as_state(achieved), self.as_state(goal))
@@ -345,7 +350,7 @@ class SuctionEnv(GoalEnv):
         d = np.zeros(a.shape[:-1])
         for i in range(n):
             o = self.object_slice(i)
-            stage = (np.linalg.norm(arm - a[..., o], axis=-1) + np.linalg.norm(a[..., o] - g[..., o], axis=-1)
+            stage = (self.path_distance(arm, a[..., o]) + self.path_distance(a[..., o], g[..., o])
                      + self.stage_bonus * (n - 1 - i))
             d = np.where(k == i, stage, d)
         return d
