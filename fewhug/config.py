@@ -527,8 +527,15 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     "block_stacking_divider": {
         "budget_steps": 200_000,
         "eval_every_steps": 5_000,
-        "policy": {"net": {"input_range": (-0.25, 0.25)}},
-        "selector": {"net": {"input_range": (-0.25, 0.25)}},
+        # replay ratio 50, not 150: 2.7x the env steps/s on this CPU (oracle seed 0 reached 1.0 at 65k env steps)
+        "policy": {"replay_ratio": 50.0, "net": {"input_range": (-0.25, 0.25)}},
+        # block stacking's T = 0.3 and the true goal in 1 of 5 episodes
+        "selector": {"temperature": 0.3, "true_goal_prob": 0.2, "net": {"input_range": (-0.25, 0.25)}},
+        # success looks at the cubes only, so a breadcrumb (a full state, the tool included) is reached by L2:
+        # two jittered starts put one lattice cell ~0.023 apart, a neighbouring cell >= 0.03. With the success
+        # test the tool's place was ignored and oracle seed 0 stalled with the tool above the last cube
+        # (frontier 0.54 from 35k to 100k env steps, success 0.0)
+        "exploration": {"reach_epsilon": 0.04, "explore_steps": 30},
     },
     "bandu": {
         "budget_steps": 30_000,
