@@ -529,8 +529,14 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         "eval_every_steps": 5_000,
         # replay ratio 50, not 150: 2.7x the env steps/s on this CPU (oracle seed 0 reached 1.0 at 65k env steps)
         "policy": {"replay_ratio": 50.0, "net": {"input_range": (-0.25, 0.25)}},
-        # block stacking's T = 0.3 and the true goal in 1 of 5 episodes
-        "selector": {"temperature": 0.3, "true_goal_prob": 0.2, "net": {"input_range": (-0.25, 0.25)}},
+        # the true goal in 1 of 5 episodes (block stacking's); a sharp softmax over ranks; one state of each pair
+        # drawn as a breadcrumb would be, 4 pairs every 5 episodes. fewhug seed 0, 150k-env-step probes: with
+        # uniform pairs the frontier stalled with the second cube in the air (2.70 at 80k env steps, whether
+        # T = 0.1 or 0.3, 1,200 labels; every 20 episodes, z-scores: 3.17 from 30k on, first cube placed);
+        # with breadcrumb pairs, two cubes placed by 40k
+        "selector": {"temperature": 0.1, "score_scale": "rank", "true_goal_prob": 0.2, "steps_per_round": 50,
+                     "net": {"input_range": (-0.25, 0.25)}},
+        "queries": {"every_episodes": 5, "pair_choice": "breadcrumb"},
         # success looks at the cubes only, so a breadcrumb (a full state, the tool included) is reached by L2:
         # two jittered starts put one lattice cell ~0.023 apart, a neighbouring cell >= 0.03. With the success
         # test the tool's place was ignored and oracle seed 0 stalled with the tool above the last cube
