@@ -44,7 +44,7 @@ from collections import deque
 import gymnasium as gym
 import numpy as np
 
-from .base import check_image_obs, check_jitter, check_positive_int, check_render_mode, image_space
+from .base import check_image_obs, check_jitter
 from .block_stacking import (
     BLOCK_NAMES,
     CARRY_Z,
@@ -118,18 +118,9 @@ class BlockStackingDivider(BlockStacking):
                  n_substeps: int = 80, render_mode: str | None = None, image_obs: bool = False):
         if check_image_obs(image_obs):
             raise ValueError("block_stacking_divider has no image observations")
-        self.render_mode = check_render_mode(render_mode)
-        self.image_obs = False
-        self.n_substeps = check_positive_int("n_substeps", n_substeps)
-        self.start_jitter = start_jitter = check_jitter(start_jitter, at_most=0.01)
-        self._goal = self._validate_goal(goal)
-        self.start = self._validate_start(start, start_jitter)
-        lo = np.array([-WORKSPACE_HALF] * 2 + [-TABLE_HALF, -TABLE_HALF, -0.1] * 3 + [0.0], np.float32)
-        hi = np.array([WORKSPACE_HALF] * 2 + [TABLE_HALF, TABLE_HALF, CARRY_Z + 0.05] * 3 + [1.0], np.float32)
-        box = image_space() if self.image_obs else gym.spaces.Box(lo, hi, dtype=np.float32)
-        self.observation_space = gym.spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
+        check_jitter(start_jitter, at_most=0.01)
+        super().__init__(goal, start, start_jitter, n_substeps, render_mode)
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
-        self._init_sim()
 
     def _make_objects(self, scene: Scene) -> None:
         super()._make_objects(scene)
@@ -189,15 +180,9 @@ class BlockStackingDivider(BlockStacking):
             raise ValueError(f"action must be an integer in [0, {N_ACTIONS}), got {action!r}")
         a = int(flat[0])
         if a == TOGGLE:
-            x, y = self._tool
-            if self._held is None:
-                self._held = self._pick(x, y)
-                primitive = "pick"
-            else:
-                self._place(x, y)
-                self._held = None
+            primitive = self._pick_or_place(*self._tool)
+            if primitive == "place":
                 self._settle()  # only a release moves the other bodies
-                primitive = "place"
         else:
             self._tool = self.move(self._tool, a)
             if self._held is not None:

@@ -412,6 +412,15 @@ class SuctionEnv(GoalEnv):
         self._sim.unfreeze(k)
         pybullet.resetBaseVelocity(self._sim.objects[k], (0, 0, 0), (0, 0, 0), physicsClientId=self._sim.client)
 
+    def _pick_or_place(self, x: float, y: float) -> str:
+        """The primitive at (x, y): a pick empty-handed, else a place; returns which."""
+        if self._held is None:
+            self._held = self._pick(x, y)
+            return "pick"
+        self._place(x, y)
+        self._held = None
+        return "place"
+
     def _achieved(self) -> np.ndarray:
         n = len(self.OBJECTS)
         s = np.zeros(self.state_dim())
@@ -489,13 +498,7 @@ class SuctionEnv(GoalEnv):
     def step(self, action):
         x, y = self.action_to_xy(action)
         self._tool = np.array([x, y])
-        if self._held is None:
-            self._held = self._pick(x, y)
-            primitive = "pick"
-        else:
-            self._place(x, y)
-            self._held = None
-            primitive = "place"
+        primitive = self._pick_or_place(x, y)
         self._settle()
         state = self._achieved().astype(np.float32)  # as observed
         info = self._info(state, primitive=primitive, holding=self._held is not None)
