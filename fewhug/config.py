@@ -525,7 +525,9 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     # block stacking with a stepping tool and a divider (envs/block_stacking_divider.py): 10 discrete actions,
     # T = 70, the shortest solution 50 steps through the divider's gap
     "block_stacking_divider": {
-        "budget_steps": 200_000,
+        # fewhug reached 0.9 at 135k, 230k, 250k env steps (seeds 0-2), the oracle by 80k, gcsl never in 200k
+        # (bench/results/block_stacking_divider*.json; the 3-seed table ran at 200k)
+        "budget_steps": 400_000,
         "eval_every_steps": 5_000,
         # replay ratio 50, not 150: 2.7x the env steps/s on this CPU (oracle seed 0 reached 1.0 at 65k env steps)
         "policy": {"replay_ratio": 50.0, "net": {"input_range": (-0.25, 0.25)}},
