@@ -32,7 +32,7 @@ lattice of its (jittered) start, on which the cubes and the target lie. The shor
 
 State, goal, success and the staged oracle are ``block_stacking``'s, with the distances measured
 around the divider (through the gap's centre when two points are on opposite sides, as four rooms
-goes through its doors) and ``stage_bonus`` 2.5 (a stage's distance is at most ~2.2 here).
+goes through its doors) and ``stage_bonus`` 2.5 (a stage's distance is at most ~1.7 here).
 Physics runs only after a place (a released cube falls, settles or topples): moving and picking
 change nothing else, so most steps cost no physics.
 """
