@@ -188,9 +188,7 @@ class BlockStackingDivider(BlockStacking):
             if self._held is not None:
                 self._sim.set_pose(self._held, (*self._tool, CARRY_Z))
             primitive = "move"
-        state = self._achieved().astype(np.float32)
-        info = self._info(state, primitive=primitive, holding=self._held is not None)
-        return self._state_obs(state), float(info["is_success"]), False, False, info
+        return self._step_result(primitive)
 
     def explore_action(self, rng: np.random.Generator) -> int:
         """Uniform over the 10 actions (there is nothing to aim: a pick is where the tool is)."""

@@ -500,6 +500,10 @@ class SuctionEnv(GoalEnv):
         self._tool = np.array([x, y])
         primitive = self._pick_or_place(x, y)
         self._settle()
+        return self._step_result(primitive)
+
+    def _step_result(self, primitive: str):
+        """``step``'s return after ``primitive`` ran: the observation, reward, flags and info, from the state."""
         state = self._achieved().astype(np.float32)  # as observed
         info = self._info(state, primitive=primitive, holding=self._held is not None)
         return self._state_obs(state), float(info["is_success"]), False, False, info
