@@ -138,4 +138,6 @@ register_env("block_stacking_image", "fewhug.envs.block_stacking:BlockStacking",
 register_env("block_stacking_divider", "fewhug.envs.block_stacking_divider:BlockStackingDivider",
              max_episode_steps=70)
 register_env("bandu", "fewhug.envs.bandu:Bandu", max_episode_steps=12)  # PyBullet
+# Bandu with a stepping tool and a divider between the objects and the castle (T = 90)
+register_env("bandu_divider", "fewhug.envs.bandu_divider:BanduDivider", max_episode_steps=90)
 register_env("kitchen", "fewhug.envs.kitchen:Kitchen", max_episode_steps=200)  # MuJoCo, gymnasium-robotics assets

@@ -449,7 +449,14 @@ _BANDU_SCALE = (1.0, 1.0) + (1.0, 1.0, 5.0) * 4 + (1.0,)
 
 # Env-specific defaults (paper Table B.1 and the reference code's schedule).
 ENV_PRESETS: dict[str, dict[str, Any]] = {
-    "four_rooms": {},
+    "four_rooms": {
+        # the label budget (bench/results/README.md, "The label budget"): ask every 40 episodes, not 20; stop
+        # asking once an explored trajectory reached the goal and command the goal from then on; the breadcrumb
+        # softmax over ranks. 21/21 seeds no other benchmark used reached 0.9 within 100k env steps with median
+        # 60 labels (worst 140); the global defaults: 10/10, median 168 labels, worst 272 (seeds 100-109)
+        "selector": {"true_goal_once_reached": True, "score_scale": "rank"},
+        "queries": {"every_episodes": 40, "stop_at_goal": True},
+    },
     "maze": {
         "budget_steps": 3_000_000,
         "eval_every_steps": 20_000,
@@ -558,6 +565,20 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         # T = 12 primitives (8 solve it); no sticky random primitive (it would put a picked object straight back)
         "exploration": {**_STACKING_EXPLORATION, "horizon_start": 9},
         "queries": _STACKING_QUERIES,
+    },
+    # Bandu with a stepping tool and a divider (envs/bandu_divider.py): 10 discrete actions, T = 90, the
+    # shortest solution 67 steps through the divider's gap
+    "bandu_divider": {
+        "budget_steps": 400_000,
+        "eval_every_steps": 5_000,
+        # block_stacking_divider's schedule, and bandu's heights weighed 5x in both networks
+        "policy": {"replay_ratio": 50.0, "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
+        "selector": {"temperature": 0.1, "score_scale": "rank", "true_goal_prob": 0.2, "steps_per_round": 50,
+                     "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
+        "queries": {"every_episodes": 5, "pair_choice": "breadcrumb"},
+        # a breadcrumb is reached by L2 over the whole state: on the 0.034 lattice, two jittered starts put one
+        # configuration 0.025 apart (median; 83 % under 0.03), one step of the tool >= 0.03 in 96 % (sampled)
+        "exploration": {"reach_epsilon": 0.03, "explore_steps": 30},
     },
     "kitchen": {
         "budget_steps": 1_000_000,
