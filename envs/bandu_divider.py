@@ -57,9 +57,14 @@ class BanduDivider(DividerTool, Bandu):
     in-place tolerance of the lattice; ``n_substeps``: physics steps after a place; ``render_mode``).
     """
 
-    label_instructions = Bandu.label_instructions.replace(
-        " In which picture", " The tool cannot cross the dark divider in the middle of the table, only the gap at "
-        "its far end. In which picture", 1) + " Going round through the gap counts."
+    label_instructions = (
+        "A grey suction tool is building a small castle. The goal is drawn as coloured outlines over the "
+        "pale disc: the red cylinder is the base, the blue triangle lies on its left half, the green block "
+        "stands on its right half and the yellow star lies on top of the green block. The tool cannot cross "
+        "the dark divider in the middle of the table, only the gap at its far end. In which picture is the "
+        "robot closer to finishing that castle? More pieces correctly in place, in the order red, blue, green, "
+        "yellow, counts most; otherwise prefer the picture where the next piece is held or closer to its "
+        "place, going round through the gap.")
 
     max_episode_steps = 90
     stage_bonus = BONUS
