@@ -46,7 +46,7 @@ class SelectorLoop:
         # by an explored trajectory (queries.stop_at_goal: then no more questions; selector.true_goal_once_reached:
         # then no more breadcrumbs)
         self.goal_reached = False
-        self._watch_goal = cfg.queries.stop_at_goal or cfg.selector.true_goal_once_reached
+        self._watch_goal = any((cfg.queries.stop_at_goal, cfg.selector.true_goal_once_reached))
         self.episodes = 0  # seen, for the query schedule
         self._asked_at = 0
 

@@ -27,14 +27,19 @@ def test_layers_preset_then_file_then_flags(tmp_path):
 
 def test_the_few_labels_file_sets_the_label_budget_schedule_and_nothing_else():
     """deploy/few_labels.yaml (the schedule bench/results/README.md measured) loads, validates and changes only
-    its four fields."""
+    its four fields, on an env whose preset does not set them; four rooms' preset is that schedule."""
     path = Path(__file__).resolve().parents[1] / "deploy" / "few_labels.yaml"
-    cfg, default = parse_train_args(["--config", str(path)]), parse_train_args([])
+    fields = {"queries.every_episodes", "queries.stop_at_goal", "selector.true_goal_once_reached",
+              "selector.score_scale"}
+    cfg, default = parse_train_args(["--config", str(path), "--env", "pusher_walls"]), \
+        parse_train_args(["--env", "pusher_walls"])
     assert (cfg.queries.every_episodes, cfg.queries.stop_at_goal) == (40, True)
     assert (cfg.selector.true_goal_once_reached, cfg.selector.score_scale) == (True, "rank")
     changed = {name for name in all_fields() if attrgetter(name)(cfg) != attrgetter(name)(default)}
-    assert changed == {"queries.every_episodes", "queries.stop_at_goal", "selector.true_goal_once_reached",
-                       "selector.score_scale"}
+    assert changed == fields
+    four_rooms, with_file = parse_train_args(["--env", "four_rooms"]), parse_train_args(["--config", str(path)])
+    assert all(attrgetter(name)(four_rooms) == attrgetter(name)(cfg) for name in fields)
+    assert all(attrgetter(name)(four_rooms) == attrgetter(name)(with_file) for name in all_fields())
 
 
 def test_env_kwargs_from_the_command_line():

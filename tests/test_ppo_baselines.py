@@ -14,6 +14,7 @@ from fewhug.selector.pick import ClosestPick
 from scipy import stats
 
 from fewhug.builder import env_info, make_env
+from fewhug.cli import parse_train_args
 from fewhug.config import ConfigError, DDLConfig, NetworkConfig, QueryConfig, TrainConfig, validate
 from fewhug.types import Trajectory
 
@@ -26,7 +27,10 @@ def test_ppo_baseline_trains_through_fewhug_train_and_counts_its_labels(tmp_path
     proc = subprocess.run([sys.executable, "-m", "fewhug.cli", "train", "--env", "four_rooms", "--method", method,
                            "--env-kwargs", json.dumps({"goal": GOAL}),
                            "--seed", "0", "--budget-steps", "12000", "--full-budget", "--eval-every-steps", "4000",
-                           "--out", str(out), "--no-progress"], capture_output=True, text=True, timeout=600)
+                           "--out", str(out), "--no-progress",
+                           # four rooms' preset stops asking once exploration reaches the goal: here in the
+                           # start's room, so soon that no question would be asked
+                           "--queries.no-stop-at-goal"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
@@ -42,8 +46,8 @@ def test_ppo_baseline_trains_through_fewhug_train_and_counts_its_labels(tmp_path
         start = float(env.unwrapped.oracle_distance(obs["achieved_goal"][None], obs["desired_goal"][None])[0])
         assert min(r["mean_final_distance"] for r in rows) < 0.5 * start, (start, rows)
         return
-    # human_preferences and ddl ask fewhug's questions on fewhug's schedule: pairs_per_round every 20 episodes
-    q = TrainConfig().queries
+    # human_preferences and ddl ask fewhug's questions on fewhug's schedule: pairs_per_round every 40 episodes
+    q = parse_train_args(["--env", "four_rooms"]).queries
     labels = [r["labels_used"] for r in rows]
     assert labels == sorted(labels) and 0 < labels[-1] == summary["labels_used"]
     assert labels[-1] <= q.pairs_per_round * (rows[-1]["episodes"] // q.every_episodes + 1)
@@ -198,7 +202,10 @@ def test_closest_pick_commands_the_labellers_pick_and_counts_its_labels(tmp_path
     out = tmp_path / "pick"
     proc = subprocess.run([sys.executable, "-m", "fewhug.cli", "train", "--selector.goal-choice", "closest_pick",
                            "--env-kwargs", json.dumps({"goal": GOAL}), "--budget-steps", "3000",
-                           "--eval-every-steps", "1500", "--full-budget", "--out", str(out), "--no-progress"],
+                           "--eval-every-steps", "1500", "--full-budget", "--out", str(out), "--no-progress",
+                           # cfg's schedule (the global defaults), not four rooms' preset (every 40 episodes,
+                           # until exploration reaches this near goal)
+                           "--queries.every-episodes", str(cfg.queries.every_episodes), "--queries.no-stop-at-goal"],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
