@@ -569,13 +569,17 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     # Bandu with a stepping tool and a divider (envs/bandu_divider.py): 10 discrete actions, T = 90, the
     # shortest solution 67 steps through the divider's gap
     "bandu_divider": {
-        "budget_steps": 400_000,
+        "budget_steps": 600_000,
         "eval_every_steps": 5_000,
         # block_stacking_divider's schedule, and bandu's heights weighed 5x in both networks
         "policy": {"replay_ratio": 50.0, "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
+        # and, once exploration has built the castle, its goal commanded and no more questions (four rooms'
+        # choice): without, oracle seed 0 built it by 145k env steps and its policy was at 0.2-0.6 from 225k
+        # to 400k (bench/results/bandu_divider_seed0.json)
         "selector": {"temperature": 0.1, "score_scale": "rank", "true_goal_prob": 0.2, "steps_per_round": 50,
+                     "true_goal_once_reached": True,
                      "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
-        "queries": {"every_episodes": 5, "pair_choice": "breadcrumb"},
+        "queries": {"every_episodes": 5, "pair_choice": "breadcrumb", "stop_at_goal": True},
         # a breadcrumb is reached by L2 over the whole state: on the 0.034 lattice, two jittered starts put one
         # configuration 0.025 apart (median; 83 % under 0.03), one step of the tool >= 0.03 in 96 % (sampled)
         "exploration": {"reach_epsilon": 0.03, "explore_steps": 30},
