@@ -569,14 +569,18 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     # Bandu with a stepping tool and a divider (envs/bandu_divider.py): 10 discrete actions, T = 90, the
     # shortest solution 67 steps through the divider's gap
     "bandu_divider": {
-        "budget_steps": 600_000,
+        # oracle seeds 0-1 reached 0.9 by 445k and 335k env steps; fewhug seed 0 at T = 0.03 was at 0.8 at 600k
+        # (bench/results/bandu_divider*.json)
+        "budget_steps": 800_000,
         "eval_every_steps": 5_000,
         # block_stacking_divider's schedule, and bandu's heights weighed 5x in both networks
         "policy": {"replay_ratio": 50.0, "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
         # and, once exploration has built the castle, its goal commanded and no more questions (four rooms'
         # choice): without, oracle seed 0 built it by 145k env steps and its policy was at 0.2-0.6 from 225k
-        # to 400k (bench/results/bandu_divider_seed0.json)
-        "selector": {"temperature": 0.1, "score_scale": "rank", "true_goal_prob": 0.2, "steps_per_round": 50,
+        # to 400k (bench/results/bandu_divider_seed0.json). T = 0.03, not block stacking's 0.1: fewhug seed 0
+        # at 0.1 got no closer than 0.17 in 600k env steps (success 0.0); at 0.03 it built the castle at ~540k
+        # and was at 0.8 at 600k (bench/results/bandu_divider_fewhug_T003_seed0.json)
+        "selector": {"temperature": 0.03, "score_scale": "rank", "true_goal_prob": 0.2, "steps_per_round": 50,
                      "true_goal_once_reached": True,
                      "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
         "queries": {"every_episodes": 5, "pair_choice": "breadcrumb", "stop_at_goal": True},
