@@ -33,7 +33,6 @@ each through the gap). Physics runs only after a place.
 from __future__ import annotations
 
 from .bandu import WORKSPACE_HALF, Bandu, castle_state, start_state
-from .base import check_jitter
 from .divider import N_ACTIONS, TOGGLE, Divider, DividerTool
 
 __all__ = ["BanduDivider", "N_ACTIONS", "TOGGLE"]
@@ -73,6 +72,4 @@ class BanduDivider(DividerTool, Bandu):
 
     def __init__(self, goal=DEFAULT_GOAL, start=DEFAULT_START, start_jitter: float = 0.01,
                  n_substeps: int = 80, render_mode: str | None = None):
-        check_jitter(start_jitter, at_most=0.01)
         super().__init__(goal, start, start_jitter, n_substeps, render_mode)
-        self._use_discrete_actions()

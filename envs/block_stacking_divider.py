@@ -29,7 +29,7 @@ around the divider and ``stage_bonus`` 2.5 (a stage's distance is at most ~1.7 h
 
 from __future__ import annotations
 
-from .base import check_image_obs, check_jitter
+from .base import check_image_obs
 from .block_stacking import WORKSPACE_HALF, BlockStacking, start_state, tower_state
 from .divider import N_ACTIONS, TOGGLE, Divider, DividerTool
 
@@ -76,6 +76,4 @@ class BlockStackingDivider(DividerTool, BlockStacking):
                  n_substeps: int = 80, render_mode: str | None = None, image_obs: bool = False):
         if check_image_obs(image_obs):
             raise ValueError("block_stacking_divider has no image observations")
-        check_jitter(start_jitter, at_most=0.01)
         super().__init__(goal, start, start_jitter, n_substeps, render_mode)
-        self._use_discrete_actions()

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from .base import check_jitter
 from .planar import ACTION_DIRECTIONS
 from .suction import TABLE_HALF, Scene, SuctionEnv
 
@@ -83,13 +84,17 @@ class DividerTool(SuctionEnv):
     """The stepping tool and the divider, mixed in front of a ``SuctionEnv`` subclass (module docstring):
     ``class BanduDivider(DividerTool, Bandu)``.
 
-    The subclass sets ``divider`` and ``step_size`` and calls ``_use_discrete_actions()`` in ``__init__``.
+    The subclass sets ``divider`` and ``step_size``; its ``__init__`` passes its default goal and start here.
     """
 
     divider: Divider
     step_size: float
 
-    def _use_discrete_actions(self) -> None:
+    def __init__(self, goal, start, start_jitter: float = 0.01, n_substeps: int = 80,
+                 render_mode: str | None = None):
+        # at most 0.01: the lattice column nearest the divider stays inside it
+        check_jitter(start_jitter, at_most=0.01)
+        super().__init__(goal, start, start_jitter, n_substeps, render_mode)
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
 
     def _make_objects(self, scene: Scene) -> None:
