@@ -446,6 +446,17 @@ _STACKING_POLICY = {"mixture_components": 5}
 _STACKING_EXPLORATION = {"sticky_prob": 0.0, "horizon_start": 7, "horizon_growth": 0, "random_actions": "env"}
 # Bandu's state: tool x, y, then x, y, z of the cylinder, prism, block and star, then holding (envs/bandu.py)
 _BANDU_SCALE = (1.0, 1.0) + (1.0, 1.0, 5.0) * 4 + (1.0,)
+# The divider envs' schedule (envs/divider.py: a stepping tool, T = 70-90 steps, one gap to get through).
+# Replay ratio 50, not 150: 2.7x the env steps/s on this CPU (block_stacking_divider oracle seed 0: 1.0 at 65k).
+# The true goal in 1 of 5 episodes (block stacking's); a softmax over ranks; one state of each pair drawn as a
+# breadcrumb would be, 4 pairs every 5 episodes. block_stacking_divider fewhug seed 0, 150k-env-step probes:
+# with uniform pairs the frontier stalled with the second cube in the air (2.70 at 80k env steps, whether
+# T = 0.1 or 0.3, 1,200 labels; every 20 episodes, z-scores: 3.17 from 30k on, first cube placed); with
+# breadcrumb pairs, two cubes placed by 40k.
+_DIVIDER_REPLAY_RATIO = 50.0
+_DIVIDER_SELECTOR = {"score_scale": "rank", "true_goal_prob": 0.2, "steps_per_round": 50}
+_DIVIDER_QUERIES = {"every_episodes": 5, "pair_choice": "breadcrumb"}
+_DIVIDER_EXPLORE_STEPS = 30
 
 # Env-specific defaults (paper Table B.1 and the reference code's schedule).
 ENV_PRESETS: dict[str, dict[str, Any]] = {
@@ -536,21 +547,14 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
         # (bench/results/block_stacking_divider*.json; the 3-seed table ran at 200k)
         "budget_steps": 400_000,
         "eval_every_steps": 5_000,
-        # replay ratio 50, not 150: 2.7x the env steps/s on this CPU (oracle seed 0 reached 1.0 at 65k env steps)
-        "policy": {"replay_ratio": 50.0, "net": {"input_range": (-0.25, 0.25)}},
-        # the true goal in 1 of 5 episodes (block stacking's); a sharp softmax over ranks; one state of each pair
-        # drawn as a breadcrumb would be, 4 pairs every 5 episodes. fewhug seed 0, 150k-env-step probes: with
-        # uniform pairs the frontier stalled with the second cube in the air (2.70 at 80k env steps, whether
-        # T = 0.1 or 0.3, 1,200 labels; every 20 episodes, z-scores: 3.17 from 30k on, first cube placed);
-        # with breadcrumb pairs, two cubes placed by 40k
-        "selector": {"temperature": 0.1, "score_scale": "rank", "true_goal_prob": 0.2, "steps_per_round": 50,
-                     "net": {"input_range": (-0.25, 0.25)}},
-        "queries": {"every_episodes": 5, "pair_choice": "breadcrumb"},
+        "policy": {"replay_ratio": _DIVIDER_REPLAY_RATIO, "net": {"input_range": (-0.25, 0.25)}},
+        "selector": {**_DIVIDER_SELECTOR, "temperature": 0.1, "net": {"input_range": (-0.25, 0.25)}},
+        "queries": _DIVIDER_QUERIES,
         # success looks at the cubes only, so a breadcrumb (a full state, the tool included) is reached by L2:
         # two jittered starts put one lattice cell ~0.023 apart, a neighbouring cell >= 0.03. With the success
         # test the tool's place was ignored and oracle seed 0 stalled with the tool above the last cube
         # (frontier 0.54 from 35k to 100k env steps, success 0.0)
-        "exploration": {"reach_epsilon": 0.04, "explore_steps": 30},
+        "exploration": {"reach_epsilon": 0.04, "explore_steps": _DIVIDER_EXPLORE_STEPS},
     },
     "bandu": {
         "budget_steps": 30_000,
@@ -569,24 +573,24 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     # Bandu with a stepping tool and a divider (envs/bandu_divider.py): 10 discrete actions, T = 90, the
     # shortest solution 67 steps through the divider's gap
     "bandu_divider": {
-        # oracle seeds 0-1 reached 0.9 by 445k and 335k env steps; fewhug seed 0 at T = 0.03 was at 0.8 at 600k
-        # (bench/results/bandu_divider*.json)
+        # the oracle reached 0.9 at 445k, 255k, 195k env steps (seeds 0-2), gcsl never in 400k-600k, fewhug
+        # seed 0 at 625k (bench/results/bandu_divider*.json)
         "budget_steps": 800_000,
         "eval_every_steps": 5_000,
-        # block_stacking_divider's schedule, and bandu's heights weighed 5x in both networks
-        "policy": {"replay_ratio": 50.0, "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
+        # the divider schedule, and bandu's heights weighed 5x in both networks
+        "policy": {"replay_ratio": _DIVIDER_REPLAY_RATIO,
+                   "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
         # and, once exploration has built the castle, its goal commanded and no more questions (four rooms'
         # choice): without, oracle seed 0 built it by 145k env steps and its policy was at 0.2-0.6 from 225k
         # to 400k (bench/results/bandu_divider_seed0.json). T = 0.03, not block stacking's 0.1: fewhug seed 0
         # at 0.1 got no closer than 0.17 in 600k env steps (success 0.0); at 0.03 it built the castle at ~540k
         # and was at 0.8 at 600k (bench/results/bandu_divider_fewhug_T003_seed0.json)
-        "selector": {"temperature": 0.03, "score_scale": "rank", "true_goal_prob": 0.2, "steps_per_round": 50,
-                     "true_goal_once_reached": True,
+        "selector": {**_DIVIDER_SELECTOR, "temperature": 0.03, "true_goal_once_reached": True,
                      "net": {"input_range": (-0.25, 0.25), "coordinate_scale": _BANDU_SCALE}},
-        "queries": {"every_episodes": 5, "pair_choice": "breadcrumb", "stop_at_goal": True},
+        "queries": {**_DIVIDER_QUERIES, "stop_at_goal": True},
         # a breadcrumb is reached by L2 over the whole state: on the 0.034 lattice, two jittered starts put one
         # configuration 0.025 apart (median; 83 % under 0.03), one step of the tool >= 0.03 in 96 % (sampled)
-        "exploration": {"reach_epsilon": 0.03, "explore_steps": 30},
+        "exploration": {"reach_epsilon": 0.03, "explore_steps": _DIVIDER_EXPLORE_STEPS},
     },
     "kitchen": {
         "budget_steps": 1_000_000,
