@@ -42,6 +42,17 @@ def check_render_mode(render_mode: str | None) -> str | None:
     return render_mode
 
 
+def discrete_action(action, n: int) -> int:
+    """The move in [0, n) that ``action`` holds: an integer (Python, numpy, or a size-1 array) or a float
+    with an integer value; anything else (2.5, True, two numbers, out of range) is a ValueError, not truncated."""
+    flat = np.asarray(action).reshape(-1)
+    kind = flat.dtype.kind
+    whole = flat.size == 1 and (kind in "iu" or (kind == "f" and float(flat[0]).is_integer()))
+    if not whole or not 0 <= flat[0] < n:
+        raise ValueError(f"action must be an integer in [0, {n - 1}], got {action!r}")
+    return int(flat[0])
+
+
 def check_positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")

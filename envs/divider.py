@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from .base import check_jitter
+from .base import check_jitter, discrete_action
 from .planar import ACTION_DIRECTIONS
 from .suction import TABLE_HALF, Scene, SuctionEnv
 
@@ -142,10 +142,7 @@ class DividerTool(SuctionEnv):
         return p
 
     def step(self, action):
-        flat = np.asarray(action).reshape(-1)
-        if flat.size != 1 or not np.issubdtype(flat.dtype, np.integer) or not 0 <= flat[0] < N_ACTIONS:
-            raise ValueError(f"action must be an integer in [0, {N_ACTIONS}), got {action!r}")
-        a = int(flat[0])
+        a = discrete_action(action, N_ACTIONS)
         if a == TOGGLE:
             primitive = self._pick_or_place(*self._tool)
             if primitive == "place":

@@ -128,7 +128,15 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
-from .base import GoalEnv, check_jitter, check_positive_int, check_render_mode, check_reset_options, done_in_order
+from .base import (
+    GoalEnv,
+    check_jitter,
+    check_positive_int,
+    check_render_mode,
+    check_reset_options,
+    discrete_action,
+    done_in_order,
+)
 from .mujoco_render import RendererCache, mujoco
 
 
@@ -507,9 +515,7 @@ class Kitchen(GoalEnv):
         return obs, self._info(obs)
 
     def step(self, action):
-        a = int(action)
-        if not 0 <= a < N_ACTIONS or a != action:
-            raise ValueError(f"action must be an integer in [0, {N_ACTIONS - 1}], got {action!r}")
+        a = discrete_action(action, N_ACTIONS)
         self._advance(self.data, a)
         obs = self._obs()
         info = self._info(obs)

@@ -28,6 +28,7 @@ from .base import (
     check_jitter,
     check_render_mode,
     check_reset_options,
+    discrete_action,
     image_space,
 )
 
@@ -220,9 +221,7 @@ class PlanarWallEnv(GoalEnv):
         return self._obs(), self._info(self._success_xy(x, y))
 
     def step(self, action):
-        a = int(action)
-        if not 0 <= a < 9:
-            raise ValueError(f"action must be an integer in [0, 8], got {action!r}")
+        a = discrete_action(action, 9)
         self._x, self._y = self.move(self._x, self._y, a)
         success = self._success_xy(self._x, self._y)
         return self._obs(), float(success), False, False, self._info(success)

@@ -70,7 +70,7 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
-from .base import GoalEnv, check_jitter, check_positive_int, check_render_mode, check_reset_options
+from .base import GoalEnv, check_jitter, check_positive_int, check_render_mode, check_reset_options, discrete_action
 from .mujoco_render import RendererCache, mujoco
 from .planar import ACTION_DIRECTIONS, NOOP_ACTION
 
@@ -266,9 +266,7 @@ class PusherWalls(GoalEnv):
         return obs, {"is_success": bool(self.is_success(obs["achieved_goal"], self._goal))}
 
     def step(self, action):
-        a = int(action)
-        if not 0 <= a < 9:
-            raise ValueError(f"action must be an integer in [0, 8], got {action!r}")
+        a = discrete_action(action, 9)
         self._advance(self.data, a)
         obs = self._obs()
         success = bool(self.is_success(obs["achieved_goal"], self._goal))

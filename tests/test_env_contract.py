@@ -2,6 +2,7 @@
 (``compute_reward`` / ``compute_terminated`` / ``compute_truncated`` agree with ``step``), and
 ``render()`` following ``render_mode``."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
@@ -31,6 +32,27 @@ def test_every_registered_env_keeps_the_goal_env_contract(name):
     assert task.compute_terminated(batch, np.stack([obs["desired_goal"]] * 4)).shape == (4,)
     assert task.render() is None  # no render_mode: Gymnasium's API returns None
     env.close()
+
+
+def test_every_discrete_env_takes_whole_moves_and_refuses_the_rest():
+    """One rule for every registered discrete env (envs/base.py: discrete_action): an integer in any of the
+    forms the actors and Stable-Baselines3 pass is taken; a fraction, a bool, two numbers or an out-of-range
+    move is refused with the same message, never truncated to a move."""
+    checked = []
+    for name in sorted(envs.ENVS):
+        env = envs.make(name)
+        if isinstance(env.action_space, gym.spaces.Discrete):
+            task, n = env.unwrapped, int(env.action_space.n)
+            for good in (0, n - 1, np.int64(1), np.array(1), np.array([1]), 2.0):
+                env.reset(seed=0)
+                task.step(good)
+            for bad in (n, -1, 2.5, True, np.array([1, 2]), np.array([]), "3"):
+                env.reset(seed=0)
+                with pytest.raises(ValueError, match=rf"action must be an integer in \[0, {n - 1}\]"):
+                    task.step(bad)
+            checked.append(name)
+        env.close()
+    assert {"four_rooms", "maze", "pusher_walls", "kitchen", "block_stacking_divider", "bandu_divider"} <= set(checked)
 
 
 @pytest.mark.parametrize("name", ALL)
