@@ -17,7 +17,7 @@ LINE = textwrap.dedent('''
     import numpy as np
 
     from fewhug import envs
-    from fewhug.envs.base import GoalEnv
+    from fewhug.envs.base import GoalEnv, discrete_action
 
 
     class Line(GoalEnv):
@@ -43,7 +43,7 @@ LINE = textwrap.dedent('''
             return self._obs(), {}
 
         def step(self, a):
-            self._x = float(np.clip(self._x + 0.05 * (int(a) - 1), 0.0, 1.0))
+            self._x = float(np.clip(self._x + 0.05 * (discrete_action(a, 3) - 1), 0.0, 1.0))
             return self._obs(), 0.0, False, False, {}
 
         def oracle_distance(self, a, g):
