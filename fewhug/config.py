@@ -574,7 +574,7 @@ ENV_PRESETS: dict[str, dict[str, Any]] = {
     # shortest solution 67 steps through the divider's gap
     "bandu_divider": {
         # the oracle reached 0.9 at 445k, 255k, 195k env steps (seeds 0-2), gcsl never in 400k-600k, fewhug
-        # seed 0 at 625k (bench/results/bandu_divider*.json)
+        # at 625k, 545k, 585k (bench/results/bandu_divider*.json)
         "budget_steps": 800_000,
         "eval_every_steps": 5_000,
         # the divider schedule, and bandu's heights weighed 5x in both networks
