@@ -208,6 +208,11 @@ def markdown(suite: str, rows: list[dict], machine: dict, target: float, runner:
                      f"{labels} | {a['median_final_success']:.2f} | {stages} | {dist} | "
                      f"{fmt(a['median_wall_s_to_target'])} | "
                      f"{a['median_wall_s']:.0f} | {a['budget_steps']} |")
+    means = [r["load_1m_mean"] for a in rows for r in a["runs"] if r.get("load_1m_mean") is not None]
+    if means:
+        runs = sum(len(a["runs"]) for a in rows)
+        lines += ["", f"Load beside the runs (the 1-minute load average at each evaluation, averaged per run): "
+                      f"{min(means):.1f}-{max(means):.1f} over {len(means)} of {runs} runs."]
     return "\n".join(lines) + "\n"
 
 
@@ -381,7 +386,9 @@ def main(argv: list[str] | None = None) -> int:
         result = run_one(row, seed, budget, args.runs_dir, args.rerun, args.extra, runner)
         done += 1
         hit = result["env_steps_to_target"]
-        load = os.getloadavg()[0]
+        # the load as the run ended, from its own summary: a run tabled later (--only-finished, a rerun of
+        # the command) keeps the load it ran beside; runs from before summaries kept it: the load now
+        load = result.get("load_1m_at_end", os.getloadavg()[0])
         loads.append(load)
         print(f"[{done}/{len(jobs)} {time.perf_counter() - t0:6.0f}s] {row.env} {row.name} seed {seed}: "
               f"success {result['final_success_rate']:.2f}, steps to target {fmt(hit)}, "

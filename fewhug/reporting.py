@@ -7,6 +7,7 @@ plots (learning curve; for 2-D envs the selector and oracle heatmaps).
 from __future__ import annotations
 
 import json
+import os
 import platform
 import time
 from collections.abc import Callable
@@ -22,6 +23,11 @@ from fewhug.evaluation import evaluate
 
 def machine(device: torch.device) -> str:
     return f"{platform.node()} {platform.machine()} {torch.get_num_threads()} torch thread(s), device {device}"
+
+
+def load_1m() -> float:
+    """The machine's 1-minute load average now: what the wall clock of a run was measured beside."""
+    return round(os.getloadavg()[0], 2)
 
 
 #: ``fewhug run``'s progress line: env steps taken in, rate, then ``progress_text`` (80 columns)
@@ -79,7 +85,7 @@ class RunReport:
                "policy_version": counters["policy_version"], "selector_version": counters["selector_version"],
                "grad_samples": counters["grad_samples"], "wall_s": round(wall, 2),
                "steps_per_s": round(counters["env_steps"] / wall, 1),
-               "grad_samples_per_s": round(counters["grad_samples"] / wall, 1)}
+               "grad_samples_per_s": round(counters["grad_samples"] / wall, 1), "load_1m": load_1m()}
         if result.mean_subtask_fraction is not None:
             row["subtask_fraction"] = round(result.mean_subtask_fraction, 4)
         row.update({k: v for k, v in counters.items() if k not in row and k != "frontier_distance"})
@@ -105,6 +111,7 @@ class RunReport:
         self._metrics.close()
         cfg, rows, wall = self.cfg, self.rows, self.wall()
         hit = next((r for r in rows if r["success_rate"] >= cfg.target_success), None)
+        loads = [r["load_1m"] for r in rows if "load_1m" in r]  # rows of a run resumed from before may lack it
         summary = {
             "env": cfg.env, "method": cfg.method, "seed": cfg.seed, "labeller": cfg.labeller,
             "env_steps": counters["env_steps"], "episodes": counters["episodes"],
@@ -121,6 +128,9 @@ class RunReport:
             "wall_s": round(wall, 2),
             "steps_per_s": round(counters["env_steps"] / max(wall, 1e-9), 1),
             "machine": machine(self.device),
+            "load_1m_mean": round(sum(loads) / len(loads), 2) if loads else None,
+            "load_1m_max": max(loads) if loads else None,
+            "load_1m_at_end": load_1m(),
             **(extra or {}),
         }
         atomic.write_json(self.out / "summary.json", summary)

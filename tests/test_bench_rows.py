@@ -73,7 +73,8 @@ def test_query_period_suite_rows_and_only_finished_tables_without_starting_runs(
     assert [r.name for r in suite_rows("query_period", ["four_rooms"], ["fewhug"], (100, 500))] == [
         "fewhug-every100", "fewhug-every500"]  # --query-periods: a subset, in the order given
     summary = {"seed": 1, "env_steps_to_target": 20000, "labels_to_target": 90, "wall_s_to_target": 50.0,
-               "final_success_rate": 1.0, "final_distance": 0.02, "wall_s": 60.0, "labels_used": 95}
+               "final_success_rate": 1.0, "final_distance": 0.02, "wall_s": 60.0, "labels_used": 95,
+               "load_1m_mean": 2.5, "load_1m_max": 3.1, "load_1m_at_end": 97.0}
     done = tmp_path / "runs" / "four_rooms" / "closest_pick-every100" / "seed1"
     done.mkdir(parents=True)
     (done / "summary.json").write_text(json.dumps(summary))
@@ -85,6 +86,10 @@ def test_query_period_suite_rows_and_only_finished_tables_without_starting_runs(
     assert [(r["name"], r["seeds"], r["median_labels_to_target"]) for r in table["rows"]] == [
         ("closest_pick-every100", [1], 90)]
     assert table["rows"][0]["runs"][0]["curve"] == [[20000, 1.0, 90]]  # the run's evaluations, in the JSON
+    # the load the run ended beside (its summary's), not the load as it was tabled
+    assert table["load_average_at_run_ends"] == [97.0]
+    assert "the 1-minute load average at each evaluation, averaged per run): 2.5-2.5 over 1 of 1 runs" in (
+        tmp_path / "out" / "qp.md").read_text()
     assert (tmp_path / "out" / "qp_four_rooms_labels.png").stat().st_size > 0
     assert not (tmp_path / "runs" / "four_rooms" / "fewhug-every15" / "seed0" / "log.txt").exists()
 

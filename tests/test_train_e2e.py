@@ -75,6 +75,11 @@ def test_run_writes_metrics_summary_checkpoint_and_plots(fewhug_run):
     assert last["env_steps"] == summary["env_steps"] >= BUDGET
     assert last["eval_env_steps"] > 0 and last["labels_used"] == summary["labels_used"]
     assert 0.0 <= last["success_rate"] <= 1.0 and last["policy_version"] > 0 and last["selector_version"] > 0
+    # the load each evaluation's wall clock was measured beside, and its mean and max over the run
+    assert all(r["load_1m"] >= 0.0 for r in rows)
+    loads = [r["load_1m"] for r in rows]
+    assert summary["load_1m_mean"] == round(sum(loads) / len(loads), 2) and summary["load_1m_max"] == max(loads)
+    assert summary["load_1m_at_end"] >= 0.0
     # the learned selector's breadcrumbs, ranked by the oracle among their candidates: better than chance (0.5)
     assert all(0.0 <= r["breadcrumb_oracle_rank"] < 0.5 for r in rows), [r["breadcrumb_oracle_rank"] for r in rows]
     for key in ("env", "method", "seed", "env_steps", "labels_used", "final_success_rate", "best_success_rate",
