@@ -221,7 +221,7 @@ class PlanarWallEnv(GoalEnv):
         return self._obs(), self._info(self._success_xy(x, y))
 
     def step(self, action):
-        a = discrete_action(action, 9)
+        a = discrete_action(action, int(self.action_space.n))
         self._x, self._y = self.move(self._x, self._y, a)
         success = self._success_xy(self._x, self._y)
         return self._obs(), float(success), False, False, self._info(success)

@@ -266,7 +266,7 @@ class PusherWalls(GoalEnv):
         return obs, {"is_success": bool(self.is_success(obs["achieved_goal"], self._goal))}
 
     def step(self, action):
-        a = discrete_action(action, 9)
+        a = discrete_action(action, int(self.action_space.n))
         self._advance(self.data, a)
         obs = self._obs()
         success = bool(self.is_success(obs["achieved_goal"], self._goal))
