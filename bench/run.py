@@ -388,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
         hit = result["env_steps_to_target"]
         # the load as the run ended, from its own summary: a run tabled later (--only-finished, a rerun of
         # the command) keeps the load it ran beside; runs from before summaries kept it: the load now
-        load = result.get("load_1m_at_end", os.getloadavg()[0])
+        load = result["load_1m_at_end"] if "load_1m_at_end" in result else os.getloadavg()[0]
         loads.append(load)
         print(f"[{done}/{len(jobs)} {time.perf_counter() - t0:6.0f}s] {row.env} {row.name} seed {seed}: "
               f"success {result['final_success_rate']:.2f}, steps to target {fmt(hit)}, "
