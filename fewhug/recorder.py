@@ -186,9 +186,10 @@ class Recorder:
 
     def start(self) -> None:
         self._seen = self._seen_in_files()
-        self.subscriber = self.bus.session.declare_subscriber(self.bus.keys.everything, self.on_sample)
+        # The reliable streams first: a publisher that sees any subscriber of the recorder's sees them.
         for key in (self.bus.keys.all_trajectories, self.bus.keys.all_label_answers):
             self.bus.subscribe_raw(key, self.on_reliable, reliable=True, on_miss=UNRECOVERED.inc)
+        self.subscriber = self.bus.session.declare_subscriber(self.bus.keys.everything, self.on_sample)
         self.thread.start()
 
     def _open(self):

@@ -27,6 +27,17 @@ def wait_until(cond, timeout: float) -> bool:
     return False
 
 
+def subscribed(bus, key: str, timeout: float = 60.0) -> bool:
+    """Whether ``bus`` sees a subscriber for ``key`` within the timeout. Publish live only after it:
+    Zenoh's advanced subscriber takes the first sample it sees from a publisher as that publisher's
+    start, so a live sample that overtakes earlier ones still in flight makes it skip those."""
+    probe = bus.session.declare_publisher(key)  # for its matching status only
+    try:
+        return wait_until(lambda: probe.matching_status.matching, timeout)
+    finally:
+        probe.undeclare()
+
+
 def stop_process(proc, grace_s: float = 60.0) -> None:
     """SIGTERM a process we started (a launcher stops its children on it), SIGKILL after ``grace_s``."""
     if proc is None or proc.poll() is not None:

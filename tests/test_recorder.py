@@ -85,7 +85,7 @@ def test_a_restarted_recorder_catches_up_from_the_publishers_caches(tmp_path):
     """Trajectories published while the recorder was down are in the recording after its restart,
     and nothing it had already written is written twice."""
     import numpy as np
-    from helpers import free_endpoint, wait_until
+    from helpers import free_endpoint, subscribed, wait_until
 
     from fewhug.bus.codec import TrajectoryMsg
     from fewhug.bus.keys import KeySpace
@@ -104,14 +104,14 @@ def test_a_restarted_recorder_catches_up_from_the_publishers_caches(tmp_path):
             pub.publish(TrajectoryMsg("a0@1", seq, xs, xs, np.zeros(2, np.int64), xs[0], None, 2, False, 0, 0))
 
     def one_life(caught_up: int, seqs):
-        """A recorder's life: first what it catches up from the cache, then ``seqs`` published live.
-        (Published before the catch-up is done, a live sample can overtake the cached ones, which the
-        subscriber then counts as missed: fewhug_recorder_unrecovered_total.)"""
+        """A recorder's life: first what it catches up from the cache, then ``seqs`` published live
+        (only once it is subscribed and caught up: a live sample must not overtake earlier ones)."""
         bus = Bus(keys, zenoh_config("client", connect=endpoint))
         rec = Recorder(bus, tmp_path)
         before = RECORDED._value.get()
         rec.start()
         try:
+            assert subscribed(actor, keys.trajectory("a0"))  # (the recorder declares its reliable ones first)
             assert wait_until(lambda: RECORDED._value.get() - before >= caught_up, 60)
             send(seqs)
             assert wait_until(lambda: RECORDED._value.get() - before >= caught_up + len(seqs), 60)
@@ -153,7 +153,7 @@ def small_disk(tmp_path, request):
 
 
 def _recorder_on_a_router(directory, **kw):
-    from helpers import free_endpoint
+    from helpers import free_endpoint, subscribed
 
     from fewhug.bus.keys import KeySpace
     from fewhug.bus.session import Bus, zenoh_config
@@ -165,6 +165,7 @@ def _recorder_on_a_router(directory, **kw):
     client = Bus(keys, zenoh_config("client", connect=endpoint))
     rec = Recorder(Bus(keys, zenoh_config("client", connect=endpoint)), directory, retry_s=0.2, **kw)
     rec.start()
+    assert subscribed(client, keys.trajectory("a0"))  # what the tests publish on
     return router, client, rec
 
 
