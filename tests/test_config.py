@@ -129,11 +129,14 @@ def test_file_and_path_errors_are_one_line_before_anything_starts(command, setup
 
 
 def test_every_subcommand_has_help():
-    for cmd in (["--help"], ["train", "--help"], ["envs", "--help"]):
-        proc = subprocess.run([sys.executable, "-m", "fewhug.cli", *cmd], capture_output=True, text=True)
+    helps = {}
+    for cmd in ("--help", "train --help", "envs --help"):
+        proc = subprocess.run([sys.executable, "-m", "fewhug.cli", *cmd.split()], capture_output=True, text=True,
+                              timeout=120)
         assert proc.returncode == 0, proc.stderr
         assert "usage" in proc.stdout.lower()
-    out = subprocess.run([sys.executable, "-m", "fewhug.cli", "train", "--help"], capture_output=True, text=True).stdout
+        helps[cmd] = proc.stdout
+    out = helps["train --help"]
     assert "--selector.temperature" in out and "Softmax temperature" in out  # docstrings become help
 
 

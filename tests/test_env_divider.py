@@ -127,9 +127,13 @@ def test_a_stage_never_costs_more_than_its_bonus(env):
     ks = set()
     for seed in range(4):  # episodes half along the demo, half random
         env.reset(seed=seed)
+        plan: list = []  # the demo from the last state it was planned in (planning costs ~0.1 s)
         for _ in range(task.max_episode_steps):
-            plan = task.scripted_demo()
-            a = plan[0] if plan and rng.random() < 0.6 else int(rng.integers(N_ACTIONS))
+            if rng.random() < 0.6:
+                plan = plan or list(task.scripted_demo())
+                a = plan.pop(0) if plan else int(rng.integers(N_ACTIONS))
+            else:
+                a, plan = int(rng.integers(N_ACTIONS)), []  # off the plan: plan again from where it leads
             s = env.step(a)[0]["achieved_goal"]
             k, d = int(task.placed(s, task.goal)), float(task.oracle_distance(s, task.goal))
             ks.add(k)
