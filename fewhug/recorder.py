@@ -9,7 +9,9 @@ written as JSON with a JSON Schema on ``<stream>/view`` (``fewhug.views``). File
 zstd-compressed and indexed (a reader seeks by time); the chunk in progress is closed every second,
 so a crash loses at most a second. Trajectories and answers come through reliable subscribers: a
 restarted recorder catches up what the publishers still cache and writes each payload once (what no
-one still had is counted in ``fewhug_recorder_unrecovered_total``). Files rotate by size; policy
+one still had is counted in ``fewhug_recorder_unrecovered_total``; not counted: a sample in flight while
+the subscription is set up that a later one overtakes, since Zenoh's advanced subscriber starts a
+publisher's stream at the first sample it sees). Files rotate by size; policy
 weights, the one big message, are decimated (``bus.record_weights_every_s``; skipped ones are
 counted); on start, footer-less files left by a crash are recovered by re-writing every complete
 record into a valid file.
