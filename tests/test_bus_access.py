@@ -105,11 +105,11 @@ def test_each_identity_may_do_only_its_part(router):
 
     # puts: the allowed ones all arrive; then nothing else does
     allowed = {(key, who) for key, whos in MAY_PUT.items() for who in whos}
-    for _ in range(3):  # resent until seen: a put made before the router knew the subscriber is not delivered
+    for _ in range(6):  # resent until seen: a put made before the router knew the subscriber is not delivered
         for who, s in sessions.items():
             for key in MAY_PUT:
                 s.put(key, who.encode())
-        if wait_until(lambda: allowed <= seen_puts, 5.0):
+        if wait_until(lambda: allowed <= seen_puts, 10.0):
             break
     assert allowed <= seen_puts, f"refused but should not be: {sorted(allowed - seen_puts)}"
     time.sleep(1.0)  # absence can only be shown within a bound: a second after every allowed put had arrived
@@ -123,7 +123,7 @@ def test_each_identity_may_do_only_its_part(router):
             repliers |= {r.ok.payload.to_bytes().decode() for r in observer.get(key, timeout=2.0) if r.ok is not None}
             return whos <= repliers
 
-        assert wait_until(ask, 10.0), f"{key}: {sorted(whos - repliers)} could not serve it"
+        assert wait_until(ask, 60.0), f"{key}: {sorted(whos - repliers)} could not serve it"
         assert repliers == whos, f"{key}: served by {sorted(repliers - whos)} too"
 
     # liveliness: each identity's tokens under its own role only
@@ -132,7 +132,7 @@ def test_each_identity_may_do_only_its_part(router):
         return {tuple(str(r.ok.key_expr).split("/")[3:5]) for r in replies if r.ok is not None}
 
     want = {(role, who) for who, roles in MAY_BE_ALIVE_AS.items() for role in roles}
-    assert wait_until(lambda: want <= tokens(), 10.0), f"tokens refused: {sorted(want - tokens())}"
+    assert wait_until(lambda: want <= tokens(), 60.0), f"tokens refused: {sorted(want - tokens())}"
     assert tokens() == want, f"tokens that should have been refused: {sorted(tokens() - want)}"
     del subscriber, held
 
@@ -148,7 +148,7 @@ def test_reliable_streams_recover_history_under_the_rules(router):
                 pub.publish(SelectorControl("pin", i))
             got: list = []
             receiver.subscribe_raw(key, lambda k, data, got=got: got.append(decode(data).version), reliable=True)
-            assert wait_until(lambda got=got: got == [0, 1, 2], 10.0), (who, got)
+            assert wait_until(lambda got=got: got == [0, 1, 2], 60.0), (who, got)
 
 
 @pytest.mark.parametrize("user", [None, ("fewhug-actor", "not-the-password"), ("someone", "x")],

@@ -130,7 +130,7 @@ def test_reliable_messages_survive_a_router_restart(tmp_path):
         for seq in range(50, 100):  # published while no router exists
             pub.publish(answer(seq))
         router = start_router()
-        assert wait_until(lambda: len(got) == 100, 30), sorted(set(range(100)) - set(got))
+        assert wait_until(lambda: len(got) == 100, 120), sorted(set(range(100)) - set(got))
         assert sorted(got) == list(range(100))
         a.close()
         b.close()

@@ -163,4 +163,4 @@ def test_a_live_selector_drops_a_5d_answer_and_keeps_serving(tmp_path):
         assert wait_until(lambda: metrics.BUS_MALFORMED.labels("bad_shape")._value.get() > before, 60)
         xs = np.linspace([0.4, -0.4], [0.1, -0.3], 2).astype(np.float32)
         pub.publish(LabelAnswer("q-good", "stranger", 1, "left", True, goal, xs[1], xs[0]))
-        assert wait_until(lambda: client.query(versions, timeout=0.5).active >= 1, 60)
+        assert wait_until(lambda: getattr(client.query(versions, timeout=0.5), "active", 0) >= 1, 60)  # None: no reply

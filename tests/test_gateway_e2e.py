@@ -75,14 +75,13 @@ def test_admin_bus_links_reach_a_real_selector(tmp_path):
         answers = client.reliable_publisher(client.keys.label_answer("gateway-test"))
         for seq in range(2):
             answers.publish(LabelAnswer(f"q{seq}", "user-a", seq, "left", True, goal, xs[-1], xs[0]))
-            assert wait_until(lambda: links.versions()["active"] == seq + 1, 60)
+            assert wait_until(lambda: (links.versions() or {}).get("active") == seq + 1, 60)  # None: no reply yet
         links.control("pin", 1)
         assert wait_until(lambda: links.versions() == {"versions": [0, 1, 2], "active": 1, "pinned": True}, 60)
         controls = []
         client.subscribe(client.keys.selector_control, lambda k, m: controls.append(m))
         assert wait_until(lambda: links.weight("user-a", 0.0) or any(
             c.action == "weight" and c.labeller_id == "user-a" and c.weight == 0.0 for c in controls), 60)
-        png = links.heatmap_png()
-        assert png is not None and png[:8] == b"\x89PNG\r\n\x1a\n"
+        assert wait_until(lambda: (links.heatmap_png() or b"")[:8] == b"\x89PNG\r\n\x1a\n", 60)  # None: a query missed
         links.control("latest", None)
-        assert wait_until(lambda: links.versions()["active"] == 2 and not links.versions()["pinned"], 60)
+        assert wait_until(lambda: (v := links.versions()) is not None and v["active"] == 2 and not v["pinned"], 60)

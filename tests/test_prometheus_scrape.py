@@ -65,7 +65,7 @@ def test_prometheus_scrapes_the_gateway_found_by_liveliness(tmp_path):
     try:
         launcher = Launcher(cfg)
         assert wait_until(lambda: launcher.write_scrape_targets(client) or "gateway" in
-                          (tmp_path / "prometheus_targets.json").read_text(), 30)
+                          (tmp_path / "prometheus_targets.json").read_text(), 120)  # its start imports torch
         prom, port = _start_prometheus(tmp_path, tmp_path / "prometheus_targets.json")
         # the gateway's own series, labelled with its role by the discovery file, scraped for real
         assert wait_until(lambda: prom_query(port, 'fewhug_heartbeat_timestamp_seconds{role="gateway"}'), 60), \

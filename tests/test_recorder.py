@@ -165,7 +165,8 @@ def _recorder_on_a_router(directory, **kw):
     client = Bus(keys, zenoh_config("client", connect=endpoint))
     rec = Recorder(Bus(keys, zenoh_config("client", connect=endpoint)), directory, retry_s=0.2, **kw)
     rec.start()
-    assert subscribed(client, keys.trajectory("a0"))  # what the tests publish on
+    # what the tests publish on; the catch-all, declared last, is the only one on control
+    assert subscribed(client, keys.trajectory("a0")) and subscribed(client, keys.selector_control)
     return router, client, rec
 
 

@@ -180,7 +180,7 @@ def test_operators_pause_stop_and_reset_robot_time_actors_of_a_live_run_and_noth
 
         code, said, err = _actor_cmd(out, "pause")
         assert code == 0 and said.count(": paused") == 2, (said, err)
-        count = quiet(2.0)
+        count = quiet(5.0)
         time.sleep(3.0)  # absence within a bound: 60 robot steps' time
         assert len(seen) == count
         assert _actor_cmd(out, "resume")[0] == 0
@@ -190,7 +190,7 @@ def test_operators_pause_stop_and_reset_robot_time_actors_of_a_live_run_and_noth
         code, said, err = _actor_cmd(out, "estop")
         assert code == 0 and said.count(": estopped") == 2, (said, err)
         assert _actor_cmd(out, "resume")[0] == 0 and {s.state for s in states().values()} == {"estopped"}
-        count = quiet(2.0)
+        count = quiet(5.0)
         time.sleep(3.0)
         assert len(seen) == count
         code, said, _ = _actor_cmd(out, "clear")
