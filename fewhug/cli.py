@@ -291,17 +291,24 @@ def _actor_control(action: str, argv: list[str]) -> int:
         if action != "status":
             operator = f"{getpass.getuser()}@{socket.gethostname()}"
             bus.publish(bus.keys.actor_control, ActorControl(action, target, operator), block=True)
+        asked = {s.actor_id for s in before}
+
+        def done(states) -> bool:  # every actor asked has answered (a reply can miss 1 s) and complied
+            return {s.actor_id for s in states} >= asked and all(_ACTOR_EXPECT[action](s) for s in states)
+
         end, states = time.monotonic() + 10.0, before
         while action != "status" and time.monotonic() < end:
             states = bus.query_all(key, timeout=1.0)
-            if states and all(_ACTOR_EXPECT[action](s) for s in states):
+            if done(states):
                 break
             time.sleep(0.1)
         for s in sorted(states, key=lambda s: s.actor_id):
             rate = f"{s.control_hz:.1f}/{s.target_hz:.1f} Hz" if s.target_hz else f"{s.control_hz:.1f} Hz"
             print(f"{s.actor_id}: {s.state} ({rate}, {s.late_steps} late steps)")
-        if not (states and all(_ACTOR_EXPECT[action](s) for s in states)):
-            print(f"{prog}: error: not every actor did it within 10 s", file=sys.stderr)
+        if not done(states):
+            missing = sorted(asked - {s.actor_id for s in states})
+            print(f"{prog}: error: not every actor did it within 10 s"
+                  + (f" ({', '.join(missing)} did not answer)" if missing else ""), file=sys.stderr)
             return 1
         return 0
 
