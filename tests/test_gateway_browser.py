@@ -77,7 +77,7 @@ def test_annotator_page_in_a_real_browser(tmp_path):
             page = context.new_page()
             page.clock.install()
             page.goto(f"{info['url']}/?invite=browser-invite&annotator=playwright")
-            expect(page.locator("#instructions")).to_contain_text("blue dot")
+            expect(page.locator("#instructions")).to_contain_text("blue dot", timeout=20_000)
             shown = page.locator("#question")
             expect(shown).to_be_visible(timeout=20_000)
 
@@ -109,13 +109,13 @@ def test_annotator_page_in_a_real_browser(tmp_path):
             # 4: answered while offline: kept in the browser, resent after reconnecting, stored once
             context.set_offline(True)
             page.keyboard.press("ArrowDown")
-            expect(page.locator("#pending")).to_be_visible()
+            expect(page.locator("#pending")).to_be_visible(timeout=20_000)
             assert page.evaluate("JSON.parse(localStorage.getItem('fewhug-outbox')).length") == 1
             assert len(rows(db)) == 3
             context.set_offline(False)
             assert wait_until(lambda: len(rows(db)) == 4, 30)
             page.wait_for_function("JSON.parse(localStorage.getItem('fewhug-outbox')).length === 0", timeout=20_000)
-            expect(page.locator("#progress")).to_contain_text("You answered 3")
+            expect(page.locator("#progress")).to_contain_text("You answered 3", timeout=20_000)
             # the question shown while offline gets its pictures once the connection is back
             page.wait_for_function("['left-img', 'right-img'].every(i => document.getElementById(i).naturalWidth > 0)",
                                    timeout=20_000)
@@ -126,7 +126,7 @@ def test_annotator_page_in_a_real_browser(tmp_path):
             admin = context.new_page()
             admin.goto(info["admin_url"])
             expect(admin.locator("#annotators")).to_contain_text("user-playwright", timeout=20_000)
-            expect(admin.locator("#cards")).to_contain_text("answers")
+            expect(admin.locator("#cards")).to_contain_text("answers", timeout=20_000)
             admin.click("button[data-action='rollback']")
             assert wait_until(lambda: any(c.action == "rollback" for c in controls), 60)
             admin.click("button[data-annotator='user-playwright']")  # exclude

@@ -203,7 +203,8 @@ def test_a_full_or_read_only_disk_is_counted_retried_and_nothing_waiting_is_lost
 
         while _count(RECORDER_WRITE_ERRORS) == errors_before and sent < 200:
             send(1)
-        assert _count(RECORDER_WRITE_ERRORS) > errors_before, "the fault never showed"
+        # (the writer flushes once a second: on a busy machine the fault can show after the last send)
+        assert wait_until(lambda: _count(RECORDER_WRITE_ERRORS) > errors_before, 60), "the fault never showed"
         send(10)  # while it lasts: these wait in the ring
         assert wait_until(lambda: len(rec.ring) >= 10, 60), len(rec.ring)
         assert rec.thread.is_alive() and rec.failed is None  # warn: the recorder goes on

@@ -56,7 +56,8 @@ def test_a_pause_ends_the_episode_at_once_keeps_it_and_holds_the_next_reset():
     actor = robot(controls)
     hardware = actor.env.env
     at_pause = []
-    threading.Timer(0.5, lambda: (at_pause.append(hardware.steps), controls.apply("pause"))).start()
+    # the count read after the pause: a timer thread descheduled in between cannot widen the gap
+    threading.Timer(0.5, lambda: (controls.apply("pause"), at_pause.append(hardware.steps))).start()
     cut = actor.run_episode(None, None, 200)
     assert hardware.steps - at_pause[0] <= 1  # halted within the step in progress
     assert cut.env_steps == hardware.steps and len(cut.actions) <= cut.env_steps < 200  # what it did is kept
