@@ -38,6 +38,19 @@ def subscribed(bus, key: str, timeout: float = 60.0) -> bool:
         probe.undeclare()
 
 
+def reply(bus, key: str, msg=None, timeout: float = 5.0, within: float = 60.0):
+    """A role's reply to a query, asked again while one misses ``timeout`` (a busy machine delays
+    a live role's answer); fails the test when none came ``within``."""
+    got: list = []
+
+    def answered() -> bool:
+        got.append(bus.query(key, msg, timeout=timeout))
+        return got[-1] is not None
+
+    assert wait_until(answered, within), f"no reply on {key} within {within:.0f} s"
+    return got[-1]
+
+
 def stop_process(proc, grace_s: float = 60.0) -> None:
     """SIGTERM a process we started (a launcher stops its children on it), SIGKILL after ``grace_s``."""
     if proc is None or proc.poll() is not None:

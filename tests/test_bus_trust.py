@@ -11,7 +11,7 @@ import threading
 import numpy as np
 import pytest
 import zenoh
-from helpers import free_endpoint, stop_process, wait_until
+from helpers import free_endpoint, reply, stop_process, wait_until
 
 from fewhug.bus.access import read_credentials, username
 from fewhug.bus.codec import (
@@ -48,13 +48,6 @@ class Watch:
     def of(self, kind) -> list:
         with self.lock:
             return [m for _, m in self.messages if isinstance(m, kind)]
-
-
-def _reply(bus: Bus, key: str, msg=None):
-    """A role's reply, asked again while one misses 5 s (a role of a live run is busy on a loaded machine)."""
-    got: list = [None]
-    assert wait_until(lambda: got.__setitem__(0, bus.query(key, msg, timeout=5.0)) or got[0] is not None, 60), key
-    return got[0]
 
 
 def test_a_stranger_with_an_actors_credentials_changes_nothing(tmp_path):
@@ -111,7 +104,7 @@ def test_a_stranger_with_an_actors_credentials_changes_nothing(tmp_path):
         goal = np.zeros(2, np.float32)
         assert observer.query(keys.selector_distance(version), DistanceRequest(
             np.zeros((500_000, 2), np.float32), goal), timeout=5.0) is None
-        assert isinstance(_reply(observer, keys.selector_distance(version), DistanceRequest(
+        assert isinstance(reply(observer, keys.selector_distance(version), DistanceRequest(
             np.zeros((10, 2), np.float32), goal)), DistanceReply)
 
         # the run goes on: both actors publish well after the stop, under the real learner's policy
@@ -132,13 +125,13 @@ def test_a_stranger_with_an_actors_credentials_changes_nothing(tmp_path):
         trajectories = watch.of(TrajectoryMsg)
         assert all(t.policy_version < HUGE for t in trajectories)
         assert not [t for t in trajectories if t.breadcrumb is not None and np.allclose(t.breadcrumb, FAR)]
-        latest = _reply(observer, keys.policy_latest)
+        latest = reply(observer, keys.policy_latest)
         assert isinstance(latest, PolicyWeights) and latest.version < HUGE and latest.incarnation != "evil"
         # a learner that does not exist is refused; an actor host may name its actors as it likes (one
         # credential serves every actor host), so its "fake" actor counts as one more actor
         fakes = {role for role, ident, _ in observer.alive() if ident == "fake"}
         assert fakes == {"actor"}
-        assert not _reply(observer, keys.selector_versions).pinned
+        assert not reply(observer, keys.selector_versions).pinned
     finally:
         for bus in buses:
             bus.close()
@@ -254,7 +247,7 @@ def test_a_fuzz_of_every_message_type_sent_to_live_roles_crashes_none_and_each_r
         # nobody died or was restarted, and the run goes on
         assert launcher.poll() is None, launcher.stderr.read()
         assert json.loads((out / "pids.json").read_text()) == pids_before
-        assert _reply(observer, keys.selector_versions) is not None
+        assert reply(observer, keys.selector_versions) is not None
     finally:
         for bus in buses:
             bus.close()

@@ -13,7 +13,7 @@ import pytest
 import torch
 from fewhug.selector.model import GoalSelector
 from fewhug.selector.service import VersionStore
-from helpers import free_endpoint, selector_on_a_router, wait_until
+from helpers import free_endpoint, reply, selector_on_a_router, wait_until
 from mcap.reader import make_reader
 
 from fewhug.bus.codec import SelectorControl, decode
@@ -207,11 +207,9 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
             assert wait_until(lambda: served() == seq + 1, 60)
 
         def versions() -> SelectorVersions:
-            """The selector's versions, asked again until it answers (a reply can miss 1 s under load)."""
-            got: list = []
-            assert wait_until(lambda: got.append(client.query(keys.selector_versions, timeout=1.0)) or
-                              isinstance(got[-1], SelectorVersions), 60)
-            return got[-1]
+            v = reply(client, keys.selector_versions, timeout=1.0)  # asked again: a reply can miss 1 s under load
+            assert isinstance(v, SelectorVersions), v
+            return v
 
         latest = 6
         assert versions().versions[-1] == latest and versions().active == latest
@@ -367,8 +365,8 @@ def test_the_selector_service_commands_the_true_goal_once_a_trajectory_on_the_bu
         request = BreadcrumbRequest("a0", goal)
 
         def breadcrumb(timeout: float = 0.5):
-            reply = client.query(keys.breadcrumb, request, timeout=timeout)
-            return reply.breadcrumb if isinstance(reply, BreadcrumbReply) else "no reply"
+            got = client.query(keys.breadcrumb, request, timeout=timeout)
+            return got.breadcrumb if isinstance(got, BreadcrumbReply) else "no reply"
 
         short = np.linspace([0.4, -0.4], [0.1, -0.3], 30).astype(np.float32)  # two rooms short of the goal
         traj.publish(TrajectoryMsg("a0", 0, short, short, np.zeros(29, np.int64), goal, None, 29, False, 0, 0))
