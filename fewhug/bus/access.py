@@ -11,7 +11,8 @@ deny, lets each do only what its role does:
   requests and snapshots;
 - only actors publish trajectories, only labellers and the gateway answer;
 - only an operator (and the gateway, whose admin page is one) sends selector and actor control
-  (pause, resume, emergency stop, reset done); only actors answer for their state;
+  (pause, resume, emergency stop, reset done) and the audit entries that record them; only actors
+  answer for their state;
 - each role declares liveliness only under its own ``alive/<role>/``.
 
 ``fewhug run`` writes a credentials file per run (``OUT/credentials.json``, mode 0600) and its router
@@ -59,10 +60,11 @@ def authorities(keys: KeySpace) -> dict[str, Authority]:
                               serve=(keys.breadcrumb, keys.all_selector_distances, keys.selector_versions)),
         "actor": Authority(reliable=(keys.all_trajectories,), serve=(keys.all_actor_states,)),
         "labeller": Authority(reliable=(keys.all_label_answers,)),
-        "gateway": Authority(reliable=(keys.all_label_answers,), publish=(keys.selector_control, keys.actor_control)),
+        "gateway": Authority(reliable=(keys.all_label_answers,),
+                             publish=(keys.selector_control, keys.actor_control, keys.audit)),
         "recorder": Authority(),
         "launcher": Authority(),
-        "operator": Authority(publish=(keys.selector_control, keys.actor_control), alive=False),
+        "operator": Authority(publish=(keys.selector_control, keys.actor_control, keys.audit), alive=False),
         "observer": Authority(alive=False),
     }
 

@@ -213,6 +213,27 @@ class ActorState:
     """Steps that came more than 5 % after their tick."""
 
 
+AUDIT_ACTIONS = ("promote", "pin", "rollback", "latest", "weight", "pause", "resume", "estop", "clear",
+                 "reset_done", "invite", "rotate_admin_token")
+
+
+@message("audit_entry")
+class AuditEntry:
+    """One operator action, published by whoever took it (the gateway's admin page or the operator CLI) after
+    taking it, so the recording and every admin page hold who did what and when."""
+
+    action: str
+    """One of ``AUDIT_ACTIONS``."""
+    operator: str
+    """Who: the CLI's ``user@host``, or ``admin@<client address>`` for the admin page."""
+    at: float
+    """Unix time at which it was sent."""
+    target: str = ""
+    """What it was for: an actor id ('*': every actor), a selector version, an annotator id, an invite note."""
+    sender: str = ""
+    """The publishing process with its incarnation (``gateway-8700@nonce``), so a gateway skips its own echo."""
+
+
 # -- encoding -----------------------------------------------------------------------
 
 def encode(msg) -> bytes:

@@ -13,6 +13,7 @@
     fewhug/<run>/control/actor                     pause / resume / estop / clear / reset_done (operator)
     fewhug/<run>/control/actor/<id>/state          queryable: an actor's state and control rate
     fewhug/<run>/learner/status                    learner progress, backlog and stop flag
+    fewhug/<run>/audit                             operator actions: who did what, when (AuditEntry)
     fewhug/<run>/alive/<role>/<id>                 liveliness tokens (carry the metrics port)
 """
 
@@ -95,6 +96,10 @@ class KeySpace:
         return f"{self.prefix}/learner/status"
 
     @property
+    def audit(self) -> str:
+        return f"{self.prefix}/audit"
+
+    @property
     def selector_control(self) -> str:
         return f"{self.prefix}/control/selector"
 
@@ -158,7 +163,7 @@ class KeySpace:
             return f"{self.prefix}/{parts[0]}/{parts[1]}"
         if len(parts) == 3 and parts[0] == "selector" and parts[1].isdigit() and parts[2] == "snapshot":
             return f"{self.prefix}/selector/snapshot"
-        if key in (self.policy, self.learner_status, self.selector_control, self.actor_control):
+        if key in (self.policy, self.learner_status, self.selector_control, self.actor_control, self.audit):
             return key
         return f"{self.prefix}/other"
 
@@ -202,4 +207,5 @@ _MESSAGE_TYPES: dict[str, dict[str, type]] = {
     "control/actor": {"put": codec.ActorControl},
     "control/actor/<id>/state": {"reply": codec.ActorState},
     "learner/status": {"put": codec.LearnerStatus},
+    "audit": {"put": codec.AuditEntry},
 }
