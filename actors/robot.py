@@ -26,6 +26,8 @@ from collections.abc import Callable
 import gymnasium as gym
 from fewhug.actors.rollout import EpisodeInterrupted
 
+from fewhug.bus.codec import ACTOR_STATES
+
 LATE = 1.05
 """A step is late when it comes more than 5 % of a period after its tick."""
 
@@ -33,7 +35,7 @@ LATE = 1.05
 class RobotControls:
     """What the operators asked of one actor, thread-safe (set from bus callbacks, read by the env loop)."""
 
-    STATES = ("running", "paused", "estopped", "waiting_for_reset")
+    STATES = ACTOR_STATES
 
     def __init__(self, should_stop: Callable[[], bool] = lambda: False, on_wait: Callable[[], None] = lambda: None):
         """``should_stop``: the process is stopping (a wait ends); ``on_wait``: called while waiting (a heartbeat)."""

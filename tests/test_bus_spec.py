@@ -4,7 +4,7 @@ are refused with a reason (they used to crash the selector, the labeller and the
 import numpy as np
 import pytest
 from fewhug.selector.model import GoalSelectorNet
-from helpers import selector_on_a_router, wait_until
+from helpers import free_endpoint, selector_on_a_router, wait_until
 
 from fewhug.builder import env_info, make_env, make_policy, run_spec
 from fewhug.bus import metrics
@@ -12,6 +12,7 @@ from fewhug.bus.codec import (
     MESSAGES,
     ActorControl,
     ActorState,
+    AuditEntry,
     BreadcrumbReply,
     BreadcrumbRequest,
     DistanceReply,
@@ -64,6 +65,7 @@ def good_messages(cfg, info) -> list:
         SelectorControl("weight", labeller_id="user-a", weight=0.0),
         ActorControl("estop", "*", "operator@laptop"),
         ActorState("actor-0", "paused", 19.8, 20.0, 3),
+        AuditEntry("estop", "admin@127.0.0.1", 1.77e9, "*", "gateway-8700@0a1b2c"),
     ]
 
 
@@ -96,6 +98,97 @@ def test_the_messages_that_crashed_roles_are_refused_with_a_reason(run):
     assert spec.check(LabelAnswer("q", "x", 0, "maybe", True, g, xs[0], xs[0])) == "out_of_range"
     assert spec.check(LearnerStatus(0, -5, 0, 0, 0.0, False)) == "out_of_range"
     assert spec.check(BreadcrumbReply(np.array(["a", "b"]).astype("U1"), 0)) in ("bad_dtype", "bad_shape")
+
+
+def test_every_string_field_of_every_message_has_a_rule():
+    """A new string field cannot reach a page unchecked: each one is named in spec.STRINGS."""
+    import dataclasses
+
+    from fewhug.bus.spec import STRINGS
+
+    for cls in MESSAGES.values():
+        strings = {f.name for f in dataclasses.fields(cls) if "str" in str(cls._hints[f.name])
+                   and "dict" not in str(cls._hints[f.name])}
+        assert strings == set(STRINGS.get(cls, {})), (cls.__name__, strings)
+
+
+PAYLOADS = ['<img src=x onerror="window.__pwned=1">', "<script>alert(1)</script>", '"><svg onload=alert(1)>',
+            "actor-0\nFAKE LOG LINE", "x" * 300, "", "javascript:alert(1)"]
+
+
+@pytest.mark.parametrize("payload", PAYLOADS)
+def test_markup_control_characters_and_overlong_strings_are_refused_in_every_id(run, payload):
+    cfg, info, spec = run
+    g, xs = info.goal, np.zeros((3, 2), np.float32)
+    refused = [
+        ActorState(payload, "running", 1.0, 0.0, 0),
+        TrajectoryMsg(payload, 0, xs, xs, np.zeros(2, np.int64), g, None, 2, False, 0, 0),
+        TrajectoryMsg(f"actor-0@{payload}", 0, xs, xs, np.zeros(2, np.int64), g, None, 2, False, 0, 0),
+        BreadcrumbRequest(payload, g),
+        LabelAnswer("q1", payload, 0, "left", True, g, xs[0], xs[1]),
+        LabelAnswer(payload, "user-a", 0, "left", True, g, xs[0], xs[1]),
+        LabelAnswer("q1", "user-a", 0, "left", True, g, xs[0], xs[1], sender=f"user-a@{payload}"),
+        LabelRequest(payload, "four_rooms", g, xs[0], xs[1], 0),
+        LabelRequest("q1", payload, g, xs[0], xs[1], 0),
+        SelectorControl("weight", labeller_id=payload, weight=0.0),
+        ActorControl("pause", payload, "op@host"),
+        PolicyWeights(1, {}, 0, payload),
+    ]
+    for msg in refused:
+        if payload == "" and (isinstance(msg, PolicyWeights) or getattr(msg, "sender", None) == "user-a@"):
+            continue  # an empty incarnation is legal (older learners); "user-a@" is not: checked below
+        assert spec.check(msg) == "bad_string", (msg, spec.explain(msg))
+    assert spec.check(LabelAnswer("q1", "user-a", 0, "left", True, g, xs[0], xs[1], sender="user-a@")) == "bad_string"
+
+
+def test_enums_are_refused_out_of_range_and_free_text_is_capped(run):
+    cfg, info, spec = run
+    assert spec.check(ActorState("actor-0", "<b>running</b>", 1.0, 0.0, 0)) == "out_of_range"
+    assert spec.check(ActorState("actor-0", "waiting_for_reset", 1.0, 0.0, 0)) is None
+    assert spec.check(AuditEntry("drop_tables", "op@host", 1.0)) == "out_of_range"
+    assert spec.check(SelectorControl("delete", 1)) == "out_of_range"
+    # free text may hold any printable characters (it is shown as text), but one line and capped
+    assert spec.check(ActorControl("estop", "*", "<i>op</i>@host")) is None
+    assert spec.check(ActorControl("estop", "*", "o" * 201)) == "bad_string"
+    assert spec.check(AuditEntry("pin", "op@host", 1.0, "v3\r\nforged")) == "bad_string"
+    assert spec.check(AuditEntry("pin", "op@host", float("nan"), "3")) == "out_of_range"
+    g = info.goal
+    assert spec.check(LabelRequest("q1", "four_rooms", g, g, g, 0, env_kwargs={"k": "v" * 5000})) == "too_large"
+    assert spec.check(LabelRequest("q1", "gymnasium_robotics:PointMaze_UMaze-v3", g, g, g, 0,
+                                   env_kwargs={"goal": [0.4, 0.4]})) is None
+
+
+def test_a_strangers_actor_state_with_markup_never_reaches_the_gateways_overview(run, tmp_path):
+    """The XSS of issue 38 started here: a queryable answering control/actor/<id>/state with an HTML actor id.
+    The gateway's bus (with the run's spec, as ``fewhug gateway`` opens it) drops and counts it, so the admin
+    overview never holds it."""
+    from fewhug.labeller_gateway.service import GatewayBus
+
+    from fewhug.bus.session import bus_from_config
+
+    cfg, info, spec = run
+    endpoint = free_endpoint()
+    flags = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", "xss", *SMALL]).bus
+    router = bus_from_config(flags, mode="router", listen=endpoint)
+    stranger = bus_from_config(flags)
+    reader = bus_from_config(flags, spec=spec)
+    try:
+        payload = '<img src=x onerror="window.__pwned=1">'
+        stranger.queryable(stranger.keys.actor_state("robot-9"), lambda req: ActorState(payload, "running", 1., 0., 0))
+        stranger.queryable(stranger.keys.actor_state("robot-8"), lambda req: ActorState("robot-8", "<b>x</b>", 1., 0., 0))
+        stranger.queryable(stranger.keys.actor_state("robot-7"), lambda req: ActorState("robot-7", "paused", 1., 0., 0))
+        links = GatewayBus(reader, make_env(cfg).unwrapped, info.goal)
+        bad_string = metrics.BUS_MALFORMED.labels("bad_string")._value.get()
+        bad_enum = metrics.BUS_MALFORMED.labels("out_of_range")._value.get()
+        seen: list[dict] = []
+        # once the good one answers, both bad ones have had their chance too (one query reaches all three)
+        assert wait_until(lambda: seen.extend(links.actors()) or any(s["actor_id"] == "robot-7" for s in seen), 60)
+        assert {s["actor_id"] for s in seen} == {"robot-7"} and {s["state"] for s in seen} == {"paused"}
+        assert metrics.BUS_MALFORMED.labels("bad_string")._value.get() > bad_string
+        assert metrics.BUS_MALFORMED.labels("out_of_range")._value.get() > bad_enum
+    finally:
+        for bus in (reader, stranger, router):
+            bus.close()
 
 
 def _mutations(msg, rng):

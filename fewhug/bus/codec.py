@@ -187,6 +187,8 @@ class SelectorControl:
 
 
 ACTOR_ACTIONS = ("pause", "resume", "estop", "clear", "reset_done")
+ACTOR_STATES = ("running", "paused", "estopped", "waiting_for_reset")
+SELECTOR_ACTIONS = ("promote", "pin", "rollback", "latest", "weight")
 
 
 @message("actor_control")

@@ -2,9 +2,11 @@
 
 The codec checks that a message is well-formed (its fields have the declared kinds); a ``RunSpec``
 checks that it makes sense for *this* run: every array has the env's shape and a sane dtype and
-is finite, every number is in its range, every query is of a bounded size. ``check`` returns the
-reason a message fails (``bad_shape``, ``bad_dtype``, ``not_finite``, ``out_of_range``,
-``too_large``) or None; ``Bus`` counts the reason in ``fewhug_bus_malformed_dropped_total`` and drops
+is finite, every number is in its range, every query is of a bounded size, and every string field
+holds what ``STRINGS`` says (ids: the key-segment charset and a length cap; enums: one of their
+values; free text: printable and capped), so no string from a host reaches a page or a log as
+anything but a short plain value. ``check`` returns the reason a message fails (``bad_shape``,
+``bad_dtype``, ``not_finite``, ``out_of_range``, ``too_large``, ``bad_string``) or None; ``Bus`` counts the reason in ``fewhug_bus_malformed_dropped_total`` and drops
 the message, so no role ever crashes on bus input. Resume and ``fewhug replay`` skip recorded
 messages that fail the same checks.
 """
@@ -16,10 +18,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+import msgpack
+
 from fewhug.bus.codec import (
     ACTOR_ACTIONS,
+    ACTOR_STATES,
+    AUDIT_ACTIONS,
+    SELECTOR_ACTIONS,
     ActorControl,
     ActorState,
+    AuditEntry,
     BreadcrumbReply,
     BreadcrumbRequest,
     DistanceReply,
@@ -35,7 +43,55 @@ from fewhug.bus.codec import (
 )
 from fewhug.types import ANSWERS
 
-_KEY_SEGMENT = re.compile(r"^[A-Za-z0-9_.-]+$")
+MAX_ID = 100
+"""Characters in an id (actor, labeller, question, incarnation nonce)."""
+MAX_TEXT = 200
+"""Characters in a free-text field (an operator's ``user@host``, an audit entry's target)."""
+MAX_ENV_KWARGS_BYTES = 4096
+"""A label request's env kwargs, msgpack-encoded (a goal, a layout name: never more)."""
+_ID = re.compile(rf"^[A-Za-z0-9_.-]{{1,{MAX_ID}}}$")  # a key segment (fewhug.bus.keys)
+_SENDER = re.compile(rf"^[A-Za-z0-9_.-]{{1,{MAX_ID}}}(@[A-Za-z0-9_.-]{{1,{MAX_ID}}})?$")  # id@incarnation
+_ACTOR_TARGET = re.compile(rf"^(\*|[A-Za-z0-9_.-]{{1,{MAX_ID}}})$")  # '*': every actor
+_ENV = re.compile(rf"^[A-Za-z0-9_.:/-]{{1,{MAX_TEXT}}}$")  # four_rooms, package.module:Class, ns/Id-v0
+_TEXT = re.compile(rf"^[^\x00-\x1f\x7f]{{0,{MAX_TEXT}}}$")  # printable, one line
+
+
+def _pattern(regex: re.Pattern, what: str, allow: tuple = ()):
+    """A check: None when ``value`` matches ``regex`` (or is one of ``allow``: None or '' for a field's default),
+    else what it should have been."""
+    def check(value: str | None) -> str | None:
+        if value in allow:
+            return None
+        return None if isinstance(value, str) and regex.match(value) else what
+    return check
+
+
+def _one_of(values: tuple[str, ...]):
+    def check(value: str) -> str | None:
+        return None if value in values else f"one of {', '.join(values)}"
+    return check
+
+
+_is_id = _pattern(_ID, f"an id ({MAX_ID} letters, digits, _ . - at most)")
+_is_sender = _pattern(_SENDER, "an id with an optional @incarnation")
+_is_sender_or_empty = _pattern(_SENDER, "an id with an optional @incarnation", allow=("",))
+_is_text = _pattern(_TEXT, f"one line of at most {MAX_TEXT} printable characters")
+
+#: every string field of every message, and what it may hold (tests check that none is missing)
+STRINGS: dict[type, dict[str, object]] = {
+    TrajectoryMsg: {"actor_id": _is_sender},
+    PolicyWeights: {"incarnation": _pattern(_ID, "an incarnation nonce", allow=("",))},
+    BreadcrumbRequest: {"actor_id": _is_sender},
+    LabelRequest: {"question_id": _is_id, "env": _pattern(_ENV, "an env name or module:Name")},
+    LabelAnswer: {"question_id": _is_id, "labeller_id": _is_id, "answer": _one_of(ANSWERS),
+                  "sender": _is_sender_or_empty},
+    SelectorControl: {"action": _one_of(SELECTOR_ACTIONS), "labeller_id": _pattern(_ID, "an id", allow=(None,))},
+    ActorControl: {"action": _one_of(ACTOR_ACTIONS), "actor_id": _pattern(_ACTOR_TARGET, "'*' or an actor id"),
+                   "operator": _is_text},
+    ActorState: {"actor_id": _is_id, "state": _one_of(ACTOR_STATES)},
+    AuditEntry: {"action": _one_of(AUDIT_ACTIONS), "operator": _is_text, "target": _is_text,
+                 "sender": _is_sender_or_empty},
+}
 MAX_VERSION = 10**12
 """No version or sequence number of a real run gets near this (10^6 gradient steps a day for 3,000 years)."""
 MAX_COUNT = 10**10
@@ -88,6 +144,13 @@ class RunSpec:
         return None
 
     def _check(self, msg) -> None:
+        for name, allowed in STRINGS.get(type(msg), {}).items():
+            value = getattr(msg, name)
+            want = allowed(value)
+            if want is not None:
+                shown = repr(value[:40]) + ("..." if len(value) > 40 else "") if isinstance(value, str) else repr(value)
+                raise SpecError("out_of_range" if "one of" in want else "bad_string",
+                                f"{type(msg).__name__}.{name} {shown} is not {want}")
         g = self.goal_shape
         if isinstance(msg, TrajectoryMsg):
             _int(msg.seq, "seq")
@@ -148,30 +211,26 @@ class RunSpec:
             for name in ("goal", "state_a", "state_b"):
                 _array(getattr(msg, name), name, g, self.goal_kind)
             _int(msg.selector_version, "selector_version")
+            if len(msgpack.packb(msg.env_kwargs, default=repr)) > MAX_ENV_KWARGS_BYTES:
+                raise SpecError("too_large", f"env_kwargs over {MAX_ENV_KWARGS_BYTES} bytes")
         elif isinstance(msg, LabelAnswer):
             _int(msg.seq, "seq")
-            if msg.answer not in ANSWERS:
-                raise SpecError("out_of_range", f"answer {msg.answer!r} is not one of {ANSWERS}")
             for name in ("goal", "state_a", "state_b"):
                 _array(getattr(msg, name), name, g, self.goal_kind)
         elif isinstance(msg, SelectorVersions):
             for v in msg.versions:
                 _int(v, "versions")
             _int(msg.active, "active")
-        elif isinstance(msg, ActorControl):
-            if msg.action not in ACTOR_ACTIONS:
-                raise SpecError("out_of_range", f"actor control action {msg.action!r}")
-            if msg.actor_id != "*" and not _KEY_SEGMENT.match(msg.actor_id):
-                raise SpecError("out_of_range", f"actor id {msg.actor_id!r}")
         elif isinstance(msg, ActorState):
             for name in ("control_hz", "target_hz"):
                 value = getattr(msg, name)
                 if not (np.isfinite(value) and 0.0 <= value <= 1e6):
                     raise SpecError("out_of_range", f"{name} {value}")
             _int(msg.late_steps, "late_steps", hi=MAX_COUNT)
+        elif isinstance(msg, AuditEntry):
+            if not (np.isfinite(msg.at) and 0.0 <= msg.at <= 1e11):
+                raise SpecError("out_of_range", f"at {msg.at}")
         elif isinstance(msg, SelectorControl):
-            if msg.action not in ("promote", "pin", "rollback", "latest", "weight"):
-                raise SpecError("out_of_range", f"selector control action {msg.action!r}")
             if msg.version is not None:
                 _int(msg.version, "version")
             if msg.weight is not None and not (np.isfinite(msg.weight) and 0.0 <= msg.weight <= 1e6):
