@@ -255,9 +255,26 @@ _ACTOR_EXPECT = {"pause": lambda s: s.state in ("paused", "estopped"), "resume":
                  "reset_done": lambda s: s.state != "waiting_for_reset", "status": lambda s: True}
 
 
-def _actor_control(action: str, argv: list[str]) -> int:
+def _operator_name() -> str:
+    """Who an operator command says sent it: ``user@host`` (recorded with the control and its audit entry)."""
     import getpass
     import socket
+
+    return f"{getpass.getuser()}@{socket.gethostname()}"[:200]
+
+
+def _audit(bus, action: str, target: str) -> None:
+    """Record an operator action on the run's audit key (the recording and every admin page show it)."""
+    import time
+    import uuid
+
+    from fewhug.bus.codec import AuditEntry
+
+    bus.publish(bus.keys.audit, AuditEntry(action, _operator_name(), time.time(), target,
+                                           sender=f"operator@{uuid.uuid4().hex[:12]}"), block=True)
+
+
+def _actor_control(action: str, argv: list[str]) -> int:
     import time
 
     from fewhug.bus.codec import ActorControl
@@ -289,8 +306,8 @@ def _actor_control(action: str, argv: list[str]) -> int:
             print(f"{prog}: error: {target} is not waiting for a reset (it is {before[0].state})", file=sys.stderr)
             return 1
         if action != "status":
-            operator = f"{getpass.getuser()}@{socket.gethostname()}"
-            bus.publish(bus.keys.actor_control, ActorControl(action, target, operator), block=True)
+            bus.publish(bus.keys.actor_control, ActorControl(action, target, _operator_name()), block=True)
+            _audit(bus, action, target)
         asked = {s.actor_id for s in before}
 
         def done(states) -> bool:  # every actor asked has answered (a reply can miss 1 s) and complied
@@ -356,6 +373,8 @@ def _selector_control(action: str, argv: list[str]) -> int:
                   file=sys.stderr)
             return 1
         bus.publish(bus.keys.selector_control, control or SelectorControl(action, version), block=True)
+        _audit(bus, action, f"{control.labeller_id}={control.weight:g}" if control else
+               "" if version is None else f"v{version}")
         if action == "weight":
             print(f"labeller {control.labeller_id} weighted {control.weight} from the selector's next round")
             return 0
@@ -489,22 +508,43 @@ def cmd_credentials(argv):
         "Write a new credentials file: a password for every identity of a run's bus (fewhug.bus.access), mode "
         "0600. Give it to the router and the learner's host as --bus.credentials FILE; give every other host a "
         "copy holding only its roles' lines. --users-file also writes the Zenoh usrpwd dictionary for a plain "
-        "zenohd router (deploy/zenoh-router-tls.json5)."))
+        "zenohd router (deploy/zenoh-router-tls.json5). --tls DIR also makes a CA and a certificate per user "
+        "for mutual TLS (deploy/README.md, 'TLS')."))
     parser.add_argument("out", type=Path, help="the credentials file to write (JSON)")
     parser.add_argument("--users-file", type=Path, help="also write zenohd's user:password dictionary here")
-    parser.add_argument("--force", action="store_true", help="replace an existing file")
+    parser.add_argument("--tls", type=Path, metavar="DIR", help=(
+        "also write, in DIR, a new CA (ca.pem; ca.key, keep it on this host), the router's certificate "
+        "(router.pem/.key) and one per user (fewhug-learner.pem/.key, ...), keys mode 0600"))
+    parser.add_argument("--router-host", action="append", default=[], metavar="HOST", help=(
+        "with --tls: a DNS name or IP address clients reach the router at (repeat for more; localhost and "
+        "127.0.0.1 are always in)"))
+    parser.add_argument("--force", action="store_true", help="replace existing files")
     args = parser.parse_args(argv)
     from fewhug import atomic
-    from fewhug.bus.access import users_dictionary, write_credentials
+    from fewhug.bus import tls
+    from fewhug.bus.access import IDENTITIES, username, users_dictionary, write_credentials
 
-    if args.out.exists() and not args.force:
-        print(f"fewhug credentials: error: {args.out} exists (--force replaces it; every process then needs "
-              f"the new one)", file=sys.stderr)
+    if args.router_host and not args.tls:
+        print("fewhug credentials: error: --router-host names the router in its TLS certificate: give --tls DIR",
+              file=sys.stderr)
+        return 2
+    # (one user per identity; TODO with per-host users: the users of the credentials, from fewhug.bus.access)
+    users = [username(who) for who in IDENTITIES]
+    present = [p for p in [args.out, *(tls.planned_files(args.tls, users) if args.tls else [])] if p.exists()]
+    if present and not args.force:  # checked before anything is written: all new, or nothing
+        more = f" and {len(present) - 3} more" if len(present) > 3 else ""
+        print(f"fewhug credentials: error: {', '.join(map(str, present[:3]))}{more} exist (--force replaces them; "
+              f"every process then needs the new ones)", file=sys.stderr)
         return 2
     creds = write_credentials(args.out)
     if args.users_file:
         atomic.write_text(args.users_file, users_dictionary(creds), mode=0o600)
+    if args.tls:
+        tls.write_certificates(args.tls, users, args.router_host, force=args.force)
     print(f"wrote {args.out} ({', '.join(creds)})" + (f" and {args.users_file}" if args.users_file else ""))
+    if args.tls:
+        print(f"wrote a CA, the router's certificate (for {', '.join(tls.router_hosts_with_defaults(args.router_host))}) and one "
+              f"per user in {args.tls}")
     return 0
 
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 from fewhug.selector.model import GoalSelector
 from fewhug.selector.service import VersionStore
-from helpers import free_endpoint, reply, selector_on_a_router, wait_until
+from helpers import free_endpoint, reply, selector_on_a_router, subscribed, wait_until
 from mcap.reader import make_reader
 
 from fewhug.bus.codec import SelectorControl, decode
@@ -179,6 +179,7 @@ def test_hot_swap_never_fails_a_breadcrumb_request():
 def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp_path):
     """A real selector service on a real router: the CLI's pin/rollback reach actors' breadcrumbs in < 1 s."""
     from fewhug.bus.codec import (
+        AuditEntry,
         BreadcrumbReply,
         BreadcrumbRequest,
         DistanceReply,
@@ -213,6 +214,9 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
 
         latest = 6
         assert versions().versions[-1] == latest and versions().active == latest
+        audit: list[AuditEntry] = []
+        client.subscribe(keys.audit, lambda key, msg: audit.append(msg))
+        assert subscribed(client, keys.audit)
         cli = [sys.executable, "-m", "fewhug.cli", "selector"]
         flags = ["--bus.connect", endpoint, "--bus.run-id", "swap"]
         pinned = subprocess.run(cli + ["pin", "1", *flags], capture_output=True, text=True, timeout=60)
@@ -229,6 +233,10 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
         assert wait_until(lambda: served() == latest, 60)
         listing = subprocess.run(cli + ["list", *flags], capture_output=True, text=True, timeout=60)
         assert listing.returncode == 0 and json.loads(listing.stdout)["active"] == latest
+        # each action the operator took is audited with who and when (a refused pin and a list are not actions)
+        assert wait_until(lambda: len(audit) >= 2, 60)
+        assert [(a.action, a.target) for a in audit] == [("pin", "v1"), ("rollback", "")]
+        assert all("@" in a.operator and abs(a.at - time.time()) < 600 for a in audit)
         # distances of any held version, by key; an unknown version is an error reply, not a crash
         dist = client.query(keys.selector_distance(latest), DistanceRequest(xs, np.array([0.25, 0.25], np.float32)))
         assert isinstance(dist, DistanceReply) and dist.selector_version == latest and dist.distances.shape == (30,)
