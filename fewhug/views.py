@@ -1,6 +1,6 @@
 """What a person looks at in a recording, as JSON with a JSON Schema (what Foxglove and other viewers
 decode without FewHug): trajectories (states, actions, commanded goal and breadcrumb), label requests
-and answers, the learner's status rows and operator controls (selector and actor).
+and answers, the learner's status rows, operator controls (selector and actor) and the audit of operator actions.
 
 The recorder writes each of these streams twice: the msgpack payload as it came off the bus (what
 ``fewhug replay`` and resume read, exactly) and a view on ``<stream>/view`` (message encoding
@@ -87,10 +87,17 @@ SCHEMAS: dict[str, dict] = {
         "actor_id": {"type": "string", "description": "'*': every actor"},
         "operator": {"type": "string"},
     }),
+    "audit_entry": _schema("fewhug.AuditEntry", "An operator action: who did what, when", {
+        "action": {"enum": list(codec.AUDIT_ACTIONS)},
+        "operator": {"type": "string", "description": "user@host (CLI) or admin@<address> (admin page)"},
+        "at": {"type": "number", "description": "Unix time it was sent"},
+        "target": {"type": "string", "description": "actor id ('*': all), selector version, annotator, invite note"},
+        "sender": {"type": "string", "description": "the publishing process and its incarnation"},
+    }),
 }
 _OF_TYPE = {codec.TrajectoryMsg: "trajectory", codec.LabelRequest: "label_request", codec.LabelAnswer: "label_answer",
             codec.LearnerStatus: "learner_status", codec.SelectorControl: "selector_control",
-            codec.ActorControl: "actor_control"}
+            codec.ActorControl: "actor_control", codec.AuditEntry: "audit_entry"}
 
 
 VIEWED = frozenset(_OF_TYPE)

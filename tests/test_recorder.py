@@ -292,7 +292,7 @@ def test_a_long_runs_recording_is_indexed_and_its_channels_stay_few(tmp_path):
 
 
 def test_what_people_look_at_decodes_with_only_its_declared_schema(tmp_path):
-    """Trajectories, questions, answers, learner statuses and operator controls are also recorded as JSON
+    """Trajectories, questions, answers, learner statuses, operator controls and audit entries are also recorded as JSON
     with a JSON Schema (fewhug.views): a third-party reader needs only the file (jsonschema validates
     each message against the schema the file declares), and fewhug replay still reads the msgpack only."""
     import json
@@ -302,19 +302,28 @@ def test_what_people_look_at_decodes_with_only_its_declared_schema(tmp_path):
     from test_bus_spec import good_messages
 
     from fewhug.builder import env_info, make_env
-    from fewhug.bus.codec import LabelAnswer, LabelRequest, LearnerStatus, SelectorControl, TrajectoryMsg
+    from fewhug.bus.codec import (
+        ActorControl,
+        AuditEntry,
+        LabelAnswer,
+        LabelRequest,
+        LearnerStatus,
+        SelectorControl,
+        TrajectoryMsg,
+    )
     from fewhug.bus.metrics import RECORDED
     from fewhug.cli import parse_train_args
     from fewhug.replay import _payloads
 
     cfg = parse_train_args(["--policy.net.hidden-sizes", "16", "--selector.net.hidden-sizes", "16"])
     sent = [m for m in good_messages(cfg, env_info(make_env(cfg), 0))
-            if isinstance(m, (TrajectoryMsg, LabelRequest, LabelAnswer, LearnerStatus, SelectorControl))]
+            if isinstance(m, (TrajectoryMsg, LabelRequest, LabelAnswer, LearnerStatus, SelectorControl, ActorControl,
+                              AuditEntry))]
     router, client, rec = _recorder_on_a_router(tmp_path / "mcap")
     keys = client.keys
     where = {TrajectoryMsg: keys.trajectory("a0"), LabelRequest: keys.label_request("q1"),
              LabelAnswer: keys.label_answer("user-a"), LearnerStatus: keys.learner_status,
-             SelectorControl: keys.selector_control}
+             SelectorControl: keys.selector_control, ActorControl: keys.actor_control, AuditEntry: keys.audit}
     before = _count(RECORDED)
     try:
         for m in sent:
@@ -334,12 +343,15 @@ def test_what_people_look_at_decodes_with_only_its_declared_schema(tmp_path):
                 body = json.loads(message.data)
                 jsonschema.Draft202012Validator(json.loads(schema.data)).validate(body)
                 views.setdefault(schema.name, []).append(body)
-    assert sorted(views) == ["fewhug.LabelAnswer", "fewhug.LabelRequest", "fewhug.LearnerStatus",
-                             "fewhug.SelectorControl", "fewhug.Trajectory"]
+    assert sorted(views) == ["fewhug.ActorControl", "fewhug.AuditEntry", "fewhug.LabelAnswer", "fewhug.LabelRequest",
+                             "fewhug.LearnerStatus", "fewhug.SelectorControl", "fewhug.Trajectory"]
     (traj,) = views["fewhug.Trajectory"]
     original = next(m for m in sent if isinstance(m, TrajectoryMsg))
     assert traj["achieved_goals"] == original.achieved_goals.tolist() and traj["seq"] == original.seq
     assert len(views["fewhug.SelectorControl"]) == 2 and views["fewhug.LabelAnswer"][0]["answer"] == "left"
+    # the audit of operator actions: who did what, when, readable in the recording
+    assert views["fewhug.AuditEntry"] == [{"action": "estop", "operator": "admin@127.0.0.1", "at": 1.77e9,
+                                           "target": "*", "sender": "gateway-8700@0a1b2c"}]
     # replay reads exactly what was sent, none of the views
     assert sorted(decode(d).TYPE for d in _payloads(path)) == sorted(m.TYPE for m in sent)
 
