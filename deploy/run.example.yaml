@@ -9,5 +9,6 @@ bus:
   run_id: four-rooms-0
   actors: 2                              # used by `fewhug run` only
   envs_per_actor: 4
-  # zenoh_config: /etc/fewhug/zenoh-client-tls.json5
+  # across untrusted networks: connect: tls/router.example.org:7447 and (deploy/README.md, "TLS")
+  # tls_dir: /etc/fewhug/tls               # ca.pem and this host's users' .pem/.key
   credentials: /etc/fewhug/credentials.json  # this host's roles only (deploy/README.md, "Identities")

@@ -261,6 +261,9 @@ class BusConfig:
     credentials: str | None = None
     """JSON file of identity -> password (fewhug.bus.access): each process connects as its role, and a router
     given it admits only those users, each held to its role. Unset: ``fewhug run`` writes OUT/credentials.json."""
+    tls_dir: str | None = None
+    """Folder from ``fewhug credentials OUT --tls DIR``: mutual TLS on tls/HOST:PORT (ca.pem and the .pem/.key of
+    the user a role connects as; the router's router.pem/.key), and the router's rules name the certificates."""
     open_bus: bool = False
     """``fewhug run`` without credentials or access rules: any local process may join its bus (not advised)."""
     actors: int = 2
