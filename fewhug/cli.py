@@ -424,12 +424,40 @@ def cmd_labeller(argv):
 
 
 def cmd_gateway(argv):
+    if argv and argv[0] == "rotate-admin-token":
+        return _rotate_admin_token(argv[1:])
+
     def run(known, cfg, stop):
         from fewhug.labeller_gateway.service import run_gateway
 
         run_gateway(cfg, stop)
 
     return _service(run, argv, "fewhug gateway")
+
+
+def _rotate_admin_token(argv: list[str]) -> int:
+    prog = "fewhug gateway rotate-admin-token"
+    parser = argparse.ArgumentParser(prog=prog, description=(
+        "Make a new admin token for a gateway's page and API: the database keeps its hash, OUT/gateway.json's "
+        "admin_url gets the new link (mode 0600), and a running gateway refuses the old token from its next "
+        "request. Prints the new admin URL once."))
+    parser.add_argument("--out", type=Path, help="the run's OUT folder (its gateway.json and labels.sqlite)")
+    parser.add_argument("--db", type=Path, help="the gateway's database, if not OUT/labels.sqlite")
+    args = parser.parse_args(argv)
+    if args.out is None and args.db is None:
+        parser.error("give --out OUT (or --db PATH)")
+    import sqlite3
+
+    from fewhug.labeller_gateway.service import rotate_admin_token
+
+    try:
+        url = rotate_admin_token(args.db or args.out / "labels.sqlite", args.out / "gateway.json" if args.out else None,
+                                 _operator_name())
+    except (OSError, ValueError, sqlite3.Error) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 1
+    print(f"new admin URL (the old token no longer works): {url}")
+    return 0
 
 
 def cmd_annotate(argv):

@@ -6,6 +6,10 @@ next one); answers are ``POST /api/answers`` with an ``Idempotency-Key`` header 
 before the reply. The bus is behind ``links`` (None in tests that need no bus).
 Endpoints that touch SQLite are plain ``def`` (FastAPI runs them in its thread pool), so the
 event loop only streams.
+
+Every string from outside is data: each request field is checked against its charset and length
+(422 with the reason, nothing stored), the pages build their DOM from text, and every response
+carries a Content-Security-Policy that lets only /static's own scripts and styles run.
 """
 
 
@@ -21,6 +25,7 @@ from pathlib import Path
 from typing import Annotated, Callable, Literal, Protocol
 
 from fastapi import Depends, FastAPI, Header, HTTPException, Request, Response
+from fastapi import Path as PathParam
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
@@ -29,14 +34,34 @@ from fewhug.labeller_gateway.quality import annotator_stats
 from fewhug.labeller_gateway.store import AnswerRejected, LabelStore, completion_code
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import MutableHeaders
 
 from fewhug.bus import metrics
 from fewhug.config import GatewayConfig
 
 STATIC = Path(__file__).parent / "static"
 SESSION_COOKIE = "fewhug_session"
-_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 MTURK_PREVIEW = "ASSIGNMENT_ID_NOT_AVAILABLE"
+
+# What each string field of a request may hold (the 422's reason names the pattern).
+ANNOTATOR_ID = r"^[A-Za-z0-9_.-]{1,64}$"  # a bus key segment (it becomes a LabelAnswer's labeller_id)
+_ANNOTATOR_ID = re.compile(ANNOTATOR_ID)
+TOKEN = r"^[A-Za-z0-9_.-]{1,200}$"  # invite tokens (generated ones are URL-safe base64)
+KEY = r"^[A-Za-z0-9_.:-]{1,100}$"  # question and lease ids, Idempotency-Key (a UUID or the like)
+PARAM_NAME = r"^[A-Za-z0-9_.-]{1,64}$"
+PARAM_VALUE = r"^[A-Za-z0-9 _.~:/?#\[\]@!$&()*+,;=%-]{0,200}$"  # what a URL can carry (MTurk's turkSubmitTo)
+TEXT = r"^[^\x00-\x1f\x7f]{0,200}$"  # free text: one printable line (the bus spec's, for an audit target)
+
+SECURITY_HEADERS = {
+    # scripts, styles and requests from this origin only, no inline script or style, no plugins, no
+    # <base> or form posts elsewhere, never framed; images also from blob: (the heatmap) and data:
+    "Content-Security-Policy": "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
+                               "connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; "
+                               "frame-ancestors 'none'",
+    "X-Content-Type-Options": "nosniff",
+    "X-Frame-Options": "DENY",
+    "Referrer-Policy": "no-referrer",
+}
 
 
 class BusLinks(Protocol):
@@ -49,6 +74,7 @@ class BusLinks(Protocol):
     def heatmap_png(self) -> bytes | None: ...
     def actors(self) -> list[dict]: ...
     def actor_control(self, action: str, actor_id: str) -> None: ...
+    def audit(self, action: str, operator: str, target: str, at: float) -> None: ...  # an admin action, told
 
 
 class ImageSource(Protocol):
@@ -61,10 +87,11 @@ class ImageSource(Protocol):
 # -- request and reply bodies (they are the OpenAPI schema the fuzz test uses) ---------------
 
 class JoinRequest(BaseModel):
-    invite: str = Field(min_length=1, max_length=200)
-    params: dict[str, Annotated[str, Field(max_length=200)]] = Field(default_factory=dict, max_length=30)
+    invite: str = Field(pattern=TOKEN)
+    params: dict[Annotated[str, Field(pattern=PARAM_NAME)], Annotated[str, Field(pattern=PARAM_VALUE)]] = Field(
+        default_factory=dict, max_length=30)
     """The invite link's query parameters (crowd-platform ids such as PROLIFIC_PID, workerId)."""
-    client_id: str | None = Field(default=None, max_length=64)
+    client_id: str | None = Field(default=None, pattern=ANNOTATOR_ID)
     """A random id the browser keeps, for annotators without a platform id."""
 
 
@@ -79,8 +106,8 @@ class JoinReply(BaseModel):
 
 
 class AnswerRequest(BaseModel):
-    question_id: str = Field(min_length=1, max_length=100)
-    lease_id: str = Field(min_length=1, max_length=100)
+    question_id: str = Field(pattern=KEY)
+    lease_id: str = Field(pattern=KEY)
     answer: Literal["left", "right", "dont_know", "timeout"]
     client_latency_ms: float | None = Field(default=None, ge=0, le=86_400_000)
     """Milliseconds from showing the question to the click, measured in the browser."""
@@ -114,12 +141,13 @@ class WeightRequest(BaseModel):
 
 
 class GoldRequest(BaseModel):
-    question_id: str = Field(min_length=1, max_length=100)
+    question_id: str = Field(pattern=KEY)
     closer: Literal["a", "b", "dont_know"]
 
 
 class InviteRequest(BaseModel):
-    note: str = Field(default="", max_length=200)
+    note: str = Field(default="", pattern=TEXT)
+    """What the invite is for (shown on the admin page and in the audit, as text)."""
 
 
 # -- helpers ------------------------------------------------------------------------------
@@ -142,6 +170,27 @@ class RateLimiter:
                 return False
             self.buckets[key] = (tokens - 1.0, now)
             return True
+
+
+class SecurityHeaders:
+    """Puts ``SECURITY_HEADERS`` on every response: pages, static files, the API, its errors and 404s
+    (plain ASGI; a 500 gets them from the app's exception handler, outside every middleware)."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+
+        async def send_with_headers(message):
+            if message["type"] == "http.response.start":
+                headers = MutableHeaders(scope=message)
+                for name, value in SECURITY_HEADERS.items():
+                    headers[name] = value
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
 
 
 class RequestMetrics:
@@ -199,10 +248,12 @@ class Wakeups:
 
 
 def annotator_identity(params: dict[str, str], client_id: str | None) -> tuple[str, str, bool]:
-    """(annotator id, source, preview) from an invite link's query parameters."""
+    """(annotator id, source, preview) from an invite link's query parameters; 422 unless the id, however
+    it was made, is a plain id."""
+    preview = False
     if params.get("assignmentId") == MTURK_PREVIEW:
-        return f"mturk-preview-{client_id or 'anonymous'}", "mturk", True
-    if "PROLIFIC_PID" in params:
+        ident, source, preview = f"mturk-preview-{client_id or 'anonymous'}", "mturk", True
+    elif "PROLIFIC_PID" in params:
         ident, source = f"prolific-{params['PROLIFIC_PID']}", "prolific"
     elif "workerId" in params:
         ident, source = f"mturk-{params['workerId']}", "mturk"
@@ -212,17 +263,31 @@ def annotator_identity(params: dict[str, str], client_id: str | None) -> tuple[s
         ident, source = f"anon-{client_id}", "browser"
     else:
         raise HTTPException(422, "no annotator id: give PROLIFIC_PID, workerId, annotator or client_id")
-    if not _ID.match(ident):
-        raise HTTPException(422, "annotator ids may use letters, digits, '_', '.' and '-' only (64 at most)")
-    return ident, source, False
+    if not _ANNOTATOR_ID.match(ident):
+        raise HTTPException(422, f"annotator id {ident[:80]!r}: ids may use letters, digits, '_', '.' and '-' "
+                                 "only (64 at most)")
+    return ident, source, preview
 
 
-def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", admin_token: str,
+def estop_latched(actors: list[dict], last_estop: dict | None) -> dict:
+    """Whether an emergency stop holds (an actor answers 'estopped'), and who sent the last one, when."""
+    stopped = [a.get("actor_id") for a in actors if a.get("state") == "estopped"]
+    return {"latched": bool(stopped), "actors": stopped,
+            "by": last_estop["operator"] if stopped and last_estop else None,
+            "at": last_estop["at"] if stopped and last_estop else None}
+
+
+def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", admin_token: str | None,
                instructions: str, links: BusLinks | None = None, oracle=None, code_secret: str = "",
-               on_answer: Callable[[], None] = lambda: None) -> FastAPI:
+               on_answer: Callable[[], None] = lambda: None,
+               on_admin_token: Callable[[str], None] = lambda token: None) -> FastAPI:
     """The FastAPI app over one store. ``images`` draws the questions' JPEGs (a ``QuestionIntake``);
-    ``oracle(states, goals)`` enables agreement stats; ``on_answer`` is
-    called after each newly committed answer (it wakes the outbox)."""
+    ``admin_token``: the token to accept from now on (None: the one whose hash the store holds);
+    ``oracle(states, goals)`` enables agreement stats; ``on_answer`` is called after each newly
+    committed answer (it wakes the outbox); ``on_admin_token(token)`` after the admin page made a new
+    token (it rewrites OUT/gateway.json)."""
+    if admin_token is not None:
+        store.set_admin_token(admin_token)
     app = FastAPI(title="FewHug label gateway", version="1", max_body_size=cfg.max_body_bytes)
     if cfg.cors_origins:  # closed unless the operator names the origins
         app.add_middleware(CORSMiddleware, allow_origins=list(cfg.cors_origins), allow_methods=["GET", "POST"],
@@ -236,6 +301,11 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
     window = 1 + cfg.prefetch
 
     app.add_middleware(RequestMetrics)
+    app.add_middleware(SecurityHeaders)  # the last added is the outermost: CORS answers get them too
+
+    @app.exception_handler(Exception)
+    def server_error(request: Request, exc: Exception) -> JSONResponse:  # (the error is still raised and logged)
+        return JSONResponse({"detail": "internal error"}, status_code=500, headers=SECURITY_HEADERS)
 
     def session_of(request: Request, authorization: str | None) -> tuple[str, bool]:
         token = None
@@ -266,10 +336,20 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
             raise HTTPException(403, "preview mode: accept the task before answering")
         return annotator_id
 
-    async def admin(authorization: Annotated[str | None, Header()] = None) -> None:
-        if authorization != f"Bearer {admin_token}":
+    def admin(request: Request, authorization: Annotated[str | None, Header()] = None) -> str:
+        """Who is asking (``admin@<client address>``, for the audit), if the header holds the admin token.
+        Plain def: the hash is read from the database, off the event loop."""
+        token = authorization[7:] if authorization and authorization.startswith("Bearer ") else ""
+        if not token or not store.is_admin_token(token):
             raise HTTPException(401, "admin token required (Authorization: Bearer ...)",
                                 headers={"WWW-Authenticate": "Bearer"})
+        return f"admin@{request.client.host if request.client else 'unknown'}"
+
+    def record(action: str, who: str, target: str = "") -> None:
+        """Keep an admin action in the audit table and tell the bus, after it was taken."""
+        entry = store.add_audit(action, who, target)
+        if links is not None:
+            links.audit(action, who, target, entry["at"])
 
     def need_links() -> BusLinks:
         if links is None:
@@ -326,8 +406,8 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
 
     @app.get("/api/questions/{question_id}/{which}.jpg", response_class=Response,
              responses={200: {"content": {"image/jpeg": {}}}, 404: {"description": "unknown question"}})
-    async def image(question_id: str, which: Literal["a", "b"], who: Annotated[tuple, Depends(annotator)]
-                    ) -> Response:
+    async def image(question_id: Annotated[str, PathParam(pattern=KEY)], which: Literal["a", "b"],
+                    who: Annotated[tuple, Depends(annotator)]) -> Response:
         data = images.cached_image(question_id, which)  # a dict lookup: fine on the event loop
         if data is None:  # not in memory (after a restart): read the states and draw, off the event loop
             data = await run_in_threadpool(images.image, question_id, which)
@@ -341,7 +421,7 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
         410: {"description": "lease expired"}, 413: {"description": "body too large"},
         422: {"description": "invalid body, or key reused with another body"}, 429: {"description": "rate limit"}})
     def answer(body: AnswerRequest, annotator_id: Annotated[str, Depends(answering_annotator)],
-               idempotency_key: Annotated[str, Header(min_length=1, max_length=100)]) -> AnswerReply:
+               idempotency_key: Annotated[str, Header(pattern=KEY)]) -> AnswerReply:
         try:
             result, replayed = store.answer(annotator_id, idempotency_key, body.question_id, body.lease_id,
                                             body.answer, body.client_latency_ms)
@@ -365,10 +445,11 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
     def overview() -> dict:
         counts = store.counts()
         stats = annotator_stats(store.rows(), oracle)
-        return {"counts": counts, "annotators": stats, "invites": store.invites(),
-                "selector": links.versions() if links else None,
-                "actors": links.actors() if links else [],
-                "learning_curve": links.learning_curve() if links else []}
+        actors = links.actors() if links else []
+        return {"counts": counts, "annotators": stats, "invites": store.invite_rows(),
+                "selector": links.versions() if links else None, "actors": actors,
+                "learning_curve": links.learning_curve() if links else [],
+                "audit": store.audit(50), "estop": estop_latched(actors, store.last_audit("estop"))}
 
     @app.get("/admin/api/heatmap.png", dependencies=[Depends(admin)], response_class=Response,
              responses={200: {"content": {"image/png": {}}}, 404: {"description": "no heatmap for this env yet"}})
@@ -378,28 +459,32 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
             raise HTTPException(404, "no heatmap: not a 2-D env, or no selector version yet")
         return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
-    @app.post("/admin/api/selector", dependencies=[Depends(admin)])
-    def selector_control(body: ControlRequest) -> dict:
+    @app.post("/admin/api/selector")
+    def selector_control(body: ControlRequest, who: Annotated[str, Depends(admin)]) -> dict:
         bus = need_links()
         if body.action in ("promote", "pin") and body.version is None:
             raise HTTPException(422, f"{body.action} needs a version")
         bus.control(body.action, body.version)
+        record(body.action, who, "" if body.version is None else f"v{body.version}")  # as the operator CLI's
         return {"sent": body.action, "version": body.version}
 
-    @app.post("/admin/api/actors", dependencies=[Depends(admin)])
-    def actor_control(body: ActorControlRequest) -> dict:
+    @app.post("/admin/api/actors")
+    def actor_control(body: ActorControlRequest, who: Annotated[str, Depends(admin)]) -> dict:
         bus = need_links()
         if body.action == "reset_done" and body.actor_id == "*":
             raise HTTPException(422, "reset_done needs the actor_id of the robot that was reset")
         bus.actor_control(body.action, body.actor_id)
+        record(body.action, who, body.actor_id)
         return {"sent": body.action, "actor_id": body.actor_id}
 
-    @app.post("/admin/api/annotators/{annotator_id}/weight", dependencies=[Depends(admin)])
-    def set_weight(annotator_id: str, body: WeightRequest) -> dict:
+    @app.post("/admin/api/annotators/{annotator_id}/weight")
+    def set_weight(annotator_id: Annotated[str, PathParam(pattern=ANNOTATOR_ID)], body: WeightRequest,
+                   who: Annotated[str, Depends(admin)]) -> dict:
         if not store.set_weight(annotator_id, body.weight):
             raise HTTPException(404, f"unknown annotator {annotator_id!r}")
         if links is not None:
             links.weight(annotator_id, body.weight)
+        record("weight", who, f"{annotator_id}={body.weight:g}")
         return {"annotator_id": annotator_id, "weight": body.weight}
 
     @app.post("/admin/api/gold", dependencies=[Depends(admin)])
@@ -408,10 +493,19 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
             raise HTTPException(404, f"unknown question {body.question_id!r}")
         return {"question_id": body.question_id, "gold": body.closer}
 
-    @app.post("/admin/api/invites", dependencies=[Depends(admin)])
-    def new_invite(body: InviteRequest, request: Request) -> dict:
+    @app.post("/admin/api/invites")
+    def new_invite(body: InviteRequest, request: Request, who: Annotated[str, Depends(admin)]) -> dict:
         token = store.add_invite(note=body.note)
+        record("invite", who, body.note)  # the note, not the token: the audit travels on the bus
         return {"invite": token, "url": f"{str(request.base_url).rstrip('/')}/?invite={token}"}
+
+    @app.post("/admin/api/admin-token")
+    def rotate_admin_token(request: Request, who: Annotated[str, Depends(admin)]) -> dict:
+        """A new admin token; the one this request came with stops working now."""
+        token = store.rotate_admin_token()
+        on_admin_token(token)
+        record("rotate_admin_token", who)
+        return {"admin_url": f"{str(request.base_url).rstrip('/')}/admin#token={token}"}
 
     @app.get("/admin/api/export.{fmt}", dependencies=[Depends(admin)], response_class=Response)
     def export(fmt: Literal["csv", "jsonl"]) -> Response:

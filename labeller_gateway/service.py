@@ -2,20 +2,24 @@
 
 Bus in: label requests -> rendered, stored questions; learner status -> the admin learning curve.
 Bus out: committed answers, from the outbox in id order (seq = answer id, so a resend after a
-crash is dropped by the selector's deduplicator); operator selector controls and weights.
-Writes OUT/gateway.json with the URLs to share (invite link, admin page).
+crash is dropped by the selector's deduplicator); operator selector controls and weights; an
+audit entry for every admin action. Bus in, besides: the operator CLI's audit entries, kept with
+the gateway's own in the database's audit table (the admin page's history).
+Writes OUT/gateway.json (mode 0600) with the URLs to share (invite link, admin page with its token).
 """
 
 from __future__ import annotations
 
 import collections
 import io
+import json
 import logging
 import os
 import secrets
 import socket
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +33,7 @@ from fewhug.bus import metrics
 from fewhug.bus.codec import (
     ActorControl,
     ActorState,
+    AuditEntry,
     DistanceReply,
     DistanceRequest,
     LabelAnswer,
@@ -44,15 +49,27 @@ log = logging.getLogger("fewhug.gateway")
 
 
 class GatewayBus:
-    """The admin API's view of the bus (see ``app.BusLinks``)."""
+    """The admin API's view of the bus (see ``app.BusLinks``). With a ``store``, the audit entries of
+    other senders (the operator CLI's) are kept in its audit table beside the admin page's own."""
 
-    def __init__(self, bus, env_task, goal):
+    def __init__(self, bus, env_task, goal, store: LabelStore | None = None, gateway_id: str = "gateway"):
         self.bus = bus
         self.keys = bus.keys
         self.task = env_task
         self.goal = goal
+        self.store = store
+        self.sender = f"{gateway_id}@{uuid.uuid4().hex[:12]}"  # this incarnation: its own audit echo is skipped
         self.curve: collections.deque[dict] = collections.deque(maxlen=2000)
         bus.subscribe(self.keys.learner_status, self._on_status)
+        if store is not None:
+            bus.subscribe(self.keys.audit, self._on_audit)
+
+    def _on_audit(self, key, msg) -> None:
+        if isinstance(msg, AuditEntry) and msg.sender != self.sender:
+            self.store.add_audit(msg.action, msg.operator, msg.target, at=msg.at, sender=msg.sender)
+
+    def audit(self, action: str, operator: str, target: str, at: float) -> None:
+        self.bus.publish(self.keys.audit, AuditEntry(action, operator, at, target, self.sender), block=True)
 
     def _on_status(self, key, msg) -> None:
         if isinstance(msg, LearnerStatus) and (not self.curve or self.curve[-1]["env_steps"] != msg.env_steps):
@@ -119,6 +136,58 @@ class GatewayBus:
         return buf.getvalue()
 
 
+def admin_token_from(gateway_json: Path) -> str | None:
+    """The admin token in a gateway.json's admin_url (``.../admin#token=...``), if there is one."""
+    try:
+        url = json.loads(gateway_json.read_text())["admin_url"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return url.partition("#token=")[2] or None
+
+
+def choose_admin_token(store: LabelStore, configured: str | None, gateway_json: Path) -> str:
+    """The admin token this start accepts (the store keeps its hash): the configured one
+    (--gateway.admin-token), else the previous gateway.json's if it matches the stored hash, else a new
+    one. (A token that a gateway from before issue 38 kept in clear, in a file readable by all, is
+    dropped: ``set_admin_token`` erases it, and a new one is made.)
+
+    The database holds only the hash, so a restart cannot re-derive the token: it reads it back from
+    OUT/gateway.json (mode 0600, where the operator finds the admin link anyway). That keeps one copy of
+    the secret on disk rather than adding a token file; without gateway.json a restart makes a new one."""
+    if configured:
+        store.set_admin_token(configured)
+        return configured
+    previous = admin_token_from(gateway_json)
+    if previous and store.is_admin_token(previous):
+        return previous
+    return store.rotate_admin_token()
+
+
+def write_admin_url(gateway_json: Path, token: str) -> str:
+    """Put the admin URL with ``token`` into gateway.json (0600); returns it."""
+    info = json.loads(gateway_json.read_text())
+    info["admin_url"] = f"{info['url']}/admin#token={token}"
+    atomic.write_json(gateway_json, info, mode=0o600)
+    return info["admin_url"]
+
+
+def rotate_admin_token(db: Path, gateway_json: Path | None, operator: str) -> str:
+    """``fewhug gateway rotate-admin-token``: a new token in the database (a running gateway refuses the old
+    one from its next request), gateway.json's admin_url rewritten, the rotation audited; returns the
+    admin URL (just ``/admin#token=...`` when there is no gateway.json)."""
+    if not db.exists():
+        raise FileNotFoundError(f"no gateway database at {db}")
+    store = LabelStore(db)
+    try:
+        token = store.rotate_admin_token()
+        store.add_audit("rotate_admin_token", operator)
+    finally:
+        store.close()
+    if gateway_json is not None and gateway_json.exists():
+        return write_admin_url(gateway_json, token)
+    return f"/admin#token={token}"
+
+
 def _bind(host: str, port: int) -> socket.socket:
     sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # restart at once after a crash
@@ -158,7 +227,7 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
         store.add_invite(token, note="config")
     if not store.invites():
         store.add_invite(note="generated")
-    admin_token = g.admin_token or store.meta("admin_token", lambda: secrets.token_urlsafe(18))
+    admin_token = choose_admin_token(store, g.admin_token, out / "gateway.json")
     code_secret = store.meta("completion_secret", lambda: secrets.token_hex(16))
     env = make_env(cfg)
     task = env.unwrapped
@@ -168,7 +237,7 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     gateway_id = f"gateway-{g.port or 'auto'}"
     service = Service(cfg, "gateway", gateway_id, spec=run_spec(cfg, info), stop_event=stop_event)
     bus, keys = service.bus, service.keys
-    links = GatewayBus(bus, task, info.goal)
+    links = GatewayBus(bus, task, info.goal, store, gateway_id)
     requests: collections.deque[LabelRequest] = collections.deque()
     intake_wake, outbox_wake = threading.Event(), threading.Event()
 
@@ -179,14 +248,15 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
 
     bus.subscribe(keys.all_label_requests, on_request, reliable=True)
     publisher = bus.reliable_publisher(keys.label_answer(gateway_id))
-    app = create_app(g, store, intake, admin_token, task.label_instructions, links=links, oracle=task.oracle_distance,
-                     code_secret=code_secret, on_answer=outbox_wake.set)
+    app = create_app(g, store, intake, None, task.label_instructions, links=links, oracle=task.oracle_distance,
+                     code_secret=code_secret, on_answer=outbox_wake.set,
+                     on_admin_token=lambda token: write_admin_url(out / "gateway.json", token))
     sock = _bind(g.host, g.port)
     port = sock.getsockname()[1]
     base = f"http://{g.host}:{port}"
     urls = {"url": base, "invite_url": f"{base}/?invite={store.invites()[0]}", "invite": store.invites()[0],
             "admin_url": f"{base}/admin#token={admin_token}", "db": str(store.path), "pid": os.getpid()}
-    atomic.write_json(out / "gateway.json", urls)
+    atomic.write_json(out / "gateway.json", urls, mode=0o600)  # the admin URL carries the token
     log.warning("label gateway at %s\n  share: %s\n  admin: %s\n  answers: %s", base, urls["invite_url"],
                 urls["admin_url"], store.path)
     service.announce()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
+import os
 import secrets
 import sqlite3
 import threading
@@ -58,7 +59,31 @@ CREATE TABLE IF NOT EXISTS answers (
 CREATE INDEX IF NOT EXISTS answers_outbox ON answers (publish, sent_at, id);
 CREATE INDEX IF NOT EXISTS answers_annotator ON answers (annotator_id, id);
 CREATE INDEX IF NOT EXISTS answers_received ON answers (received_at);
+CREATE TABLE IF NOT EXISTS audit (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, at REAL NOT NULL, operator TEXT NOT NULL, action TEXT NOT NULL,
+    target TEXT NOT NULL, sender TEXT NOT NULL);
+CREATE INDEX IF NOT EXISTS audit_action ON audit (action, id);
 """
+ADMIN_TOKEN_HASH = "admin_token_sha256"
+"""The meta key of the admin token's hash (the token itself is never stored here)."""
+SQLITE_FILES = ("", "-wal", "-shm", "-journal")
+"""Suffixes of a database's files: SQLite creates the last three with the database file's mode."""
+
+
+def token_hash(token: str) -> str:
+    # A plain SHA-256 is enough: generated tokens carry 144 random bits, past any guessing, so a slow
+    # password hash would only slow down every admin request.
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def make_private(db_path: Path) -> None:
+    """Create the database file 0600 if it is missing, and make it and its -wal/-shm/-journal 0600 if they
+    were not (an older gateway left them 0644): they hold invite and session tokens and the secrets."""
+    os.close(os.open(db_path, os.O_RDWR | os.O_CREAT, 0o600))
+    for suffix in SQLITE_FILES:
+        path = db_path.with_name(db_path.name + suffix)
+        if path.exists():
+            os.chmod(path, 0o600)
 
 
 class AnswerRejected(Exception):
@@ -115,10 +140,12 @@ class LabelStore:
         self.clock = clock
         self.rng = rng or np.random.default_rng()
         self.lock = threading.Lock()
+        make_private(self.path)  # before SQLite opens it, so the -wal and -shm it makes are 0600 too
         self.db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")  # NORMAL can roll back a committed answer on power loss
         self.db.execute("PRAGMA foreign_keys=ON")
+        self.db.execute("PRAGMA secure_delete=ON")  # a deleted secret (an old plaintext admin token) is zeroed
         self.db.execute("PRAGMA wal_autocheckpoint=0")  # checkpoints run off the request path (checkpoint())
         self.db.executescript(SCHEMA)
         self._local = threading.local()
@@ -156,6 +183,28 @@ class LabelStore:
             self.db.execute("INSERT INTO meta VALUES (?, ?)", (key, value))
             return value
 
+    def set_admin_token(self, token: str) -> None:
+        """Accept ``token`` on the admin API from now on, and no other: only its hash is kept. A running
+        gateway reads the hash on every admin request, so a change by another process counts at once."""
+        with self.lock, self._tx():
+            self.db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (ADMIN_TOKEN_HASH, token_hash(token)))
+            # a gateway from before issue 38 kept the token in clear: zeroed (secure_delete), and the WAL
+            # frames that still hold it are dropped below
+            scrub = self.db.execute("DELETE FROM meta WHERE key='admin_token'").rowcount > 0
+        if scrub:
+            self.db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+
+    def rotate_admin_token(self) -> str:
+        """A new admin token (returned once; only its hash is stored); the previous one stops working."""
+        token = secrets.token_urlsafe(18)
+        self.set_admin_token(token)
+        return token
+
+    def is_admin_token(self, token: str) -> bool:
+        # one indexed read of the committed hash, never a cached copy: a rotation counts from the next request
+        row = self._read().execute("SELECT value FROM meta WHERE key=?", (ADMIN_TOKEN_HASH,)).fetchone()
+        return row is not None and hmac.compare_digest(token_hash(token), row[0])
+
     def add_invite(self, token: str | None = None, note: str = "") -> str:
         token = token or secrets.token_urlsafe(12)
         with self.lock, self._tx():
@@ -164,6 +213,11 @@ class LabelStore:
 
     def invites(self) -> list[str]:
         return [r[0] for r in self._read().execute("SELECT token FROM invites ORDER BY created")]
+
+    def invite_rows(self) -> list[dict]:
+        """Every invite with its note and when it was made (the admin page's list)."""
+        return [{"invite": r[0], "created": r[1], "note": r[2] or ""} for r in
+                self._read().execute("SELECT token, created, note FROM invites ORDER BY created")]
 
     def valid_invite(self, token: str) -> bool:
         return self._read().execute("SELECT 1 FROM invites WHERE token=?", (token,)).fetchone() is not None
@@ -375,6 +429,28 @@ class LabelStore:
 
     def annotator_weights(self) -> dict[str, float]:
         return dict(self._read().execute("SELECT id, weight FROM annotators"))
+
+    # -- audit -----------------------------------------------------------------------------
+    def add_audit(self, action: str, operator: str, target: str = "", at: float | None = None,
+                  sender: str = "") -> dict:
+        """Keep one operator action (``sender``: the bus process that reported it, '' for this gateway's own)."""
+        entry = {"at": self.clock() if at is None else at, "operator": operator, "action": action, "target": target,
+                 "sender": sender}
+        with self.lock, self._tx():
+            self.db.execute("INSERT INTO audit (at, operator, action, target, sender) VALUES (?, ?, ?, ?, ?)",
+                            (entry["at"], operator, action, target, sender))
+        return entry
+
+    _AUDIT = "SELECT at, operator, action, target, sender FROM audit"
+
+    def audit(self, limit: int = 50) -> list[dict]:
+        """The last ``limit`` operator actions, newest first."""
+        rows = self._read().execute(f"{self._AUDIT} ORDER BY id DESC LIMIT ?", (limit,)).fetchall()
+        return [dict(zip(("at", "operator", "action", "target", "sender"), r)) for r in rows]
+
+    def last_audit(self, action: str) -> dict | None:
+        row = self._read().execute(f"{self._AUDIT} WHERE action=? ORDER BY id DESC LIMIT 1", (action,)).fetchone()
+        return dict(zip(("at", "operator", "action", "target", "sender"), row)) if row else None
 
 
 def completion_code(secret: str, annotator_id: str, batch: int) -> str:

@@ -336,7 +336,11 @@ def test_the_admin_page_shows_the_robots_and_sends_their_controls(gw):
         def actor_control(self, action, actor_id):
             self.sent.append((action, actor_id))
 
+        def audit(self, action, operator, target, at):
+            self.audited.append((action, operator, target))
+
     links = Links()
+    links.audited = []
     client = TestClient(create_app(gw.cfg, gw.store, gw.intake, "admin-secret", "instructions", links=links,
                                    code_secret="s3cret"))
     overview = client.get("/admin/api/overview", headers=ADMIN).json()
@@ -346,6 +350,7 @@ def test_the_admin_page_shows_the_robots_and_sends_their_controls(gw):
     assert client.post("/admin/api/actors", json={"action": "reset_done", "actor_id": "actor-0"},
                        headers=ADMIN).status_code == 200
     assert links.sent == [("pause", "*"), ("resume", "*"), ("estop", "*"), ("clear", "*"), ("reset_done", "actor-0")]
+    assert links.audited == [(a, "admin@testclient", t) for a, t in links.sent]  # each one audited, on the bus too
     refused = [client.post("/admin/api/actors", json=body, headers=ADMIN) for body in (
         {"action": "reset_done"}, {"action": "explode"}, {"action": "pause", "actor_id": "../x"})]
     assert [r.status_code for r in refused] == [422, 422, 422] and all(r.json()["detail"] for r in refused)

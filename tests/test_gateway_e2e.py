@@ -74,7 +74,8 @@ def test_admin_bus_links_reach_a_real_selector(tmp_path):
             TrajectoryMsg("a0", 0, xs, xs, np.zeros(29, np.int64), goal, None, 29, False, 0, 0))
         answers = client.reliable_publisher(client.keys.label_answer("gateway-test"))
         for seq in range(2):
-            answers.publish(LabelAnswer(f"q{seq}", "user-a", seq, "left", True, goal, xs[-1], xs[0]))
+            answers.publish(LabelAnswer(f"q{seq}", "user-a", seq, "left", True, goal, xs[-1], xs[0],
+                                        sender="gateway-test"))  # a gateway's answers: its key, its name
             assert wait_until(lambda: (links.versions() or {}).get("active") == seq + 1, 60)  # None: no reply yet
         links.control("pin", 1)
         assert wait_until(lambda: links.versions() == {"versions": [0, 1, 2], "active": 1, "pinned": True}, 60)

@@ -1,12 +1,12 @@
 """Fuzz the gateway's HTTP API from its own OpenAPI schema (schemathesis): whatever the input,
-valid or not, the gateway answers without a server error."""
+valid or not, the gateway answers without a server error, and every answer carries the security headers."""
 
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import schemathesis
-from fewhug.labeller_gateway.app import create_app
+from fewhug.labeller_gateway.app import SECURITY_HEADERS, create_app
 from fewhug.labeller_gateway.intake import QuestionIntake
 from fewhug.labeller_gateway.store import LabelStore
 from hypothesis import HealthCheck, settings
@@ -51,19 +51,28 @@ class RecordingLinks:
     def actor_control(self, action, actor_id):
         self.sent.append((action, actor_id))
 
+    def audit(self, action, operator, target, at):
+        self.sent.append(("audit", action, operator, target))
 
-app = create_app(GatewayConfig(rate_per_s=1e6, rate_burst=10**6), store, intake, "admin-token", "instructions",
-                 links=RecordingLinks())
+
 SESSION = store.join("user-fuzz", "invite", {}, "fuzz-invite", preview=False)
 HEADERS = {"Authorization": f"Bearer {SESSION}"}
 ADMIN = {"Authorization": "Bearer admin-token"}
+# a fuzzed token rotation hands the new token on, so the admin endpoints after it are fuzzed past the 401
+app = create_app(GatewayConfig(rate_per_s=1e6, rate_burst=10**6), store, intake, "admin-token", "instructions",
+                 links=RecordingLinks(), on_admin_token=lambda token: ADMIN.update(Authorization=f"Bearer {token}"))
 
 # The event stream never ends by design; it has its own tests.
 schema = schemathesis.openapi.from_asgi("/openapi.json", app).exclude(path="/api/events")
+
+
+def security_headers(ctx, response, case) -> None:
+    missing = {k for k, v in SECURITY_HEADERS.items() if response.headers.get(k.lower(), [None])[0] != v}
+    assert not missing, f"{case.method} {case.path} -> {response.status_code} without {sorted(missing)}"
 
 
 @schema.parametrize()
 @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
 def test_no_input_causes_a_server_error(case):
     headers = ADMIN if case.path.startswith("/admin") else HEADERS
-    case.call_and_validate(headers={**headers, **(case.headers or {})}, checks=[not_a_server_error])
+    case.call_and_validate(headers={**headers, **(case.headers or {})}, checks=[not_a_server_error, security_headers])

@@ -1,6 +1,8 @@
 // The annotator page: join with the invite link, get questions pushed (SSE), answer by click or
 // key. Every answer is kept in localStorage until the server acknowledges it, and resent with the
 // same Idempotency-Key after a reconnect, so a flaky network never loses or doubles an answer.
+// What the server sends is shown as text (textContent) and a URL from it is used only if it is
+// http(s) or on this site (a javascript: link would run script).
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -32,6 +34,22 @@ function saveOutbox(items) { localStorage.setItem(OUTBOX_KEY, JSON.stringify(ite
 
 function setStatus(text) { $("status").textContent = text; }
 
+// ``text`` as an absolute http(s) URL (relative ones resolve against this page), else null.
+function safeUrl(text) {
+  try {
+    const url = new URL(String(text), location.href);
+    return url.protocol === "https:" || url.protocol === "http:" ? url.href : null;
+  } catch (err) {
+    return null;
+  }
+}
+
+// The reason in an error reply: FastAPI's 422 gives a list of {loc, msg}, other errors a string.
+function reason(body) {
+  const d = body && body.detail;
+  return Array.isArray(d) ? d.map((e) => e.msg).join("; ") : d;
+}
+
 function showProgress() {
   const inBatch = state.answered % state.batchSize;
   $("progress").textContent = `You answered ${state.answered} question(s); ${inBatch} of ${state.batchSize} in this batch.`;
@@ -49,7 +67,7 @@ async function join() {
   const body = await resp.json().catch(() => ({}));
   if (!resp.ok) {
     setStatus(resp.status === 401 ? "This link is not valid. Please use the invite link you were given."
-                                  : `Could not join: ${body.detail || resp.status}`);
+                                  : `Could not join: ${reason(body) || resp.status}`);
     return false;
   }
   Object.assign(state, { session: body.session, timeoutS: body.timeout_s, batchSize: body.batch_size,
@@ -59,7 +77,7 @@ async function join() {
 }
 
 function preload(lease) {
-  for (const url of [lease.left_image, lease.right_image]) { const img = new Image(); img.src = url; }
+  for (const url of [lease.left_image, lease.right_image].map(safeUrl)) { if (url) { const img = new Image(); img.src = url; } }
 }
 
 function onQuestions(event) {
@@ -84,8 +102,8 @@ function showNext() {
   $("question").hidden = !state.current;
   if (!state.current) { setStatus("Waiting for the next question…"); return; }
   setStatus("Which picture shows the agent closer to the goal?");
-  $("left-img").src = state.current.left_image;
-  $("right-img").src = state.current.right_image;
+  $("left-img").src = safeUrl(state.current.left_image) || "";
+  $("right-img").src = safeUrl(state.current.right_image) || "";
   state.shownAt = Date.now();
   tick();
   state.timer = setInterval(tick, 250);
@@ -141,7 +159,7 @@ async function flush() {
         if (item.body.answer !== "timeout") state.answered = Math.max(state.answered, body.answered);
         if (body.batch_done) showDone(body);
       } else {
-        setStatus(`An answer was not stored: ${body.detail || resp.status}`);
+        setStatus(`An answer was not stored: ${reason(body) || resp.status}`);
       }
       showProgress();
     }
@@ -153,7 +171,9 @@ async function flush() {
 function showDone(body) {
   $("done").hidden = false;
   $("code").textContent = body.completion_code;
-  if (body.completion_url) { $("redirect").hidden = false; $("redirect-link").href = body.completion_url; }
+  const url = body.completion_url ? safeUrl(body.completion_url) : null;
+  $("redirect").hidden = !url;
+  if (url) $("redirect-link").href = url;
 }
 
 function connect() {
