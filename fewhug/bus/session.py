@@ -17,7 +17,7 @@ from collections.abc import Callable
 import zenoh
 import zenoh.ext as zext
 
-from fewhug.bus import metrics
+from fewhug.bus import metrics, tls
 from fewhug.bus.codec import CodecError, decode, encode
 from fewhug.bus.keys import KeySpace
 
@@ -33,11 +33,12 @@ RECONNECT = '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_fact
 def zenoh_config(mode: str = "client", connect: str | None = DEFAULT_ENDPOINT, listen: str | None = None,
                  config_file: str | None = None, connect_timeout_s: float | None = None,
                  user: tuple[str, str] | None = None, users_file: str | None = None,
-                 access_control: dict | None = None) -> zenoh.Config:
+                 access_control: dict | None = None, tls_files: tls.TlsFiles | None = None) -> zenoh.Config:
     """Client by default. A Zenoh config file (TLS, user/password) is the base when given.
     ``connect_timeout_s``: fail to open after that long without a router (None: services wait for it).
     ``user``: (name, password) a client authenticates with; a router's ``users_file`` (Zenoh's usrpwd
-    dictionary) admits only those users and ``access_control`` (``fewhug.bus.access``) holds each to its part."""
+    dictionary) admits only those users and ``access_control`` (``fewhug.bus.access``) holds each to its part.
+    ``tls_files``: mutual TLS (``fewhug.bus.tls``): a router's certificate, or the client's own."""
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     cfg.insert_json5("mode", f'"{mode}"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
@@ -48,6 +49,9 @@ def zenoh_config(mode: str = "client", connect: str | None = DEFAULT_ENDPOINT, l
         cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(users_file))
     if access_control is not None:
         cfg.insert_json5("access_control", json.dumps(access_control))
+    if tls_files is not None:
+        for name, value in tls.zenoh_settings(tls_files, listening=mode == "router").items():
+            cfg.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
     if connect and mode != "router":
         cfg.insert_json5("connect/endpoints", f'["{connect}"]')
         timeout_ms = -1 if connect_timeout_s is None else int(connect_timeout_s * 1000)
@@ -309,6 +313,21 @@ def bus_from_config(bus_cfg, mode: str = "client", listen: str | None = None, sp
     finally:
         if users is not None:
             os.unlink(users)  # Zenoh has read it; no password file is left lying in /tmp
+
+
+def _tls_files(bus_cfg, endpoint: str | None, name: str | None) -> tls.TlsFiles | None:
+    """The certificate files of ``name`` (the router, or the user a client connects as) when ``bus.tls_dir`` is
+    set (the endpoint must then be tls/); without it, one warning when the endpoint is plain TCP to another host."""
+    if not bus_cfg.tls_dir:
+        tls.warn_if_plain_tcp(endpoint)
+        return None
+    if not bus_cfg.credentials or name is None:  # they say which user a process is, and what a host's user owns
+        raise tls.TlsError("bus.tls_dir goes with bus.credentials: a client connects with the password and the "
+                           "certificate of its user, and the router's rules want both")
+    if not (endpoint or "").startswith("tls/"):
+        raise tls.TlsError(f"bus.tls_dir is set, but the bus endpoint {endpoint} is not tls/HOST:PORT "
+                           f"(--bus.connect tls/..., and the router's --listen tls/...)")
+    return tls.files_for(bus_cfg.tls_dir, name)
 
 
 class Deduplicator:
