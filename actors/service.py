@@ -33,6 +33,7 @@ from fewhug.bus.codec import (
     numpy_to_state_dict,
     trajectory_to_msg,
 )
+from fewhug.bus.keys import incarnation
 from fewhug.config import TrainConfig
 from fewhug.service import Service
 
@@ -51,8 +52,8 @@ def learner_backlog(status: LearnerStatus | None, sent_since: int) -> int:
 def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threading.Event | None = None) -> int:
     """Returns the number of env steps this actor collected.
 
-    Trajectories are sent as ``<actor_id>@<start ms>`` so a restarted actor's sequence
-    numbers never collide with its previous life's in the consumers' deduplication.
+    Trajectories are sent as ``<actor_id>@<random nonce>`` (``keys.incarnation``) so a restarted actor's
+    sequence numbers never collide with its previous life's in the consumers' deduplication.
     """
     torch.set_num_threads(1)
     seed = cfg.seed * 1000 + 17 * (index + 1)
@@ -121,7 +122,7 @@ def run_actor(cfg: TrainConfig, actor_id: str, index: int = 0, stop_event: threa
     bus.queryable(keys.actor_state(actor_id), lambda request: actor_state())
     report_state()
     service.announce()
-    sender = f"{actor_id}@{int(time.time() * 1000)}"
+    sender = incarnation(actor_id)
     traj_pub = bus.reliable_publisher(keys.trajectory(actor_id))
     late = bus.query(keys.policy_latest, timeout=2.0)  # a late joiner starts from the current weights
     if isinstance(late, PolicyWeights):

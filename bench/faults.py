@@ -38,7 +38,7 @@ import numpy as np
 
 from bench.gateway_load import port_open
 from bench.run import machine_info
-from fewhug.bus.access import read_credentials, username
+from fewhug.bus.access import read_credentials
 
 ROLES = ("actor-0", "learner", "selector", "labeller", "recorder", "router")
 TOKEN_ROLE = {"actor-0": ("actor", "actor-0"), "learner": ("learner", "learner"), "selector": ("selector", "selector"),
@@ -117,7 +117,7 @@ def one_run(role: str, seed: int, runs_dir: Path, target: float, kill_window_s: 
         if launcher.poll() is None and not (rows and rows[-1]["success_rate"] >= target):
             creds = read_credentials(out / "credentials.json")  # the run's bus admits only its users
             observer = Bus(KeySpace("faults"), zenoh_config("client", connect=endpoint,
-                                                            user=(username("observer"), creds["observer"])))
+                                                            user=creds.login("observer")))
             pid = _pids(out)[role]
             before = rows[-1] if rows else {}
             os.kill(pid, signal.SIGKILL)

@@ -26,7 +26,7 @@ from bench.run import machine_info
 
 
 def one_run(seed: int, runs_dir: Path, step_s: float, timeout_s: float, extra: list[str]) -> dict:
-    from fewhug.bus.access import read_credentials, username
+    from fewhug.bus.access import read_credentials
     from fewhug.bus.keys import KeySpace
     from fewhug.bus.session import Bus, zenoh_config
 
@@ -46,7 +46,7 @@ def one_run(seed: int, runs_dir: Path, step_s: float, timeout_s: float, extra: l
                 connect = json.loads((out / "run_config.json").read_text())["bus"]["connect"]
                 creds = read_credentials(out / "credentials.json")
                 bus = Bus(KeySpace(f"robot{seed}"), zenoh_config("client", connect=connect, connect_timeout_s=10,
-                                                                 user=(username("observer"), creds["observer"])))
+                                                                 user=creds.login("observer")))
             if bus is not None:
                 for s in bus.query_all(bus.keys.all_actor_states, timeout=1.0):
                     samples.append({"t": round(time.monotonic() - t0, 1), **s.__dict__})

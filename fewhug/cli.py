@@ -29,7 +29,7 @@ commands:
   annotate   synthetic annotators that answer through the gateway's HTTP API
   record     record all bus traffic of a run to MCAP files
   replay     retrain the selector and/or policy offline from MCAP recordings
-  credentials  write a credentials file: one user per role of a run's bus (deploy/README.md)
+  credentials  write a credentials file: a user per role and per actor/labeller host (deploy/README.md)
   envs       list the registered environments
 
 Run `fewhug <command> --help` for a command's options."""
@@ -533,13 +533,26 @@ def cmd_run(argv):
 
 def cmd_credentials(argv):
     parser = argparse.ArgumentParser(prog="fewhug credentials", description=(
-        "Write a new credentials file: a password for every identity of a run's bus (fewhug.bus.access), mode "
-        "0600. Give it to the router and the learner's host as --bus.credentials FILE; give every other host a "
-        "copy holding only its roles' lines. --users-file also writes the Zenoh usrpwd dictionary for a plain "
-        "zenohd router (deploy/zenoh-router-tls.json5). --tls DIR also makes a CA and a certificate per user "
-        "for mutual TLS (deploy/README.md, 'TLS')."))
+        "Write a new credentials file (fewhug.bus.access), mode 0600: a password for every role identity of a run's "
+        "bus, and one user per actor or labeller host that owns only its ids (--actor-host labA:actor-0,actor-1). "
+        "Give the whole file to the router as --bus.credentials FILE; give every other host its own lines only "
+        "(--from FILE --only HOST,... OUT). --users-file also writes the Zenoh usrpwd dictionary and "
+        "--router-config the access rules for a plain zenohd router. --tls DIR also makes a CA and a certificate "
+        "per user for mutual TLS (deploy/README.md, 'Identities per host' and 'TLS')."))
     parser.add_argument("out", type=Path, help="the credentials file to write (JSON)")
+    parser.add_argument("--actor-host", action="append", default=[], metavar="HOST:ID,...", help=(
+        "a host's user that runs these actor ids, and only these (repeat per host)"))
+    parser.add_argument("--labeller-host", action="append", default=[], metavar="HOST:ID,...", help=(
+        "a host's user that answers as these labeller ids, and only these (repeat per host)"))
+    parser.add_argument("--from", dest="source", type=Path, metavar="FILE", help=(
+        "copy lines of this existing credentials file instead of making new ones (with --only)"))
+    parser.add_argument("--only", metavar="NAME,...", help=(
+        "with --from: the role identities and hosts OUT holds (a host's copy: --only labA; the learner's host: "
+        "--only learner,selector,recorder)"))
     parser.add_argument("--users-file", type=Path, help="also write zenohd's user:password dictionary here")
+    parser.add_argument("--router-config", type=Path, metavar="FILE", help=(
+        "also write the access rules of these users for a plain zenohd: into FILE's generated access_control "
+        "block (a copy of deploy/zenoh-router-tls.json5), or a new FILE"))
     parser.add_argument("--tls", type=Path, metavar="DIR", help=(
         "also write, in DIR, a new CA (ca.pem; ca.key, keep it on this host), the router's certificate "
         "(router.pem/.key) and one per user (fewhug-learner.pem/.key, ...), keys mode 0600"))
@@ -549,30 +562,57 @@ def cmd_credentials(argv):
     parser.add_argument("--force", action="store_true", help="replace existing files")
     args = parser.parse_args(argv)
     from fewhug import atomic
-    from fewhug.bus import tls
-    from fewhug.bus.access import IDENTITIES, username, users_dictionary, write_credentials
+    from fewhug.bus import access, tls
+    from fewhug.bus.keys import KeySpace
+
+    def error(text: str) -> int:
+        print(f"fewhug credentials: error: {text}", file=sys.stderr)
+        return 2
 
     if args.router_host and not args.tls:
-        print("fewhug credentials: error: --router-host names the router in its TLS certificate: give --tls DIR",
-              file=sys.stderr)
-        return 2
-    # (one user per identity; TODO with per-host users: the users of the credentials, from fewhug.bus.access)
-    users = [username(who) for who in IDENTITIES]
-    present = [p for p in [args.out, *(tls.planned_files(args.tls, users) if args.tls else [])] if p.exists()]
+        return error("--router-host names the router in its TLS certificate: give --tls DIR")
+    if (args.source is None) != (args.only is None):
+        return error("--from FILE and --only NAME,... go together (a copy of some lines of FILE)")
+    if args.source and (args.actor_host or args.labeller_host or args.tls or args.users_file or args.router_config):
+        return error("--from copies lines as they are: the hosts, users file, router config and certificates "
+                     "come with the new credentials they were made with")
+    try:
+        if args.source:
+            creds = access.read_credentials(args.source).only(n.strip() for n in args.only.split(",") if n.strip())
+            hosts = creds.hosts
+        else:
+            hosts = access.parse_hosts(args.actor_host, args.labeller_host)
+    except access.CredentialsError as e:
+        return error(str(e))
+    users = access.usernames(hosts)
+    present = [p for p in [args.out] if p.exists()] + (tls.existing_files(args.tls) if args.tls else [])
     if present and not args.force:  # checked before anything is written: all new, or nothing
         more = f" and {len(present) - 3} more" if len(present) > 3 else ""
-        print(f"fewhug credentials: error: {', '.join(map(str, present[:3]))}{more} exist (--force replaces them; "
-              f"every process then needs the new ones)", file=sys.stderr)
-        return 2
-    creds = write_credentials(args.out)
+        return error(f"{', '.join(map(str, present[:3]))}{more} exist (--force replaces them; every process then "
+                     f"needs the new ones)")
+    router_config = None
+    if args.router_config:  # made before anything is written, so a file without the markers writes nothing
+        block = access.access_control(KeySpace("*"), hosts)
+        try:
+            router_config = (access.with_access_control(args.router_config.read_text(), block, str(args.router_config))
+                             if args.router_config.exists() else access.new_router_config(block, args.users_file))
+        except access.CredentialsError as e:
+            return error(str(e))
+    if args.source:
+        access.write(args.out, creds)
+    else:
+        creds = access.write_credentials(args.out, hosts)
     if args.users_file:
-        atomic.write_text(args.users_file, users_dictionary(creds), mode=0o600)
+        atomic.write_text(args.users_file, access.users_dictionary(creds), mode=0o600)
+    if router_config is not None:
+        atomic.write_text(args.router_config, router_config)
     if args.tls:
         tls.write_certificates(args.tls, users, args.router_host, force=args.force)
-    print(f"wrote {args.out} ({', '.join(creds)})" + (f" and {args.users_file}" if args.users_file else ""))
+    written = [p for p in (args.users_file, args.router_config) if p]
+    print(f"wrote {args.out} ({', '.join(creds.names())})" + "".join(f" and {p}" for p in written))
     if args.tls:
-        print(f"wrote a CA, the router's certificate (for {', '.join(tls.router_hosts_with_defaults(args.router_host))}) and one "
-              f"per user in {args.tls}")
+        names = ", ".join(tls.router_hosts_with_defaults(args.router_host))
+        print(f"wrote a CA, the router's certificate (for {names}) and one per user in {args.tls}")
     return 0
 
 

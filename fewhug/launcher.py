@@ -31,13 +31,15 @@ from tqdm import tqdm
 
 from fewhug.atomic import write_json
 from fewhug.bus import metrics
-from fewhug.bus.access import write_credentials
+from fewhug.bus.access import one_host_per_id, read_credentials, write_credentials
 from fewhug.config import TrainConfig, to_dict
 from fewhug.service import EXIT_FATAL
 
 log = logging.getLogger("fewhug.launcher")
 
 PR_SET_PDEATHSIG = 1
+LABELLER_ID = "synthetic-0"
+"""The id of the synthetic labeller a run without the gateway starts."""
 
 
 def die_with_parent() -> None:
@@ -182,10 +184,19 @@ class Launcher:
             cfg.bus.connect = f"tcp/127.0.0.1:{_free_port()}"
         if cfg.bus.run_id is None:
             cfg.bus.run_id = f"run-{secrets.token_hex(4)}"
-        if cfg.bus.credentials is None and not cfg.bus.open_bus:  # each role its own user, held to its part
+        actor_ids = [f"actor-{i}" for i in range(cfg.bus.actors)]  # a restarted actor keeps its id
+        labeller_ids = [LABELLER_ID] if cfg.method == "fewhug" and not cfg.gateway.enabled else []
+        if cfg.bus.credentials is None and not cfg.bus.open_bus:  # each role its own user, each actor its own
             path = (self.out / "credentials.json").resolve()
-            write_credentials(path)
+            write_credentials(path, one_host_per_id(actor_ids, labeller_ids))
             cfg.bus.credentials = str(path)
+        elif cfg.bus.credentials:  # the user's: each process started here must find its user in it, before any is
+            creds = read_credentials(cfg.bus.credentials)
+            roles = ["launcher", "learner", "selector", *(["recorder"] if cfg.bus.record else []),
+                     *(["gateway"] if cfg.gateway.enabled else [])]
+            for role, ident in [(r, None) for r in roles] + [("actor", a) for a in actor_ids] + \
+                    [("labeller", i) for i in labeller_ids]:
+                creds.login(role, ident)  # CredentialsError (fewhug run: error: ...) names what is missing
         host, port = _endpoint_host_port(cfg.bus.connect)
         if not cfg.bus.resume:
             self._set_aside_previous_state()
@@ -222,10 +233,10 @@ class Launcher:
                 if cfg.method == "fewhug" and cfg.gateway.synthetic_annotators > 0:
                     self.spawn("annotate", ["annotate", *common, "--count", str(cfg.gateway.synthetic_annotators)])
                 self._announce_gateway()
-            elif cfg.method == "fewhug":
-                self.spawn("labeller", ["labeller", *common, "--id", "synthetic-0"])
-            for i in range(cfg.bus.actors):
-                self.spawn(f"actor-{i}", ["actor", *common, "--id", f"actor-{i}", "--index", str(i)])
+            elif labeller_ids:
+                self.spawn("labeller", ["labeller", *common, "--id", LABELLER_ID])
+            for i, actor_id in enumerate(actor_ids):
+                self.spawn(actor_id, ["actor", *common, "--id", actor_id, "--index", str(i)])
             self._watch()
         except KeyboardInterrupt:
             self.status = "stopped"

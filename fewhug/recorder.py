@@ -11,8 +11,9 @@ so a crash loses at most a second. Trajectories and answers come through reliabl
 restarted recorder catches up what the publishers still cache and writes each payload once (what no
 one still had is counted in ``fewhug_recorder_unrecovered_total``; not counted: a sample in flight while
 the subscription is set up that a later one overtakes, since Zenoh's advanced subscriber starts a
-publisher's stream at the first sample it sees). Files rotate by size; policy
-weights, the one big message, are decimated (``bus.record_weights_every_s``; skipped ones are
+publisher's stream at the first sample it sees); one that does not belong on its key (another type, or
+not its sender's key: ``KeySpace.wrong_sender``) is counted as the Bus counts it and not recorded. Files rotate
+by size; policy weights, the one big message, are decimated (``bus.record_weights_every_s``; skipped ones are
 counted); on start, footer-less files left by a crash are recovered by re-writing every complete
 record into a valid file.
 """
@@ -32,7 +33,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from fewhug.bus.codec import CodecError, decode
-from fewhug.bus.metrics import RECORDED, RECORDED_BYTES, RECORDER_DISK_FREE, RECORDER_WRITE_ERRORS
+from fewhug.bus.metrics import BUS_MALFORMED, RECORDED, RECORDED_BYTES, RECORDER_DISK_FREE, RECORDER_WRITE_ERRORS
 from fewhug.bus.metrics import RECORDER_LOST as LOST
 from fewhug.bus.metrics import RECORDER_SKIPPED_WEIGHTS as SKIPPED_WEIGHTS
 from fewhug.bus.metrics import RECORDER_UNRECOVERED as UNRECOVERED
@@ -141,6 +142,7 @@ class Recorder:
         # their recording channels (older recordings: one channel per key, under the same prefix)
         self._reliable_topics = (keys.stream(keys.trajectory("a")), keys.stream(keys.label_answer("a")))
         self._seen_lock = threading.Lock()
+        self._refused_keys: set[str] = set()
         self.thread = threading.Thread(target=self._write_loop, daemon=True)
 
 
@@ -168,6 +170,21 @@ class Recorder:
             if not self._seen.add(digest):
                 return
         self._append(key, data)
+
+    def _refused(self, key: str, msg) -> bool:
+        """A trajectory or answer that a consumer's Bus would drop for its key (of another type, or not its
+        sender's key: ``KeySpace.wrong_type``, ``wrong_sender``) is counted and not recorded, as the consumers drop
+        it: a learner resumed from the recording, or ``fewhug replay``, would otherwise take it in (the recording's
+        channels do not keep the key it came on), and a squatted (sender, seq) there would silence the real
+        sender's."""
+        refused = self.bus.keys.wrong_type(key, msg) or self.bus.keys.wrong_sender(key, msg)
+        if refused is None:
+            return False
+        BUS_MALFORMED.labels(refused.reason).inc()
+        if key not in self._refused_keys:  # once per key, so a broken sender cannot flood the log
+            self._refused_keys.add(key)
+            log.warning("not recording a message on %s: %s", key, refused)
+        return True
 
     def on_sample(self, sample) -> None:
         key = str(sample.key_expr)
@@ -227,13 +244,18 @@ class Recorder:
                     f, writer, channels = self._open()
                 while self.ring:
                     key, data, t = item = self.ring.popleft()
+                    reliable = key.startswith(self._reliable_prefixes)
+                    # decoded only on the reliable streams and those that have a view (never weights or snapshots)
+                    viewed = self.views and self.bus.keys.message_type(key) in VIEWED
+                    msg = _decoded(data) if reliable or viewed else None
+                    if reliable and msg is not None and self._refused(key, msg):
+                        continue
                     unflushed.append(item)
                     topic = self.bus.keys.stream(key)
                     if topic not in channels:
                         channels[topic] = writer.register_channel(topic, "msgpack", 0)
                     writer.add_message(channels[topic], t, data, t)
-                    # decoded only on the streams that have a view (never weights or snapshots)
-                    view = _view(data) if self.views and self.bus.keys.message_type(key) in VIEWED else None
+                    view = _view(msg) if viewed and msg is not None else None
                     if view is not None:  # the same message as JSON with a schema, for a person's viewer
                         name, body = view
                         vtopic = topic + VIEW_SUFFIX
@@ -292,12 +314,19 @@ class Recorder:
         self.thread.join()
 
 
-def _view(data: bytes):
-    """The JSON view of a recorded payload (``fewhug.views``), or None: not one people look at, or not a
-    message at all (junk on the bus is recorded as it came, without a view)."""
+def _decoded(data: bytes):
+    """The message in a payload, or None: not a message at all (junk on the bus is recorded as it came)."""
     try:
-        return view_of(decode(data))
+        return decode(data)
     except (CodecError, ValueError, TypeError, IndexError, AttributeError):
+        return None
+
+
+def _view(msg):
+    """The JSON view of a recorded message (``fewhug.views``), or None: not one people look at."""
+    try:
+        return view_of(msg)
+    except (ValueError, TypeError, IndexError, AttributeError):
         return None
 
 

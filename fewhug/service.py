@@ -37,7 +37,7 @@ class Service:
         self.stop_event = stop_event or threading.Event()
         self.metrics_port = None if mode == "router" else metrics.serve_metrics(role)
         self.bus = bus_from_config(cfg.bus, mode=mode, listen=listen, spec=spec, connect_timeout_s=connect_timeout_s,
-                                   identity=role)
+                                   identity=role, ident=ident)  # an actor or labeller: its host's user, by its id
         self.keys = self.bus.keys
         self._last_census = 0.0
 
@@ -51,10 +51,12 @@ class Service:
         return not self.stop_event.is_set()
 
     def census(self, every_s: float = 2.0) -> None:
-        """Export the alive processes by role (``fewhug_alive_processes``), at most every ``every_s``."""
+        """Export the alive processes by role (``fewhug_alive_processes``), at most every ``every_s``: distinct
+        (role, id), so an id holding two tokens counts once (``Bus.alive`` leaves out tokens of another shape)."""
         if time.monotonic() - self._last_census < every_s:
             return
-        roles = collections.Counter(role for role, _, _ in self.bus.alive(timeout=0.2))
+        processes = {(role, ident) for role, ident, _port in self.bus.alive(timeout=0.2)}
+        roles = collections.Counter(role for role, _ident in processes)
         for role in ROLES:
             metrics.ALIVE.labels(role).set(roles.get(role, 0))
         self._last_census = time.monotonic()

@@ -11,13 +11,13 @@ from __future__ import annotations
 import collections
 import threading
 import time
-import uuid
 import zlib
 
 import numpy as np
 from fewhug.labeller_gateway.synthetic import SyntheticLabeller
 
 from fewhug.bus.codec import LabelAnswer, LabelRequest
+from fewhug.bus.keys import incarnation
 from fewhug.config import TrainConfig
 from fewhug.service import Service
 
@@ -39,7 +39,7 @@ def run_labeller(cfg: TrainConfig, labeller_id: str, stop_event: threading.Event
                   else None)
     service.announce()
     answers = bus.reliable_publisher(keys.label_answer(labeller_id))
-    sender = f"{labeller_id}@{uuid.uuid4().hex[:12]}"  # this incarnation: its seqs start at 0 again
+    sender = incarnation(labeller_id)  # this life's: its seqs start at 0 again
     seq = 0
     try:
         while service.running() and (max_answers is None or seq < max_answers):

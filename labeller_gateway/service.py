@@ -42,6 +42,7 @@ from fewhug.bus.codec import (
     SelectorControl,
     SelectorVersions,
 )
+from fewhug.bus.keys import GATEWAY_PREFIX
 from fewhug.config import TrainConfig
 from fewhug.service import Service
 
@@ -198,15 +199,17 @@ def _bind(host: str, port: int) -> socket.socket:
 
 
 def run_outbox(store: LabelStore, publisher, wake: threading.Event, stop: threading.Event,
-               batch_s: float = 0.05) -> None:
+               batch_s: float = 0.05, sender: str = "") -> None:
     """Publish committed answers in id order; mark each batch sent only after its puts. Waiting
-    ``batch_s`` between batches costs the selector 50 ms and saves a commit per answer."""
+    ``batch_s`` between batches costs the selector 50 ms and saves a commit per answer. ``sender``: the
+    gateway's id with its store's nonce (the answer ids count within that store)."""
     while not stop.is_set():
         rows = store.unsent()
         for r in rows:
             publisher.publish(LabelAnswer(
                 question_id=r["question_id"], labeller_id=r["annotator_id"], seq=r["id"], answer=r["answer"],
-                left_is_a=r["left_is_a"], goal=r["goal"], state_a=r["state_a"], state_b=r["state_b"]))
+                left_is_a=r["left_is_a"], goal=r["goal"], state_a=r["state_a"], state_b=r["state_b"],
+                sender=sender))
         store.mark_sent([r["id"] for r in rows])
         if rows:
             stop.wait(batch_s)
@@ -234,7 +237,10 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     info = env_info(env, cfg.seed)
     intake = QuestionIntake(store, g.image_px, g.gold_fraction, np.random.default_rng(cfg.seed + 11))
 
-    gateway_id = f"gateway-{g.port or 'auto'}"
+    gateway_id = f"{GATEWAY_PREFIX}{g.port or 'auto'}"  # its answers' key: the router lets only the gateway use it
+    # the seqs are the store's answer ids: a restart resends them as the same sender (deduplicated), a new store
+    # starts again from 1 as another
+    sender = f"{gateway_id}@{store.meta('bus_sender', lambda: secrets.token_hex(8))}"
     service = Service(cfg, "gateway", gateway_id, spec=run_spec(cfg, info), stop_event=stop_event)
     bus, keys = service.bus, service.keys
     links = GatewayBus(bus, task, info.goal, store, gateway_id)
@@ -265,8 +271,8 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                                            timeout_graceful_shutdown=2))
     server.install_signal_handlers = lambda: None  # the CLI's signal thread owns SIGTERM/SIGINT
     web = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="http", daemon=True)
-    outbox = threading.Thread(target=run_outbox, args=(store, publisher, outbox_wake, stop_event), name="outbox",
-                              daemon=True)
+    outbox = threading.Thread(target=run_outbox, args=(store, publisher, outbox_wake, stop_event),
+                              kwargs={"sender": sender}, name="outbox", daemon=True)
     web.start()
     outbox.start()
     last_gauges = last_checkpoint = 0.0

@@ -1,8 +1,9 @@
 """Issue 18's table, replayed against a live ``fewhug run``: a stranger on the run's router, holding
-the credentials an actor host has (the most widely copied ones), tries every attack that used to
-work. Each is refused by the router (nothing it sends reaches any role) or harmless (the roles keep
+the credentials an actor host has (one actor's user: the most widely copied kind), tries every attack that used
+to work. Each is refused by the router (nothing it sends reaches any role) or harmless (the roles keep
 their state), and the run goes on. Without credentials it cannot even connect."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import pytest
 import zenoh
 from helpers import free_endpoint, reply, stop_process, wait_until
 
-from fewhug.bus.access import read_credentials, username
+from fewhug.bus.access import read_credentials
 from fewhug.bus.codec import (
     BreadcrumbReply,
     DistanceReply,
@@ -63,9 +64,9 @@ def test_a_stranger_with_an_actors_credentials_changes_nothing(tmp_path):
         run_id = json.loads((out / "run_config.json").read_text())["bus"]["run_id"]
         keys, creds = KeySpace(run_id), read_credentials(out / "credentials.json")
 
-        def connect(identity: str) -> Bus:
+        def connect(identity: str, ident: str | None = None) -> Bus:
             buses.append(Bus(keys, zenoh_config("client", connect=endpoint, connect_timeout_s=30,
-                                                user=(username(identity), creds[identity]))))
+                                                user=creds.login(identity, ident))))
             return buses[-1]
 
         with pytest.raises(zenoh.ZError):  # no credentials: not admitted at all
@@ -77,7 +78,7 @@ def test_a_stranger_with_an_actors_credentials_changes_nothing(tmp_path):
             launcher.stderr.read() if launcher.poll() is not None else "no weights or trajectories"
         real = watch.of(PolicyWeights)[-1]
 
-        stranger = connect("actor")
+        stranger = connect("actor", "actor-1")  # the user of actor-1's host (fewhug run: one per actor)
         # operator controls, from a host that is not an operator's
         for control in (SelectorControl("pin", 0), SelectorControl("rollback"), SelectorControl("latest"),
                         SelectorControl("weight", labeller_id="synthetic-0", weight=0.0)):
@@ -127,10 +128,9 @@ def test_a_stranger_with_an_actors_credentials_changes_nothing(tmp_path):
         assert not [t for t in trajectories if t.breadcrumb is not None and np.allclose(t.breadcrumb, FAR)]
         latest = reply(observer, keys.policy_latest)
         assert isinstance(latest, PolicyWeights) and latest.version < HUGE and latest.incarnation != "evil"
-        # a learner that does not exist is refused; an actor host may name its actors as it likes (one
-        # credential serves every actor host), so its "fake" actor counts as one more actor
+        # a learner that does not exist is refused, and so is an actor: a host is alive as its own ids only
         fakes = {role for role, ident, _ in observer.alive() if ident == "fake"}
-        assert fakes == {"actor"}
+        assert fakes == set()
         assert not reply(observer, keys.selector_versions).pinned
     finally:
         for bus in buses:
@@ -186,8 +186,10 @@ def test_a_fuzz_of_every_message_type_sent_to_live_roles_crashes_none_and_each_r
         cfg = parse_train_args(["--config", str(out / "run_config.json")])
         info = env_info(make_env(cfg), cfg.seed)
         spec, keys, creds = run_spec(cfg, info), KeySpace("fuzz"), read_credentials(out / "credentials.json")
-        sender = {who: Bus(keys, zenoh_config("client", connect=endpoint, connect_timeout_s=30,
-                                              user=(username(who), creds[who]))) for who in creds}
+        logins = {who: creds.login(who) for who in creds.roles}  # and the users of an actor's and the labeller's hosts
+        logins |= {"actor-0": creds.login("actor", "actor-0"), "synthetic-0": creds.login("labeller", "synthetic-0")}
+        sender = {who: Bus(keys, zenoh_config("client", connect=endpoint, connect_timeout_s=30, user=login))
+                  for who, login in logins.items()}
         buses += sender.values()
         observer = sender["observer"]
         ids = {ident for receivers in RECEIVERS.values() for ident in receivers}
@@ -203,21 +205,25 @@ def test_a_fuzz_of_every_message_type_sent_to_live_roles_crashes_none_and_each_r
         before = {ident: _malformed_counted(port_of[ident]) for ident in ids}
 
         where = {  # type -> (kind of key, key, sending identity, put or query)
-            "trajectory": ("trajectory", keys.trajectory("fuzz"), "actor", "put"),
+            "trajectory": ("trajectory", keys.trajectory("actor-0"), "actor-0", "put"),
             "policy_weights": ("policy", keys.policy, "learner", "put"),
             "learner_status": ("learner_status", keys.learner_status, "learner", "put"),
             "selector_snapshot": ("selector_snapshot", keys.selector_snapshot(999), "selector", "put"),
             "label_request": ("label_request", keys.label_request("fuzz"), "selector", "put"),
-            "label_answer": ("label_answer", keys.label_answer("fuzz"), "labeller", "put"),
+            "label_answer": ("label_answer", keys.label_answer("synthetic-0"), "synthetic-0", "put"),
             "selector_control": ("selector_control", keys.selector_control, "operator", "put"),
             "breadcrumb_request": ("breadcrumb", keys.breadcrumb, "observer", "query"),
             "distance_request": ("distance", keys.selector_distance(0), "observer", "query"),
         }
+        # sent as their key's owner (a host puts only on its own ids' keys, and says so in what it sends)
+        own = {"trajectory": {"actor_id": "actor-0@fuzz"},
+               "label_answer": {"labeller_id": "synthetic-0", "sender": "synthetic-0@fuzz"}}
         rng = np.random.default_rng(int.from_bytes(b"fuzz", "big"))
         expected = dict.fromkeys(ids, 0)
         cases = 0
         for _ in range(20):
             for msg in good_messages(cfg, info):
+                msg = dataclasses.replace(msg, **own.get(msg.TYPE, {}))
                 kind, key, who, how = where.get(msg.TYPE, ("policy", keys.policy, "learner", "put"))
                 for name, value in _mutations(msg, rng):
                     try:
@@ -227,7 +233,8 @@ def test_a_fuzz_of_every_message_type_sent_to_live_roles_crashes_none_and_each_r
                     try:
                         back = decode(data)
                         part = "request" if how == "query" else "put"
-                        refused = not isinstance(back, keys.message_type(key, part)) or spec.check(back) is not None
+                        refused = not isinstance(back, keys.message_type(key, part)) or spec.check(back) is not None \
+                            or keys.wrong_sender(key, back) is not None
                     except CodecError:
                         refused = True
                     cases += 1

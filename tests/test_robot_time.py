@@ -116,7 +116,7 @@ def _actor_cmd(out, *args):
 def test_operators_pause_stop_and_reset_robot_time_actors_of_a_live_run_and_nothing_is_lost(tmp_path):
     """fewhug run, 2 actors on simulated hardware (50 ms per step) whose resets need a person. The test is
     the operator: `fewhug actor reset-done`, `pause`, `resume`, `estop`, `clear`, `status`."""
-    from fewhug.bus.access import read_credentials, username
+    from fewhug.bus.access import read_credentials
     from fewhug.bus.codec import ActorControl, TrajectoryMsg
     from fewhug.bus.keys import KeySpace
     from fewhug.bus.session import Bus, zenoh_config
@@ -134,7 +134,7 @@ def test_operators_pause_stop_and_reset_robot_time_actors_of_a_live_run_and_noth
         assert wait_until(lambda: (out / "credentials.json").exists() and (out / "run_config.json").exists(), 60)
         creds, keys = read_credentials(out / "credentials.json"), KeySpace("robot")
         bus = Bus(keys, zenoh_config("client", connect=endpoint, connect_timeout_s=30,
-                                     user=(username("operator"), creds["operator"])))  # the person is one
+                                     user=creds.login("operator")))  # the person is one
         seen: list = []
         controls: list = []
         bus.subscribe(keys.all_trajectories, lambda k, m: seen.append(m), reliable=True)

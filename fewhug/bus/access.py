@@ -1,41 +1,72 @@
-"""Who may do what on a run's bus: one identity per role, and the Zenoh access-control rules that
-hold each identity to its part.
+"""Who may do what on a run's bus: one identity per role, one per host for actors and labellers, and the
+Zenoh access-control rules that hold each identity to its part.
 
-Every process connects as its role's user (Zenoh user/password; a TLS certificate's common name
-works the same way in the rules). The router admits only known users and, with ``default_permission``
-deny, lets each do only what its role does:
+Every process connects as a Zenoh user (user/password; a TLS certificate's common name works the same
+way in the rules). The roles a run has once (learner, selector, gateway, recorder, launcher), an
+operator and a read-only observer each have their own user (``fewhug-learner``, ...). Actors and
+labellers run on many hosts: each host has its own user (``fewhug-host-<host>``), which owns the
+actor and labeller ids that host runs and no others. The router admits only known users and, with
+``default_permission`` deny, lets each do only its part:
 
 - everyone may subscribe, query and watch liveliness anywhere in the run, and receive it all;
 - only the learner publishes weights and its status and serves the latest-policy query;
 - only the selector serves breadcrumbs, distances and its version list, and publishes label
   requests and snapshots;
-- only actors publish trajectories, only labellers and the gateway answer;
-- only an operator (and the gateway, whose admin page is one) sends selector and actor control
-  (pause, resume, emergency stop, reset done) and the audit entries that record them; only actors
-  answer for their state;
-- each role declares liveliness only under its own ``alive/<role>/``.
+- a host's user puts trajectories only on ``traj/<its actor ids>``, answers state queries only on
+  ``control/actor/<its actor id>/state`` and answers questions only on ``labels/answer/<its labeller
+  ids>``; the gateway answers on ``labels/answer/gateway-<port>``;
+- only an operator (and the gateway, whose admin page is one) sends selector and actor control (pause,
+  resume, emergency stop, reset done) and the audit entries that record them;
+- each role declares liveliness only under its own ``alive/<role>/``, a host only as its own ids
+  (``alive/actor/<id>``, ``alive/labeller/<id>``, with a metrics port after).
 
-``fewhug run`` writes a credentials file per run (``OUT/credentials.json``, mode 0600) and its router
-applies these rules; across machines, give each host the file with its role's line only
-(``deploy/README.md``). ``access_control(KeySpace("*"))`` is the block shipped in
-``deploy/zenoh-router-tls.json5`` (every run on that router).
+With the Bus binding each message to its key (``KeySpace.wrong_sender``: a trajectory on ``traj/actor-0``
+must be actor-0's) no host can speak for, count as, or squat the sequence numbers of an id it does
+not own.
+
+The credentials file (JSON, mode 0600; an older file of role lines only still reads)::
+
+    {"learner": "<password>", "selector": "...", ...,
+     "hosts": {"labA": {"password": "...", "actors": ["actor-0", "actor-1"]},
+               "labC": {"password": "...", "labellers": ["lab-1"]}}}
+
+``fewhug credentials`` makes one (``--actor-host labA:actor-0,actor-1``), and a host's copy with only
+its lines (``--from FILE --only labA``); ``fewhug run`` writes ``OUT/credentials.json`` with a host per
+actor id and per labeller, and its router applies these rules (``deploy/README.md``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import tempfile
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 from fewhug import atomic
-from fewhug.bus.keys import KeySpace
+from fewhug.bus.keys import GATEWAY_PREFIX, KeySpace
 from fewhug.config import ConfigError
 
-IDENTITIES = ("learner", "selector", "actor", "labeller", "gateway", "recorder", "launcher", "operator", "observer")
-"""The users of a run's bus: the roles, an operator (``fewhug selector ...``) and a read-only observer."""
+IDENTITIES = ("learner", "selector", "gateway", "recorder", "launcher", "operator", "observer")
+"""The users of a run's bus besides the hosts': the roles a run has once, an operator (``fewhug selector ...``)
+and a read-only observer."""
+HOST_ROLES = ("actor", "labeller")
+"""The roles that connect as their host's user, found by their id."""
+_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")  # a host or id: a key segment (fewhug.bus.keys), in user names too
+
+
+@dataclass(frozen=True)
+class Host:
+    """What one host's user owns: the actor and labeller ids it runs (and no others)."""
+
+    actors: tuple[str, ...] = ()
+    labellers: tuple[str, ...] = ()
+
+    def ids(self, role: str) -> tuple[str, ...]:
+        return self.actors if role == "actor" else self.labellers
 
 
 @dataclass(frozen=True)
@@ -49,24 +80,53 @@ class Authority:
     reliable: tuple[str, ...] = ()
     """Key expressions it publishes with a reliable (advanced) publisher: put, and its history cache
     answers recovery queries (replies, a queryable and a token under ``<key>/@adv/``)."""
-    alive: bool = True
-    """It declares a liveliness token under ``alive/<identity>/``."""
+    alive: tuple[str, ...] = ()
+    """Key expressions of the liveliness tokens it may declare."""
 
 
 def authorities(keys: KeySpace) -> dict[str, Authority]:
+    """The role identities' (``IDENTITIES``); a host's is ``host_authority``."""
+    control = (keys.selector_control, keys.actor_control, keys.audit)
     return {
-        "learner": Authority(publish=(keys.policy, keys.learner_status), serve=(keys.policy_latest,)),
+        "learner": Authority(publish=(keys.policy, keys.learner_status), serve=(keys.policy_latest,),
+                             alive=(keys.alive_of("learner"),)),
         "selector": Authority(publish=(keys.all_selector_snapshots, keys.all_label_requests),
-                              serve=(keys.breadcrumb, keys.all_selector_distances, keys.selector_versions)),
-        "actor": Authority(reliable=(keys.all_trajectories,), serve=(keys.all_actor_states,)),
-        "labeller": Authority(reliable=(keys.all_label_answers,)),
-        "gateway": Authority(reliable=(keys.all_label_answers,),
-                             publish=(keys.selector_control, keys.actor_control, keys.audit)),
-        "recorder": Authority(),
-        "launcher": Authority(),
-        "operator": Authority(publish=(keys.selector_control, keys.actor_control, keys.audit), alive=False),
-        "observer": Authority(alive=False),
+                              serve=(keys.breadcrumb, keys.all_selector_distances, keys.selector_versions),
+                              alive=(keys.alive_of("selector"),)),
+        "gateway": Authority(reliable=(keys.gateway_answers,), publish=control, alive=(keys.alive_of("gateway"),)),
+        "recorder": Authority(alive=(keys.alive_of("recorder"),)),
+        "launcher": Authority(alive=(keys.alive_of("launcher"),)),
+        "operator": Authority(publish=control),
+        "observer": Authority(),
     }
+
+
+def host_authority(keys: KeySpace, host: Host) -> Authority:
+    """A host's: trajectories, state answers and liveliness of its actor ids; answers and liveliness of its
+    labeller ids."""
+    return Authority(
+        reliable=(*(keys.trajectory(a) for a in host.actors), *(keys.label_answer(i) for i in host.labellers)),
+        serve=tuple(keys.actor_state(a) for a in host.actors),
+        alive=tuple(key for role in HOST_ROLES for ident in host.ids(role) for key in keys.alive_of_id(role, ident)))
+
+
+def username(identity: str) -> str:
+    """The Zenoh user name of a role identity (``fewhug-learner``)."""
+    if identity not in IDENTITIES:
+        raise ValueError(f"identity {identity!r} is not one of {', '.join(IDENTITIES)}")
+    return f"fewhug-{identity}"
+
+
+def host_username(host: str) -> str:
+    """The Zenoh user name of a host (``fewhug-host-labA``)."""
+    if not _NAME.match(host):
+        raise ValueError(f"host {host!r} is not a valid name (letters, digits, _ . - only, 100 at most)")
+    return f"fewhug-host-{host}"
+
+
+def usernames(hosts: Mapping[str, Host] = {}) -> list[str]:
+    """Every Zenoh user of a deployment with these hosts: one per role identity, then one per host."""
+    return [*(username(who) for who in IDENTITIES), *(host_username(h) for h in hosts)]
 
 
 def _adv(expr: str) -> str:
@@ -75,8 +135,16 @@ def _adv(expr: str) -> str:
     return f"{expr}/@adv/**"
 
 
-def access_control(keys: KeySpace) -> dict:
-    """The router's ``access_control`` config block for ``keys`` (``KeySpace("*")``: every run)."""
+def _subject(subject: str, user: str, names: tuple[str, ...]) -> dict:
+    """A subject of the rules: the one user ``user``, known by each of ``names`` (``usernames``, its login;
+    ``cert_common_names``, its TLS certificate, ``fewhug.bus.tls``; both: Zenoh ANDs them, a client then
+    needs the password and the certificate of the same user)."""
+    return {"id": subject, **{name: [user] for name in names}}
+
+
+def access_control(keys: KeySpace, hosts: Mapping[str, Host] = {}, names: tuple[str, ...] = ("usernames",)) -> dict:
+    """The router's ``access_control`` config block for ``keys`` (``KeySpace("*")``: every run) and the hosts of
+    a deployment (``Credentials.hosts``). ``names``: what the rules know a user by (``_subject``)."""
     everything = [keys.everything, _adv(keys.everything)]
     rules = [
         {"id": "read", "permission": "allow", "flows": ["ingress", "egress"],
@@ -88,8 +156,10 @@ def access_control(keys: KeySpace) -> dict:
         {"id": "reliable-subscribe", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"],
          "key_exprs": [f"{keys.everything}/@adv/sub/**"]},
     ]
+    subjects = {who: (username(who), auth) for who, auth in authorities(keys).items()}
+    subjects |= {f"host-{h}": (host_username(h), host_authority(keys, host)) for h, host in hosts.items()}
     policies = []
-    for who, auth in authorities(keys).items():
+    for who, (_user, auth) in subjects.items():
         own = []
         if auth.publish:
             own.append({"id": f"{who}-publish", "messages": ["put"], "key_exprs": list(auth.publish)})
@@ -102,22 +172,52 @@ def access_control(keys: KeySpace) -> dict:
                                                                       "liveliness_token"],
                         "key_exprs": [_adv(k) for k in auth.reliable]})
         if auth.alive:
-            own.append({"id": f"{who}-alive", "messages": ["liveliness_token"], "key_exprs": [keys.alive_of(who)]})
+            own.append({"id": f"{who}-alive", "messages": ["liveliness_token"], "key_exprs": list(auth.alive)})
         for rule in own:
             rules.append({"id": rule["id"], "permission": "allow", "flows": ["ingress"],
                           "messages": rule["messages"], "key_exprs": rule["key_exprs"]})
         policies.append({"rules": ["read", "receive", "reliable-subscribe", *(r["id"] for r in own)],
                          "subjects": [who]})
-    subjects = [{"id": who, "usernames": [f"fewhug-{who}"]} for who in authorities(keys)]
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": [_subject(who, user, names) for who, (user, _auth) in subjects.items()],
             "policies": policies}
 
 
-def username(identity: str) -> str:
-    """The Zenoh user name of an identity (``fewhug-actor``; the subject names in the rules)."""
-    if identity not in IDENTITIES:
-        raise ValueError(f"identity {identity!r} is not one of {', '.join(IDENTITIES)}")
-    return f"fewhug-{identity}"
+# -- the router's config file, for a plain zenohd ---------------------------------------------
+BEGIN, END = "// BEGIN access_control (generated)", "// END access_control"
+
+
+def access_control_json5(block: dict, indent: str = "  ") -> str:
+    """``block`` as the ``access_control`` entry of a JSON5 config, one rule, subject or policy a line, between
+    the ``BEGIN`` / ``END`` marker comments."""
+    lines = [f"{indent}{BEGIN}", f"{indent}access_control: {{"]
+    for field, value in block.items():
+        if isinstance(value, list):
+            lines += [f"{indent * 2}{json.dumps(field)}: [", *(f"{indent * 3}{json.dumps(v)}," for v in value),
+                      f"{indent * 2}],"]
+        else:
+            lines.append(f"{indent * 2}{json.dumps(field)}: {json.dumps(value)},")
+    return "\n".join([*lines, f"{indent}}},", f"{indent}{END}"])
+
+
+def with_access_control(config_text: str, block: dict, where: str = "the router config") -> str:
+    """A router config's text with its generated ``access_control`` (between the markers) replaced by ``block``."""
+    start, end = config_text.find(BEGIN), config_text.find(END)
+    if start < 0 or end < start:
+        raise CredentialsError(f"{where} has no '{BEGIN}' ... '{END}' lines to put the access rules between "
+                               f"(copy deploy/zenoh-router-tls.json5, or name a file that does not exist yet)")
+    line_start = config_text.rfind("\n", 0, start) + 1
+    indent = config_text[line_start:start]
+    return config_text[:line_start] + access_control_json5(block, indent or "  ") + config_text[end + len(END):]
+
+
+def new_router_config(block: dict, users_file: str | Path | None = None) -> str:
+    """A router config of its own for a plain ``zenohd``: the users file, if given, and ``block``
+    (TLS and listeners are yours to add: see deploy/zenoh-router-tls.json5)."""
+    auth = (f"  transport: {{ auth: {{ usrpwd: {{ dictionary_file: {json.dumps(str(users_file))} }} }} }},\n"
+            if users_file else "")
+    return (f"// Zenoh router config written by fewhug credentials: the users and access rules of one deployment.\n"
+            f"{{\n{auth}{access_control_json5(block)}\n}}\n")
 
 
 # -- credentials ------------------------------------------------------------------------------
@@ -125,44 +225,179 @@ class CredentialsError(ConfigError):
     """A credentials file that cannot be used (its message names the file and what is wrong)."""
 
 
-def write_credentials(path: Path) -> dict[str, str]:
-    """A new password for every identity, written to ``path`` (JSON, mode 0600, never readable by others)."""
-    creds = {who: secrets.token_urlsafe(24) for who in IDENTITIES}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic.write_json(path, creds, mode=0o600)
+@dataclass(frozen=True)
+class Credentials:
+    """The users of a deployment (or the part of them one host holds) and their passwords."""
+
+    roles: dict[str, str]
+    """Role identity -> password."""
+    hosts: dict[str, Host]
+    """Host name -> the ids its user owns."""
+    host_passwords: dict[str, str]
+    """Host name -> password."""
+    source: str = "the credentials"
+    """Where they come from (in error messages): the file."""
+
+    def user(self, role: str, ident: str | None = None) -> str:
+        """The user a process of ``role`` connects as: its role's, or for an actor or labeller the user of the
+        host that owns ``ident``."""
+        if role not in HOST_ROLES:
+            if role not in self.roles:
+                raise CredentialsError(f"{self.source} holds no password for {role!r} (it has "
+                                       f"{', '.join(self.names()) or 'none'})")
+            return username(role)
+        owners = [h for h, host in self.hosts.items() if ident in host.ids(role)]
+        if not owners:
+            owned = sorted(i for host in self.hosts.values() for i in host.ids(role))
+            raise CredentialsError(
+                f"{self.source} has no host user that owns {role} id {ident!r} (its {role} ids: "
+                f"{', '.join(owned) or 'none'}); make one with fewhug credentials --{role}-host HOST:{ident}")
+        return host_username(owners[0])
+
+    def login(self, role: str, ident: str | None = None) -> tuple[str, str]:
+        """(user, password) of a process of ``role`` (with id ``ident``: actors and labellers)."""
+        user = self.user(role, ident)
+        if role not in HOST_ROLES:
+            return user, self.roles[role]
+        host = next(h for h in self.hosts if host_username(h) == user)
+        return user, self.host_passwords[host]
+
+    def passwords(self) -> dict[str, str]:
+        """Zenoh user name -> password, every user here."""
+        return {**{username(who): pw for who, pw in self.roles.items()},
+                **{host_username(h): pw for h, pw in self.host_passwords.items()}}
+
+    def names(self) -> list[str]:
+        """The role identities and hosts held."""
+        return [*self.roles, *self.hosts]
+
+    def only(self, names: Iterable[str]) -> Credentials:
+        """The lines of these role identities and hosts only (a host's copy)."""
+        names = list(names)
+        unknown = [n for n in names if n not in self.roles and n not in self.hosts]
+        if unknown:
+            raise CredentialsError(f"{self.source} has no identity or host {', '.join(map(repr, unknown))} (it has "
+                                   f"{', '.join(self.names()) or 'none'})")
+        return Credentials({n: pw for n, pw in self.roles.items() if n in names},
+                           {h: host for h, host in self.hosts.items() if h in names},
+                           {h: pw for h, pw in self.host_passwords.items() if h in names}, self.source)
+
+    def to_json(self) -> dict:
+        out: dict = dict(self.roles)
+        if self.hosts:
+            out["hosts"] = {h: {"password": self.host_passwords[h],
+                                **{f"{role}s": list(host.ids(role)) for role in HOST_ROLES if host.ids(role)}}
+                            for h, host in self.hosts.items()}
+        return out
+
+
+def parse_hosts(actor_hosts: Iterable[str] = (), labeller_hosts: Iterable[str] = ()) -> dict[str, Host]:
+    """Hosts from ``HOST:ID,ID`` strings (``--actor-host labA:actor-0,actor-1``); a host named twice owns the ids of
+    both. CredentialsError for a malformed one or an id owned by two hosts."""
+    owned: dict[str, dict[str, list[str]]] = {}
+    for role, specs in (("actor", actor_hosts), ("labeller", labeller_hosts)):
+        for spec in specs:
+            host, sep, ids = spec.partition(":")
+            idents = [i.strip() for i in ids.split(",") if i.strip()]
+            if not sep or not host or not idents:
+                raise CredentialsError(f"--{role}-host {spec!r}: expected HOST:ID[,ID...], e.g. labA:{role}-0,{role}-1")
+            owned.setdefault(host, {"actor": [], "labeller": []})[role] += idents
+    hosts = {h: Host(tuple(ids["actor"]), tuple(ids["labeller"])) for h, ids in owned.items()}
+    _check_hosts(hosts, "the hosts given")
+    return hosts
+
+
+def one_host_per_id(actors: Iterable[str] = (), labellers: Iterable[str] = ()) -> dict[str, Host]:
+    """A user per actor id and per labeller id (``fewhug run`` on one machine: each process is its own host)."""
+    return parse_hosts([f"{a}:{a}" for a in actors], [f"{i}:{i}" for i in labellers])
+
+
+def _check_hosts(hosts: Mapping[str, Host], where: str) -> None:
+    for role in HOST_ROLES:
+        seen: dict[str, str] = {}
+        for h, host in hosts.items():
+            if not _NAME.match(h):
+                raise CredentialsError(f"{where}: host name {h!r} is not valid (letters, digits, _ . - only, "
+                                       f"100 at most)")
+            if not host.actors and not host.labellers:
+                raise CredentialsError(f"{where}: host {h!r} owns no actor or labeller id")
+            for ident in host.ids(role):
+                if not isinstance(ident, str) or not _NAME.match(ident):
+                    raise CredentialsError(f"{where}: host {h!r}: {role} id {ident!r} is not valid (letters, digits, "
+                                           f"_ . - only, 100 at most)")
+                if role == "labeller" and ident.startswith(GATEWAY_PREFIX):
+                    raise CredentialsError(f"{where}: host {h!r}: labeller id {ident!r} may not start with "
+                                           f"{GATEWAY_PREFIX!r} (the label gateways' answer keys)")
+                if ident in seen and seen[ident] != h:
+                    raise CredentialsError(f"{where}: {role} id {ident!r} is owned by both {seen[ident]!r} and {h!r}")
+                seen[ident] = h
+
+
+def write_credentials(path: Path, hosts: Mapping[str, Host] = {}) -> Credentials:
+    """A new password for every role identity and every host, written to ``path`` (JSON, mode 0600, never
+    readable by others)."""
+    _check_hosts(hosts, str(path))
+    creds = Credentials({who: secrets.token_urlsafe(24) for who in IDENTITIES}, dict(hosts),
+                        {h: secrets.token_urlsafe(24) for h in hosts}, str(path))
+    write(path, creds)
     return creds
 
 
-def read_credentials(path: str | Path) -> dict[str, str]:
-    """``{identity: password}`` from a credentials file (a host may hold only its own roles' lines)."""
+def write(path: Path, creds: Credentials) -> None:
+    """``creds`` to ``path`` (JSON, mode 0600)."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic.write_json(Path(path), creds.to_json(), mode=0o600)
+
+
+def read_credentials(path: str | Path) -> Credentials:
+    """The credentials in a file (a host may hold only its own lines)."""
+    where = f"the credentials file {path}"
     try:
-        creds = json.loads(Path(path).read_text())
+        data = json.loads(Path(path).read_text())
     except OSError as e:
-        raise CredentialsError(f"cannot read the credentials file {path}: {e.strerror}") from None
+        raise CredentialsError(f"cannot read {where}: {e.strerror}") from None
     except ValueError as e:
-        raise CredentialsError(f"the credentials file {path} is not JSON: {e}") from None
-    if not isinstance(creds, dict) or not all(isinstance(v, str) and v for v in creds.values()):
-        raise CredentialsError(f"the credentials file {path} must map identities to passwords")
-    unknown = set(creds) - set(IDENTITIES)
+        raise CredentialsError(f"{where} is not JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise CredentialsError(f"{where} must be a JSON object of identity -> password and \"hosts\"")
+    shared = sorted(set(data) & set(HOST_ROLES))
+    if shared:
+        raise CredentialsError(f"{where} holds a shared {' and '.join(map(repr, shared))} password: each actor and "
+                               f"labeller host has its own user now; make a new file with fewhug credentials OUT "
+                               f"--actor-host HOST:ID,... (deploy/README.md, 'Identities per host')")
+    unknown = sorted(set(data) - set(IDENTITIES) - {"hosts"})
     if unknown:
-        raise CredentialsError(f"the credentials file {path} names unknown identities {sorted(unknown)} "
-                               f"(known: {', '.join(IDENTITIES)})")
-    return creds
+        raise CredentialsError(f"{where} names unknown identities {unknown} (known: {', '.join(IDENTITIES)}, "
+                               f"and \"hosts\")")
+    roles = {who: pw for who, pw in data.items() if who != "hosts"}
+    bad = [who for who, pw in roles.items() if not isinstance(pw, str) or not pw]
+    if bad:
+        raise CredentialsError(f"{where}: the password of {', '.join(bad)} must be a non-empty string")
+    hosts, host_passwords = {}, {}
+    raw_hosts = data.get("hosts", {})
+    if not isinstance(raw_hosts, dict):
+        raise CredentialsError(f"{where}: \"hosts\" must map host names to {{\"password\": ..., \"actors\": [...], "
+                               f"\"labellers\": [...]}}")
+    for h, entry in raw_hosts.items():
+        if not isinstance(entry, dict) or not isinstance(entry.get("password"), str) or not entry["password"]:
+            raise CredentialsError(f"{where}: host {h!r} needs a non-empty \"password\" (and its \"actors\" and/or "
+                                   f"\"labellers\")")
+        extra = sorted(set(entry) - {"password", "actors", "labellers"})
+        ids = {role: entry.get(f"{role}s", []) for role in HOST_ROLES}
+        if extra or not all(isinstance(v, list) for v in ids.values()):
+            raise CredentialsError(f"{where}: host {h!r} may hold only \"password\", \"actors\" and \"labellers\" "
+                                   f"(lists of ids)" + (f"; it has {extra}" if extra else ""))
+        hosts[h], host_passwords[h] = Host(tuple(ids["actor"]), tuple(ids["labeller"])), entry["password"]
+    _check_hosts(hosts, where)
+    return Credentials(roles, hosts, host_passwords, where)
 
 
-def password_for(creds: dict[str, str], identity: str, path: str | Path) -> str:
-    if identity not in creds:
-        raise CredentialsError(f"the credentials file {path} holds no password for {identity!r} "
-                               f"(it has {', '.join(sorted(creds)) or 'none'})")
-    return creds[identity]
-
-
-def users_dictionary(creds: dict[str, str]) -> str:
+def users_dictionary(creds: Credentials) -> str:
     """Zenoh's ``usrpwd`` dictionary (``user:password`` lines) for these credentials."""
-    return "".join(f"{username(who)}:{pw}\n" for who, pw in creds.items())
+    return "".join(f"{user}:{pw}\n" for user, pw in creds.passwords().items())
 
 
-def users_file(creds: dict[str, str]) -> str:
+def users_file(creds: Credentials) -> str:
     """The dictionary in a private temporary file for the router (mode 0600; the caller removes it once
     the router is open: Zenoh reads it at start)."""
     fd, name = tempfile.mkstemp(prefix="fewhug-users-", suffix=".txt")

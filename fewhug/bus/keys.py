@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import re
+import secrets
 from dataclasses import dataclass
 
 from fewhug.bus import codec
@@ -27,6 +28,20 @@ from fewhug.bus import codec
 ROOT = "fewhug"
 ROLES = ("router", "learner", "selector", "actor", "labeller", "gateway", "recorder", "launcher")
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.-]+$")
+GATEWAY_PREFIX = "gateway-"
+"""A label gateway's answers go on ``labels/answer/gateway-<port>``; no labeller id starts so (its answers carry
+the annotators' ids, which the gateway vouches for)."""
+
+
+def incarnation(ident: str) -> str:
+    """A sender name for one life of a process, ``<id>@<random nonce>``: its sequence numbers count within it,
+    so a restarted actor or labeller never collides with its former self in the consumers' deduplication."""
+    return f"{_seg('id', ident)}@{secrets.token_hex(8)}"
+
+
+def sender_owner(sender: str) -> str:
+    """The id a sender name (``<id>@<incarnation>``) belongs to."""
+    return sender.split("@", 1)[0]
 
 
 def _seg(name: str, value: object) -> str:
@@ -129,12 +144,22 @@ class KeySpace:
     def all_label_answers(self) -> str:
         return f"{self.prefix}/labels/answer/*"
 
+    @property
+    def gateway_answers(self) -> str:
+        """The answer keys of every label gateway (``labels/answer/gateway-<port>``)."""
+        return f"{self.prefix}/labels/answer/{GATEWAY_PREFIX}$*"
+
     # liveliness
     def alive(self, role: str, ident: str, metrics_port: int | None = None) -> str:
         if role not in ROLES:
             raise ValueError(f"role: {role!r} is not one of {', '.join(ROLES)}")
         key = f"{self.prefix}/alive/{role}/{_seg('id', ident)}"
         return key if metrics_port is None else f"{key}/{int(metrics_port)}"
+
+    def alive_of_id(self, role: str, ident: str) -> tuple[str, str]:
+        """The liveliness keys the process ``ident`` of ``role`` may declare: without and with its metrics port."""
+        key = self.alive(role, ident)
+        return key, f"{key}/*"
 
     def alive_of(self, role: str) -> str:
         """Every liveliness token of one role (what the access rules let that role declare)."""
@@ -185,11 +210,56 @@ class KeySpace:
         return _MESSAGE_TYPES.get(shape, {}).get(part)
 
     def parse_alive(self, key: str) -> tuple[str, str, int | None]:
-        """(role, id, metrics port or None) from a liveliness key."""
-        parts = key[len(self.prefix) + 1:].split("/")
-        if len(parts) not in (3, 4) or parts[0] != "alive":
+        """(role, id, metrics port or None) from a liveliness key; ValueError for a key of another shape (an
+        unknown role, an id that is no key segment, a port that is not a number)."""
+        parts = key[len(self.prefix) + 1:].split("/") if key.startswith(self.prefix + "/") else []
+        if len(parts) not in (3, 4) or parts[0] != "alive" or parts[1] not in ROLES or not _SEGMENT.match(parts[2]) \
+                or (len(parts) == 4 and not parts[3].isdigit()):
             raise ValueError(f"not a liveliness key of run {self.run!r}: {key!r}")
         return parts[1], parts[2], int(parts[3]) if len(parts) == 4 else None
+
+    def owner(self, key: str) -> str | None:
+        """The actor or labeller id a key belongs to (``traj/<actor>``, ``control/actor/<actor>/state``,
+        ``labels/answer/<labeller>``); None for the keys no one process owns."""
+        parts = key[len(self.prefix) + 1:].split("/") if key.startswith(self.prefix + "/") else []
+        if len(parts) == 2 and parts[0] == "traj" or parts[:2] == ["labels", "answer"] and len(parts) == 3:
+            return parts[-1]
+        if len(parts) == 4 and parts[:2] == ["control", "actor"] and parts[3] == "state":
+            return parts[2]
+        return None
+
+    def wrong_type(self, key: str, msg, part: str = "put") -> codec.CodecError | None:
+        """A message of another type than the one that belongs on ``key`` as ``part`` (``message_type``): the
+        ``CodecError`` the Bus drops it with, or None."""
+        want = self.message_type(key, part)
+        if want is not None and not isinstance(msg, want):
+            return codec.CodecError("wrong_type", f"a {msg.TYPE} message on {key}, where a {want.__name__} belongs")
+        return None
+
+    def wrong_sender(self, key: str, msg) -> codec.CodecError | None:
+        """A message that names its sender on a key that is not that sender's: the ``CodecError`` the Bus drops it
+        with, or None. The one place that binds a message to its key: a trajectory's ``actor_id`` up to '@' is
+        its ``traj/<actor>``, an actor state's ``actor_id`` its ``control/actor/<id>/state``, an answer's sender
+        (or labeller id, without one) and labeller id its ``labels/answer/<id>`` (a gateway's answers carry the
+        annotators' ids). With the router's rules (each host's user puts and serves only on its own ids' keys)
+        no one can speak for, or squat the sequence numbers of, an id it does not own."""
+        owner = self.owner(key)
+        if owner is None:
+            return None
+        if isinstance(msg, codec.TrajectoryMsg):
+            claimed = {sender_owner(msg.actor_id)}
+        elif isinstance(msg, codec.ActorState):
+            claimed = {msg.actor_id}
+        elif isinstance(msg, codec.LabelAnswer):
+            claimed = {sender_owner(msg.sender or msg.labeller_id)}
+            if not owner.startswith(GATEWAY_PREFIX):
+                claimed.add(msg.labeller_id)
+        else:
+            return None
+        if claimed != {owner}:
+            return codec.CodecError("wrong_sender", f"a {msg.TYPE} from {', '.join(sorted(claimed - {owner}))} on "
+                                                    f"{key}, {owner}'s key")
+        return None
 
 
 #: what travels on each key (by its shape below the run prefix): published messages, query payloads, answers

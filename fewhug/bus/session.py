@@ -121,12 +121,15 @@ class Bus:
         metrics.BUS_BYTES_IN.inc(len(data))
         try:
             msg = decode(data, self.max_message_bytes)
-            want = self.keys.message_type(key, part)
-            if want is not None and not isinstance(msg, want):
-                raise CodecError("wrong_type", f"a {msg.TYPE} message on {key}, where a {want.__name__} belongs")
+            wrong = self.keys.wrong_type(key, msg, part)
+            if wrong is not None:
+                raise wrong
             problem = self.spec.explain(msg) if self.spec is not None else None
             if problem is not None:
                 raise CodecError(problem.split(":", 1)[0], f"{msg.TYPE}: {problem}")
+            wrong = self.keys.wrong_sender(key, msg)  # what names its sender comes on that sender's key only
+            if wrong is not None:
+                raise wrong
         except CodecError as e:
             metrics.BUS_MALFORMED.labels(e.reason).inc()
             with self._lock:
@@ -229,7 +232,8 @@ class Bus:
         self._entities.append(self.session.liveliness().declare_token(self.keys.alive(role, ident, metrics_port)))
 
     def alive(self, timeout: float = 1.0) -> list[tuple[str, str, int | None]]:
-        """(role, id, metrics port) of every process alive on this run's bus."""
+        """(role, id, metrics port) of every liveliness token on this run's bus (one of another shape than
+        ``KeySpace.alive``'s is left out)."""
         out = []
         for reply in self.session.liveliness().get(self.keys.all_alive, timeout=timeout):
             if reply.ok is not None:
@@ -278,27 +282,38 @@ class ReliablePublisher:
 
 
 def bus_from_config(bus_cfg, mode: str = "client", listen: str | None = None, spec=None,
-                    connect_timeout_s: float | None = None, identity: str = "observer") -> Bus:
+                    connect_timeout_s: float | None = None, identity: str = "observer",
+                    ident: str | None = None) -> Bus:
     """A Bus for one process of a run, from the run's BusConfig (``spec``: the run's RunSpec).
 
-    With ``bus.credentials`` a client connects as ``identity`` (its role: ``fewhug.bus.access``), and a
-    router admits only the file's users and applies the role rules to this run's keys."""
+    With ``bus.credentials`` a client connects as ``identity`` (its role: ``fewhug.bus.access``; an actor or a
+    labeller as the user of the host that owns its id ``ident``), and a router admits only the file's users and
+    applies the rules of its roles and hosts to this run's keys. With ``bus.tls_dir``
+    the link is mutual TLS: a client presents the certificate of the user it connects as, and the router's
+    rules name certificates too (with credentials as well: a client needs the password and the certificate
+    of one user)."""
     from fewhug.bus import access
     from fewhug.bus.keys import KeySpace
 
     keys = KeySpace(bus_cfg.run_id or "default")
     connect = None if mode == "router" else bus_cfg.connect or DEFAULT_ENDPOINT
     user = users = acl = None
-    if bus_cfg.credentials:
-        creds = access.read_credentials(bus_cfg.credentials)
+    creds = access.read_credentials(bus_cfg.credentials) if bus_cfg.credentials else None
+    # first, so that a TLS folder that does not fit fails before a users file is written
+    me = tls.ROUTER if mode == "router" else creds.user(identity, ident) if creds else None
+    tls_files = _tls_files(bus_cfg, listen if mode == "router" else connect, me)
+    by_certificate = ("cert_common_names",) if tls_files else ()  # the rules know users by these too
+    if creds is not None:
         if mode == "router":
-            users, acl = access.users_file(creds), access.access_control(keys)
+            users = access.users_file(creds)
+            acl = access.access_control(keys, creds.hosts, names=("usernames", *by_certificate))
         else:
-            user = (access.username(identity), access.password_for(creds, identity, bus_cfg.credentials))
+            user = creds.login(identity, ident)
+
     def open_bus(timeout_s):
         return Bus(keys, zenoh_config(mode, connect=connect, listen=listen, config_file=bus_cfg.zenoh_config,
                                       connect_timeout_s=timeout_s, user=user, users_file=users,
-                                      access_control=acl), spec=spec)
+                                      access_control=acl, tls_files=tls_files), spec=spec)
 
     try:
         if mode == "router" or connect_timeout_s is not None:
