@@ -127,11 +127,25 @@ def test_annotator_page_in_a_real_browser(tmp_path):
             admin.goto(info["admin_url"])
             expect(admin.locator("#annotators")).to_contain_text("user-playwright", timeout=20_000)
             expect(admin.locator("#cards")).to_contain_text("answers", timeout=20_000)
+            expect(admin.locator("#annotators tbody td:nth-child(5)")).to_have_text("0")  # late: 0 is shown as 0
             admin.click("button[data-action='rollback']")
             assert wait_until(lambda: any(c.action == "rollback" for c in controls), 60)
             admin.click("button[data-annotator='user-playwright']")  # exclude
             assert wait_until(lambda: any(c.action == "weight" and c.weight == 0 for c in controls), 60)
+            # both in the page's history of operator actions, with who sent them
+            for entry in ("rollback", "user-playwright=0", "admin@127.0.0.1"):
+                expect(admin.locator("#audit")).to_contain_text(entry, timeout=20_000)
             admin.screenshot(path=str(ARTIFACTS / "gateway_admin.png"), full_page=True)
+            # a new admin token from the page: its own link and gateway.json's change, the old token stops
+            old_token = info["admin_url"].split("#token=")[1]
+            admin.on("dialog", lambda dialog: dialog.accept())
+            admin.click("#rotate")
+            admin.wait_for_function("(t) => !location.hash.endsWith(t)", arg=old_token, timeout=20_000)
+            assert admin.url == json.loads((tmp_path / "gateway.json").read_text())["admin_url"]
+            # (shown only by an overview fetched with the new token)
+            expect(admin.locator("#audit")).to_contain_text("rotate_admin_token", timeout=20_000)
+            assert admin.evaluate("(t) => fetch('/admin/api/overview', {headers: {Authorization: 'Bearer ' + t}})"
+                                  ".then((r) => r.status)", old_token) == 401
             browser.close()
 
         stored = rows(db)

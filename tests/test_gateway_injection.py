@@ -17,7 +17,7 @@ import numpy as np
 from fewhug.labeller_gateway.app import create_app
 from fewhug.labeller_gateway.intake import encode_jpeg
 from fewhug.labeller_gateway.store import LabelStore
-from test_gateway_browser import CHROMIUM  # skips this module too where chromium is missing
+from test_gateway_browser import ARTIFACTS, CHROMIUM  # skips this module too where chromium is missing
 from test_gateway_security import serve
 
 from fewhug.config import GatewayConfig
@@ -191,6 +191,8 @@ def test_no_payload_runs_in_the_admin_page_or_the_label_page(tmp_path):
             expect(banner).to_be_visible(timeout=WAIT_MS)
             expect(banner).to_contain_text("EMERGENCY STOP latched by " + texts[2], timeout=WAIT_MS)
             expect(banner).to_contain_text("actor-0", timeout=WAIT_MS)
+            ARTIFACTS.mkdir(parents=True, exist_ok=True)
+            admin.screenshot(path=str(ARTIFACTS / "gateway_admin_injection.png"), full_page=True)
             for fmt in ("csv", "jsonl"):  # the export carries the strings as data
                 with admin.expect_download(timeout=WAIT_MS) as download:
                     admin.click(f"#{fmt}")

@@ -36,8 +36,13 @@ function svgEl(tag, attrs, text) {
   return node;
 }
 
-const fmt = (x, digits = 2) => (x === null || x === undefined ? "-"
-  : typeof x === "number" ? x.toFixed(digits).replace(/\.?0+$/, "") : String(x));
+// A number with at most ``digits`` decimals, trailing zeros dropped (120 stays 120); anything else as text.
+function fmt(x, digits = 2) {
+  if (x === null || x === undefined) return "-";
+  if (typeof x !== "number") return String(x);
+  const text = x.toFixed(digits);
+  return text.includes(".") ? text.replace(/\.?0+$/, "") : text;
+}
 const when = (t) => (typeof t === "number" ? new Date(t * 1000).toLocaleString() : "-");
 
 // Rows into a table's body, or one row saying there are none.
