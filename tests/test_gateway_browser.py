@@ -71,6 +71,8 @@ def test_annotator_page_in_a_real_browser(tmp_path):
         assert wait_until(lambda: ask(1) or sqlite3.connect(db).execute("SELECT COUNT(*) FROM questions")
                           .fetchone()[0] > 0, 30)
         ask(6)
+        # (the pages' CSP allows no eval: what the test runs in them is a function, never an expression string,
+        # which Playwright would poll with eval)
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
             context = browser.new_context(viewport={"width": 390, "height": 844})  # a phone-size screen
@@ -90,7 +92,7 @@ def test_annotator_page_in_a_real_browser(tmp_path):
                                        " a.getAttribute('src') !== l && a.complete && a.naturalWidth > 0; }",
                                        arg=list(before), timeout=20_000)
 
-            page.wait_for_function("document.getElementById('left-img').naturalWidth > 0", timeout=20_000)
+            page.wait_for_function("() => document.getElementById('left-img').naturalWidth > 0", timeout=20_000)
             assert 0 < int(page.locator("#timer-text").inner_text()) <= 30  # the countdown is visible
             before = current_images()
             page.click("#btn-left")  # 1: by click
@@ -104,21 +106,22 @@ def test_annotator_page_in_a_real_browser(tmp_path):
             assert wait_until(lambda: len(rows(db)) == 3, 60)
             # the server commits before the browser reads its reply: wait until the page has seen every ack,
             # or an answer still in flight when the network goes would be counted as the offline one
-            page.wait_for_function("JSON.parse(localStorage.getItem('fewhug-outbox') || '[]').length === 0",
+            page.wait_for_function("() => JSON.parse(localStorage.getItem('fewhug-outbox') || '[]').length === 0",
                                    timeout=20_000)
             # 4: answered while offline: kept in the browser, resent after reconnecting, stored once
             context.set_offline(True)
             page.keyboard.press("ArrowDown")
             expect(page.locator("#pending")).to_be_visible(timeout=20_000)
-            assert page.evaluate("JSON.parse(localStorage.getItem('fewhug-outbox')).length") == 1
+            assert page.evaluate("() => JSON.parse(localStorage.getItem('fewhug-outbox')).length") == 1
             assert len(rows(db)) == 3
             context.set_offline(False)
             assert wait_until(lambda: len(rows(db)) == 4, 30)
-            page.wait_for_function("JSON.parse(localStorage.getItem('fewhug-outbox')).length === 0", timeout=20_000)
+            page.wait_for_function("() => JSON.parse(localStorage.getItem('fewhug-outbox')).length === 0",
+                                   timeout=20_000)
             expect(page.locator("#progress")).to_contain_text("You answered 3", timeout=20_000)
             # the question shown while offline gets its pictures once the connection is back
-            page.wait_for_function("['left-img', 'right-img'].every(i => document.getElementById(i).naturalWidth > 0)",
-                                   timeout=20_000)
+            page.wait_for_function("() => ['left-img', 'right-img'].every(i => document.getElementById(i).naturalWidth"
+                                   " > 0)", timeout=20_000)
             ARTIFACTS.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "gateway_page.png"), full_page=True)
 
@@ -127,7 +130,8 @@ def test_annotator_page_in_a_real_browser(tmp_path):
             admin.goto(info["admin_url"])
             expect(admin.locator("#annotators")).to_contain_text("user-playwright", timeout=20_000)
             expect(admin.locator("#cards")).to_contain_text("answers", timeout=20_000)
-            expect(admin.locator("#annotators tbody td:nth-child(5)")).to_have_text("0")  # late: 0 is shown as 0
+            late = sum(r["late"] for r in rows(db))  # (0 unless this machine was slow): 0 is shown as 0, 10 as 10
+            expect(admin.locator("#annotators tbody td:nth-child(5)")).to_have_text(str(late), timeout=20_000)
             admin.click("button[data-action='rollback']")
             assert wait_until(lambda: any(c.action == "rollback" for c in controls), 60)
             admin.click("button[data-annotator='user-playwright']")  # exclude

@@ -153,7 +153,7 @@ CSP_PROBE = """() => new Promise((resolve) => {
   const s = document.createElement("script");
   s.textContent = "window.__inline = 1";
   document.body.appendChild(s);
-  setTimeout(() => resolve(window.__inline === 1 ? "ran" : "no event"), 5000);
+  setTimeout(() => resolve(window.__inline === 1 ? "ran" : "no event"), 20000);  // only a failure waits
 })"""
 
 
