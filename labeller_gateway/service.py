@@ -178,6 +178,8 @@ def rotate_admin_token(db: Path, gateway_json: Path | None, operator: str) -> st
     admin URL (just ``/admin#token=...`` when there is no gateway.json)."""
     if not db.exists():
         raise FileNotFoundError(f"no gateway database at {db}")
+    if gateway_json is not None and gateway_json.exists() and "url" not in json.loads(gateway_json.read_text()):
+        raise ValueError(f"{gateway_json} has no url: not a gateway's")  # (before the old token is gone)
     store = LabelStore(db)
     try:
         token = store.rotate_admin_token()
