@@ -19,7 +19,6 @@ import secrets
 import socket
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +41,7 @@ from fewhug.bus.codec import (
     SelectorControl,
     SelectorVersions,
 )
-from fewhug.bus.keys import GATEWAY_PREFIX
+from fewhug.bus.keys import GATEWAY_PREFIX, incarnation
 from fewhug.config import TrainConfig
 from fewhug.service import Service
 
@@ -59,7 +58,7 @@ class GatewayBus:
         self.task = env_task
         self.goal = goal
         self.store = store
-        self.sender = f"{gateway_id}@{uuid.uuid4().hex[:12]}"  # this incarnation: its own audit echo is skipped
+        self.sender = incarnation(gateway_id)  # this life's: its own audit echo is skipped
         self.curve: collections.deque[dict] = collections.deque(maxlen=2000)
         bus.subscribe(self.keys.learner_status, self._on_status)
         if store is not None:
