@@ -429,10 +429,14 @@ def test_squatting_an_actors_next_sequence_numbers_cannot_make_the_learner_drop_
     assert watch.squats == 0
 
     # the learner dies; the supervisor restarts it from the recording (and the actors' caches): still exactly
-    pids = json.loads((run.out / "pids.json").read_text())
-    old_port = _ports(observer)[("learner", "learner")]
-    os.kill(pids["learner"], signal.SIGKILL)
-    assert wait_until(lambda: _ports(observer).get(("learner", "learner")) not in (None, old_port), 300), \
+    old = json.loads((run.out / "pids.json").read_text())["learner"]
+    os.kill(old, signal.SIGKILL)
+
+    def restarted() -> bool:  # a new learner process, serving (its token: the old one's went with its socket)
+        return json.loads((run.out / "pids.json").read_text())["learner"] != old and \
+            ("learner", "learner") in _ports(observer)
+
+    assert wait_until(restarted, 300), \
         run.launcher.stderr.read() if run.launcher.poll() is not None else "the learner did not come back"
     with watch.lock:
         watch.status = None  # from now on: the restarted learner's
