@@ -147,10 +147,13 @@ class RunSpec:
         for name, allowed in STRINGS.get(type(msg), {}).items():
             value = getattr(msg, name)
             want = allowed(value)
-            if want is not None:
-                shown = repr(value[:40]) + ("..." if len(value) > 40 else "") if isinstance(value, str) else repr(value)
-                raise SpecError("out_of_range" if "one of" in want else "bad_string",
-                                f"{type(msg).__name__}.{name} {shown} is not {want}")
+            if want is None:
+                continue
+            shown = repr(value[:40]) + ("..." if len(value) > 40 else "") if isinstance(value, str) else repr(value)
+            detail = f"{type(msg).__name__}.{name} {shown} is not {want}"
+            if want.startswith("one of"):  # an enum's: like a number out of its range
+                raise SpecError("out_of_range", detail)
+            raise SpecError("bad_string", detail)
         g = self.goal_shape
         if isinstance(msg, TrajectoryMsg):
             _int(msg.seq, "seq")
