@@ -347,7 +347,7 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
 
     def record(action: str, who: str, target: str = "") -> None:
         """Keep an admin action in the audit table and tell the bus, after it was taken."""
-        entry = store.add_audit(action, who, target)
+        entry = store.add_audit(action, who, target, published=links is not None)
         if links is not None:
             links.audit(action, who, target, entry["at"])
 

@@ -66,7 +66,7 @@ class GatewayBus:
 
     def _on_audit(self, key, msg) -> None:
         if isinstance(msg, AuditEntry) and msg.sender != self.sender:
-            self.store.add_audit(msg.action, msg.operator, msg.target, at=msg.at, sender=msg.sender)
+            self.store.add_audit(msg.action, msg.operator, msg.target, at=msg.at, sender=msg.sender, published=True)
 
     def audit(self, action: str, operator: str, target: str, at: float) -> None:
         self.bus.publish(self.keys.audit, AuditEntry(action, operator, at, target, self.sender), block=True)
@@ -161,6 +161,15 @@ def choose_admin_token(store: LabelStore, configured: str | None, gateway_json: 
     if previous and store.is_admin_token(previous):
         return previous
     return store.rotate_admin_token()
+
+
+def publish_pending_audit(store: LabelStore, links: GatewayBus) -> None:
+    """Put on the bus the audit entries of this database that are not there yet: a rotation by
+    ``fewhug gateway rotate-admin-token`` (another process, with no bus), so the recording holds it too."""
+    pending = store.unpublished_audit()
+    for e in pending:
+        links.audit(e["action"], e["operator"], e["target"], e["at"])
+    store.mark_audit_published([e["id"] for e in pending])
 
 
 def write_admin_url(gateway_json: Path, token: str) -> str:
@@ -296,6 +305,7 @@ def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
                 metrics.GATEWAY_QUEUE.set(c["queue_depth"])
                 metrics.GATEWAY_OUTBOX.set(c["outbox_pending"])
                 metrics.GATEWAY_ANNOTATORS.set(c["active_annotators"])
+                publish_pending_audit(store, links)
                 last_gauges = time.monotonic()
             if time.monotonic() - last_checkpoint > 1.0:  # often, so each one is small
                 store.checkpoint()

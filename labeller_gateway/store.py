@@ -61,8 +61,9 @@ CREATE INDEX IF NOT EXISTS answers_annotator ON answers (annotator_id, id);
 CREATE INDEX IF NOT EXISTS answers_received ON answers (received_at);
 CREATE TABLE IF NOT EXISTS audit (
     id INTEGER PRIMARY KEY AUTOINCREMENT, at REAL NOT NULL, operator TEXT NOT NULL, action TEXT NOT NULL,
-    target TEXT NOT NULL, sender TEXT NOT NULL);
+    target TEXT NOT NULL, sender TEXT NOT NULL, published INTEGER NOT NULL DEFAULT 0);
 CREATE INDEX IF NOT EXISTS audit_action ON audit (action, id);
+CREATE INDEX IF NOT EXISTS audit_unpublished ON audit (published, id);
 """
 ADMIN_TOKEN_HASH = "admin_token_sha256"
 """The meta key of the admin token's hash (the token itself is never stored here)."""
@@ -432,14 +433,28 @@ class LabelStore:
 
     # -- audit -----------------------------------------------------------------------------
     def add_audit(self, action: str, operator: str, target: str = "", at: float | None = None,
-                  sender: str = "") -> dict:
-        """Keep one operator action (``sender``: the bus process that reported it, '' for this gateway's own)."""
+                  sender: str = "", published: bool = False) -> dict:
+        """Keep one operator action (``sender``: the bus process that reported it, '' for this gateway's own).
+        ``published``: it is on the bus already; the others (a rotation by ``fewhug gateway rotate-admin-token``,
+        an action taken while no bus was connected) a gateway with a bus publishes (``unpublished_audit``)."""
         entry = {"at": self.clock() if at is None else at, "operator": operator, "action": action, "target": target,
                  "sender": sender}
         with self.lock, self._tx():
-            self.db.execute("INSERT INTO audit (at, operator, action, target, sender) VALUES (?, ?, ?, ?, ?)",
-                            (entry["at"], operator, action, target, sender))
-        return entry
+            cur = self.db.execute("INSERT INTO audit (at, operator, action, target, sender, published) "
+                                  "VALUES (?, ?, ?, ?, ?, ?)", (entry["at"], operator, action, target, sender,
+                                                                int(published)))
+        return {**entry, "id": cur.lastrowid}
+
+    def unpublished_audit(self) -> list[dict]:
+        """This gateway's audit entries not yet on the bus, oldest first."""
+        rows = self._read().execute(f"SELECT id, at, operator, action, target FROM audit WHERE published=0 "
+                                    f"ORDER BY id").fetchall()
+        return [dict(zip(("id", "at", "operator", "action", "target"), r)) for r in rows]
+
+    def mark_audit_published(self, ids: list[int]) -> None:
+        if ids:
+            with self.lock, self._tx():
+                self.db.executemany("UPDATE audit SET published=1 WHERE id=?", [(i,) for i in ids])
 
     _AUDIT = "SELECT at, operator, action, target, sender FROM audit"
 

@@ -87,6 +87,10 @@ def test_secret_files_are_0600_and_the_admin_token_rotates_at_once(tmp_path):
         assert holding == {"gateway.json"}, holding
         assert not any(b"the-old-plaintext-token" in p.read_bytes() for p in out.rglob("*") if p.is_file())
 
+        heard: list[AuditEntry] = []  # what the gateway puts on the run's audit key
+        client.subscribe(client.keys.audit, lambda k, m: heard.append(m) if isinstance(m, AuditEntry) else None)
+        assert subscribed(client, client.keys.audit)
+
         # rotation from another process while the gateway runs: the old token is refused from the next request
         rotated = subprocess.run([sys.executable, "-m", "fewhug.cli", "gateway", "rotate-admin-token", "--out",
                                   str(out)], capture_output=True, text=True, timeout=120)
@@ -99,10 +103,12 @@ def test_secret_files_are_0600_and_the_admin_token_rotates_at_once(tmp_path):
         assert mode(out / "gateway.json") == 0o600
         assert not any(new.encode() in (out / name).read_bytes() for name in present if name != "gateway.json")
 
+        # the rotation (by a process with no bus) reaches the bus, and so the recording, through the gateway
+        assert wait_until(lambda: any(e.action == "rotate_admin_token" for e in heard), 60)
+        (rotation,) = [e for e in heard if e.action == "rotate_admin_token"]
+        assert "@" in rotation.operator and rotation.sender.startswith("gateway-auto@")
+
         # audit: the operator CLI's entries come in over the bus; the admin page's go out on it, stored once
-        assert subscribed(client, client.keys.audit)
-        heard: list[AuditEntry] = []
-        client.subscribe(client.keys.audit, lambda k, m: heard.append(m) if isinstance(m, AuditEntry) else None)
         client.publish(client.keys.audit, AuditEntry("pin", "alice@lab-a", time.time(), "v2",
                                                      sender="operator@0123abcd"), block=True)
         assert wait_until(lambda: any(e["operator"] == "alice@lab-a" for e in overview(info, new).json()["audit"]),
