@@ -72,7 +72,9 @@ HELP = {
                     "breadcrumbs from the selector, and publishes the trajectories, in robot time (the env's "
                     "control rate, operator controls, manual resets). Operator controls:\n" + ACTOR_CONTROLS + _JOIN,
     "fewhug labeller": "A synthetic annotator on the bus (--profile: perfect, noisy, ...)." + _JOIN,
-    "fewhug gateway": "The label gateway: a web page where people answer the selector's comparisons." + _JOIN,
+    "fewhug gateway": ("The label gateway: a web page where people answer the selector's comparisons." + _JOIN
+                       + "\n\n`fewhug gateway rotate-admin-token --out OUT` makes a new admin token; the old one "
+                       "stops working at once (see its --help)."),
     "fewhug annotate": "Synthetic annotators that answer through a gateway's HTTP API, as people would." + _JOIN,
     "fewhug record": "The recorder: every message of the run's bus to MCAP files (OUT/mcap)." + _JOIN,
     "fewhug replay": "Retrain from a recording (OUT/mcap) without a bus.",

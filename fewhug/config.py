@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -738,6 +739,13 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(32 <= g.image_px <= 1024, "gateway.image_px", "must be in [32, 1024]")
     _check(g.completion_url is None or "{code}" in g.completion_url, "gateway.completion_url",
            "must contain {code}")
+    _check(g.completion_url is None or g.completion_url.startswith(("https://", "http://")),
+           "gateway.completion_url", "must be an http(s) URL")
+    # the tokens people's links carry: what the join request accepts (labeller_gateway.app.TOKEN)
+    _check(all(re.fullmatch(r"[A-Za-z0-9_.-]{1,200}", t) for t in g.invite_tokens), "gateway.invite_tokens",
+           "may use letters, digits, '_', '.' and '-' only (200 at most)")
+    _check(g.admin_token is None or re.fullmatch(r"[A-Za-z0-9_.-]{16,200}", g.admin_token) is not None,
+           "gateway.admin_token", "must be 16 to 200 letters, digits, '_', '.' or '-'")
     d = cfg.demos
     _check(d.num_demos >= 0, "demos.num_demos", "must be >= 0")
     _check(d.pretrain_steps >= 0, "demos.pretrain_steps", "must be >= 0")

@@ -71,6 +71,10 @@ def test_file_errors_name_the_field(data, field):
     (lambda c: setattr(c.selector, "score_scale", "ranks"), "selector.score_scale"),
     (lambda c: setattr(c, "method", "gcls"), "method"),
     (lambda c: setattr(c.bus, "collection", "hold"), "bus.collection"),
+    # strings that reach people's pages and links: refused at start, not at the first join
+    (lambda c: setattr(c.gateway, "invite_tokens", ("ok", "<b>x</b>")), "gateway.invite_tokens"),
+    (lambda c: setattr(c.gateway, "admin_token", "short"), "gateway.admin_token"),
+    (lambda c: setattr(c.gateway, "completion_url", "javascript:alert('{code}')"), "gateway.completion_url"),
 ])
 def test_invalid_values_name_the_field(mutate, field):
     cfg = TrainConfig()
