@@ -17,11 +17,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 from fewhug.selector.breadcrumbs import softmax_probs
 from fewhug.selector.model import GoalSelectorNet, net_distance
 from scipy.stats import spearmanr
 
+from fewhug import checkpoint
 from fewhug.builder import env_info, make_env
 from fewhug.config import from_dict
 from fewhug.train import oracle_rank
@@ -35,7 +35,7 @@ def probe(run_dir: Path, states: int = 4000, pools: int = 20, pool_size: int = 4
     info = env_info(env, cfg.seed)
     task = env.unwrapped
     net = GoalSelectorNet(info.net_goal, cfg.selector.net)
-    net.load_state_dict(torch.load(run_dir / "checkpoint.pt", weights_only=False)["selector"]["net"])
+    net.load_state_dict(checkpoint.load(run_dir / "checkpoint.pt")["selector"]["net"])
     space = env.observation_space["achieved_goal"]
     rng = np.random.default_rng(seed)
     pts = rng.uniform(space.low, space.high, (states, info.goal_dim)).astype(np.float32)

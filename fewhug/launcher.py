@@ -77,6 +77,18 @@ def _wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen)
     raise RunFailed(f"the router did not listen on {host}:{port} within {timeout:.0f} s")
 
 
+def _scrape(port: int) -> list:
+    """The samples a process's /metrics serves on ``port`` (empty if it does not answer)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=0.5) as r:
+            text = r.read().decode()
+    except OSError:
+        return []
+    return [s for fam in text_string_to_metric_families(text) for s in fam.samples]
+
+
 class RunFailed(RuntimeError):
     """The run could not go on (a role past its restart limit, a router that cannot bind)."""
 
@@ -109,6 +121,7 @@ class Launcher:
         self.logs = self.out / "logs"
         self.status = "completed"
         self.reason: str | None = None
+        self._said: set[tuple[int, str]] = set()  # (learner pid, kind) of the learner problems said (learner_problems)
 
     # -- processes -------------------------------------------------------------------
     def spawn(self, name: str, args: list[str], module: str = "fewhug.cli") -> subprocess.Popen:
@@ -262,7 +275,8 @@ class Launcher:
             aside.mkdir(parents=True, exist_ok=True)
             for path in old_recording:
                 path.rename(aside / path.name)
-        for name in ("selector.sqlite", "selector.sqlite-wal", "selector.sqlite-shm", "checkpoint.pt"):
+        for name in ("selector.sqlite", "selector.sqlite-wal", "selector.sqlite-shm", "checkpoint.pt",
+                     "checkpoint.prev.pt"):
             if (self.out / name).exists():
                 (self.out / name).rename(self.out / f"{name}.previous-{stamp}")
 
@@ -367,6 +381,38 @@ class Launcher:
         lost = int(values.get("fewhug_recorder_lost_total", 0))
         return ", ".join(x for x in (f"{errors} write errors" if errors else "", f"{lost} lost" if lost else "") if x)
 
+    def learner_problems(self, alive) -> list[str]:
+        """What the learner's own metrics say it refused or could not read, each said once per learner life:
+        a checkpoint refused (and what it resumed from), a recording it could not read all of, training slices
+        undone for non-finite weights."""
+        from fewhug.checkpoint import refusal_line
+        from fewhug.replay import unread_line
+
+        port = next((p for role, ident, p in alive if role == "learner" and ident == "learner" and p), None)
+        samples = _scrape(port) if port else []
+        if not samples:
+            return []
+        value = {(s.name, tuple(sorted(s.labels.items()))): s.value for s in samples}
+
+        def total(name: str) -> int:
+            return int(sum(v for (n, _), v in value.items() if n == name))
+
+        refused = [(dict(labels)["file"], dict(labels)["reason"]) for (name, labels), v in value.items()
+                   if name == "fewhug_learner_checkpoints_refused_total" and v > 0]
+        source = next((dict(labels)["source"] for (name, labels), v in value.items()
+                       if name == "fewhug_learner_resumed_from" and v == 1), "recording")
+        unread = [total(f"fewhug_learner_resume_{what}_total") for what in
+                  ("unread_trajectories", "unread_env_steps", "files_cut_short", "damaged_chunks")]
+        undone = total("fewhug_learner_nonfinite_refused_total")
+        found = {"checkpoint": f"the learner {refusal_line(refused, source)}" if refused else "",
+                 "recording": f"the learner's resume {unread_line(*unread)}" if any(unread) else "",
+                 "nonfinite": f"the learner undid {undone} training slices that left its weights not finite (its "
+                              f"last good state put back, nothing non-finite published)" if undone else ""}
+        life = self.children["learner"].proc.pid
+        lines = [line for kind, line in found.items() if line and (life, kind) not in self._said]
+        self._said |= {(life, kind) for kind, line in found.items() if line}
+        return lines
+
     def _watch(self) -> None:
         """Live progress from the learner's metrics and supervision until the learner finishes."""
         from fewhug.builder import env_info, make_env, run_spec
@@ -407,6 +453,8 @@ class Launcher:
                     print(f"fewhug run: the recording has {problems}; see {self.logs / 'recorder.log'}",
                           file=sys.stderr, flush=True)
                 recording = problems
+                for line in self.learner_problems(alive):
+                    print(f"fewhug run: {line}; see {self.logs / 'learner.log'}", file=sys.stderr, flush=True)
                 last_targets = time.monotonic()
             time.sleep(0.2)
         bar.close()

@@ -22,14 +22,21 @@ from __future__ import annotations
 
 import collections
 import hashlib
+import io
 import json
 import logging
+import os
 import shutil
+import struct
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.stream_reader import StreamReader
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from fewhug.bus.codec import CodecError, decode
@@ -50,30 +57,35 @@ FLUSH_S = 1.0
 
 def recover(path: Path) -> Path | None:
     """Rewrite the complete records of a crashed (footer-less) file; returns the new file or None."""
-    from mcap.records import Channel, Message, Schema
-
     out = path.with_suffix(".recovered.mcap")
-    count = 0
+    count, damage = 0, FileDamage()
     with open(path, "rb") as f, open(out, "wb") as g:
         writer = Writer(g, chunk_size=1 << 20, compression=CompressionType.ZSTD)
         writer.start(profile="fewhug", library="fewhug-recorder")
         schemas: dict[int, int] = {0: 0}
         channels: dict[int, int] = {}
-        try:
-            for record in StreamReader(f, skip_magic=False).records:
-                if isinstance(record, Schema) and record.id not in schemas:
-                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-                elif isinstance(record, Channel) and record.id not in channels:
-                    channels[record.id] = writer.register_channel(record.topic, record.message_encoding,
-                                                                  schemas.get(record.schema_id, 0))
-                elif isinstance(record, Message) and record.channel_id in channels:
-                    writer.add_message(channels[record.channel_id], record.log_time, record.data, record.publish_time)
-                    count += 1
-        except Exception as e:  # the torn tail of the file
-            log.info("recovered %d messages from %s (%s)", count, path, type(e).__name__)
+        for record in read_mcap(f, damage):
+            if isinstance(record, Schema) and record.id not in schemas:
+                schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+            elif isinstance(record, Channel) and record.id not in channels:
+                channels[record.id] = writer.register_channel(record.topic, record.message_encoding,
+                                                              schemas.get(record.schema_id, 0))
+            elif isinstance(record, Message) and record.channel_id in channels:
+                writer.add_message(channels[record.channel_id], record.log_time, record.data, record.publish_time)
+                count += 1
+        # what could not be recovered stays known to whoever reads the recovered file (read_mcap)
+        writer.add_metadata(RECOVERED, {"from": path.name, "cut_short": str(damage.cut_short).lower(),
+                                        "damaged_chunks": str(damage.damaged_chunks)})
         writer.finish()
+    log.info("recovered %d messages from %s (%d damaged chunks skipped%s)", count, path, damage.damaged_chunks,
+             ", its end torn" if damage.cut_short else "")
     path.rename(path.with_suffix(".crashed"))
     return out
+
+
+MAGIC = b"\x89MCAP0\r\n"
+RECOVERED = "fewhug.recovered"
+"""The metadata record ``recover`` leaves in a recovered file: its source, and what could not be recovered."""
 
 
 def is_complete(path: Path) -> bool:
@@ -82,7 +94,130 @@ def is_complete(path: Path) -> bool:
         if f.tell() < 8:
             return False
         f.seek(-8, 2)
-        return f.read(8) == b"\x89MCAP0\r\n"
+        return f.read(8) == MAGIC
+
+
+@dataclass
+class FileDamage:
+    """What one MCAP file could not give back to ``read_mcap``."""
+
+    damaged_chunks: int = 0
+    """Chunks whose checksum or decompression failed: skipped, the chunks after them read."""
+    cut_short: bool = False
+    """Reading stopped before the end of its bytes (cut, torn by a crash, or a record whose frame is damaged):
+    what followed is unknown. A file that ends on a record boundary without its footer (a recorder still
+    writing it, or killed between two flushes) is not cut short."""
+    unread: dict[int, int] = field(default_factory=dict)
+    """Channel id -> messages a finished file's statistics count that none of its readable chunks held."""
+
+
+def read_mcap(f, damage: FileDamage):
+    """Every readable schema, channel and message of an MCAP file, finished or not; what it could not read goes
+    in ``damage``. A finished file's chunks are read one by one from its index, so a damaged chunk is skipped
+    and the others read, and its statistics say how many messages the damage took. Any other file (no footer:
+    a crash, a live recorder, a cut) is read from its start, record by record, to its end or to the first
+    record that cannot be framed. A file ``recover`` wrote says what its source lacked (``RECOVERED``)."""
+    summary, recovered = _summary(f)
+    if summary is None:
+        yield from _read_from_start(f, damage)
+        return
+    if recovered:
+        damage.cut_short = recovered.get("cut_short") == "true"
+        damage.damaged_chunks += int(recovered.get("damaged_chunks", "0"))
+    yield from summary.schemas.values()
+    yield from summary.channels.values()
+    read: collections.Counter = collections.Counter()
+    for index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        f.seek(index.chunk_start_offset)
+        try:
+            frame = _frame(f)
+        except EOFError:
+            frame = None
+        if frame is None or frame[0] != Opcode.CHUNK:  # the index points at no chunk: its frame is damaged
+            damage.damaged_chunks += 1
+            continue
+        for record in _chunk_records(frame[1], damage) or ():
+            if isinstance(record, Message):
+                read[record.channel_id] += 1
+            yield record
+    counts = summary.statistics.channel_message_counts if summary.statistics else {}
+    damage.unread = {channel: n - read[channel] for channel, n in counts.items() if n > read[channel]}
+
+
+def _summary(f):
+    """A finished file's summary (its index, channels and statistics) and ``RECOVERED`` metadata ({} if none);
+    (None, {}) for a file without a footer, or one whose summary is not readable."""
+    from mcap.reader import make_reader
+
+    f.seek(0, 2)
+    size = f.tell()
+    if size < 2 * len(MAGIC):
+        return None, {}
+    f.seek(size - len(MAGIC))
+    if f.read(len(MAGIC)) != MAGIC:
+        return None, {}
+    try:
+        f.seek(0)
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        recovered = next((m.metadata for m in reader.iter_metadata() if m.name == RECOVERED), {})
+        return summary, recovered
+    except Exception:  # a damaged footer or summary: the file is read from its start instead
+        return None, {}
+
+
+def _read_from_start(f, damage: FileDamage):
+    f.seek(0)
+    size = os.fstat(f.fileno()).st_size
+    if f.read(len(MAGIC)) != MAGIC:
+        damage.cut_short = True
+        return
+    while True:
+        try:
+            frame = _frame(f)
+        except EOFError:  # torn: cut short, unless a recorder is still writing the file (it grew meanwhile)
+            damage.cut_short = os.fstat(f.fileno()).st_size == size
+            return
+        if frame is None or frame[0] == Opcode.FOOTER:
+            return
+        opcode, body = frame
+        try:
+            Opcode(opcode)
+        except ValueError:  # not a record: a damaged frame, and nothing after it can be found
+            damage.cut_short = True
+            return
+        if opcode == Opcode.CHUNK:
+            yield from _chunk_records(body, damage) or ()
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
+            try:
+                stream = ReadDataStream(io.BytesIO(body))
+                yield Message.read(stream, len(body)) if opcode == Opcode.MESSAGE else \
+                    (Schema if opcode == Opcode.SCHEMA else Channel).read(stream)
+            except Exception:  # a damaged record outside any chunk: skipped
+                damage.damaged_chunks += 1
+
+
+def _frame(f) -> tuple[int, bytes] | None:
+    """The next record as (opcode, body), read by its own length (MCAP: a 1-byte opcode and an 8-byte length):
+    a record damaged inside never shifts the ones after it. None at the end of the file; EOFError if torn."""
+    head = f.read(9)
+    if not head:
+        return None
+    if len(head) < 9:
+        raise EOFError
+    opcode, length = struct.unpack("<BQ", head)
+    if length > os.fstat(f.fileno()).st_size - f.tell():  # (a damaged length: never read past the end)
+        raise EOFError
+    return opcode, f.read(length)
+
+
+def _chunk_records(body: bytes, damage: FileDamage) -> list | None:
+    """The records in a chunk, or None (counted) when its checksum, compression or layout fails."""
+    try:
+        return breakup_chunk(Chunk.read(ReadDataStream(io.BytesIO(body))), validate_crc=True)
+    except Exception:  # zstd, CRC32 or parsing errors alike: the chunk is damaged
+        damage.damaged_chunks += 1
+        return None
 
 
 class RecentDigests:

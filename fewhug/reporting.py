@@ -1,6 +1,6 @@
 """What a run reports, shared by ``fewhug train`` and the distributed learner.
 
-Evaluation rows to ``metrics.jsonl``, atomic checkpoints, ``summary.json`` and the
+Evaluation rows to ``metrics.jsonl``, checkpoints (atomic, with a digest), ``summary.json`` and the
 plots (learning curve; for 2-D envs the selector and oracle heatmaps).
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fewhug import atomic, plots
+from fewhug import atomic, checkpoint, plots
 from fewhug.config import TrainConfig, to_dict
 from fewhug.evaluation import evaluate
 
@@ -102,8 +102,9 @@ class RunReport:
         return progress_text(r["success_rate"], r["labels_used"], r["policy_version"], r["selector_version"])
 
     def checkpoint(self, state: dict) -> None:
-        checkpoint = {"config": to_dict(self.cfg), "progress": self.rows[-1] if self.rows else None, **state}
-        atomic.replace_whole(self.out / "checkpoint.pt", lambda tmp: torch.save(checkpoint, tmp))
+        """OUT/checkpoint.pt, with its digest; the previous good one kept (``fewhug.checkpoint``)."""
+        checkpoint.save(self.out / "checkpoint.pt",
+                        {"config": to_dict(self.cfg), "progress": self.rows[-1] if self.rows else None, **state})
 
     def finish(self, counters: dict, task, goal: np.ndarray, visited: np.ndarray | None,
                selector_distance: Callable | None = None, selector_version: int = 0, extra: dict | None = None) -> dict:

@@ -7,6 +7,7 @@ import torch
 from fewhug.selector.model import GoalSelector
 
 from bench.selector_probe import probe
+from fewhug import checkpoint
 from fewhug.builder import env_info, make_env
 from fewhug.config import SelectorConfig, TrainConfig, to_dict
 from fewhug.types import Comparison
@@ -16,7 +17,7 @@ def _run_dir(tmp_path, name, selector):
     run = tmp_path / name
     run.mkdir()
     (run / "config.json").write_text(json.dumps(to_dict(TrainConfig(env="four_rooms"))))
-    torch.save({"selector": selector.state_dict()}, run / "checkpoint.pt")
+    checkpoint.save(run / "checkpoint.pt", {"selector": selector.state_dict()})
     return run
 
 

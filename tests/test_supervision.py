@@ -129,11 +129,11 @@ def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_say
     trajectories that arrived after its last checkpoint are counted, a resend is not."""
     import time
 
-    import torch
     from fewhug.learner.gcsl import GCSLLearner
     from fewhug.learner.loop import LearnerLoop
     from mcap.writer import Writer
 
+    from fewhug import checkpoint
     from fewhug.builder import env_info, make_env, make_policy
     from fewhug.bus.codec import TrajectoryMsg, encode
     from fewhug.bus.session import Deduplicator
@@ -143,8 +143,8 @@ def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_say
     env = make_env(cfg)
     info = env_info(env, 0)
     learner = GCSLLearner(make_policy(cfg, info), cfg.policy)
-    torch.save({"learner": learner.state_dict(), "counters": {"env_steps": 5, "episodes": 1,
-                                                              "frontier_distance": 1.0}}, tmp_path / "checkpoint.pt")
+    checkpoint.save(tmp_path / "checkpoint.pt", {"learner": learner.state_dict(), "counters": {
+        "env_steps": 5, "episodes": 1, "frontier_distance": 1.0}})
     (tmp_path / "mcap").mkdir()
     xs = np.linspace([0.4, -0.4], [0.1, -0.3], 11).astype(np.float32)
     msgs = [TrajectoryMsg(f"actor-{a}@1", seq, xs, xs, np.zeros(10, np.int64), info.goal, None, 10 + seq, False, 0, 0)

@@ -75,6 +75,25 @@ REPLAY_RATIO = _gauge("fewhug_learner_replay_ratio", "Relabelled gradient sample
 REPLAY_RATIO_MET = _gauge("fewhug_learner_replay_ratio_met", "Gradient samples trained per env step taken in, so far")
 LEARNER_SKIPPED_SAMPLES = _counter("fewhug_learner_skipped_samples_total",
                                    "Replay-ratio samples given up by decoupled collection (the learner was behind)")
+# what a learner refused or could not read (fewhug.checkpoint, LearnerLoop); the launcher says it on its stderr
+CHECKPOINTS_REFUSED = _counter("fewhug_learner_checkpoints_refused_total",
+                               "Checkpoints refused at resume (digest, format, not finite, not this run's)",
+                               ["file", "reason"])
+RESUME_SOURCES = ("checkpoint", "previous", "recording")
+"""What a resumed learner's policy came from: OUT/checkpoint.pt, checkpoint.prev.pt, or none (the recording alone)."""
+RESUMED_FROM = _gauge("fewhug_learner_resumed_from", "1 for what a resumed learner's policy came from: checkpoint, "
+                      "previous (checkpoint.prev.pt) or recording (no good checkpoint: a fresh policy)", ["source"])
+RESUME_UNREAD_TRAJECTORIES = _counter("fewhug_learner_resume_unread_trajectories_total",
+                                      "Trajectories a resume could not read from the recording (at least)")
+RESUME_UNREAD_ENV_STEPS = _counter("fewhug_learner_resume_unread_env_steps_total",
+                                   "Env steps of those trajectories (at least; 0 when unknown)")
+RESUME_DAMAGED_CHUNKS = _counter("fewhug_learner_resume_damaged_chunks_total",
+                                 "Recording chunks a resume skipped (checksum or decompression failed)")
+RESUME_FILES_CUT_SHORT = _counter("fewhug_learner_resume_files_cut_short_total",
+                                  "Recording files a resume could not read to their end (cut, torn or damaged)")
+NONFINITE_REFUSED = _counter("fewhug_learner_nonfinite_refused_total",
+                             "Training slices whose weights or optimiser state came out not finite: undone "
+                             "(the last good state put back, never published)")
 RECORDED = _counter("fewhug_recorder_messages_total", "Messages written to MCAP")
 RECORDED_BYTES = _counter("fewhug_recorder_bytes_total", "Payload bytes written to MCAP")
 RECORDER_LOST = _counter("fewhug_recorder_lost_total", "Messages dropped because the ring was full")
@@ -89,7 +108,9 @@ RECORDER_DISK_FREE = _gauge("fewhug_recorder_disk_free_bytes", "Free bytes where
 COMMON = (BUS_MESSAGES_IN, BUS_MESSAGES_OUT, BUS_BYTES_IN, BUS_BYTES_OUT, BUS_MALFORMED, BUS_DUPLICATES, HEARTBEAT)
 BY_ROLE = {
     "learner": (ENV_STEPS, EPISODES, STEPS_PER_SECOND, TRAIN_SAMPLES_PER_SECOND, SUCCESS_RATE, POLICY_VERSION,
-                LEARNER_BACKLOG, MEAN_POLICY_LAG, REPLAY_RATIO, REPLAY_RATIO_MET, LEARNER_SKIPPED_SAMPLES),
+                LEARNER_BACKLOG, MEAN_POLICY_LAG, REPLAY_RATIO, REPLAY_RATIO_MET, LEARNER_SKIPPED_SAMPLES,
+                CHECKPOINTS_REFUSED, RESUMED_FROM, RESUME_UNREAD_TRAJECTORIES, RESUME_UNREAD_ENV_STEPS,
+                RESUME_DAMAGED_CHUNKS, RESUME_FILES_CUT_SHORT, NONFINITE_REFUSED),
     "actor": (ENV_STEPS, EPISODES, POLICY_VERSION, POLICY_LAG, SELECTOR_VERSION, BREADCRUMB_LATENCY, BREADCRUMB_WAIT,
               BREADCRUMB_FALLBACKS, ACTOR_CONTROL_HZ, ACTOR_TARGET_HZ, ACTOR_LATE_STEPS, ACTOR_STATE),
     "selector": (SELECTOR_VERSION, LABELS_RECEIVED, LABELS_USED, ALIVE),
@@ -121,6 +142,8 @@ def _known_labels() -> None:
         ACTOR_STATE.labels(state)
     for reason in DROP_REASONS:
         BUS_MALFORMED.labels(reason)
+    for source in RESUME_SOURCES:
+        RESUMED_FROM.labels(source)
     for status in ("403", "404", "409", "410", "422"):  # labeller_gateway.store.AnswerRejected's
         GATEWAY_REJECTED.labels(status)
 
