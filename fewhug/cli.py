@@ -594,7 +594,9 @@ def cmd_credentials(argv):
                      f"needs the new ones)")
     router_config = None
     if args.router_config:  # made before anything is written, so a file without the markers writes nothing
-        block = access.access_control(KeySpace("*"), hosts)
+        # with certificates, the rules know each user by its certificate's name too (both must match)
+        block = access.access_control(KeySpace("*"), hosts,
+                                      names=("usernames", "cert_common_names") if args.tls else ("usernames",))
         try:
             router_config = (access.with_access_control(args.router_config.read_text(), block, str(args.router_config))
                              if args.router_config.exists() else access.new_router_config(block, args.users_file))

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from fewhug.atomic import write_json
 from fewhug.bus import metrics
 from fewhug.bus.access import one_host_per_id, read_credentials, write_credentials
-from fewhug.config import TrainConfig, to_dict
+from fewhug.config import ConfigError, TrainConfig, to_dict
 from fewhug.service import EXIT_FATAL
 
 log = logging.getLogger("fewhug.launcher")
@@ -194,11 +194,17 @@ class Launcher:
         self.logs.mkdir(parents=True, exist_ok=True)
         # runs never mix: a free port and a unique run id unless told otherwise, and the router checked
         if cfg.bus.connect is None:
-            cfg.bus.connect = f"tcp/127.0.0.1:{_free_port()}"
+            cfg.bus.connect = f"{'tls' if cfg.bus.tls_dir else 'tcp'}/127.0.0.1:{_free_port()}"
         if cfg.bus.run_id is None:
             cfg.bus.run_id = f"run-{secrets.token_hex(4)}"
         actor_ids = [f"actor-{i}" for i in range(cfg.bus.actors)]  # a restarted actor keeps its id
         labeller_ids = [LABELLER_ID] if cfg.method == "fewhug" and not cfg.gateway.enabled else []
+        for field in ("credentials", "tls_dir"):  # absolute in run_config.json: other commands join from anywhere
+            if getattr(cfg.bus, field):
+                setattr(cfg.bus, field, str(Path(getattr(cfg.bus, field)).resolve()))
+        if cfg.bus.tls_dir and not cfg.bus.credentials:  # certificates are named after the users of a file
+            raise ConfigError("bus.tls_dir: give the --bus.credentials FILE the certificates were made with "
+                              "(fewhug credentials FILE --tls DIR --actor-host HOST:actor-0,...)")
         if cfg.bus.credentials is None and not cfg.bus.open_bus:  # each role its own user, each actor its own
             path = (self.out / "credentials.json").resolve()
             write_credentials(path, one_host_per_id(actor_ids, labeller_ids))

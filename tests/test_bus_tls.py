@@ -247,3 +247,26 @@ def test_the_warning_is_one_line_once_per_process(monkeypatch, caplog):
         tls.warn_if_plain_tcp("tcp/10.0.0.5:7447")
     lines = [r.getMessage() for r in caplog.records if "plain TCP" in r.getMessage()]
     assert len(lines) == 1 and "\n" not in lines[0] and "192.0.2.1" in lines[0], lines
+
+
+def test_fewhug_run_over_mutual_tls_with_a_user_per_host(tmp_path):
+    """The whole run on one machine over tls/, every role with its own certificate: it trains to its budget,
+    and run_config.json lets other commands join from anywhere (absolute paths, the tls/ endpoint)."""
+    creds, certs, out = tmp_path / "creds.json", tmp_path / "certs", tmp_path / "out"
+    assert main(["credentials", str(creds), "--actor-host", "h0:actor-0", "--actor-host", "h1:actor-1",
+                 "--labeller-host", "lab:synthetic-0", "--tls", str(certs)]) == 0
+    cmd = [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "2", "--budget-steps", "2000",
+           "--bus.connect", f"tls/127.0.0.1:{free_port()}", "--bus.credentials", str(creds), "--bus.tls-dir",
+           str(certs.relative_to(tmp_path)), "--out", str(out), "--no-progress",
+           "--policy.net.hidden-sizes", "16", "--selector.net.hidden-sizes", "16"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["env_steps"] >= 2000 and summary["restarts"] == {}
+    bus = json.loads((out / "run_config.json").read_text())["bus"]
+    assert bus["connect"].startswith("tls/") and bus["tls_dir"] == str(certs) and bus["credentials"] == str(creds)
+    # without the credentials its certificates were named after, a TLS run is refused before anything starts
+    without = [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--bus.tls-dir", str(certs),
+               "--out", str(tmp_path / "no-creds")]
+    refused = subprocess.run(without, capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "bus.tls_dir: give the --bus.credentials FILE" in refused.stderr
