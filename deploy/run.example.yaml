@@ -5,10 +5,9 @@ seed: 0
 budget_steps: 100000
 out: /var/lib/fewhug/runs/four_rooms
 bus:
-  connect: tcp/router.example.org:7447   # every process connects here
+  connect: tls/router.example.org:7447   # every process connects here, over mutual TLS (deploy/README.md, "TLS")
   run_id: four-rooms-0
   actors: 2                              # used by `fewhug run` only
   envs_per_actor: 4
-  # across untrusted networks: connect: tls/router.example.org:7447 and (deploy/README.md, "TLS")
-  # tls_dir: /etc/fewhug/tls               # ca.pem and this host's users' .pem/.key
-  credentials: /etc/fewhug/credentials.json  # this host's roles only (deploy/README.md, "Identities")
+  tls_dir: /etc/fewhug/tls               # ca.pem and this host's users' .pem/.key
+  credentials: /etc/fewhug/credentials.json  # this host's lines only (deploy/README.md, "Identities per host")
