@@ -18,6 +18,7 @@ import collections
 import ctypes
 import json
 import logging
+import os
 import secrets
 import signal
 import socket
@@ -130,7 +131,10 @@ class Launcher:
         self.children[name] = child
         metrics.RESTARTS.labels(name)  # 0 from the start, so the dashboard's restarts panel has a series
         # a restart appends, so the log keeps what the role's previous life wrote (why it died)
-        log = open(self.logs / f"{name}.log", "a" if restart else "w")
+        # 0600: a role's log can hold a secret (the gateway's admin link)
+        path = self.logs / f"{name}.log"
+        log = os.fdopen(os.open(path, os.O_WRONLY | os.O_CREAT | (os.O_APPEND if restart else os.O_TRUNC), 0o600), "w")
+        os.chmod(path, 0o600)  # (a log a former run left readable)
         child.proc = subprocess.Popen([sys.executable, "-m", child.module, *child.args], stdout=log,
                                       stderr=subprocess.STDOUT, preexec_fn=die_with_parent)
         log.close()
@@ -192,6 +196,7 @@ class Launcher:
     def run(self) -> dict:
         cfg = self.cfg
         self.logs.mkdir(parents=True, exist_ok=True)
+        self.logs.chmod(0o700)  # the roles' logs are the operator's only
         # runs never mix: a free port and a unique run id unless told otherwise, and the router checked
         if cfg.bus.connect is None:
             cfg.bus.connect = f"{'tls' if cfg.bus.tls_dir else 'tcp'}/127.0.0.1:{_free_port()}"

@@ -39,6 +39,13 @@ def test_fewhug_run_takes_its_labels_through_the_gateway_http_api(tmp_path):
     from_gateway = {(answer_id, annotator, question) for answer_id, annotator, question in rows}
     assert taken and all((m.seq, m.labeller_id, m.question_id) in from_gateway for _, m, _ in taken)
     assert summary["labels_used"] <= sum(used for _, _, used in taken)
+    # every file of OUT that holds the admin token (gateway.json, the gateway's log) is the operator's only
+    token = json.loads((out / "gateway.json").read_text())["admin_url"].split("#token=")[1]
+    holding = [p for p in out.rglob("*") if p.is_file() and token.encode() in p.read_bytes()]
+    assert {p.name for p in holding} >= {"gateway.json", "gateway.log"}, holding
+    assert all(p.stat().st_mode & 0o077 == 0 for p in holding), [(p.name, oct(p.stat().st_mode)) for p in holding]
+    assert (out / "logs").stat().st_mode & 0o777 == 0o700
+    assert (out / "credentials.json").stat().st_mode & 0o777 == 0o600
 
 
 def test_sigkill_under_load_loses_no_acknowledged_answer(tmp_path):
