@@ -284,16 +284,18 @@ class Recorder:
     def _seen_in_files(self) -> RecentDigests:
         """Digests of the trajectories and answers already in this folder (a restarted recorder's; the newest
         files last, so the window keeps the latest)."""
-        from mcap.reader import make_reader
-
         seen, prefixes = RecentDigests(self._seen.capacity), self._reliable_topics
         for path in sorted(self.dir.glob("*.mcap")):
+            reliable: set[int] = set()  # channel ids of the reliable streams
             try:
-                with open(path, "rb") as f:
-                    for _schema, channel, message in make_reader(f).iter_messages():
-                        if channel.message_encoding == "msgpack" and channel.topic.startswith(prefixes):
-                            seen.add(hashlib.blake2b(message.data, digest_size=16).digest())
-            except Exception as e:  # an unreadable old file: recorded again rather than lost
+                with open(path, "rb") as f:  # what a damaged chunk held is recorded again rather than lost
+                    for record in read_mcap(f, FileDamage()):
+                        if isinstance(record, Channel) and record.message_encoding == "msgpack" \
+                                and record.topic.startswith(prefixes):
+                            reliable.add(record.id)
+                        elif isinstance(record, Message) and record.channel_id in reliable:
+                            seen.add(hashlib.blake2b(record.data, digest_size=16).digest())
+            except OSError as e:  # an unreadable old file: recorded again rather than lost
                 log.warning("could not read %s for catch-up: %s", path, e)
         return seen
 

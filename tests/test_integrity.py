@@ -50,11 +50,11 @@ def _trajectories(info, n: int, senders: int = 2) -> list[TrajectoryMsg]:
     return msgs
 
 
-def _record(path, msgs, finish: bool = True) -> None:
+def _record(path, msgs, finish: bool = True, run: str = "default") -> None:
     """An MCAP file laid out as the recorder writes one (zstd chunks closed as it flushes; the learner's statuses
     between the trajectories they count), finished with its summary (or, ``finish`` False, left as a recorder
     killed between two flushes leaves it)."""
-    keys = KeySpace("default")
+    keys = KeySpace(run)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as f:
         writer = Writer(f, chunk_size=64 << 20, compression=CompressionType.ZSTD)
@@ -299,6 +299,30 @@ def test_fewhug_replay_says_what_it_could_not_read(tmp_path):
     assert result["unread_trajectories"] == missing
 
 
+def test_a_restarted_recorder_still_knows_what_the_undamaged_chunks_hold(tmp_path):
+    """Its catch-up reads the folder as a resume does: a damaged chunk costs only its own trajectories (recorded
+    again if a publisher still has them), not the whole file's."""
+    from test_recorder import _recorder_on_a_router
+
+    from fewhug.replay import read_recording
+
+    cfg, env, info = _run(tmp_path)
+    msgs = _trajectories(info, 80)
+    path = tmp_path / "mcap" / "a.mcap"
+    _record(path, msgs, run="disk")  # the run id _recorder_on_a_router uses
+    _damage(path, at=0.5, n=4096)
+    readable = len(read_recording([path])[0])
+    assert 40 <= readable < 80
+    router, client, rec = _recorder_on_a_router(tmp_path / "mcap")
+    try:
+        assert len(rec._seen) == readable
+    finally:
+        rec.close()
+        rec.bus.close()
+        client.close()
+        router.close()
+
+
 # -- end to end: the launcher says it -------------------------------------------------------------------------
 def test_fewhug_run_says_on_its_stderr_what_the_resumed_learner_refused_and_could_not_read(tmp_path):
     """A damaged checkpoint and a recording cut short, then ``fewhug run --bus.resume``: one line each on the
@@ -321,12 +345,13 @@ def test_fewhug_run_says_on_its_stderr_what_the_resumed_learner_refused_and_coul
         return [x for x in lines if text in x]
 
     try:
-        assert wait_until(lambda: said("could not read") and said("refused") or launcher.poll() is not None, 240)
+        assert wait_until(lambda: said("could not read") and said("the learner refused") or launcher.poll() is not None,
+                          240)
         assert launcher.poll() is None, "".join(lines)[-3000:]
     finally:
         stop_process(launcher)
         reader.join(timeout=10)
-    (refused,) = said("refused")
+    (refused,) = said("the learner refused")
     assert refused.startswith("fewhug run: ") and "checkpoint.pt" in refused and "checkpoint.prev.pt" in refused
     (unread,) = said("could not read")
     # (at least: the new actor's first episodes, recorded before the learner is back, hide some of the gap)
