@@ -115,3 +115,38 @@ def all_fields(cls=None, prefix="") -> list[str]:
         else:
             out.append(prefix + f.name)
     return out
+
+
+class RecordingLinks:
+    """The bus as the gateway's admin API sees it (``labeller_gateway.app.BusLinks``): answers from its fields,
+    and records what it is asked to send (``sent``) and to audit (``audited``)."""
+
+    def __init__(self, actors=(), versions: dict | None = None):
+        self.actor_states = list(actors)
+        self.selector_versions = versions
+        self.sent: list = []
+        self.audited: list = []
+
+    def versions(self):
+        return self.selector_versions
+
+    def control(self, action, version):
+        self.sent.append((action, version))
+
+    def weight(self, annotator_id, weight):
+        self.sent.append(("weight", annotator_id, weight))
+
+    def learning_curve(self):
+        return []
+
+    def heatmap_png(self):
+        return None
+
+    def actors(self):
+        return self.actor_states
+
+    def actor_control(self, action, actor_id):
+        self.sent.append((action, actor_id))
+
+    def audit(self, action, operator, target, at):
+        self.audited.append((action, operator, target))

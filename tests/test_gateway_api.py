@@ -9,6 +9,7 @@ from fewhug.labeller_gateway.app import create_app
 from fewhug.labeller_gateway.intake import QuestionIntake
 from fewhug.labeller_gateway.quality import closer_state
 from fewhug.labeller_gateway.store import LabelStore, completion_code
+from helpers import RecordingLinks
 
 from fewhug.bus.codec import LabelRequest
 from fewhug.config import GatewayConfig
@@ -317,30 +318,8 @@ def test_the_admin_page_shows_the_robots_and_sends_their_controls(gw):
     """The robots table (actors' state and control rate) and its buttons: pause / resume / emergency stop /
     clear for every actor, "reset done" for one; bad requests are refused with a reason."""
 
-    class Links:
-        sent: list = []
-
-        def versions(self):
-            return None
-
-        def learning_curve(self):
-            return []
-
-        def heatmap_png(self):
-            return None
-
-        def actors(self):
-            return [{"actor_id": "actor-0", "state": "waiting_for_reset", "control_hz": 19.9, "target_hz": 20.0,
-                     "late_steps": 1}]
-
-        def actor_control(self, action, actor_id):
-            self.sent.append((action, actor_id))
-
-        def audit(self, action, operator, target, at):
-            self.audited.append((action, operator, target))
-
-    links = Links()
-    links.audited = []
+    links = RecordingLinks([{"actor_id": "actor-0", "state": "waiting_for_reset", "control_hz": 19.9,
+                             "target_hz": 20.0, "late_steps": 1}])
     client = TestClient(create_app(gw.cfg, gw.store, gw.intake, "admin-secret", "instructions", links=links,
                                    code_secret="s3cret"))
     overview = client.get("/admin/api/overview", headers=ADMIN).json()

@@ -9,6 +9,7 @@ import schemathesis
 from fewhug.labeller_gateway.app import SECURITY_HEADERS, create_app
 from fewhug.labeller_gateway.intake import QuestionIntake
 from fewhug.labeller_gateway.store import LabelStore
+from helpers import RecordingLinks
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error
 
@@ -23,44 +24,15 @@ for i in range(20):
     intake.add(LabelRequest(f"q{i}", "four_rooms", np.array([0.25, 0.25], np.float32),
                             np.array([0.4, -0.4], np.float32), np.array([0.4, 0.2], np.float32), selector_version=0))
 
-
-class RecordingLinks:
-    """Stands in for the bus here: the fuzzer targets the HTTP layer (the bus has its own tests)."""
-
-    def __init__(self):
-        self.sent = []
-
-    def versions(self):
-        return {"versions": [0, 1], "active": 1, "pinned": False}
-
-    def control(self, action, version):
-        self.sent.append((action, version))
-
-    def weight(self, annotator_id, weight):
-        self.sent.append(("weight", annotator_id, weight))
-
-    def learning_curve(self):
-        return []
-
-    def heatmap_png(self):
-        return None
-
-    def actors(self):
-        return [{"actor_id": "actor-0", "state": "running", "control_hz": 20.0, "target_hz": 20.0, "late_steps": 0}]
-
-    def actor_control(self, action, actor_id):
-        self.sent.append((action, actor_id))
-
-    def audit(self, action, operator, target, at):
-        self.sent.append(("audit", action, operator, target))
-
-
+FUZZ_ACTORS = [{"actor_id": "actor-0", "state": "running", "control_hz": 20.0, "target_hz": 20.0, "late_steps": 0}]
 SESSION = store.join("user-fuzz", "invite", {}, "fuzz-invite", preview=False)
 HEADERS = {"Authorization": f"Bearer {SESSION}"}
 ADMIN = {"Authorization": "Bearer admin-token"}
 # a fuzzed token rotation hands the new token on, so the admin endpoints after it are fuzzed past the 401
+# (the fuzzer targets the HTTP layer: the bus stands in, and has its own tests)
+links = RecordingLinks(FUZZ_ACTORS, versions={"versions": [0, 1], "active": 1, "pinned": False})
 app = create_app(GatewayConfig(rate_per_s=1e6, rate_burst=10**6), store, intake, "admin-token", "instructions",
-                 links=RecordingLinks(), on_admin_token=lambda token: ADMIN.update(Authorization=f"Bearer {token}"))
+                 links=links, on_admin_token=lambda token: ADMIN.update(Authorization=f"Bearer {token}"))
 
 # The event stream never ends by design; it has its own tests.
 schema = schemathesis.openapi.from_asgi("/openapi.json", app).exclude(path="/api/events")

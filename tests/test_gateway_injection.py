@@ -17,6 +17,7 @@ import numpy as np
 from fewhug.labeller_gateway.app import create_app
 from fewhug.labeller_gateway.intake import encode_jpeg
 from fewhug.labeller_gateway.store import LabelStore
+from helpers import RecordingLinks
 from test_gateway_browser import ARTIFACTS, CHROMIUM  # skips this module too where chromium is missing
 from test_gateway_security import serve
 
@@ -67,28 +68,19 @@ def attacker_server():
         thread.join(timeout=10)
 
 
-class PayloadLinks:
+class PayloadLinks(RecordingLinks):
     """The bus as the admin API sees it, with a payload in every string a stranger could put there."""
 
     def __init__(self, texts: list[str]):
+        super().__init__()
         self.texts = texts
-        self.sent: list = []
 
     def versions(self):
         return {"versions": [*self.texts, 3], "active": self.texts[0], "pinned": self.texts[1]}
 
-    def control(self, action, version):
-        self.sent.append((action, version))
-
-    def weight(self, annotator_id, weight):
-        self.sent.append(("weight", annotator_id, weight))
-
     def learning_curve(self):
         return [{"env_steps": t, "success_rate": t, "policy_version": t} for t in self.texts] + [
             {"env_steps": 100, "success_rate": 0.5, "policy_version": 1}]
-
-    def heatmap_png(self):
-        return None
 
     def actors(self):
         strangers = [{"actor_id": t, "state": t, "control_hz": t, "target_hz": t, "late_steps": t} for t in self.texts]
@@ -96,12 +88,6 @@ class PayloadLinks:
                    for t in self.texts]  # their ids also go into the "reset done" button
         return strangers + waiting + [{"actor_id": "actor-0", "state": "estopped", "control_hz": 0.0,
                                        "target_hz": 20.0, "late_steps": 0}]
-
-    def actor_control(self, action, actor_id):
-        self.sent.append((action, actor_id))
-
-    def audit(self, action, operator, target, at):
-        self.sent.append(("audit", action, operator, target))
 
 
 def fill_store(store: LabelStore, texts: list[str], for_the_page: int) -> None:

@@ -18,7 +18,7 @@ from fewhug.labeller_gateway.app import SECURITY_HEADERS, create_app
 from fewhug.labeller_gateway.intake import QuestionIntake
 from fewhug.labeller_gateway.service import choose_admin_token
 from fewhug.labeller_gateway.store import LabelStore, token_hash
-from helpers import wait_until
+from helpers import RecordingLinks, wait_until
 
 from fewhug.bus.codec import LabelRequest
 from fewhug.config import GatewayConfig
@@ -47,39 +47,6 @@ def serve(app):
         sock.close()
 
 
-class Links:
-    """The bus, as far as the admin API goes: records what it was asked to send."""
-
-    def __init__(self, actors=()):
-        self.sent: list = []
-        self.audited: list = []
-        self.actor_states = list(actors)
-
-    def versions(self):
-        return {"versions": [0, 1], "active": 1, "pinned": False}
-
-    def control(self, action, version):
-        self.sent.append((action, version))
-
-    def weight(self, annotator_id, weight):
-        self.sent.append(("weight", annotator_id, weight))
-
-    def learning_curve(self):
-        return []
-
-    def heatmap_png(self):
-        return None
-
-    def actors(self):
-        return self.actor_states
-
-    def actor_control(self, action, actor_id):
-        self.sent.append((action, actor_id))
-
-    def audit(self, action, operator, target, at):
-        self.audited.append((action, operator, target))
-
-
 @pytest.fixture()
 def gw(tmp_path):
     class Gateway:
@@ -91,7 +58,7 @@ def gw(tmp_path):
     g.intake = QuestionIntake(g.store, image_px=32)
     g.intake.add(LabelRequest("q0", "four_rooms", GOAL, np.array([0.1, 0.1], np.float32),
                               np.array([0.4, 0.1], np.float32), selector_version=0))
-    g.links = Links()
+    g.links = RecordingLinks(versions={"versions": [0, 1], "active": 1, "pinned": False})
     g.rotated: list[str] = []
     g.app = create_app(GatewayConfig(rate_per_s=1000, rate_burst=1000), g.store, g.intake, TOKEN, "instructions",
                        links=g.links, on_admin_token=g.rotated.append)
