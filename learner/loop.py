@@ -282,7 +282,8 @@ class LearnerLoop:
                 continue
             used = source
             break
-        metrics.RESUMED_FROM.labels(used).set(1)
+        for source in metrics.RESUME_SOURCES:
+            metrics.RESUMED_FROM.labels(source).set(source == used)
         if refused:
             log.warning("bus.resume: %s", checkpoint.refusal_line([(e.path.name, e.reason) for e in refused], used,
                                                                   [str(e) for e in refused]))

@@ -368,3 +368,31 @@ def test_a_new_run_in_an_old_out_sets_the_previous_checkpoint_aside_too(tmp_path
     Launcher(parse_train_args(["--out", str(tmp_path)]))._set_aside_previous_state()
     assert not (tmp_path / "checkpoint.pt").exists() and not (tmp_path / "checkpoint.prev.pt").exists()
     assert [p.read_bytes() for p in tmp_path.glob("checkpoint.prev.pt.previous-*")] == [b"old"]
+
+
+def test_the_launcher_says_each_learner_problem_once_per_learner_life(tmp_path):
+    """From the learner's own /metrics, as for the recorder's: one line each, again only for a new learner."""
+    from types import SimpleNamespace
+
+    from fewhug.bus import metrics
+    from fewhug.launcher import Launcher
+
+    port = metrics.serve_metrics("learner")
+    launcher = Launcher(parse_train_args(["--out", str(tmp_path)]))
+    launcher.children["learner"] = SimpleNamespace(proc=SimpleNamespace(pid=1001))
+    alive = [("learner", "learner", port)]
+    metrics.NONFINITE_REFUSED.inc()  # (this process's counters: other tests may have counted too)
+    metrics.CHECKPOINTS_REFUSED.labels("checkpoint.pt", "digest").inc()
+    for source in metrics.RESUME_SOURCES:
+        metrics.RESUMED_FROM.labels(source).set(source == "previous")
+    metrics.RESUME_UNREAD_TRAJECTORIES.inc(3)
+    metrics.RESUME_FILES_CUT_SHORT.inc()
+    lines = launcher.learner_problems(alive)
+    assert len(lines) == 3
+    assert any(x.startswith("the learner refused ") and "checkpoint.pt: its content does not match its digest" in x
+               and x.endswith("; resumed from checkpoint.prev.pt") for x in lines)
+    assert any(x.startswith("the learner's resume could not read at least ") and "cut short" in x for x in lines)
+    assert any(x.startswith("the learner undid ") for x in lines)
+    assert launcher.learner_problems(alive) == []  # said once
+    launcher.children["learner"].proc.pid = 1002  # a restarted learner says what it found again
+    assert len(launcher.learner_problems(alive)) == 3
