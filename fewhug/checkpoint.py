@@ -65,7 +65,9 @@ def load(path: Path) -> dict:
     """The state in ``path``; raises ``Refused`` unless its digest holds and every tensor in it is finite."""
     content = _content(path)
     try:
-        state = torch.load(io.BytesIO(content), weights_only=False)  # our own file: its digest held
+        # our own file (its digest held); on the CPU, so a GPU run's checkpoint loads anywhere (load_state_dict
+        # moves each tensor to its parameter's device)
+        state = torch.load(io.BytesIO(content), map_location="cpu", weights_only=False)
     except Exception as e:  # written by a FewHug whose classes this one no longer has
         raise Refused(path, "unreadable", f"{type(e).__name__}: {e}") from e
     bad = not_finite(state)
