@@ -127,7 +127,8 @@ DROP_REASONS = ("malformed", "bad_envelope", "unknown_type", "wrong_version", "b
                 "bad_extension", "oversize",  # the codec's (fewhug.bus.codec)
                 "wrong_type",  # a message of another type than its key's (KeySpace.message_type)
                 "wrong_sender",  # a message naming a sender whose key it is not on (KeySpace.wrong_sender)
-                "bad_shape", "bad_dtype", "not_finite", "out_of_range", "too_large")  # the run's (fewhug.bus.spec)
+                "bad_shape", "bad_dtype", "not_finite", "out_of_range", "too_large",
+                "bad_string")  # the run's (fewhug.bus.spec)
 """Why a bus message is dropped: the ``reason`` label of ``fewhug_bus_malformed_dropped_total``."""
 
 
