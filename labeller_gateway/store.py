@@ -447,8 +447,8 @@ class LabelStore:
 
     def unpublished_audit(self) -> list[dict]:
         """This gateway's audit entries not yet on the bus, oldest first."""
-        rows = self._read().execute(f"SELECT id, at, operator, action, target FROM audit WHERE published=0 "
-                                    f"ORDER BY id").fetchall()
+        rows = self._read().execute("SELECT id, at, operator, action, target FROM audit WHERE published=0 "
+                                    "ORDER BY id").fetchall()
         return [dict(zip(("id", "at", "operator", "action", "target"), r)) for r in rows]
 
     def mark_audit_published(self, ids: list[int]) -> None:

@@ -174,9 +174,11 @@ def test_a_strangers_actor_state_with_markup_never_reaches_the_gateways_overview
     reader = bus_from_config(flags, spec=spec)
     try:
         payload = '<img src=x onerror="window.__pwned=1">'
-        stranger.queryable(stranger.keys.actor_state("robot-9"), lambda req: ActorState(payload, "running", 1., 0., 0))
-        stranger.queryable(stranger.keys.actor_state("robot-8"), lambda req: ActorState("robot-8", "<b>x</b>", 1., 0., 0))
-        stranger.queryable(stranger.keys.actor_state("robot-7"), lambda req: ActorState("robot-7", "paused", 1., 0., 0))
+        answers = {"robot-9": ActorState(payload, "running", 1., 0., 0),  # markup in the id
+                   "robot-8": ActorState("robot-8", "<b>x</b>", 1., 0., 0),  # a state not of the enum
+                   "robot-7": ActorState("robot-7", "paused", 1., 0., 0)}  # a good one
+        for ident, state in answers.items():
+            stranger.queryable(stranger.keys.actor_state(ident), lambda req, state=state: state)
         links = GatewayBus(reader, make_env(cfg).unwrapped, info.goal)
         bad_string = metrics.BUS_MALFORMED.labels("bad_string")._value.get()
         bad_enum = metrics.BUS_MALFORMED.labels("out_of_range")._value.get()

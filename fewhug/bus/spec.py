@@ -6,19 +6,20 @@ is finite, every number is in its range, every query is of a bounded size, and e
 holds what ``STRINGS`` says (ids: the key-segment charset and a length cap; enums: one of their
 values; free text: printable and capped), so no string from a host reaches a page or a log as
 anything but a short plain value. ``check`` returns the reason a message fails (``bad_shape``,
-``bad_dtype``, ``not_finite``, ``out_of_range``, ``too_large``, ``bad_string``) or None; ``Bus`` counts the reason in ``fewhug_bus_malformed_dropped_total`` and drops
-the message, so no role ever crashes on bus input. Resume and ``fewhug replay`` skip recorded
+``bad_dtype``, ``not_finite``, ``out_of_range``, ``too_large``, ``bad_string``) or None; ``Bus``
+counts the reason in ``fewhug_bus_malformed_dropped_total`` and drops the message, so no role ever
+crashes on bus input. Resume and ``fewhug replay`` skip recorded
 messages that fail the same checks.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numpy as np
-
 import msgpack
+import numpy as np
 
 from fewhug.bus.codec import (
     ACTOR_ACTIONS,
@@ -78,7 +79,7 @@ _is_sender_or_empty = _pattern(_SENDER, "an id with an optional @incarnation", a
 _is_text = _pattern(_TEXT, f"one line of at most {MAX_TEXT} printable characters")
 
 #: every string field of every message, and what it may hold (tests check that none is missing)
-STRINGS: dict[type, dict[str, object]] = {
+STRINGS: dict[type, dict[str, Callable[[str | None], str | None]]] = {
     TrajectoryMsg: {"actor_id": _is_sender},
     PolicyWeights: {"incarnation": _pattern(_ID, "an incarnation nonce", allow=("",))},
     BreadcrumbRequest: {"actor_id": _is_sender},
