@@ -374,12 +374,13 @@ def _selector_control(action: str, argv: list[str]) -> int:
             print(f"{prog}: error: the selector holds no version {version} (it holds {before.versions})",
                   file=sys.stderr)
             return 1
-        bus.publish(bus.keys.selector_control, control or SelectorControl(action, version), block=True)
-        _audit(bus, action, f"{control.labeller_id}={control.weight:g}" if control else
-               "" if version is None else f"v{version}")
-        if action == "weight":
+        if control is not None:  # weight LABELLER W
+            bus.publish(bus.keys.selector_control, control, block=True)
+            _audit(bus, action, f"{control.labeller_id}={control.weight:g}")
             print(f"labeller {control.labeller_id} weighted {control.weight} from the selector's next round")
             return 0
+        bus.publish(bus.keys.selector_control, SelectorControl(action, version), block=True)
+        _audit(bus, action, "" if version is None else f"v{version}")
 
         def done(v) -> bool:
             if action in ("pin", "promote"):

@@ -234,8 +234,10 @@ def test_operator_pin_and_rollback_switch_the_served_version_within_a_second(tmp
         listing = subprocess.run(cli + ["list", *flags], capture_output=True, text=True, timeout=60)
         assert listing.returncode == 0 and json.loads(listing.stdout)["active"] == latest
         # each action the operator took is audited with who and when (a refused pin and a list are not actions)
-        assert wait_until(lambda: len(audit) >= 2, 60)
-        assert [(a.action, a.target) for a in audit] == [("pin", "v1"), ("rollback", "")]
+        weighted = subprocess.run(cli + ["weight", "lab", "0", *flags], capture_output=True, text=True, timeout=60)
+        assert weighted.returncode == 0 and "labeller lab weighted 0.0" in weighted.stdout, weighted.stderr
+        assert wait_until(lambda: len(audit) >= 3, 60)
+        assert [(a.action, a.target) for a in audit] == [("pin", "v1"), ("rollback", ""), ("weight", "lab=0")]
         assert all("@" in a.operator and abs(a.at - time.time()) < 600 for a in audit)
         # distances of any held version, by key; an unknown version is an error reply, not a crash
         dist = client.query(keys.selector_distance(latest), DistanceRequest(xs, np.array([0.25, 0.25], np.float32)))
