@@ -46,9 +46,9 @@ class Refused(ValueError):
 def save(path: Path, state: dict) -> None:
     """Write ``state`` to ``path`` with its digest, keeping the current one (if good) as ``checkpoint.prev.pt``."""
     path = Path(path)
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    content = buffer.getvalue()
+    buf = io.BytesIO()  # in memory first: the digest is of these bytes, written whole below
+    torch.save(state, buf)
+    content = buf.getvalue()
     header = MAGIC + hashlib.sha256(content).hexdigest().encode() + b"\n"
     if path.exists() and _digest_holds(path):  # a damaged current one is replaced, never kept as the previous
         os.replace(path, path.with_name(PREVIOUS))
