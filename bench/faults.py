@@ -97,7 +97,8 @@ def one_run(role: str, seed: int, runs_dir: Path, target: float, kill_window_s: 
            "--out", str(out), "--bus.connect", endpoint, "--bus.run-id", "faults", "--target-success", str(target),
            "--no-progress", *extra]
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("metrics.jsonl", "summary.json", "checkpoint.pt", "checkpoint.prev.pt", "selector.sqlite", "pids.json"):
+    for stale in ("metrics.jsonl", "summary.json", "checkpoint.pt", "checkpoint.prev.pt", "selector.sqlite",
+                  "pids.json"):
         (out / stale).unlink(missing_ok=True)
     for old in (out / "mcap").glob("*"):
         old.unlink()
