@@ -341,6 +341,9 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
         Plain def: the hash is read from the database, off the event loop."""
         token = authorization[7:] if authorization and authorization.startswith("Bearer ") else ""
         if not token or not store.is_admin_token(token):
+            # a wrong token counts against its address, as a wrong session does: guessing is slow
+            if not join_limiter.allow(request.client.host if request.client else "unknown"):
+                raise HTTPException(429, "too many failed attempts; slow down", headers={"Retry-After": "1"})
             raise HTTPException(401, "admin token required (Authorization: Bearer ...)",
                                 headers={"WWW-Authenticate": "Bearer"})
         return f"admin@{request.client.host if request.client else 'unknown'}"
@@ -487,10 +490,11 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
         record("weight", who, f"{annotator_id}={body.weight:g}")
         return {"annotator_id": annotator_id, "weight": body.weight}
 
-    @app.post("/admin/api/gold", dependencies=[Depends(admin)])
-    def set_gold(body: GoldRequest) -> dict:
+    @app.post("/admin/api/gold")
+    def set_gold(body: GoldRequest, who: Annotated[str, Depends(admin)]) -> dict:
         if not store.set_gold(body.question_id, body.closer):
             raise HTTPException(404, f"unknown question {body.question_id!r}")
+        record("gold", who, f"{body.question_id}={body.closer}")
         return {"question_id": body.question_id, "gold": body.closer}
 
     @app.post("/admin/api/invites")

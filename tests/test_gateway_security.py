@@ -236,6 +236,15 @@ def test_the_admin_api_refuses_everyone_without_the_token(gw, method, path, body
     assert "access-control-allow-origin" not in pre.headers
 
 
+def test_guessing_the_admin_token_is_slowed_down_per_address(gw):
+    """Wrong admin tokens count against the client's address (as wrong sessions do): past the burst, 429."""
+    app = create_app(GatewayConfig(rate_per_s=0.1, rate_burst=2), gw.store, gw.intake, TOKEN, "i", links=gw.links)
+    c = TestClient(app)
+    codes = [c.get("/admin/api/overview", headers={"Authorization": f"Bearer guess-{i}"}).status_code
+             for i in range(60)]  # the burst is 20 and refills at 1/s: 60 can never all be 401
+    assert codes[0] == 401 and 429 in codes and set(codes) == {401, 429}
+
+
 def test_a_preflight_from_an_origin_not_named_is_refused_when_cors_is_open(gw):
     app = create_app(GatewayConfig(cors_origins=("https://lab.example",)), gw.store, gw.intake, None, "i")
     c = TestClient(app)
@@ -339,7 +348,8 @@ def test_every_admin_action_is_audited_and_an_estop_is_reported_with_who_and_whe
                ("/admin/api/actors", {"action": "clear"}, "clear", "*"),
                ("/admin/api/actors", {"action": "reset_done", "actor_id": "actor-0"}, "reset_done", "actor-0"),
                ("/admin/api/actors", {"action": "estop"}, "estop", "*"),
-               ("/admin/api/invites", {"note": "lab B"}, "invite", "lab B")]
+               ("/admin/api/invites", {"note": "lab B"}, "invite", "lab B"),
+               ("/admin/api/gold", {"question_id": "q0", "closer": "a"}, "gold", "q0=a")]
     for path, body, _, _ in actions:
         assert c.post(path, json=body, headers=ADMIN).status_code == 200, path
     expected = [(action, "admin@testclient", target) for _, _, action, target in actions]
@@ -355,7 +365,7 @@ def test_every_admin_action_is_audited_and_an_estop_is_reported_with_who_and_whe
     stored = [(e["action"], e["operator"], e["target"]) for e in overview["audit"]]
     assert stored == expected[::-1]  # newest first
     assert all(e["at"] > 1.7e9 for e in overview["audit"])
-    last_estop = overview["audit"][1]
+    last_estop = next(e for e in overview["audit"] if e["action"] == "estop")  # newest first
     assert overview["estop"] == {"latched": True, "actors": ["actor-0"], "by": "admin@testclient",
                                  "at": last_estop["at"]}
     gw.links.actor_states = gw.links.actor_states[1:]  # cleared: no actor answers estopped

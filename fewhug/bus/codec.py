@@ -216,7 +216,7 @@ class ActorState:
 
 
 AUDIT_ACTIONS = ("promote", "pin", "rollback", "latest", "weight", "pause", "resume", "estop", "clear",
-                 "reset_done", "invite", "rotate_admin_token")
+                 "reset_done", "invite", "rotate_admin_token", "gold")
 
 
 @message("audit_entry")
