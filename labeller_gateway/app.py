@@ -269,6 +269,11 @@ def annotator_identity(params: dict[str, str], client_id: str | None) -> tuple[s
     return ident, source, preview
 
 
+def client_address(request: Request) -> str:
+    """The address a request came from (rate limits and the audit go by it)."""
+    return request.client.host if request.client else "unknown"
+
+
 def estop_latched(actors: list[dict], last_estop: dict | None) -> dict:
     """Whether an emergency stop holds (an actor answers 'estopped'), and who sent the last one, when."""
     stopped = [a.get("actor_id") for a in actors if a.get("state") == "estopped"]
@@ -323,7 +328,7 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
         try:
             annotator_id, preview = session_of(request, authorization)
         except HTTPException:  # a wrong token counts against its address, so guessing is slow
-            if not join_limiter.allow(request.client.host if request.client else "unknown"):
+            if not join_limiter.allow(client_address(request)):
                 raise HTTPException(429, "too many failed attempts; slow down", headers={"Retry-After": "1"}) from None
             raise
         if not limiter.allow(annotator_id):
@@ -342,11 +347,11 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
         token = authorization[7:] if authorization and authorization.startswith("Bearer ") else ""
         if not token or not store.is_admin_token(token):
             # a wrong token counts against its address, as a wrong session does: guessing is slow
-            if not join_limiter.allow(request.client.host if request.client else "unknown"):
+            if not join_limiter.allow(client_address(request)):
                 raise HTTPException(429, "too many failed attempts; slow down", headers={"Retry-After": "1"})
             raise HTTPException(401, "admin token required (Authorization: Bearer ...)",
                                 headers={"WWW-Authenticate": "Bearer"})
-        return f"admin@{request.client.host if request.client else 'unknown'}"
+        return f"admin@{client_address(request)}"
 
     def record(action: str, who: str, target: str = "") -> None:
         """Keep an admin action in the audit table and tell the bus, after it was taken."""
@@ -373,7 +378,7 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
     # -- annotators ----------------------------------------------------------------------
     @app.post("/api/join", responses={401: {"description": "invalid invite"}})
     def join(body: JoinRequest, request: Request, response: Response) -> JoinReply:
-        client = request.client.host if request.client else "unknown"
+        client = client_address(request)
         if not join_limiter.allow(client):
             raise HTTPException(429, "too many join attempts; slow down", headers={"Retry-After": "1"})
         if not store.valid_invite(body.invite):
