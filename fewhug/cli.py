@@ -167,7 +167,7 @@ def _role_args(prog: str, argv: list[str], *flags: tuple[str, dict]):
 def _service(run, argv, prog, *flags):
     """Run a service: ``run(known_flags, cfg, stop_event)`` (its int result is the exit code); Zenoh sessions
     always closed at the end."""
-    from fewhug.service import stop_on_signals
+    from fewhug.stopping import stop_on_signals
 
     stop = stop_on_signals()  # first, before anything (zenoh's import) starts threads that would take the signal
     try:
