@@ -45,7 +45,8 @@ from fewhug.bus.metrics import RECORDER_LOST as LOST
 from fewhug.bus.metrics import RECORDER_SKIPPED_WEIGHTS as SKIPPED_WEIGHTS
 from fewhug.bus.metrics import RECORDER_UNRECOVERED as UNRECOVERED
 from fewhug.bus.session import Bus
-from fewhug.service import EXIT_FATAL
+from fewhug.config import TrainConfig
+from fewhug.node import EXIT_FATAL, Node
 from fewhug.views import SCHEMAS, VIEW_SUFFIX, VIEWED, view_of
 
 log = logging.getLogger("fewhug.recorder")
@@ -380,60 +381,22 @@ class Recorder:
                 if writer is None:
                     f, writer, channels = self._open()
                 while self.ring:
-                    key, data, t = item = self.ring.popleft()
-                    reliable = key.startswith(self._reliable_prefixes)
-                    # decoded only on the reliable streams and those that have a view (never weights or snapshots)
-                    viewed = self.views and self.bus.keys.message_type(key) in VIEWED
-                    msg = _decoded(data) if reliable or viewed else None
-                    if reliable and msg is not None and self._refused(key, msg):
-                        continue
-                    unflushed.append(item)
-                    topic = self.bus.keys.stream(key)
-                    if topic not in channels:
-                        channels[topic] = writer.register_channel(topic, "msgpack", 0)
-                    writer.add_message(channels[topic], t, data, t)
-                    view = _view(msg) if viewed and msg is not None else None
-                    if view is not None:  # the same message as JSON with a schema, for a person's viewer
-                        name, body = view
-                        vtopic = topic + VIEW_SUFFIX
-                        if vtopic not in channels:
-                            schema = writer.register_schema(SCHEMAS[name]["title"], "jsonschema",
-                                                            json.dumps(SCHEMAS[name]).encode())
-                            channels[vtopic] = writer.register_channel(vtopic, "json", schema)
-                        writer.add_message(channels[vtopic], t, body, t)
+                    self._write_one(writer, channels, unflushed, self.ring.popleft())
                 if unflushed and (time.monotonic() - last_flush >= FLUSH_S or self.stop.is_set()):
-                    writer.flush()  # closes the chunk: at most FLUSH_S of messages are lost to a crash
-                    RECORDED.inc(len(unflushed))
-                    RECORDED_BYTES.inc(sum(len(d) for _, d, _ in unflushed))
-                    unflushed.clear()
+                    self._flush(writer, unflushed)
                     last_flush = time.monotonic()
                     if f.tell() > self.rotate_bytes:
-                        writer.finish()
-                        f.close()
-                        f, writer, channels = self._open()
+                        f, writer, channels = self._rotate(f, writer)
                 self.error = None
             except OSError as e:
                 self._write_failed(e)
                 _abandon(f)  # its complete chunks are recovered into a valid file on the next start
                 f = writer = None
-                # the chunk that failed is torn on disk: its messages go back first, to the next file
-                overflow = len(self.ring) + len(unflushed) - (self.ring.maxlen or 0)
-                if self.ring.maxlen and overflow > 0:
-                    LOST.inc(overflow)  # the ring keeps the oldest here; what does not fit is counted
-                self.ring.extendleft(reversed(unflushed))
-                unflushed.clear()
-                if self.stop.is_set():  # closing and still cannot write: what is left is lost, and counted
-                    LOST.inc(len(self.ring))
-                    self.ring.clear()
+                if not self._requeue(unflushed):
                     break
-                if self.failed is None:
-                    self.stop.wait(self.retry_s)
                 continue
             if time.monotonic() - last_free >= 5.0:
-                try:
-                    RECORDER_DISK_FREE.set(shutil.disk_usage(self.dir).free)
-                except OSError:
-                    pass
+                _export_disk_free(self.dir)
                 last_free = time.monotonic()
             time.sleep(0.01)
         try:
@@ -443,6 +406,59 @@ class Recorder:
         except OSError as e:
             self._write_failed(e)
             _abandon(f)
+
+    def _write_one(self, writer: Writer, channels: dict, unflushed: list, item: tuple[str, bytes, int]) -> None:
+        """Write one message of the ring into the chunk in progress (and its JSON view, where it has one); a
+        refused one is dropped (``_refused``)."""
+        key, data, t = item
+        reliable = key.startswith(self._reliable_prefixes)
+        # decoded only on the reliable streams and those that have a view (never weights or snapshots)
+        viewed = self.views and self.bus.keys.message_type(key) in VIEWED
+        msg = _decoded(data) if reliable or viewed else None
+        if reliable and msg is not None and self._refused(key, msg):
+            return
+        unflushed.append(item)
+        topic = self.bus.keys.stream(key)
+        if topic not in channels:
+            channels[topic] = writer.register_channel(topic, "msgpack", 0)
+        writer.add_message(channels[topic], t, data, t)
+        view = _view(msg) if viewed and msg is not None else None
+        if view is not None:  # the same message as JSON with a schema, for a person's viewer
+            name, body = view
+            vtopic = topic + VIEW_SUFFIX
+            if vtopic not in channels:
+                schema = writer.register_schema(SCHEMAS[name]["title"], "jsonschema",
+                                                json.dumps(SCHEMAS[name]).encode())
+                channels[vtopic] = writer.register_channel(vtopic, "json", schema)
+            writer.add_message(channels[vtopic], t, body, t)
+
+    def _flush(self, writer: Writer, unflushed: list) -> None:
+        writer.flush()  # closes the chunk: at most FLUSH_S of messages are lost to a crash
+        RECORDED.inc(len(unflushed))
+        RECORDED_BYTES.inc(sum(len(d) for _, d, _ in unflushed))
+        unflushed.clear()
+
+    def _rotate(self, f, writer: Writer):
+        """Finish the file (footer and index) and open the next one."""
+        writer.finish()
+        f.close()
+        return self._open()
+
+    def _requeue(self, unflushed: list) -> bool:
+        """After a failed write: the chunk that failed is torn on disk, so its messages go back first, to the next
+        file. False when closing (what is left is lost, and counted): the write loop ends."""
+        overflow = len(self.ring) + len(unflushed) - (self.ring.maxlen or 0)
+        if self.ring.maxlen and overflow > 0:
+            LOST.inc(overflow)  # the ring keeps the oldest here; what does not fit is counted
+        self.ring.extendleft(reversed(unflushed))
+        unflushed.clear()
+        if self.stop.is_set():  # closing and still cannot write
+            LOST.inc(len(self.ring))
+            self.ring.clear()
+            return False
+        if self.failed is None:
+            self.stop.wait(self.retry_s)
+        return True
 
     def close(self) -> None:
         """Stop taking messages first, then drain the ring and finish the file (footer and index)."""
@@ -467,6 +483,13 @@ def _view(msg):
         return None
 
 
+def _export_disk_free(directory: Path) -> None:
+    try:
+        RECORDER_DISK_FREE.set(shutil.disk_usage(directory).free)
+    except OSError:
+        pass
+
+
 def _abandon(f) -> None:
     """Close a file whose writes failed, ignoring that closing fails too (its buffer cannot be written)."""
     if f is None:
@@ -477,22 +500,36 @@ def _abandon(f) -> None:
         pass
 
 
+class RecorderNode(Node):
+    """The recorder's process: a ``Recorder`` on the node's bus session, until stopped or, with
+    ``bus.record_errors stop``, until a write fails."""
+
+    role = "recorder"
+
+    def __init__(self, cfg: TrainConfig, directory: Path | None = None, stop_event: threading.Event | None = None):
+        super().__init__(cfg, "recorder", stop_event=stop_event)
+        self.recorder = Recorder(self.bus, Path(directory or Path(cfg.out) / "mcap"),
+                                 weights_every_s=cfg.bus.record_weights_every_s, on_error=cfg.bus.record_errors,
+                                 views=cfg.bus.record_views)
+        self.recorder.start()  # subscribed before the node is announced
+
+    def tick(self) -> bool | None:
+        if self.recorder.failed is not None:
+            return False
+        self.stop_event.wait(0.5)
+        return None
+
+    def finish(self) -> int:
+        """Drain the ring and finish the file; 0, or ``EXIT_FATAL`` after a write error that stops the run."""
+        self.recorder.close()
+        if self.recorder.failed is not None:
+            print(f"[recorder] stopping the run: the recording failed ({self.recorder.failed}); bus.record_errors "
+                  "is stop", flush=True)
+            return EXIT_FATAL
+        return 0
+
+
 def run_recorder(cfg, directory: Path | None = None, stop_event: threading.Event | None = None) -> int:
     """The recorder role: record the run's bus to ``directory`` (default OUT/mcap) until stopped. Returns 0,
     or ``EXIT_FATAL`` after a write error with ``bus.record_errors stop``."""
-    from fewhug.service import Service
-
-    with Service(cfg, "recorder", "recorder", stop_event=stop_event) as service:
-        rec = Recorder(service.bus, Path(directory or Path(cfg.out) / "mcap"),
-                       weights_every_s=cfg.bus.record_weights_every_s, on_error=cfg.bus.record_errors,
-                       views=cfg.bus.record_views)
-        rec.start()
-        service.announce()
-        while service.running() and rec.failed is None:
-            service.stop_event.wait(0.5)
-        rec.close()
-        if rec.failed is not None:
-            print(f"[recorder] stopping the run: the recording failed ({rec.failed}); bus.record_errors is stop",
-                  flush=True)
-            return EXIT_FATAL
-        return 0
+    return RecorderNode(cfg, directory, stop_event).run()
