@@ -20,14 +20,12 @@ from typing import Any, Callable
 
 from fewhug import watchdog
 from fewhug.bus import metrics
-from fewhug.bus.channels import channel
+from fewhug.bus.channels import ROLES, channel
 from fewhug.bus.keys import incarnation
 from fewhug.config import TrainConfig
 
 #: exit code of a role that asks for the whole run to stop (the supervisor does not restart it)
 EXIT_FATAL = 3
-
-ROLES = ("learner", "selector", "actor", "labeller", "gateway", "recorder")
 
 
 class Node:
@@ -37,7 +35,7 @@ class Node:
     given), it is the bare session the router and the launcher hold."""
 
     role: str = ""
-    """The role this node plays (``fewhug.bus.keys.ROLES``)."""
+    """The role this node plays (``fewhug.bus.channels.ROLES``)."""
 
     def __init__(self, cfg: TrainConfig, ident: str, spec=None, stop_event: threading.Event | None = None,
                  role: str | None = None, mode: str = "client", listen: str | None = None,
@@ -59,7 +57,7 @@ class Node:
     # -- the channels a node uses (fewhug.bus.channels) -----------------------------------------------
     def key(self, name: str, **segments) -> str:
         """The key of channel ``name`` with ``segments`` filled (a segment not given: every one, ``*``)."""
-        return f"{self.keys.prefix}/{channel(name).below_prefix(**segments)}"
+        return self.keys.key(name, **segments)
 
     def listen(self, name: str, callback: Callable[[str, Any], None], **segments) -> None:
         """``callback(key, msg)`` for every well-formed message on channel ``name`` (reliably where it is)."""

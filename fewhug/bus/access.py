@@ -37,6 +37,7 @@ actor id and per labeller, and its router applies these rules (``deploy/README.m
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -47,14 +48,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fewhug import atomic
-from fewhug.bus.keys import GATEWAY_PREFIX, KeySpace
+from fewhug.bus.channels import CHANNELS, GATEWAY_PREFIX, HOST_ROLES, Channel, channel, role_id_prefix
+from fewhug.bus.keys import KeySpace
 from fewhug.config import ConfigError
 
 IDENTITIES = ("learner", "selector", "gateway", "recorder", "launcher", "operator", "observer")
 """The users of a run's bus besides the hosts': the roles a run has once, an operator (``fewhug selector ...``)
-and a read-only observer."""
-HOST_ROLES = ("actor", "labeller")
-"""The roles that connect as their host's user, found by their id."""
+and a read-only observer. The hosts' users are those of ``HOST_ROLES`` (``fewhug.bus.channels``), found by id."""
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")  # a host or id: a key segment (fewhug.bus.keys), in user names too
 
 
@@ -84,30 +84,43 @@ class Authority:
     """Key expressions of the liveliness tokens it may declare."""
 
 
+def _authority(role_keys: dict[Channel, tuple[str, ...]], speaks: tuple[str, ...]) -> Authority:
+    """What ``speaks`` (a role, or a host's roles) may send, from the channels table's role columns:
+    ``role_keys``, the key expressions of each channel that are theirs."""
+    def of(column: str, reliable: bool | None = None) -> tuple[str, ...]:
+        return tuple(key for c, keys in role_keys.items() if set(speaks) & set(getattr(c, column))
+                     and (reliable is None or c.reliable == reliable) for key in keys)
+
+    return Authority(publish=of("publishers", reliable=False), serve=of("servers"), reliable=of("publishers", True))
+
+
 def authorities(keys: KeySpace) -> dict[str, Authority]:
-    """The role identities' (``IDENTITIES``); a host's is ``host_authority``."""
-    control = (keys.selector_control, keys.actor_control, keys.audit)
-    return {
-        "learner": Authority(publish=(keys.policy, keys.learner_status), serve=(keys.policy_latest,),
-                             alive=(keys.alive_of("learner"),)),
-        "selector": Authority(publish=(keys.all_selector_snapshots, keys.all_label_requests),
-                              serve=(keys.breadcrumb, keys.all_selector_distances, keys.selector_versions),
-                              alive=(keys.alive_of("selector"),)),
-        "gateway": Authority(reliable=(keys.gateway_answers,), publish=control, alive=(keys.alive_of("gateway"),)),
-        "recorder": Authority(alive=(keys.alive_of("recorder"),)),
-        "launcher": Authority(alive=(keys.alive_of("launcher"),)),
-        "operator": Authority(publish=control),
-        "observer": Authority(),
-    }
+    """The role identities' (``IDENTITIES``): the channels each publishes or serves in the channels table (every
+    key of one; on a channel hosts' ids own, those of its ``role_id_prefix``), and its own role's liveliness
+    tokens; a host's is ``host_authority``."""
+    def role_keys(c: Channel, who: str) -> tuple[str, ...]:
+        return (keys.pattern(c.name, **({c.owner: f"{role_id_prefix(who)}$*"} if c.owner else {})),)
+
+    out = {}
+    for who in IDENTITIES:
+        auth = _authority({c: role_keys(c, who) for c in CHANNELS if not c.token}, (who,))
+        alive = (keys.alive_of(who),) if who in channel("alive").publishers else ()
+        out[who] = dataclasses.replace(auth, alive=alive)
+    return out
 
 
 def host_authority(keys: KeySpace, host: Host) -> Authority:
-    """A host's: trajectories, state answers and liveliness of its actor ids; answers and liveliness of its
-    labeller ids."""
-    return Authority(
-        reliable=(*(keys.trajectory(a) for a in host.actors), *(keys.label_answer(i) for i in host.labellers)),
-        serve=tuple(keys.actor_state(a) for a in host.actors),
-        alive=tuple(key for role in HOST_ROLES for ident in host.ids(role) for key in keys.alive_of_id(role, ident)))
+    """A host's: what its roles publish and serve in the channels table, on its own ids' keys only (trajectories
+    and state answers of its actor ids, answers of its labeller ids), and the liveliness of those ids."""
+    def host_keys(c: Channel) -> tuple[str, ...]:
+        if c.owner is None:  # (none today: a host role speaks on its own ids' keys)
+            return (keys.pattern(c.name),)
+        return tuple(keys.key(c.name, **{c.owner: ident}) for ident in host.ids(c.owner))
+
+    roles = tuple(role for role in HOST_ROLES if host.ids(role))
+    auth = _authority({c: host_keys(c) for c in CHANNELS if not c.token}, roles)
+    return dataclasses.replace(auth, alive=tuple(key for role in HOST_ROLES for ident in host.ids(role)
+                                                 for key in keys.alive_of_id(role, ident)))
 
 
 def username(identity: str) -> str:
