@@ -5,6 +5,9 @@ groups:
   - name: fewhug
     rules:
       - alert: FewhugProcessDown
+        # fewhug run keeps every process it has seen as a target while the run lives (at its latest life's port):
+        # one killed, or hung (SIGSTOP: its scrape times out), reads up == 0 rather than leaving the targets.
+        # 1 minute lets the supervisor's restart of a crashed role go by (back in 5-30 s)
         expr: up{job="fewhug"} == 0
         for: 1m
         labels: {severity: critical}
@@ -18,6 +21,32 @@ groups:
         labels: {severity: critical}
         annotations:
           summary: "{{ $labels.role }} {{ $labels.id }} of run {{ $labels.run }}: main loop stalled"
+
+      - alert: FewhugRoleRestarting
+        # the supervisor restarted a role 3 times in 10 minutes (bus.restart_window_s); past bus.restart_limit
+        # (5 by default) the run fails. Each restart alone goes by: FewhugProcessDown covers a role that stays down
+        expr: increase(fewhug_supervisor_restarts_total{role="launcher"}[10m]) > 2
+        labels: {severity: warning}
+        annotations:
+          summary: "run {{ $labels.run }}: {{ $labels.child }} restarted {{ $value | printf \"%.0f\" }} times in 10 minutes"
+
+      - alert: FewhugRouterDown
+        # the launcher's bus session lost the router (dead, or stalled: dropped after the 10 s session lease).
+        # Every process is cut off from the others though each still answers its scrapes (up stays 1)
+        expr: fewhug_bus_router_connected{role="launcher"} == 0
+        for: 30s
+        labels: {severity: critical}
+        annotations:
+          summary: "run {{ $labels.run }}: the bus router is gone (the launcher lost it)"
+
+      - alert: FewhugActorWaiting
+        # an actor that collects nothing because it waits: for the learner or the selector (gone or hung), or
+        # for a person to reset its robot (waiting_for_reset)
+        expr: fewhug_actor_state{role="actor", state=~"waiting.*"} == 1
+        for: 2m
+        labels: {severity: warning}
+        annotations:
+          summary: "{{ $labels.id }} of run {{ $labels.run }} is {{ $labels.state }} for 2 minutes"
 
       - alert: FewhugNoEnvSteps
         # the learner took in nothing for 10 minutes: no actor collects, or none reaches it

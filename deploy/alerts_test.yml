@@ -1,7 +1,7 @@
 # Unit tests of deploy/alerts.yml:  promtool test rules deploy/alerts_test.yml
 # Each alert fires on the series that should raise it, and not on its neighbours.
 rule_files: [alerts.yml]
-evaluation_interval: 1m
+evaluation_interval: 10s
 tests:
   - interval: 1m
     input_series:
@@ -28,6 +28,88 @@ tests:
         exp_alerts:
           - exp_labels: {job: fewhug, role: learner, id: learner, run: r, severity: critical}
             exp_annotations: {summary: "learner learner of run r: main loop stalled"}
+
+  - interval: 15s
+    # a restart within the minute (down for 45 s, then back at a new port) goes by
+    input_series:
+      - series: 'up{job="fewhug", role="labeller", id="synthetic-0", run="r", instance="127.0.0.1:4001"}'
+        values: '1 1 0 0 0 0 stale'
+      - series: 'up{job="fewhug", role="labeller", id="synthetic-0", run="r", instance="127.0.0.1:4002"}'
+        values: '_ _ _ _ _ _ 1 1 1 1 1 1'
+    alert_rule_test:
+      - eval_time: 1m15s
+        alertname: FewhugProcessDown
+        exp_alerts: []
+      - eval_time: 2m45s
+        alertname: FewhugProcessDown
+        exp_alerts: []
+
+  - interval: 1m
+    # a healthy run: every process beats (the launcher too), nothing fires for half an hour
+    input_series:
+      - series: 'fewhug_heartbeat_timestamp_seconds{job="fewhug", role="launcher", id="run-1", run="r"}'
+        values: '0+60x30'
+      - series: 'fewhug_heartbeat_timestamp_seconds{job="fewhug", role="actor", id="actor-0", run="r"}'
+        values: '0+60x30'
+    alert_rule_test:
+      - eval_time: 30m
+        alertname: FewhugHeartbeatStale
+        exp_alerts: []
+
+  - interval: 1m
+    input_series:
+      - series: 'fewhug_supervisor_restarts_total{job="fewhug", role="launcher", id="run-1", run="r", child="actor-0"}'
+        values: '0 0 1 1 2 2 3 3 3 3'
+      - series: 'fewhug_supervisor_restarts_total{job="fewhug", role="launcher", id="run-1", run="r", child="learner"}'
+        values: '0 0 1 1 2 2 2 2 2 2'
+    alert_rule_test:
+      - eval_time: 5m
+        alertname: FewhugRoleRestarting
+        exp_alerts: []
+      - eval_time: 8m
+        alertname: FewhugRoleRestarting
+        exp_alerts:
+          - exp_labels: {job: fewhug, role: launcher, id: run-1, run: r, child: actor-0, severity: warning}
+            exp_annotations: {summary: "run r: actor-0 restarted 3 times in 10 minutes"}
+
+  - interval: 10s
+    input_series:
+      - series: 'fewhug_bus_router_connected{job="fewhug", role="launcher", id="run-1", run="r"}'
+        values: '1 1 1 0 0 0 0 0 1 1'
+      - series: 'fewhug_bus_router_connected{job="fewhug", role="launcher", id="run-2", run="ok"}'
+        values: '1 1 1 0 0 0 1 1 1 1'
+    alert_rule_test:
+      - eval_time: 50s
+        alertname: FewhugRouterDown
+        exp_alerts: []
+      - eval_time: 1m10s
+        alertname: FewhugRouterDown
+        exp_alerts:
+          - exp_labels: {job: fewhug, role: launcher, id: run-1, run: r, severity: critical}
+            exp_annotations: {summary: "run r: the bus router is gone (the launcher lost it)"}
+      - eval_time: 1m30s
+        alertname: FewhugRouterDown
+        exp_alerts: []
+
+  - interval: 1m
+    input_series:
+      - series: 'fewhug_actor_state{job="fewhug", role="actor", id="actor-0", run="r", state="waiting_for_learner"}'
+        values: '0 1 1 1 1 1'
+      - series: 'fewhug_actor_state{job="fewhug", role="actor", id="actor-0", run="r", state="running"}'
+        values: '1 0 0 0 0 0'
+      - series: 'fewhug_actor_state{job="fewhug", role="actor", id="actor-1", run="r", state="waiting_for_learner"}'
+        values: '0 0 0 0 0 0'
+      - series: 'fewhug_actor_state{job="fewhug", role="actor", id="actor-1", run="r", state="running"}'
+        values: '1 1 1 1 1 1'
+    alert_rule_test:
+      - eval_time: 2m
+        alertname: FewhugActorWaiting
+        exp_alerts: []
+      - eval_time: 4m
+        alertname: FewhugActorWaiting
+        exp_alerts:
+          - exp_labels: {job: fewhug, role: actor, id: actor-0, run: r, state: waiting_for_learner, severity: warning}
+            exp_annotations: {summary: "actor-0 of run r is waiting_for_learner for 2 minutes"}
 
   - interval: 1m
     input_series:

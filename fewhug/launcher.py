@@ -90,6 +90,11 @@ def _scrape(port: int) -> list:
     return [s for fam in text_string_to_metric_families(text) for s in fam.samples]
 
 
+def _router_connected(bus) -> bool:
+    """Whether the bus session is linked to a router now (a stalled router is dropped after the session lease)."""
+    return any(True for _ in bus.session.info.routers_zid())
+
+
 class RunFailed(RuntimeError):
     """The run could not go on (a role past its restart limit, a router that cannot bind)."""
 
@@ -123,6 +128,9 @@ class Launcher:
         self.status = "completed"
         self.reason: str | None = None
         self._said: set[tuple[int, str]] = set()  # (learner pid, kind) of the learner problems said (learner_problems)
+        self.targets: dict[tuple[str, str], int] = {}
+        """(role, id) -> the metrics port of that process's latest life: a Prometheus target while the run lives."""
+        self._ports_seen: set[tuple[str, str, int]] = set()  # every (role, id, port) a liveliness token carried
 
     # -- processes -------------------------------------------------------------------
     def spawn(self, name: str, args: list[str], module: str = "fewhug.cli") -> subprocess.Popen:
@@ -269,6 +277,7 @@ class Launcher:
             self.status, self.reason = "failed", str(e)
         finally:
             self.stop_all()
+            self._write_targets([])  # the run is over: none of its processes is expected up any more
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
             summary = self._final_summary()
@@ -362,18 +371,26 @@ class Launcher:
               f"  answers are stored in {info['db']}", file=sys.stderr, flush=True)
 
     def write_scrape_targets(self, bus) -> list[tuple[str, str, int | None]]:
-        """Prometheus file_sd targets from the liveliness tokens (every process advertises its port), one group
-        per process, labelled with its role, its id (actor-0, synthetic-0, ...) and the run. Returns the
-        processes alive (role, id, metrics port)."""
+        """Prometheus file_sd targets, one group per process ever seen on the bus (its liveliness token carries its
+        metrics port), labelled with its role, its id (actor-0, synthetic-0, ...) and the run. A process stays a
+        target while the run lives: one that dies or hangs loses its token, but Prometheus keeps scraping its
+        port and reads ``up == 0`` (FewhugProcessDown); a restarted one is scraped at its new port. Returns the
+        processes alive now (role, id, metrics port)."""
+        alive = bus.alive(timeout=0.5)
+        for role, ident, port in alive:
+            if port and (role, ident, port) not in self._ports_seen:  # a new life (the first, or a restart)
+                self._ports_seen.add((role, ident, port))
+                self.targets[(role, ident)] = port
         run = self.cfg.bus.run_id or "default"
-        alive = sorted(bus.alive(timeout=0.5), key=lambda t: (t[0], t[1]))
-        targets = [{"targets": [f"127.0.0.1:{port}"], "labels": {"role": role, "id": ident, "run": run}}
-                   for role, ident, port in alive if port]
+        self._write_targets([{"targets": [f"127.0.0.1:{port}"], "labels": {"role": role, "id": ident, "run": run}}
+                             for (role, ident), port in sorted(self.targets.items())])
+        return alive
+
+    def _write_targets(self, groups: list[dict]) -> None:
         try:
-            write_json(self.out / "prometheus_targets.json", targets)
+            write_json(self.out / "prometheus_targets.json", groups)
         except OSError as e:  # a full disk must not end the run; the next write tries again
             log.warning("could not write the Prometheus targets: %s", e)
-        return alive
 
     def recording_problems(self, alive) -> str:
         """What the recorder's own metrics say went wrong ("" if nothing): write errors, lost messages."""
@@ -450,6 +467,8 @@ class Launcher:
                    bar_format=RUN_BAR_FORMAT)
         learner = self.children["learner"]
         while not (learner.proc.poll() == 0):
+            metrics.HEARTBEAT.set(time.time())  # the launcher's own loop turns (FewhugHeartbeatStale reads it)
+            metrics.ROUTER_CONNECTED.set(_router_connected(bus))  # 0: the router gone (FewhugRouterDown)
             self.supervise()
             status = latest.get("status")
             if status is not None and status.env_steps != bar.n:

@@ -89,6 +89,43 @@ def test_prometheus_scrapes_the_gateway_found_by_liveliness(tmp_path):
         router.close()
 
 
+def test_every_process_seen_stays_a_target_at_its_latest_port(tmp_path):
+    """Discovery remembers each process for the run's life: one whose token lapses (dead, hung) stays a
+    target so Prometheus reads up == 0; a restarted one (a new token, a new port) replaces its former port;
+    one process (the launcher, whose own token Zenoh answers twice) is one target."""
+    endpoint = free_endpoint()
+    cfg = parse_train_args(["--bus.connect", endpoint, "--bus.run-id", "disc", "--out", str(tmp_path)])
+    router = bus_from_config(cfg.bus, mode="router", listen=endpoint)
+    launcher_bus, actor, labeller = (bus_from_config(cfg.bus) for _ in range(3))
+    restarted = None
+    launcher = Launcher(cfg)
+
+    def targets() -> list[tuple[str, str, str]]:
+        launcher.write_scrape_targets(launcher_bus)
+        groups = json.loads((tmp_path / "prometheus_targets.json").read_text())
+        return sorted((g["labels"]["role"], g["labels"]["id"], *g["targets"]) for g in groups)
+
+    try:
+        launcher_bus.declare_alive("launcher", "disc", 1000)
+        actor.declare_alive("actor", "actor-0", 1001)
+        labeller.declare_alive("labeller", "synthetic-0", 1002)
+        expected = [("actor", "actor-0", "127.0.0.1:1001"), ("labeller", "synthetic-0", "127.0.0.1:1002"),
+                    ("launcher", "disc", "127.0.0.1:1000")]
+        assert wait_until(lambda: targets() == expected, 60), targets()
+        labeller.close()  # its token lapses: it stays a target (its scrape will fail: up == 0)
+        actor.close()
+        assert wait_until(lambda: ("actor", "actor-0", 1001) not in launcher_bus.alive(timeout=0.5), 60)
+        assert targets() == expected
+        restarted = bus_from_config(cfg.bus)  # actor-0's next life, at another port
+        restarted.declare_alive("actor", "actor-0", 1003)
+        expected[0] = ("actor", "actor-0", "127.0.0.1:1003")
+        assert wait_until(lambda: targets() == expected, 60), targets()
+    finally:
+        for bus in (restarted, actor, labeller, launcher_bus, router):
+            if bus is not None:
+                bus.close()
+
+
 def _promtool() -> str:
     promtool = shutil.which("promtool")
     if promtool is None:
@@ -101,7 +138,10 @@ def test_the_shipped_prometheus_config_and_alert_rules_are_valid():
     proc = subprocess.run([_promtool(), "check", "config", str(deploy / "prometheus.yml")], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "10 rules found" in proc.stdout + proc.stderr  # the alert rules are loaded by the shipped config
+    import yaml
+
+    rules = sum(len(g["rules"]) for g in yaml.safe_load((deploy / "alerts.yml").read_text())["groups"])
+    assert f"{rules} rules found" in proc.stdout + proc.stderr  # the alert rules are loaded by the shipped config
 
 
 def test_every_alert_fires_on_its_unit_test_series():
@@ -121,6 +161,29 @@ def test_every_alert_fires_on_its_unit_test_series():
 
 DASHBOARD = Path(__file__).parents[1] / "deploy" / "grafana-dashboard.json"
 _SELECTOR = re.compile(r"\b(fewhug_[a-z_]+|up)\{([^}]*)\}")
+
+
+_LEGEND_LABEL = re.compile(r"\{\{([a-zA-Z_][a-zA-Z0-9_]*)\}\}")
+TARGET_LABELS = {"job", "instance", "role", "id", "run"}
+"""The labels Prometheus gives every FewHug series: its job and instance, and the discovery file's."""
+
+
+def test_every_dashboard_legend_names_labels_its_series_carry():
+    """Legends are Grafana templates: ``{{id}}`` and nothing else in braces (``{{{{id}}}}``, a Python format
+    escape, would show as is), each naming a label of the panel's series: the target labels or the metric's."""
+    from fewhug.bus import metrics
+
+    label_names = {m._name: set(m._labelnames) for role in metrics.BY_ROLE for m in (*metrics.COMMON,
+                                                                                     *metrics.BY_ROLE[role])}
+    panels = json.loads(DASHBOARD.read_text())["panels"]
+    for panel in panels:
+        for target in panel.get("targets", []):
+            legend = target["legendFormat"]
+            assert not set("{}") & set(_LEGEND_LABEL.sub("", legend)), (panel["title"], legend)
+            named = {name.removesuffix("_bucket").removesuffix("_total")
+                     for name, _ in _SELECTOR.findall(target["expr"])}
+            carried = TARGET_LABELS.union(*(label_names.get(n, set()) for n in named))
+            assert set(_LEGEND_LABEL.findall(legend)) <= carried, (panel["title"], legend, sorted(carried))
 
 
 def _dashboard_exprs(run: str) -> list[tuple[str, str]]:

@@ -68,6 +68,9 @@ ACTOR_STATE = _gauge("fewhug_actor_state", "1 for the actor's state: running, pa
 ALIVE = _gauge("fewhug_alive_processes", "Processes alive on the bus, by role", ["of_role"])
 RESTARTS = _counter("fewhug_supervisor_restarts_total", "Roles restarted by the fewhug run supervisor", ["child"])
 HEARTBEAT = _gauge("fewhug_heartbeat_timestamp_seconds", "Unix time of this process's last loop iteration")
+ROUTER_CONNECTED = _gauge("fewhug_bus_router_connected",
+                         "1 while this process's bus session is linked to the router (the launcher's: 0 when the "
+                         "router is gone or stalled, seen after the session lease)")
 LEARNER_BACKLOG = _gauge("fewhug_learner_backlog_steps", "Env steps the learner received and has not trained on yet")
 MEAN_POLICY_LAG = _gauge("fewhug_learner_mean_policy_lag_versions",
                          "Mean policy version lag of the last 200 trajectories taken in")
@@ -119,7 +122,7 @@ BY_ROLE = {
                 GATEWAY_OUTBOX, GATEWAY_ANNOTATORS),
     "recorder": (RECORDED, RECORDED_BYTES, RECORDER_LOST, RECORDER_UNRECOVERED, RECORDER_SKIPPED_WEIGHTS,
                  RECORDER_WRITE_ERRORS, RECORDER_DISK_FREE),
-    "launcher": (RESTARTS,),
+    "launcher": (RESTARTS, ROUTER_CONNECTED),
 }
 
 
