@@ -20,6 +20,7 @@ import socket
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import numpy as np
 import uvicorn
@@ -29,6 +30,7 @@ from fewhug.labeller_gateway.store import LabelStore
 
 from fewhug import atomic
 from fewhug.bus import metrics
+from fewhug.bus.channels import channel
 from fewhug.bus.codec import (
     ActorControl,
     ActorState,
@@ -42,60 +44,101 @@ from fewhug.bus.codec import (
     SelectorVersions,
 )
 from fewhug.bus.keys import GATEWAY_PREFIX, incarnation
-from fewhug.config import TrainConfig
-from fewhug.service import Service
+from fewhug.config import GatewayConfig, TrainConfig
+from fewhug.node import Node
+
+if TYPE_CHECKING:
+    from fewhug.bus.session import Bus  # (not imported to run: Zenoh starts threads on import)
 
 log = logging.getLogger("fewhug.gateway")
 
 
-class GatewayBus:
-    """The admin API's view of the bus (see ``app.BusLinks``). With a ``store``, the audit entries of
-    other senders (the operator CLI's) are kept in its audit table beside the admin page's own."""
+class Channels(Protocol):
+    """The channel methods ``GatewayBus`` uses: a ``Node``'s (the gateway node), or ``BusChannels``'."""
 
-    def __init__(self, bus, env_task, goal, store: LabelStore | None = None, gateway_id: str = "gateway"):
+    sender: str
+
+    def listen(self, name: str, callback: Callable[[str, Any], None], **segments) -> None: ...
+    def publish(self, name: str, msg, block: bool = False, **segments) -> None: ...
+    def ask(self, name: str, request=None, timeout: float = 1.0, **segments) -> Any: ...
+    def ask_all(self, name: str, request=None, timeout: float = 1.0, **segments) -> list: ...
+
+
+class BusChannels:
+    """A bare bus session's channels, as a node's (``Node.listen`` ...), for a ``GatewayBus`` over a session
+    that is not a gateway node's (tests, tools)."""
+
+    def __init__(self, bus: Bus, ident: str):
         self.bus = bus
-        self.keys = bus.keys
+        self.sender = incarnation(ident)  # as a node's: this life's name
+
+    def _key(self, name: str, **segments) -> str:
+        return f"{self.bus.keys.prefix}/{channel(name).below_prefix(**segments)}"
+
+    def listen(self, name: str, callback: Callable[[str, Any], None], **segments) -> None:
+        self.bus.subscribe(self._key(name, **segments), callback, reliable=channel(name).reliable)
+
+    def publish(self, name: str, msg, block: bool = False, **segments) -> None:
+        self.bus.publish(self._key(name, **segments), msg, block=block)
+
+    def ask(self, name: str, request=None, timeout: float = 1.0, **segments) -> Any:
+        return self.bus.query(self._key(name, **segments), request, timeout=timeout)
+
+    def ask_all(self, name: str, request=None, timeout: float = 1.0, **segments) -> list:
+        return self.bus.query_all(self._key(name, **segments), request, timeout=timeout)
+
+
+class GatewayBus:
+    """The admin API's view of the bus (see ``app.BusLinks``), through a node's channels (the gateway node's, or
+    a bare session's). With a ``store``, the audit entries of other senders (the operator CLI's) are kept in its
+    audit table beside the admin page's own."""
+
+    def __init__(self, node: Node | Bus, env_task, goal, store: LabelStore | None = None,
+                 gateway_id: str = "gateway"):
+        self.node: Channels = node if isinstance(node, Node) else BusChannels(node, gateway_id)
         self.task = env_task
         self.goal = goal
         self.store = store
-        self.sender = incarnation(gateway_id)  # this life's: its own audit echo is skipped
+        self.sender = self.node.sender  # this life's: its own audit echo is skipped
         self.curve: collections.deque[dict] = collections.deque(maxlen=2000)
-        bus.subscribe(self.keys.learner_status, self._on_status)
+        """The learner's statuses, one point per env-step count (the admin page's learning curve)."""
+        self.node.listen("learner_status", self._on_status)
         if store is not None:
-            bus.subscribe(self.keys.audit, self._on_audit)
+            self.node.listen("audit", self._on_audit)
 
-    def _on_audit(self, key, msg) -> None:
-        if isinstance(msg, AuditEntry) and msg.sender != self.sender:
+    def _on_audit(self, key, msg: AuditEntry) -> None:
+        if msg.sender != self.sender and self.store is not None:
             self.store.add_audit(msg.action, msg.operator, msg.target, at=msg.at, sender=msg.sender, published=True)
 
     def audit(self, action: str, operator: str, target: str, at: float) -> None:
-        self.bus.publish(self.keys.audit, AuditEntry(action, operator, at, target, self.sender), block=True)
+        self.node.publish("audit", AuditEntry(action, operator, at, target, self.sender), block=True)
 
-    def _on_status(self, key, msg) -> None:
-        if isinstance(msg, LearnerStatus) and (not self.curve or self.curve[-1]["env_steps"] != msg.env_steps):
+    def _on_status(self, key, msg: LearnerStatus) -> None:
+        if not self.curve or self.curve[-1]["env_steps"] != msg.env_steps:
             self.curve.append({"env_steps": msg.env_steps, "success_rate": msg.success_rate,
                                "policy_version": msg.policy_version})
 
     def versions(self) -> dict | None:
-        reply = self.bus.query(self.keys.selector_versions, timeout=0.5)
-        if not isinstance(reply, SelectorVersions):
+        reply: SelectorVersions | None = self.node.ask("selector_versions", timeout=0.5)
+        if reply is None:
             return None
         return {"versions": reply.versions, "active": reply.active, "pinned": reply.pinned}
 
     def control(self, action: str, version: int | None) -> None:
-        self.bus.publish(self.keys.selector_control, SelectorControl(action, version), block=True)
+        self.node.publish("selector_control", SelectorControl(action, version), block=True)
 
     def weight(self, annotator_id: str, weight: float) -> None:
-        self.bus.publish(self.keys.selector_control, SelectorControl("weight", labeller_id=annotator_id,
-                                                                     weight=weight), block=True)
+        # an annotator's labels reach the selector under their annotator id as the labeller id
+        self.node.publish("selector_control", SelectorControl("weight", labeller_id=annotator_id, weight=weight),
+                          block=True)
 
     def actors(self) -> list[dict]:
         """Every actor's state and control rate (robot-time operation)."""
-        states = self.bus.query_all(self.keys.all_actor_states, timeout=0.5)
-        return sorted((s.__dict__ for s in states if isinstance(s, ActorState)), key=lambda s: s["actor_id"])
+        states: list[ActorState] = self.node.ask_all("actor_state", timeout=0.5)
+        return sorted((s.__dict__ for s in states), key=lambda s: s["actor_id"])
 
     def actor_control(self, action: str, actor_id: str) -> None:
-        self.bus.publish(self.keys.actor_control, ActorControl(action, actor_id, "gateway-admin"), block=True)
+        self.node.publish("actor_control", ActorControl(action, actor_id, "gateway-admin"), block=True)
 
     def learning_curve(self) -> list[dict]:
         # successive statuses repeat the last evaluation; keep the points where it changed
@@ -121,9 +164,9 @@ class GatewayBus:
         version = info["active"]
 
         def distance(states, goal):
-            reply = self.bus.query(self.keys.selector_distance(version), DistanceRequest(states=states, goal=goal),
-                                   timeout=2.0)
-            if not isinstance(reply, DistanceReply):
+            reply: DistanceReply | None = self.node.ask("selector_distance", DistanceRequest(states=states, goal=goal),
+                                                        timeout=2.0, version=version)
+            if reply is None:
                 raise RuntimeError("the selector did not answer")
             return reply.distances
 
@@ -216,7 +259,7 @@ def run_outbox(store: LabelStore, publisher, wake: threading.Event, stop: thread
     while not stop.is_set():
         rows = store.unsent()
         for r in rows:
-            publisher.publish(LabelAnswer(
+            publisher.publish(LabelAnswer(  # (the store's column keeps its name: stored databases have it)
                 question_id=r["question_id"], labeller_id=r["annotator_id"], seq=r["id"], answer=r["answer"],
                 left_is_a=r["left_is_a"], goal=r["goal"], state_a=r["state_a"], state_b=r["state_b"],
                 sender=sender))
@@ -228,95 +271,137 @@ def run_outbox(store: LabelStore, publisher, wake: threading.Event, stop: thread
             wake.clear()
 
 
-def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
-    from fewhug.builder import env_info, make_env, run_spec
-
-    stop_event = stop_event or threading.Event()
-    g = cfg.gateway
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+def open_store(g: GatewayConfig, out: Path) -> LabelStore:
+    """The gateway's database, with the configured invites (a generated one if it has none)."""
     store = LabelStore(g.db or out / "labels.sqlite", g.question_timeout_s, g.lease_grace_s)
     for token in g.invite_tokens:
         store.add_invite(token, note="config")
     if not store.invites():
         store.add_invite(note="generated")
-    admin_token = choose_admin_token(store, g.admin_token, out / "gateway.json")
-    code_secret = store.meta("completion_secret", lambda: secrets.token_hex(16))
-    env = make_env(cfg)
-    task = env.unwrapped
-    info = env_info(env, cfg.seed)
-    intake = QuestionIntake(store, g.image_px, g.gold_fraction, np.random.default_rng(cfg.seed + 11))
+    return store
 
-    gateway_id = f"{GATEWAY_PREFIX}{g.port or 'auto'}"  # its answers' key: the router lets only the gateway use it
-    # the seqs are the store's answer ids: a restart resends them as the same sender (deduplicated), a new store
-    # starts again from 1 as another
-    sender = f"{gateway_id}@{store.meta('bus_sender', lambda: secrets.token_hex(8))}"
-    service = Service(cfg, "gateway", gateway_id, spec=run_spec(cfg, info), stop_event=stop_event)
-    bus, keys = service.bus, service.keys
-    links = GatewayBus(bus, task, info.goal, store, gateway_id)
-    requests: collections.deque[LabelRequest] = collections.deque()
-    intake_wake, outbox_wake = threading.Event(), threading.Event()
 
-    def on_request(key, msg) -> None:
-        if isinstance(msg, LabelRequest):
-            requests.append(msg)
-            intake_wake.set()
+class GatewayNode(Node):
+    """The label gateway's process: the web app (a thread), the outbox (a thread), and a main loop that
+    stores the label requests heard as questions, exports the gauges, publishes the audit entries not on
+    the bus yet and checkpoints the database. Ends when stopped or when the web server stops."""
 
-    bus.subscribe(keys.all_label_requests, on_request, reliable=True)
-    publisher = bus.reliable_publisher(keys.label_answer(gateway_id))
-    app = create_app(g, store, intake, None, task.label_instructions, links=links, oracle=task.oracle_distance,
-                     code_secret=code_secret, on_answer=outbox_wake.set,
-                     on_admin_token=lambda token: write_admin_url(out / "gateway.json", token))
-    sock = _bind(g.host, g.port)
-    port = sock.getsockname()[1]
-    base = f"http://{g.host}:{port}"
-    urls = {"url": base, "invite_url": f"{base}/?invite={store.invites()[0]}", "invite": store.invites()[0],
-            "admin_url": f"{base}/admin#token={admin_token}", "db": str(store.path), "pid": os.getpid()}
-    atomic.write_json(out / "gateway.json", urls, mode=0o600)  # the admin URL carries the token
-    log.warning("label gateway at %s\n  share: %s\n  admin: %s\n  answers: %s", base, urls["invite_url"],
-                urls["admin_url"], store.path)
-    service.announce()
+    role = "gateway"
 
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off",
-                                           timeout_graceful_shutdown=2))
-    server.install_signal_handlers = lambda: None  # the CLI's signal thread owns SIGTERM/SIGINT
-    web = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="http", daemon=True)
-    outbox = threading.Thread(target=run_outbox, args=(store, publisher, outbox_wake, stop_event),
-                              kwargs={"sender": sender}, name="outbox", daemon=True)
-    web.start()
-    outbox.start()
-    last_gauges = last_checkpoint = 0.0
-    try:
-        while service.running() and web.is_alive():
-            batch = [requests.popleft() for _ in range(len(requests))]
+    def __init__(self, cfg: TrainConfig, stop_event: threading.Event | None = None):
+        from fewhug.builder import env_info, make_env, run_spec
+
+        g = cfg.gateway
+        self.out = Path(cfg.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.store = open_store(g, self.out)
+        admin_token = choose_admin_token(self.store, g.admin_token, self.out / "gateway.json")
+        env = make_env(cfg)
+        task = env.unwrapped
+        info = env_info(env, cfg.seed)
+        self.intake = QuestionIntake(self.store, g.image_px, g.gold_fraction, np.random.default_rng(cfg.seed + 11))
+        gateway_id = f"{GATEWAY_PREFIX}{g.port or 'auto'}"  # its answers' key: the router lets only the gateway use it
+        super().__init__(cfg, gateway_id, spec=run_spec(cfg, info, weights=False), stop_event=stop_event)  # no torch
+        self.links = GatewayBus(self, task, info.goal, self.store, gateway_id)
+        self.requests: collections.deque[LabelRequest] = collections.deque()
+        """Label requests heard and not stored yet."""
+        self.intake_wake, self.outbox_wake = threading.Event(), threading.Event()
+        self.listen("label_requests", self._on_request)
+        self.answers = self.reliable_publisher("label_answers", labeller=gateway_id)
+        self.app = self._app(task, admin_token)
+        sock = self._bind_and_write_urls(admin_token)
+        self.server = self._server()
+        self.web = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, name="http", daemon=True)
+        self.outbox = self._outbox(gateway_id)
+        self.last_gauges = self.last_checkpoint = 0.0
+
+    def _on_request(self, key, req: LabelRequest) -> None:
+        self.requests.append(req)
+        self.intake_wake.set()
+
+    def _app(self, task, admin_token: str):
+        code_secret = self.store.meta("completion_secret", lambda: secrets.token_hex(16))
+        gateway_json = self.out / "gateway.json"
+        return create_app(self.cfg.gateway, self.store, self.intake, None, task.label_instructions, links=self.links,
+                          oracle=task.oracle_distance, code_secret=code_secret, on_answer=self.outbox_wake.set,
+                          on_admin_token=lambda token: write_admin_url(gateway_json, token))
+
+    def _bind_and_write_urls(self, admin_token: str) -> socket.socket:
+        """Bind the web port and write OUT/gateway.json (0600: the admin URL carries the token); the socket."""
+        g, store = self.cfg.gateway, self.store
+        sock = _bind(g.host, g.port)
+        base = f"http://{g.host}:{sock.getsockname()[1]}"
+        urls = {"url": base, "invite_url": f"{base}/?invite={store.invites()[0]}", "invite": store.invites()[0],
+                "admin_url": f"{base}/admin#token={admin_token}", "db": str(store.path), "pid": os.getpid()}
+        atomic.write_json(self.out / "gateway.json", urls, mode=0o600)
+        log.warning("label gateway at %s\n  share: %s\n  admin: %s\n  answers: %s", base, urls["invite_url"],
+                    urls["admin_url"], store.path)
+        return sock
+
+    def _server(self) -> uvicorn.Server:
+        server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", access_log=False, lifespan="off",
+                                               timeout_graceful_shutdown=2))
+        server.install_signal_handlers = lambda: None  # the CLI's signal thread owns SIGTERM/SIGINT
+        return server
+
+    def _outbox(self, gateway_id: str) -> threading.Thread:
+        # the seqs are the store's answer ids: a restart resends them as the same sender (deduplicated), a new
+        # store starts again from 1 as another
+        sender = f"{gateway_id}@{self.store.meta('bus_sender', lambda: secrets.token_hex(8))}"
+        return threading.Thread(target=run_outbox, args=(self.store, self.answers, self.outbox_wake, self.stop_event),
+                                kwargs={"sender": sender}, name="outbox", daemon=True)
+
+    def announce(self) -> None:
+        """Announced, then serving: the web server and the outbox start."""
+        super().announce()
+        self.web.start()
+        self.outbox.start()
+
+    def tick(self) -> bool | None:
+        if not self.web.is_alive():
+            return False
+        if self.store_requests():
+            self.app.state.wakeups.notify_hungry()
+        if time.monotonic() - self.last_gauges > 1.0:
+            c = self.store.counts()
+            metrics.GATEWAY_QUEUE.set(c["queue_depth"])
+            metrics.GATEWAY_OUTBOX.set(c["outbox_pending"])
+            metrics.GATEWAY_ANNOTATORS.set(c["active_annotators"])
+            publish_pending_audit(self.store, self.links)
+            self.last_gauges = time.monotonic()
+        if time.monotonic() - self.last_checkpoint > 1.0:  # often, so each one is small
+            self.store.checkpoint()
+            self.last_checkpoint = time.monotonic()
+        self.intake_wake.wait(0.2)
+        self.intake_wake.clear()
+        return None
+
+    def store_requests(self) -> int:
+        """Store the requests heard since the last turn as questions; how many were new."""
+        batch = [self.requests.popleft() for _ in range(len(self.requests))]
+        try:
+            return self.intake.add_many(batch)  # one commit for the batch
+        except Exception:  # a request for an env or kwargs this gateway cannot draw: try one by one
             added = 0
-            try:
-                added = intake.add_many(batch)  # one commit for the batch
-            except Exception:  # a request for an env or kwargs this gateway cannot draw: try one by one
-                for req in batch:
-                    try:
-                        added += intake.add(req)
-                    except Exception:
-                        log.exception("dropped label request %s", req.question_id)
-            if added:
-                app.state.wakeups.notify_hungry()
-            if time.monotonic() - last_gauges > 1.0:
-                c = store.counts()
-                metrics.GATEWAY_QUEUE.set(c["queue_depth"])
-                metrics.GATEWAY_OUTBOX.set(c["outbox_pending"])
-                metrics.GATEWAY_ANNOTATORS.set(c["active_annotators"])
-                publish_pending_audit(store, links)
-                last_gauges = time.monotonic()
-            if time.monotonic() - last_checkpoint > 1.0:  # often, so each one is small
-                store.checkpoint()
-                last_checkpoint = time.monotonic()
-            intake_wake.wait(0.2)
-            intake_wake.clear()
-    finally:
-        server.should_exit = True
-        web.join(timeout=5)
-        stop_event.set()
-        outbox_wake.set()
-        outbox.join(timeout=5)
-        service.close()
-        store.close()
+            for req in batch:
+                try:
+                    added += self.intake.add(req)
+                except Exception:
+                    log.exception("dropped label request %s", req.question_id)
+            return added
+
+    def close(self) -> None:
+        """Stop the web server, then the outbox, then the bus session and the database."""
+        self.server.should_exit = True
+        if self.web.is_alive():
+            self.web.join(timeout=5)
+        self.stop_event.set()
+        self.outbox_wake.set()
+        if self.outbox.is_alive():
+            self.outbox.join(timeout=5)
+        super().close()
+        self.store.close()
+
+
+def run_gateway(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
+    GatewayNode(cfg, stop_event).run()
