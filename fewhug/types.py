@@ -1,4 +1,4 @@
-"""Plain data that flows between the pieces (and, later, over the bus)."""
+"""Plain data that flows between the pieces (and over the bus: ``fewhug.bus.codec``)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ class Trajectory:
     """One stored episode after no-change steps were cut.
 
     ``observations`` and ``achieved_goals`` have one more row than ``actions``:
-    action t leads from state t to state t + 1.
+    action t leads from state t to state t + 1. On the bus it is ``fewhug.bus.codec.TrajectoryMsg``, these
+    fields after the sender's: a field added here travels too.
     """
 
     observations: np.ndarray

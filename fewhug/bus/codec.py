@@ -28,6 +28,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from fewhug.types import Trajectory
+
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 _ARRAY_INLINE = 1  # [dtype, shape, raw bytes]: what recordings made before the blob hold
 _ARRAY_IN_BLOB = 2  # [dtype, shape, offset into the blob]
@@ -51,13 +53,17 @@ MESSAGES: dict[str, Any] = {}  # wire name -> message class (with TYPE, VERSION,
 
 
 @typing.dataclass_transform()  # type checkers see each message's fields and constructor
-def message(name: str, version: int = 1):
-    """Register a dataclass as a message type with a wire name and schema version."""
+def message(name: str, version: int = 1, optional: tuple[str, ...] | None = None):
+    """Register a dataclass as a message type with a wire name and schema version. ``optional``: the fields a
+    sender may leave out (decode gives them their defaults); None: every field with a default."""
 
     def wrap(cls):
         cls = dataclass(cls)
         cls.TYPE, cls.VERSION = name, version
         cls._hints = typing.get_type_hints(cls)
+        defaulted = [f.name for f in dataclasses.fields(cls)
+                     if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING]
+        cls._optional = frozenset(defaulted if optional is None else optional)
         MESSAGES[name] = cls
         return cls
 
@@ -66,21 +72,22 @@ def message(name: str, version: int = 1):
 
 # -- the messages -------------------------------------------------------------------
 
-@message("trajectory")
-class TrajectoryMsg:
+@dataclass
+class _Sent:
+    """What the wire adds to a trajectory: who sent it and its number in that sender's life."""
+
     actor_id: str
+    """``<actor id>@<incarnation>`` (``fewhug.bus.keys.incarnation``)."""
     seq: int
-    observations: np.ndarray
-    achieved_goals: np.ndarray
-    actions: np.ndarray
-    commanded_goal: np.ndarray
-    breadcrumb: np.ndarray | None
-    env_steps: int
-    reached_breadcrumb: bool
-    policy_version: int
-    selector_version: int
-    blocked_observations: np.ndarray | None = None
-    blocked_actions: np.ndarray | None = None
+
+
+# the sender's fields first, then Trajectory's in its order (a dataclass takes its bases' fields from the last
+# base on); a sender may leave out only the blocked pair (older actors do): Trajectory's other defaults are
+# the algorithm's convenience, and a trajectory without its env_steps is malformed
+@message("trajectory", optional=("blocked_observations", "blocked_actions"))
+class TrajectoryMsg(Trajectory, _Sent):
+    """A ``fewhug.types.Trajectory`` as an actor sends it (``trajectory_to_msg``; ``trajectory_from_msg`` the
+    way back)."""
 
 
 @message("policy_weights")
@@ -353,9 +360,9 @@ def decode(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES):
     unknown = set(body) - set(fields)
     if unknown:
         raise CodecError("bad_body", f"{cls.TYPE}: unknown field(s) {sorted(unknown)}")
-    for name, f in fields.items():
+    for name in fields:
         if name not in body:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            if name not in cls._optional:
                 raise CodecError("bad_body", f"{cls.TYPE}: missing field {name!r}")
             continue
         if not _kind_ok(body[name], cls._hints[name]):
@@ -365,23 +372,22 @@ def decode(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES):
 
 # -- conversions between the algorithm's plain data and messages ------------------------
 
-def trajectory_to_msg(traj, actor_id: str, seq: int) -> TrajectoryMsg:
-    return TrajectoryMsg(actor_id=actor_id, seq=seq, observations=traj.observations,
-                         achieved_goals=traj.achieved_goals, actions=np.asarray(traj.actions),
-                         commanded_goal=traj.commanded_goal, breadcrumb=traj.breadcrumb, env_steps=traj.env_steps,
-                         reached_breadcrumb=traj.reached_breadcrumb, policy_version=traj.policy_version,
-                         selector_version=traj.selector_version, blocked_observations=traj.blocked_observations,
-                         blocked_actions=None if traj.blocked_actions is None else np.asarray(traj.blocked_actions))
+_TRAJECTORY_ARRAYS = {name for name, hint in typing.get_type_hints(Trajectory).items()
+                      if np.ndarray in (hint, *typing.get_args(hint))}
+"""Trajectory's array fields: sent as numpy arrays whatever the actor holds (a list of actions)."""
 
 
-def trajectory_from_msg(msg: TrajectoryMsg):
-    from fewhug.types import Trajectory
+def trajectory_to_msg(traj: Trajectory, actor_id: str, seq: int) -> TrajectoryMsg:
+    values: dict[str, Any] = {f.name: getattr(traj, f.name) for f in dataclasses.fields(Trajectory)}
+    for name in _TRAJECTORY_ARRAYS:
+        if values[name] is not None:
+            values[name] = np.asarray(values[name])
+    return TrajectoryMsg(actor_id=actor_id, seq=seq, **values)
 
-    return Trajectory(observations=msg.observations, achieved_goals=msg.achieved_goals, actions=msg.actions,
-                      commanded_goal=msg.commanded_goal, breadcrumb=msg.breadcrumb, env_steps=msg.env_steps,
-                      reached_breadcrumb=msg.reached_breadcrumb, policy_version=msg.policy_version,
-                      selector_version=msg.selector_version, blocked_observations=msg.blocked_observations,
-                      blocked_actions=msg.blocked_actions)
+
+def trajectory_from_msg(msg: TrajectoryMsg) -> Trajectory:
+    """The plain Trajectory (the algorithm's), without the wire's sender and sequence number."""
+    return Trajectory(**{f.name: getattr(msg, f.name) for f in dataclasses.fields(Trajectory)})
 
 
 def state_dict_to_numpy(state_dict) -> dict[str, np.ndarray]:
