@@ -7,14 +7,13 @@ single-process loop and the distributed processes are built the same way.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import gymnasium as gym
 import numpy as np
-import torch
 
 from fewhug import envs
 from fewhug.config import ConfigError, TrainConfig
-from fewhug.learner.policy import GoalConditionedPolicy
 from fewhug.learner.replay import TrajectoryBuffer
 from fewhug.selector.breadcrumbs import (
     LowDensitySampler,
@@ -23,6 +22,11 @@ from fewhug.selector.breadcrumbs import (
     SometimesTrueGoal,
     TrueGoalSampler,
 )
+
+if TYPE_CHECKING:  # torch only where a network is built: the roles that train nothing never import it
+    import torch
+
+    from fewhug.learner.policy import GoalConditionedPolicy
 
 
 def make_env(cfg: TrainConfig) -> gym.Env:
@@ -96,6 +100,8 @@ def env_info(env: gym.Env, seed: int) -> EnvInfo:
 
 
 def make_policy(cfg: TrainConfig, info: EnvInfo, device: torch.device | str = "cpu") -> GoalConditionedPolicy:
+    from fewhug.learner.policy import GoalConditionedPolicy  # torch
+
     return GoalConditionedPolicy(info.net_obs, info.net_goal, info.action_space, cfg.policy.net,
                                  cfg.policy.action_bins, cfg.policy.mixture_components).to(device)
 
@@ -155,18 +161,25 @@ def plot_inputs(task, info: EnvInfo, goal: np.ndarray, visited: np.ndarray | Non
     return task.state_of(goal_image), states, fn
 
 
-def run_spec(cfg: TrainConfig, info: EnvInfo):
-    """What this run's bus messages must look like (``fewhug.bus.spec.RunSpec``), from the env and nets."""
+def run_spec(cfg: TrainConfig, info: EnvInfo, weights: bool = True):
+    """What this run's bus messages must look like (``fewhug.bus.spec.RunSpec``), from the env and nets.
+
+    ``weights=False``: without the networks' parameter shapes (weights then go unchecked), for the roles that
+    never receive weights (launcher, labeller, gateway): building the networks would import torch there."""
     from fewhug.bus.spec import RunSpec
-    from fewhug.selector.model import GoalSelectorNet
 
     space = info.action_space
     discrete = isinstance(space, gym.spaces.Discrete)
-    policy = make_policy(cfg, info)
+    policy_shapes: dict[str, tuple[int, ...]] = {}
+    selector_shapes: dict[str, tuple[int, ...]] = {}
+    if weights:
+        from fewhug.selector.model import GoalSelectorNet  # torch
+
+        policy_shapes = {k: tuple(v.shape) for k, v in make_policy(cfg, info).state_dict().items()}
+        selector_shapes = {k: tuple(v.shape) for k, v in GoalSelectorNet(info.net_goal, cfg.selector.net)
+                           .state_dict().items()}
     return RunSpec(obs_shape=info.obs_shape, goal_shape=info.goal_shape,
                    action_shape=() if discrete else tuple(space.shape), action_n=int(space.n) if discrete else None,
                    max_episode_steps=info.horizon + cfg.exploration.explore_steps,
-                   policy_shapes={k: tuple(v.shape) for k, v in policy.state_dict().items()},
-                   selector_shapes={k: tuple(v.shape) for k, v in
-                                    GoalSelectorNet(info.net_goal, cfg.selector.net).state_dict().items()},
+                   policy_shapes=policy_shapes, selector_shapes=selector_shapes,
                    obs_kind="u" if info.images else "f", goal_kind="u" if len(info.goal_shape) == 3 else "f")

@@ -19,9 +19,10 @@ import os
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from fewhug import atomic
+
+# torch is imported where a checkpoint is written or read: the launcher uses refusal_line and imports no torch
 
 MAGIC = b"FEWHUG-CHECKPOINT sha256 "
 PREVIOUS = "checkpoint.prev.pt"
@@ -46,6 +47,8 @@ class Refused(ValueError):
 def save(path: Path, state: dict) -> None:
     """Write ``state`` to ``path`` with its digest, keeping the current one (if good) as ``checkpoint.prev.pt``."""
     path = Path(path)
+    import torch
+
     buf = io.BytesIO()  # in memory first: the digest is of these bytes, written whole below
     torch.save(state, buf)
     content = buf.getvalue()
@@ -63,6 +66,8 @@ def save(path: Path, state: dict) -> None:
 
 def load(path: Path) -> dict:
     """The state in ``path``; raises ``Refused`` unless its digest holds and every tensor in it is finite."""
+    import torch
+
     content = _content(path)
     try:
         # our own file (its digest held); on the CPU, so a GPU run's checkpoint loads anywhere (load_state_dict
@@ -79,6 +84,8 @@ def load(path: Path) -> dict:
 def not_finite(state, name: str = "") -> list[str]:
     """The dotted names of the floating-point tensors and arrays in ``state`` (nested dicts and lists) holding a
     NaN or an infinity. Plain numbers are not looked at (a frontier distance may rightly be infinite)."""
+    import torch
+
     if isinstance(state, dict):
         return [bad for key, value in state.items() for bad in not_finite(value, f"{name}.{key}" if name else str(key))]
     if isinstance(state, (list, tuple)):

@@ -492,20 +492,34 @@ def cmd_record(argv):
 def _check_run_builds(cfg: TrainConfig) -> None:
     """Resolve the env and build the networks and learner once, so a wrong --env, bad --env-kwargs or a
     network that does not fit the env is a ConfigError now, not a traceback in a child's log later."""
-    from fewhug.builder import env_info, make_env, make_policy, run_spec
-    from fewhug.learner.gcsl import GCSLLearner
+    import concurrent.futures
+    import multiprocessing
 
     if cfg.method in BASELINES:
         raise ConfigError(f"method: {cfg.method} is a baseline of fewhug train only (SB3's own loop, no bus)")
     if cfg.selector.goal_choice != "learned":
         raise ConfigError("selector.goal_choice: closest_pick is an ablation of fewhug train only (the selector "
                           "service serves versions of a learned f)")
+    # built in a process of its own: the networks import torch, which the launcher would then hold (~300 MB)
+    # for the whole run without needing it
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        problem = pool.submit(_build_problem, cfg).result()
+    if problem is not None:
+        raise ConfigError(problem)
+
+
+def _build_problem(cfg: TrainConfig) -> str | None:
+    """What is wrong building the env, the networks and the learner of ``cfg`` (None: nothing)."""
+    from fewhug.builder import env_info, make_env, make_policy, run_spec
+    from fewhug.learner.gcsl import GCSLLearner
+
     try:
         info = env_info(make_env(cfg), cfg.seed)
         run_spec(cfg, info)
         GCSLLearner(make_policy(cfg, info), cfg.policy)
-    except ValueError as e:  # the networks' own shape checks
-        raise ConfigError(str(e)) from None
+    except ValueError as e:  # a ConfigError, or the networks' own shape checks
+        return str(e)
+    return None
 
 
 def cmd_run(argv):

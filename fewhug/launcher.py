@@ -446,7 +446,8 @@ class Launcher:
         from fewhug.builder import env_info, make_env, run_spec
         from fewhug.service import Service
 
-        spec = run_spec(self.cfg, env_info(make_env(self.cfg), self.cfg.seed))  # its progress line believes no junk
+        # its progress line believes no junk; it hears no weights, so no networks (torch) are built here
+        spec = run_spec(self.cfg, env_info(make_env(self.cfg), self.cfg.seed), weights=False)
         with Service(self.cfg, "launcher", self.cfg.bus.run_id or "default", spec=spec) as service:
             service.announce()
             self._watch_loop(service.bus)

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from fewhug import atomic
 from fewhug.bus.codec import (
@@ -198,6 +197,8 @@ def _payloads(path: Path):
 
 
 def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
+    import torch  # here, not at the top: the launcher uses unread_line and imports no torch
+
     from fewhug.builder import env_info, make_env, make_policy, run_spec
     from fewhug.learner.gcsl import GCSLLearner
     from fewhug.learner.replay import TrajectoryBuffer

@@ -12,16 +12,21 @@ import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from fewhug import atomic, checkpoint, plots
+from fewhug import atomic, checkpoint
 from fewhug.config import TrainConfig, to_dict
 from fewhug.evaluation import evaluate
 
+if TYPE_CHECKING:  # the launcher's progress line is from here; it imports no torch
+    import torch
+
 
 def machine(device: torch.device) -> str:
+    import torch
+
     return f"{platform.node()} {platform.machine()} {torch.get_num_threads()} torch thread(s), device {device}"
 
 
@@ -139,6 +144,8 @@ class RunReport:
         return summary
 
     def _plots(self, task, goal, visited, selector_distance, selector_version) -> None:
+        from fewhug import plots  # matplotlib, only where plots are drawn (not in the launcher)
+
         cfg, out = self.cfg, self.out / "plots"
         if self.rows:
             plots.learning_curve(self.rows, out / "learning_curve.png", f"{cfg.env} / {cfg.method} / seed {cfg.seed}",

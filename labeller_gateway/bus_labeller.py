@@ -36,7 +36,7 @@ class LabellerNode(Node):
         self.labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, env.unwrapped.oracle_distance,
                                           np.random.default_rng(zlib.crc32(labeller_id.encode())),
                                           default_wrong_goal=info.start, labeller_id=labeller_id)
-        super().__init__(cfg, labeller_id, spec=run_spec(cfg, info), stop_event=stop_event)
+        super().__init__(cfg, labeller_id, spec=run_spec(cfg, info, weights=False), stop_event=stop_event)
         self.max_answers = max_answers
         """Stop after this many answers (None: until stopped)."""
         self.requests: collections.deque[LabelRequest] = collections.deque()
