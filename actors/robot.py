@@ -24,8 +24,8 @@ import time
 from collections.abc import Callable
 
 import gymnasium as gym
-from fewhug.actors.rollout import EpisodeInterrupted
 
+from fewhug.actors.rollout import EpisodeInterrupted
 from fewhug.bus.codec import ACTOR_STATES
 
 LATE = 1.05

@@ -25,9 +25,9 @@ from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
-from fewhug.envs.base import GoalEnv
 
 from fewhug.config import ConfigError, ExplorationConfig
+from fewhug.envs.base import GoalEnv
 from fewhug.types import Trajectory
 
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (obs[None], goal[None]) -> action[None]

@@ -18,9 +18,9 @@ import time
 
 import numpy as np
 import torch
+
 from fewhug.actors.robot import RobotControls
 from fewhug.actors.rollout import EpisodeInterrupted, ExplorationActor, run_lockstep
-
 from fewhug.builder import env_info, go_steps, make_actor_env, make_env, make_policy, random_episodes, run_spec
 from fewhug.bus import metrics
 from fewhug.bus.codec import (

@@ -125,8 +125,8 @@ def random_walks(n: int, rng: np.random.Generator):
 
 def bench_trajectory(tmp: Path, episodes: int) -> dict:
     import torch
-    from fewhug.actors.rollout import ExplorationActor, run_lockstep
 
+    from fewhug.actors.rollout import ExplorationActor, run_lockstep
     from fewhug.builder import env_info, make_actor_env, make_env, make_policy
     from fewhug.bus.codec import trajectory_to_msg
 
@@ -169,11 +169,10 @@ def bench_trajectory(tmp: Path, episodes: int) -> dict:
 # -- breadcrumb -----------------------------------------------------------------------------
 
 def bench_breadcrumb(tmp: Path, requests: int) -> list[dict]:
-    from fewhug.learner.replay import TrajectoryBuffer
-    from fewhug.selector.loop import candidate_buffer
-
     from fewhug.builder import breadcrumb_candidates, env_info, make_env
     from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, trajectory_to_msg
+    from fewhug.learner.replay import TrajectoryBuffer
+    from fewhug.selector.loop import candidate_buffer
 
     rows = []
     for name, flags in (("default (recent)", []),

@@ -29,14 +29,14 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from fewhug.labeller_gateway.http_annotator import HttpAnnotator
-from fewhug.labeller_gateway.synthetic import SyntheticLabeller
-from fewhug.selector.service import AnswerInbox
 
 from bench.run import machine_info
 from fewhug.bus.codec import LabelAnswer, LabelRequest
 from fewhug.bus.session import bus_from_config, close_all
 from fewhug.cli import parse_train_args
+from fewhug.labeller_gateway.http_annotator import HttpAnnotator
+from fewhug.labeller_gateway.synthetic import SyntheticLabeller
+from fewhug.selector.service import AnswerInbox
 
 
 def _free_port() -> int:

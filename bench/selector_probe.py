@@ -17,13 +17,13 @@ import json
 from pathlib import Path
 
 import numpy as np
-from fewhug.selector.breadcrumbs import softmax_probs
-from fewhug.selector.model import GoalSelectorNet, net_distance
 from scipy.stats import spearmanr
 
 from fewhug import checkpoint
 from fewhug.builder import env_info, make_env
 from fewhug.config import from_dict
+from fewhug.selector.breadcrumbs import softmax_probs
+from fewhug.selector.model import GoalSelectorNet, net_distance
 from fewhug.train import oracle_rank
 
 

@@ -20,6 +20,7 @@ the walls, the rooms and the oracle distance.
 from __future__ import annotations
 
 import numpy as np
+
 from fewhug.envs.planar import PlanarWallEnv
 
 ARENA, WALL_HALF, DOOR_HALF = 0.6, 0.01, 0.08

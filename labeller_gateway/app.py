@@ -30,14 +30,14 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from fastapi.staticfiles import StaticFiles
-from fewhug.labeller_gateway.quality import annotator_stats
-from fewhug.labeller_gateway.store import AnswerRejected, LabelStore, completion_code
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import MutableHeaders
 
 from fewhug.bus import metrics
 from fewhug.config import GatewayConfig
+from fewhug.labeller_gateway.quality import annotator_stats
+from fewhug.labeller_gateway.store import AnswerRejected, LabelStore, completion_code
 
 STATIC = Path(__file__).parent / "static"
 SESSION_COOKIE = "fewhug_session"

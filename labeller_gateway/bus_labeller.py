@@ -14,10 +14,10 @@ import time
 import zlib
 
 import numpy as np
-from fewhug.labeller_gateway.synthetic import SyntheticLabeller
 
 from fewhug.bus.codec import LabelAnswer, LabelRequest
 from fewhug.config import TrainConfig
+from fewhug.labeller_gateway.synthetic import SyntheticLabeller
 from fewhug.node import Node
 
 

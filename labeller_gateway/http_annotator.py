@@ -15,8 +15,9 @@ from dataclasses import dataclass, field
 
 import httpx
 import numpy as np
-from fewhug.labeller_gateway.synthetic import SyntheticLabeller
 from httpx_sse import aconnect_sse
+
+from fewhug.labeller_gateway.synthetic import SyntheticLabeller
 
 
 @dataclass

@@ -12,10 +12,10 @@ from collections import OrderedDict
 
 import cv2
 import numpy as np
-from fewhug.labeller_gateway.store import LabelStore
 
 from fewhug import envs
 from fewhug.bus.codec import LabelRequest
+from fewhug.labeller_gateway.store import LabelStore
 
 JPEG_QUALITY = 90
 CACHED_IMAGES = 4000

@@ -24,9 +24,6 @@ from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import numpy as np
 import uvicorn
-from fewhug.labeller_gateway.app import create_app
-from fewhug.labeller_gateway.intake import QuestionIntake
-from fewhug.labeller_gateway.store import LabelStore
 
 from fewhug import atomic
 from fewhug.bus import metrics
@@ -45,6 +42,9 @@ from fewhug.bus.codec import (
 )
 from fewhug.bus.keys import GATEWAY_PREFIX, incarnation
 from fewhug.config import GatewayConfig, TrainConfig
+from fewhug.labeller_gateway.app import create_app
+from fewhug.labeller_gateway.intake import QuestionIntake
+from fewhug.labeller_gateway.store import LabelStore
 from fewhug.node import Node
 
 if TYPE_CHECKING:

@@ -20,10 +20,10 @@ from collections import deque
 
 import numpy as np
 import torch
-from fewhug.selector.model import GoalSelectorNet, net_distance
 
 from fewhug.config import DDLConfig, NetworkConfig
 from fewhug.nets import as_tensor
+from fewhug.selector.model import GoalSelectorNet, net_distance
 
 
 class DynamicalDistance:

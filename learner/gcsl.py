@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from fewhug.learner.policy import GoalConditionedPolicy
-from fewhug.learner.replay import TrajectoryBuffer
 from torch.nn.parallel import DistributedDataParallel
 
 from fewhug.config import ConfigError, PolicyConfig
+from fewhug.learner.policy import GoalConditionedPolicy
+from fewhug.learner.replay import TrajectoryBuffer
 from fewhug.nets import as_tensor
 
 SAMPLE_CHUNK = 25

@@ -20,14 +20,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from fewhug.learner.gcsl import GCSLLearner
-from fewhug.learner.replay import TrajectoryBuffer
 
 from fewhug import checkpoint
 from fewhug.builder import EnvInfo, make_policy
 from fewhug.bus import metrics
 from fewhug.config import TrainConfig
 from fewhug.demos import behaviour_cloning
+from fewhug.learner.gcsl import GCSLLearner
+from fewhug.learner.replay import TrajectoryBuffer
 from fewhug.reporting import RunReport
 from fewhug.types import Trajectory
 

@@ -28,13 +28,13 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import torch
-from fewhug.labeller_gateway.synthetic import SyntheticLabeller
-from fewhug.learner.ddl import DynamicalDistance
-from fewhug.selector.loop import SelectorLoop, candidate_buffer
 
 from fewhug.builder import env_info, make_env, plot_inputs
 from fewhug.config import TrainConfig
+from fewhug.labeller_gateway.synthetic import SyntheticLabeller
+from fewhug.learner.ddl import DynamicalDistance
 from fewhug.reporting import RunReport
+from fewhug.selector.loop import SelectorLoop, candidate_buffer
 from fewhug.types import Trajectory
 
 KEYS = ("observation", "desired_goal")  # what the policy sees, as fewhug's does

@@ -17,9 +17,6 @@ import uuid
 
 import numpy as np
 import torch
-from fewhug.learner.group import LearnerGroup
-from fewhug.learner.loop import LearnerLoop
-from fewhug.selector.model import GoalSelectorNet, net_distance
 
 from fewhug.builder import env_info, make_env, plot_inputs, run_spec
 from fewhug.bus import metrics
@@ -36,8 +33,11 @@ from fewhug.bus.session import Deduplicator
 from fewhug.bus.spec import MAX_COUNT
 from fewhug.config import TrainConfig
 from fewhug.demos import demo_trajectories
+from fewhug.learner.group import LearnerGroup
+from fewhug.learner.loop import LearnerLoop
 from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
+from fewhug.selector.model import GoalSelectorNet, net_distance
 from fewhug.service import Service
 
 

@@ -12,15 +12,15 @@ once; in the service it is a copy built from the bus and answers arrive whenever
 from __future__ import annotations
 
 import numpy as np
+
+from fewhug.builder import EnvInfo, breadcrumb_candidates, make_sampler
+from fewhug.config import TrainConfig
+from fewhug.demos import warm_start_comparisons
 from fewhug.learner.replay import TrajectoryBuffer
 from fewhug.selector.breadcrumbs import SelectorSampler
 from fewhug.selector.model import GoalSelector
 from fewhug.selector.pick import ClosestPick
 from fewhug.selector.queries import choose_pairs
-
-from fewhug.builder import EnvInfo, breadcrumb_candidates, make_sampler
-from fewhug.config import TrainConfig
-from fewhug.demos import warm_start_comparisons
 from fewhug.types import Comparison, Trajectory
 
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from fewhug.learner.replay import TrajectoryBuffer
 
 from fewhug.config import QueryConfig
+from fewhug.learner.replay import TrajectoryBuffer
 
 
 def choose_pairs(buffer: TrajectoryBuffer, cfg: QueryConfig, rng: np.random.Generator,

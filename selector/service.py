@@ -18,10 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from fewhug.selector.breadcrumbs import RememberedDistance
-from fewhug.selector.loop import SelectorLoop, candidate_buffer
-from fewhug.selector.model import GoalSelector, net_distance
-from fewhug.selector.store import SelectorStore
 
 from fewhug.builder import env_info, make_env, run_spec
 from fewhug.bus import metrics
@@ -43,6 +39,10 @@ from fewhug.bus.session import Deduplicator
 from fewhug.config import TrainConfig
 from fewhug.demos import demo_trajectories
 from fewhug.nets import pick_device
+from fewhug.selector.breadcrumbs import RememberedDistance
+from fewhug.selector.loop import SelectorLoop, candidate_buffer
+from fewhug.selector.model import GoalSelector, net_distance
+from fewhug.selector.store import SelectorStore
 from fewhug.service import Service
 from fewhug.types import Comparison
 

@@ -69,10 +69,9 @@ def selector_on_a_router(out_dir, run_id: str, *flags: str):
 
     Yields ``(cfg, client)``; stops the service and closes both sessions afterwards.
     """
-    from fewhug.selector.service import run_selector
-
     from fewhug.bus.session import bus_from_config
     from fewhug.cli import parse_train_args
+    from fewhug.selector.service import run_selector
 
     endpoint = free_endpoint()
     # a round per answer unless a test asks for pacing (--selector.min-round-interval-s in flags wins)

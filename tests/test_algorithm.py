@@ -4,7 +4,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from scipy import stats
+
 from fewhug.actors.rollout import ExplorationActor, blocked_steps, cut_loops, cut_unchanged
+from fewhug.config import ExplorationConfig, LabellerConfig, NetworkConfig, QueryConfig, SelectorConfig
 from fewhug.labeller_gateway.synthetic import SyntheticLabeller
 from fewhug.learner.policy import GoalConditionedPolicy
 from fewhug.learner.replay import TrajectoryBuffer
@@ -18,9 +21,6 @@ from fewhug.selector.breadcrumbs import (
 )
 from fewhug.selector.model import GoalSelector, bradley_terry_loss, net_distance
 from fewhug.selector.queries import choose_pairs
-from scipy import stats
-
-from fewhug.config import ExplorationConfig, LabellerConfig, NetworkConfig, QueryConfig, SelectorConfig
 from fewhug.types import Comparison, Trajectory
 
 torch.set_num_threads(1)
@@ -306,9 +306,8 @@ def test_blocked_steps_are_the_distinct_actions_that_changed_nothing():
 def test_blocked_weight_pushes_a_blocked_action_down_where_it_was_blocked():
     """Data says "go right" (action 2) at x = 0; at x = 1 right was blocked (a wall). Without the
     term the policy generalises "right" to x = 1; with it, right becomes unlikely there only."""
-    from fewhug.learner.gcsl import GCSLLearner
-
     from fewhug.config import PolicyConfig
+    from fewhug.learner.gcsl import GCSLLearner
 
     probs = {}
     for weight in (0.0, 1.0):
@@ -331,9 +330,8 @@ def test_blocked_weight_pushes_a_blocked_action_down_where_it_was_blocked():
 
 
 def test_blocked_weight_needs_discrete_actions():
-    from fewhug.learner.gcsl import GCSLLearner
-
     from fewhug.config import ConfigError, PolicyConfig
+    from fewhug.learner.gcsl import GCSLLearner
 
     policy = GoalConditionedPolicy(1, 1, gym.spaces.Box(-1, 1, (2,)), NetworkConfig(hidden_sizes=(8,)))
     with pytest.raises(ConfigError, match="blocked_weight"):
@@ -418,7 +416,7 @@ def test_the_policys_categorical_draws_are_the_distributions_own():
     batch and for one row."""
     from torch.distributions import Categorical
 
-    from learner.policy import _sample
+    from fewhug.learner.policy import _sample
 
     logits = torch.randn(64, 9) * 3
     for batch in (logits, logits[:1]):
@@ -529,10 +527,9 @@ def test_input_range_rescales_inputs_before_the_first_layer():
 
 
 def test_coordinate_scale_multiplies_each_state_coordinate_and_the_goals_same_one():
-    from fewhug.selector.model import GoalSelectorNet
-
     from fewhug.config import ConfigError, TrainConfig, validate
     from fewhug.nets import CoordinateScale, trunk
+    from fewhug.selector.model import GoalSelectorNet
 
     torch.manual_seed(0)
     plain, _ = trunk(4, NetworkConfig(hidden_sizes=(8,), input_range=(0.0, 10.0)))
@@ -594,10 +591,9 @@ def test_replay_buffer_flat_rows_match_the_stored_trajectories_through_eviction_
 def test_stop_at_goal_ends_the_questions_once_exploration_reaches_the_goal():
     """queries.stop_at_goal: questions are due on the schedule until an explored trajectory passes through
     the goal (the env's own success test), then never again; off, they go on."""
-    from fewhug.selector.loop import SelectorLoop
-
     from fewhug.builder import env_info, make_env
     from fewhug.config import QueryConfig, TrainConfig
+    from fewhug.selector.loop import SelectorLoop
 
     def walk(through_goal: bool, goal) -> Trajectory:
         states = np.array([[0.4, -0.4], [0.3, -0.3], goal if through_goal else [0.2, -0.2]], np.float32)
@@ -621,10 +617,9 @@ def test_stop_at_goal_ends_the_questions_once_exploration_reaches_the_goal():
 def test_true_goal_once_reached_commands_the_goal_and_keeps_asking():
     """selector.true_goal_once_reached (without stop_at_goal): breadcrumbs until an explored trajectory
     has passed through the goal, then no candidates (the true goal is commanded) while questions go on."""
-    from fewhug.selector.loop import SelectorLoop
-
     from fewhug.builder import env_info, make_env
     from fewhug.config import QueryConfig, SelectorConfig, TrainConfig
+    from fewhug.selector.loop import SelectorLoop
 
     cfg = TrainConfig(env="four_rooms", queries=QueryConfig(every_episodes=1),
                       selector=SelectorConfig(true_goal_once_reached=True))
@@ -659,9 +654,8 @@ def test_the_selectors_store_keeps_the_goal_reached_through_a_restart(tmp_path):
 def test_bfloat16_training_learns_what_float32_learns_and_keeps_float32_weights():
     """``policy.precision bfloat16`` runs the trunk's matrix products in bfloat16 (autocast); the weights,
     the Fourier layer and the loss stay float32, so the published policy and acting are unchanged."""
-    from fewhug.learner.gcsl import GCSLLearner
-
     from fewhug.config import PolicyConfig
+    from fewhug.learner.gcsl import GCSLLearner
 
     xs = np.linspace(-1, 1, 9, dtype=np.float32)[:, None]  # go right along a line: action 1 everywhere
     buffer = TrajectoryBuffer(100)

@@ -3,7 +3,6 @@ are refused with a reason (they used to crash the selector, the labeller and the
 
 import numpy as np
 import pytest
-from fewhug.selector.model import GoalSelectorNet
 from helpers import free_endpoint, selector_on_a_router, wait_until
 
 from fewhug.builder import env_info, make_env, make_policy, run_spec
@@ -30,6 +29,7 @@ from fewhug.bus.codec import (
     state_dict_to_numpy,
 )
 from fewhug.cli import parse_train_args
+from fewhug.selector.model import GoalSelectorNet
 
 SMALL = ["--policy.net.hidden-sizes", "16", "--selector.net.hidden-sizes", "16"]
 
@@ -162,9 +162,8 @@ def test_a_strangers_actor_state_with_markup_never_reaches_the_gateways_overview
     """The XSS of issue 38 started here: a queryable answering control/actor/<id>/state with an HTML actor id.
     The gateway's bus (with the run's spec, as ``fewhug gateway`` opens it) drops and counts it, so the admin
     overview never holds it."""
-    from fewhug.labeller_gateway.service import GatewayBus
-
     from fewhug.bus.session import bus_from_config
+    from fewhug.labeller_gateway.service import GatewayBus
 
     cfg, info, spec = run
     endpoint = free_endpoint()

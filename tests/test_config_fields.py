@@ -77,12 +77,11 @@ def distributed_reads(cfg) -> set:
     """Run the roles fewhug run starts (router, recorder, learner, selector, labeller, an actor) on one
     tracked config, in threads, to the budget."""
     from fewhug.actors.service import run_actor
+    from fewhug.bus.session import bus_from_config
     from fewhug.labeller_gateway.bus_labeller import run_labeller
     from fewhug.learner.service import run_learner
-    from fewhug.selector.service import run_selector
-
-    from fewhug.bus.session import bus_from_config
     from fewhug.recorder import run_recorder
+    from fewhug.selector.service import run_selector
 
     reads: set = set()
     tracked(cfg, reads)

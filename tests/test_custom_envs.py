@@ -6,9 +6,9 @@ import sys
 import textwrap
 
 import pytest
-from fewhug.envs import registry
 
 from fewhug import envs
+from fewhug.envs import registry
 
 LINE = textwrap.dedent('''
     """A point on [0, 1] that must reach x = 0.9 (envs/README.md's example, defined outside FewHug)."""

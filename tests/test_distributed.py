@@ -11,13 +11,13 @@ import time
 import numpy as np
 import pytest
 import torch
-from fewhug.selector.model import GoalSelector
-from fewhug.selector.service import VersionStore
 from helpers import free_endpoint, reply, selector_on_a_router, subscribed, wait_until
 from mcap.reader import make_reader
 
 from fewhug.bus.codec import SelectorControl, decode
 from fewhug.config import NetworkConfig, SelectorConfig
+from fewhug.selector.model import GoalSelector
+from fewhug.selector.service import VersionStore
 
 # These tests check the plumbing, not learning: small networks and a low replay ratio keep them short.
 SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64",
@@ -286,7 +286,6 @@ def test_an_actor_counts_what_it_sent_against_the_learners_headroom_first():
     floor; what the actors sent since then eats that first, and only the rest counts as backlog. Held
     collection (no headroom): everything sent counts."""
     from fewhug.actors.service import learner_backlog
-
     from fewhug.bus.codec import LearnerStatus
 
     held = LearnerStatus(1, 1000, 10, backlog_steps=120, success_rate=0.0, stop=False)
@@ -296,10 +295,9 @@ def test_an_actor_counts_what_it_sent_against_the_learners_headroom_first():
 
 
 def test_the_learners_headroom_is_what_it_can_take_in_before_the_ratio_floor(tmp_path):
-    from fewhug.learner.loop import LearnerLoop
-
     from fewhug.builder import env_info, make_env
     from fewhug.cli import parse_train_args
+    from fewhug.learner.loop import LearnerLoop
 
     cfg = parse_train_args(["--out", str(tmp_path), *SMALL])
     env = make_env(cfg)

@@ -5,6 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pybullet
 import pytest
+from gymnasium.utils.env_checker import check_env
+
+from fewhug import envs
 from fewhug.envs.bandu import (
     _BOTTOM,
     BLOCK,
@@ -23,9 +26,6 @@ from fewhug.envs.bandu import (
     castle_state,
     object_slice,
 )
-from gymnasium.utils.env_checker import check_env
-
-from fewhug import envs
 
 
 @pytest.fixture(scope="module")

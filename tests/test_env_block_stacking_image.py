@@ -12,7 +12,14 @@ import time
 
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
+
+from fewhug import envs
 from fewhug.actors.rollout import ExplorationActor, image_distance
+from fewhug.builder import env_info, make_env, make_policy
+from fewhug.bus.codec import LabelRequest, decode, encode, trajectory_from_msg, trajectory_to_msg
+from fewhug.cli import parse_train_args
+from fewhug.config import defaults_for, validate
 from fewhug.envs.block_stacking import (
     CARRY_Z,
     CUBE_HALF,
@@ -25,15 +32,8 @@ from fewhug.envs.block_stacking import (
     block_slice,
     tower_state,
 )
-from fewhug.selector.model import GoalSelector
-from gymnasium.utils.env_checker import check_env
-
-from fewhug import envs
-from fewhug.builder import env_info, make_env, make_policy
-from fewhug.bus.codec import LabelRequest, decode, encode, trajectory_from_msg, trajectory_to_msg
-from fewhug.cli import parse_train_args
-from fewhug.config import defaults_for, validate
 from fewhug.nets import ConvEncoder
+from fewhug.selector.model import GoalSelector
 from fewhug.train import train
 
 SHAPE = (64, 64, 3)

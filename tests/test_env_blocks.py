@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
+
+from fewhug import envs
 from fewhug.envs.block_stacking import (
     BONUS,
     CARRY_Z,
@@ -17,9 +20,6 @@ from fewhug.envs.block_stacking import (
     block_slice,
     tower_state,
 )
-from gymnasium.utils.env_checker import check_env
-
-from fewhug import envs
 
 RED, GREEN, BLUE = 0, 1, 2
 
@@ -235,7 +235,6 @@ def test_env_checker_and_continuous_rollout():
     check_env(e.unwrapped, skip_render_check=True)
     # the actor stack runs a continuous-action episode with a tanh-Gaussian policy
     from fewhug.actors.rollout import ExplorationActor
-
     from fewhug.builder import env_info, make_policy
     from fewhug.config import defaults_for
 
@@ -291,7 +290,6 @@ def test_random_actions_env_needs_an_env_that_draws_them():
     import re
 
     from fewhug.actors.rollout import ExplorationActor
-
     from fewhug.config import ConfigError, ExplorationConfig
 
     with pytest.raises(ConfigError, match=re.escape("exploration.random_actions")):

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from fewhug import envs
 from fewhug.envs import action_index
 from fewhug.envs.bandu_divider import STEP as BANDU_STEP
 from fewhug.envs.block_stacking_divider import GAP_CENTRE, around_divider
 from fewhug.envs.divider import N_ACTIONS, TOGGLE
-
-from fewhug import envs
 
 LEFT, UP, DOWN = action_index(-1, 0), action_index(0, 1), action_index(0, -1)
 # per env: T, the scripted demo's length, the info key of objects in place, the env without the divider

@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
+from helpers import run_actions
+
+from fewhug import envs
 from fewhug.envs.kitchen import (
     CLOSE,
     DEFAULT_GOAL,
@@ -19,10 +23,6 @@ from fewhug.envs.kitchen import (
     move_index,
     mujoco,
 )
-from gymnasium.utils.env_checker import check_env
-from helpers import run_actions
-
-from fewhug import envs
 
 FORWARD = move_index(0, 1, 0)
 

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
+from helpers import run_actions
+
+from fewhug import envs
 from fewhug.envs.planar import NOOP_ACTION, action_index
 from fewhug.envs.pusher_walls import (
     DEFAULT_GOAL,
@@ -18,10 +22,6 @@ from fewhug.envs.pusher_walls import (
     PusherWalls,
     disc_is_free,
 )
-from gymnasium.utils.env_checker import check_env
-from helpers import run_actions
-
-from fewhug import envs
 
 LEFT, RIGHT, DOWN, UP = action_index(-1, 0), action_index(1, 0), action_index(0, -1), action_index(0, 1)
 

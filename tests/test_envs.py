@@ -9,12 +9,12 @@ import re
 import gymnasium as gym
 import numpy as np
 import pytest
-from fewhug.envs.four_rooms import FourRooms
-from fewhug.envs.maze import ADJ, GOAL_CELL, MAZE_H, MAZE_W, Maze
-from fewhug.envs.planar import ACTION_DIRECTIONS, NOOP_ACTION, action_index
 from gymnasium.utils.env_checker import check_env
 
 from fewhug import envs
+from fewhug.envs.four_rooms import FourRooms
+from fewhug.envs.maze import ADJ, GOAL_CELL, MAZE_H, MAZE_W, Maze
+from fewhug.envs.planar import ACTION_DIRECTIONS, NOOP_ACTION, action_index
 
 LEFT, RIGHT, DOWN, UP = action_index(-1, 0), action_index(1, 0), action_index(0, -1), action_index(0, 1)
 ENV_CLASSES = {"four_rooms": FourRooms, "maze": Maze}

@@ -1,8 +1,8 @@
 """Greedy evaluation reports the fraction of sub-tasks done on staged envs, and nothing on others."""
 
-import fewhug.envs.registry as registry
 import numpy as np
 
+import fewhug.envs.registry as registry
 from fewhug.evaluation import evaluate
 
 

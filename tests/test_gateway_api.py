@@ -5,14 +5,14 @@ import json
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from fewhug.labeller_gateway.app import create_app
-from fewhug.labeller_gateway.intake import QuestionIntake
-from fewhug.labeller_gateway.quality import closer_state
-from fewhug.labeller_gateway.store import LabelStore, completion_code
 from helpers import RecordingLinks
 
 from fewhug.bus.codec import LabelRequest
 from fewhug.config import GatewayConfig
+from fewhug.labeller_gateway.app import create_app
+from fewhug.labeller_gateway.intake import QuestionIntake
+from fewhug.labeller_gateway.quality import closer_state
+from fewhug.labeller_gateway.store import LabelStore, completion_code
 
 GOAL = np.array([0.25, 0.25], np.float32)  # four rooms' goal
 ADMIN = {"Authorization": "Bearer admin-secret"}

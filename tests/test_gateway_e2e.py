@@ -6,11 +6,11 @@ import sqlite3
 import subprocess
 import sys
 
-from fewhug.selector.store import SelectorStore
 from helpers import free_endpoint
 from test_distributed import SMALL, alive
 
 from bench.gateway_load import run as gateway_load
+from fewhug.selector.store import SelectorStore
 
 
 def test_fewhug_run_takes_its_labels_through_the_gateway_http_api(tmp_path):
@@ -66,11 +66,11 @@ def test_sigkill_under_load_loses_no_acknowledged_answer(tmp_path):
 def test_admin_bus_links_reach_a_real_selector(tmp_path):
     """Versions, pin (the CLI's control), weights and the heatmap, against a selector service on a router."""
     import numpy as np
-    from fewhug.labeller_gateway.service import GatewayBus
     from helpers import selector_on_a_router, wait_until
 
     from fewhug import envs
     from fewhug.bus.codec import LabelAnswer, TrajectoryMsg
+    from fewhug.labeller_gateway.service import GatewayBus
 
     with selector_on_a_router(tmp_path, "links", *SMALL) as (cfg, client):
         goal = np.array([0.25, 0.25], np.float32)

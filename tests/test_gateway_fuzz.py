@@ -6,15 +6,15 @@ from pathlib import Path
 
 import numpy as np
 import schemathesis
-from fewhug.labeller_gateway.app import SECURITY_HEADERS, create_app
-from fewhug.labeller_gateway.intake import QuestionIntake
-from fewhug.labeller_gateway.store import LabelStore
 from helpers import RecordingLinks
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error
 
 from fewhug.bus.codec import LabelRequest
 from fewhug.config import GatewayConfig
+from fewhug.labeller_gateway.app import SECURITY_HEADERS, create_app
+from fewhug.labeller_gateway.intake import QuestionIntake
+from fewhug.labeller_gateway.store import LabelStore
 
 _dir = Path(tempfile.mkdtemp(prefix="fewhug-fuzz-"))
 store = LabelStore(_dir / "labels.sqlite")

@@ -14,14 +14,14 @@ import urllib.parse
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
-from fewhug.labeller_gateway.app import create_app
-from fewhug.labeller_gateway.intake import encode_jpeg
-from fewhug.labeller_gateway.store import LabelStore
 from helpers import RecordingLinks
 from test_gateway_browser import ARTIFACTS, CHROMIUM  # skips this module too where chromium is missing
 from test_gateway_security import serve
 
 from fewhug.config import GatewayConfig
+from fewhug.labeller_gateway.app import create_app
+from fewhug.labeller_gateway.intake import encode_jpeg
+from fewhug.labeller_gateway.store import LabelStore
 
 ADMIN_TOKEN = "injection-admin-token"
 WAIT_MS = 30_000  # generous: a busy machine renders slowly

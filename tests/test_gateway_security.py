@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 import uvicorn
 from fastapi.testclient import TestClient
-from fewhug.labeller_gateway.app import SECURITY_HEADERS, create_app
-from fewhug.labeller_gateway.intake import QuestionIntake
-from fewhug.labeller_gateway.service import choose_admin_token
-from fewhug.labeller_gateway.store import LabelStore, token_hash
 from helpers import RecordingLinks, wait_until
 
 from fewhug.bus.codec import LabelRequest
 from fewhug.config import GatewayConfig
+from fewhug.labeller_gateway.app import SECURITY_HEADERS, create_app
+from fewhug.labeller_gateway.intake import QuestionIntake
+from fewhug.labeller_gateway.service import choose_admin_token
+from fewhug.labeller_gateway.store import LabelStore, token_hash
 
 GOAL = np.array([0.25, 0.25], np.float32)
 TOKEN = "admin-secret"

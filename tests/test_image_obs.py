@@ -12,16 +12,16 @@ import json
 import numpy as np
 import pytest
 import torch
-from fewhug.actors.rollout import ExplorationActor, cut_unchanged, image_distance
-from fewhug.learner.replay import TrajectoryBuffer
-from fewhug.selector.model import GoalSelector, GoalSelectorNet
 from gymnasium.utils.env_checker import check_env
 
 from fewhug import envs
+from fewhug.actors.rollout import ExplorationActor, cut_unchanged, image_distance
 from fewhug.builder import env_info, make_env, make_policy
 from fewhug.cli import parse_train_args
 from fewhug.config import ConfigError, ExplorationConfig, NetworkConfig, SelectorConfig, defaults_for, validate
+from fewhug.learner.replay import TrajectoryBuffer
 from fewhug.nets import ConvEncoder, as_tensor
+from fewhug.selector.model import GoalSelector, GoalSelectorNet
 from fewhug.train import train
 from fewhug.types import Comparison, Trajectory
 

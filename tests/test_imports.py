@@ -128,3 +128,22 @@ def test_envs_are_built_without_torch():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_no_module_is_imported_by_a_bare_folder_name():
+    """The role folders install as fewhug.learner, fewhug.selector, ... (pyproject's package-dir); the bare names
+    only resolve from a checkout's root and are other projects on the package index (tests/test_namespace.py)."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).parents[1]
+    folders = {"actors", "envs", "learner", "selector", "labeller_gateway"}
+    bare = []
+    for path in sorted(root.glob("**/*.py")):
+        if ".venv" in path.parts or "site-packages" in path.parts:
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else []
+            bare += [f"{path.relative_to(root)}:{node.lineno} {n}" for n in names if n.split(".")[0] in folders]
+    assert not bare, "import these as fewhug.<folder>:\n" + "\n".join(bare)

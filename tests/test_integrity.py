@@ -14,7 +14,6 @@ import time
 import numpy as np
 import pytest
 import torch
-from fewhug.learner.loop import LearnerLoop
 from helpers import free_endpoint, stop_process, wait_until
 from mcap.writer import CompressionType, Writer
 
@@ -24,6 +23,7 @@ from fewhug.bus.keys import KeySpace
 from fewhug.bus.metrics import registry_for
 from fewhug.bus.session import Deduplicator
 from fewhug.cli import parse_train_args
+from fewhug.learner.loop import LearnerLoop
 from fewhug.reporting import RunReport
 
 SMALL = ["--method", "gcsl", "--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "16",

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from fewhug.learner.gcsl import GCSLLearner
 from helpers import free_endpoint, free_port, stop_process, wait_until
 
 from fewhug.builder import env_info, make_env, make_policy
 from fewhug.config import TrainConfig
+from fewhug.learner.gcsl import GCSLLearner
 
 MEMBER = textwrap.dedent('''
     import sys

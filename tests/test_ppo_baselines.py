@@ -8,14 +8,14 @@ import sys
 import numpy as np
 import pytest
 import torch
-from fewhug.learner.ddl import DynamicalDistance
-from fewhug.learner.ppo import DDL, Preferences
-from fewhug.selector.pick import ClosestPick
 from scipy import stats
 
 from fewhug.builder import env_info, make_env
 from fewhug.cli import parse_train_args
 from fewhug.config import ConfigError, DDLConfig, NetworkConfig, QueryConfig, TrainConfig, validate
+from fewhug.learner.ddl import DynamicalDistance
+from fewhug.learner.ppo import DDL, Preferences
+from fewhug.selector.pick import ClosestPick
 from fewhug.types import Trajectory
 
 GOAL = [0.15, -0.2]  # in the start's room: a budget a test can afford (the default goal is three rooms away)

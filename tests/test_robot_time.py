@@ -10,13 +10,13 @@ import time
 
 import numpy as np
 import pytest
-from fewhug.actors.robot import RobotClock, RobotControls
-from fewhug.actors.rollout import EpisodeInterrupted, ExplorationActor
-from fewhug.envs.robot_time import RobotTime
 from helpers import free_endpoint, stop_process, wait_until
 
+from fewhug.actors.robot import RobotClock, RobotControls
+from fewhug.actors.rollout import EpisodeInterrupted, ExplorationActor
 from fewhug.builder import make_actor_env
 from fewhug.cli import parse_train_args
+from fewhug.envs.robot_time import RobotTime
 
 STEP_S = 0.05
 

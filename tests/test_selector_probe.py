@@ -4,12 +4,12 @@ import json
 
 import numpy as np
 import torch
-from fewhug.selector.model import GoalSelector
 
 from bench.selector_probe import probe
 from fewhug import checkpoint
 from fewhug.builder import env_info, make_env
 from fewhug.config import SelectorConfig, TrainConfig, to_dict
+from fewhug.selector.model import GoalSelector
 from fewhug.types import Comparison
 
 

@@ -2,9 +2,9 @@
 
 import numpy as np
 import torch
-from fewhug.selector.model import GoalSelector, bradley_terry_loss
 
 from fewhug.config import NetworkConfig, SelectorConfig
+from fewhug.selector.model import GoalSelector, bradley_terry_loss
 from fewhug.types import Comparison
 
 

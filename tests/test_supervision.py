@@ -129,8 +129,6 @@ def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_say
     trajectories that arrived after its last checkpoint are counted, a resend is not."""
     import time
 
-    from fewhug.learner.gcsl import GCSLLearner
-    from fewhug.learner.loop import LearnerLoop
     from mcap.writer import Writer
 
     from fewhug import checkpoint
@@ -138,6 +136,8 @@ def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_say
     from fewhug.bus.codec import TrajectoryMsg, encode
     from fewhug.bus.session import Deduplicator
     from fewhug.cli import parse_train_args
+    from fewhug.learner.gcsl import GCSLLearner
+    from fewhug.learner.loop import LearnerLoop
 
     cfg = parse_train_args(["--out", str(tmp_path), *SMALL])
     env = make_env(cfg)
@@ -186,11 +186,11 @@ def test_the_selector_state_comes_back_from_its_store(tmp_path):
     """Answers (with who sent them), annotator weights, held versions and the serving choice survive a
     restart: labels_used and the version number never go down, a resend is still a resend."""
     import torch
+
+    from fewhug.config import NetworkConfig, SelectorConfig
     from fewhug.selector.model import GoalSelector
     from fewhug.selector.service import KEEP_VERSIONS, AnswerInbox, VersionStore
     from fewhug.selector.store import SelectorStore
-
-    from fewhug.config import NetworkConfig, SelectorConfig
 
     def life():
         store = SelectorStore(tmp_path / "selector.sqlite", KEEP_VERSIONS)

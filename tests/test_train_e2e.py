@@ -8,9 +8,9 @@ import json
 
 import numpy as np
 import pytest
-from fewhug.actors.rollout import RandomActions
 
 from fewhug import envs
+from fewhug.actors.rollout import RandomActions
 from fewhug.cli import parse_train_args
 from fewhug.train import oracle_rank, train
 
