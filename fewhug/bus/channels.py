@@ -41,7 +41,10 @@ def segment(name: str, value: str | int) -> str:
     """``value`` as the key segment ``name``: a version is a number, a role one of ``ROLES``, anything else an id
     (letters, digits, _ . -); ValueError naming the segment otherwise."""
     if name == "version":
-        return str(int(value))
+        try:
+            return str(int(value))
+        except (TypeError, ValueError):
+            raise ValueError(f"version: {value!r} is not a number") from None
     if name == "role" and value not in ROLES:
         raise ValueError(f"role: {value!r} is not one of {', '.join(ROLES)}")
     text = str(value)
