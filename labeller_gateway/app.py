@@ -21,10 +21,11 @@ import re
 import threading
 import time
 from collections.abc import AsyncIterable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Callable, Literal, Protocol
 
-from fastapi import Depends, FastAPI, Header, HTTPException, Request, Response
+from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Request, Response
 from fastapi import Path as PathParam
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse
@@ -282,6 +283,299 @@ def estop_latched(actors: list[dict], last_estop: dict | None) -> dict:
             "at": last_estop["at"] if stopped and last_estop else None}
 
 
+# -- what the routes share ----------------------------------------------------------------
+
+@dataclass
+class GatewayContext:
+    """What the routes of one app share (``app.state.gateway``): the store, the questions' pictures, the bus
+    links, the rate limits, the annotators' wake-ups and the hooks ``create_app`` was given."""
+
+    cfg: GatewayConfig
+    store: LabelStore
+    images: ImageSource
+    instructions: str
+    links: BusLinks | None
+    """None: no bus (the admin API's bus actions answer 503)."""
+    oracle: Callable | None
+    """``oracle(states, goals)``: enables the agreement stats."""
+    code_secret: str
+    on_answer: Callable[[], None]
+    on_admin_token: Callable[[str], None]
+    limiter: RateLimiter
+    """Requests per annotator."""
+    join_limiter: RateLimiter
+    """Joins and failed sessions or admin tokens, per client address."""
+    wakeups: Wakeups = field(default_factory=Wakeups)
+
+    def session_of(self, request: Request, authorization: str | None) -> tuple[str, bool]:
+        """(annotator id, preview) of the session in the Authorization header or the cookie; 401 without one."""
+        token = None
+        if authorization and authorization.startswith("Bearer "):
+            token = authorization[7:]
+        token = token or request.cookies.get(SESSION_COOKIE)
+        found = self.store.session(token) if token else None
+        if found is None:
+            raise HTTPException(401, "no valid session: join with your invite link first",
+                                headers={"WWW-Authenticate": "Bearer"})
+        return found
+
+    def slow_down_guessing(self, request: Request) -> None:
+        """A wrong session or admin token counts against its address, so guessing is slow: 429 past the burst."""
+        if not self.join_limiter.allow(client_address(request)):
+            raise HTTPException(429, "too many failed attempts; slow down", headers={"Retry-After": "1"})
+
+    def record(self, action: str, who: str, target: str = "") -> None:
+        """Keep an admin action in the audit table and tell the bus, after it was taken."""
+        entry = self.store.add_audit(action, who, target, published=self.links is not None)
+        if self.links is not None:
+            self.links.audit(action, who, target, entry["at"])
+
+    def need_links(self) -> BusLinks:
+        if self.links is None:
+            raise HTTPException(503, "the gateway is not connected to a bus")
+        return self.links
+
+
+async def gateway(request: Request) -> GatewayContext:  # async: no thread-pool hop for an attribute
+    return request.app.state.gateway
+
+
+Gateway = Annotated[GatewayContext, Depends(gateway)]
+
+
+# async: after the first request a session is a dict lookup, not worth a thread-pool hop
+async def annotator(request: Request, gw: Gateway,
+                    authorization: Annotated[str | None, Header()] = None) -> tuple[str, bool]:
+    try:
+        annotator_id, preview = gw.session_of(request, authorization)
+    except HTTPException:
+        gw.slow_down_guessing(request)
+        raise
+    if not gw.limiter.allow(annotator_id):
+        raise HTTPException(429, "too many requests; slow down", headers={"Retry-After": "1"})
+    return annotator_id, preview
+
+
+async def answering_annotator(who: Annotated[tuple, Depends(annotator)]) -> str:
+    annotator_id, preview = who
+    if preview:
+        raise HTTPException(403, "preview mode: accept the task before answering")
+    return annotator_id
+
+
+def admin(request: Request, gw: Gateway, authorization: Annotated[str | None, Header()] = None) -> str:
+    """Who is asking (``admin@<client address>``, for the audit), if the header holds the admin token.
+    Plain def: the hash is read from the database, off the event loop."""
+    token = authorization[7:] if authorization and authorization.startswith("Bearer ") else ""
+    if not token or not gw.store.is_admin_token(token):
+        gw.slow_down_guessing(request)
+        raise HTTPException(401, "admin token required (Authorization: Bearer ...)",
+                            headers={"WWW-Authenticate": "Bearer"})
+    return f"admin@{client_address(request)}"
+
+
+# -- pages ----------------------------------------------------------------------------------
+pages = APIRouter()
+
+
+@pages.get("/", include_in_schema=False)
+def page() -> FileResponse:
+    return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+
+
+@pages.get("/admin", include_in_schema=False)
+def admin_page() -> FileResponse:
+    return FileResponse(STATIC / "admin.html", headers={"Cache-Control": "no-cache"})
+
+
+# -- the labelling API (annotators) -----------------------------------------------------------
+labelling_api = APIRouter()
+
+
+@labelling_api.post("/api/join", responses={401: {"description": "invalid invite"}})
+def join(body: JoinRequest, request: Request, response: Response, gw: Gateway) -> JoinReply:
+    if not gw.join_limiter.allow(client_address(request)):
+        raise HTTPException(429, "too many join attempts; slow down", headers={"Retry-After": "1"})
+    if not gw.store.valid_invite(body.invite):
+        raise HTTPException(401, "this invite link is not valid")
+    annotator_id, source, preview = annotator_identity(body.params, body.client_id)
+    session = gw.store.join(annotator_id, source, body.params, body.invite, preview)
+    response.set_cookie(SESSION_COOKIE, session, httponly=True, samesite="strict")
+    return JoinReply(session=session, annotator_id=annotator_id, preview=preview,
+                     answered=gw.store.answered_count(annotator_id), batch_size=gw.cfg.batch_size,
+                     timeout_s=gw.cfg.question_timeout_s, instructions=gw.instructions)
+
+
+@labelling_api.get("/api/events", response_class=EventSourceResponse,
+                   responses={401: {"description": "no session"}, 403: {"description": "preview"}})
+async def events(request: Request, annotator_id: Annotated[str, Depends(answering_annotator)], gw: Gateway
+                 ) -> AsyncIterable[ServerSentEvent]:
+    window = 1 + gw.cfg.prefetch  # the current question and the prefetched ones
+    wake = gw.wakeups.event(annotator_id)
+    sent: list[str] | None = None
+    n = 0
+    while not await request.is_disconnected():
+        wake.clear()
+        leases = await run_in_threadpool(gw.store.active_leases, annotator_id, window)
+        (gw.wakeups.hungry.add if len(leases) < window else gw.wakeups.hungry.discard)(annotator_id)
+        ids = [lease.id for lease in leases]
+        if ids != sent:  # whenever they change
+            sent, n = ids, n + 1
+            yield ServerSentEvent(event="questions", id=str(n), data={
+                "leases": [lease.payload(gw.cfg.question_timeout_s) for lease in leases]})
+        try:  # an answer or a new question wakes us; the timeout also catches expired leases
+            await asyncio.wait_for(wake.wait(), timeout=2.0)
+        except TimeoutError:
+            pass
+    gw.wakeups.hungry.discard(annotator_id)
+
+
+@labelling_api.get("/api/questions/{question_id}/{which}.jpg", response_class=Response,
+                   responses={200: {"content": {"image/jpeg": {}}}, 404: {"description": "unknown question"}})
+async def image(question_id: Annotated[str, PathParam(pattern=KEY)], which: Literal["a", "b"],
+                who: Annotated[tuple, Depends(annotator)], gw: Gateway) -> Response:
+    data = gw.images.cached_image(question_id, which)  # a dict lookup: fine on the event loop
+    if data is None:  # not in memory (after a restart): read the states and draw, off the event loop
+        data = await run_in_threadpool(gw.images.image, question_id, which)
+    if data is None:
+        raise HTTPException(404, f"unknown question {question_id!r}")
+    return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=86400, immutable"})
+
+
+@labelling_api.post("/api/answers", responses={
+    401: {"description": "no session"}, 403: {"description": "preview or someone else's lease"},
+    404: {"description": "unknown question or lease"}, 409: {"description": "already answered"},
+    410: {"description": "lease expired"}, 413: {"description": "body too large"},
+    422: {"description": "invalid body, or key reused with another body"}, 429: {"description": "rate limit"}})
+def answer(body: AnswerRequest, annotator_id: Annotated[str, Depends(answering_annotator)],
+           idempotency_key: Annotated[str, Header(pattern=KEY)], gw: Gateway) -> AnswerReply:
+    try:
+        result, replayed = gw.store.answer(annotator_id, idempotency_key, body.question_id, body.lease_id,
+                                           body.answer, body.client_latency_ms)
+    except AnswerRejected as e:
+        metrics.GATEWAY_REJECTED.labels(str(e.status)).inc()
+        raise HTTPException(e.status, e.reason) from None
+    if not replayed:
+        metrics.GATEWAY_ANSWERS.labels(body.answer).inc()
+        if result["late"]:
+            metrics.GATEWAY_LATE.inc()
+        gw.on_answer()
+    gw.wakeups.notify(annotator_id)
+    batch_size, url = gw.cfg.batch_size, gw.cfg.completion_url
+    done = body.answer != "timeout" and result["answered"] % batch_size == 0
+    code = completion_code(gw.code_secret, annotator_id, result["answered"] // batch_size) if done else None
+    return AnswerReply(**result, replayed=replayed, batch_done=done, completion_code=code,
+                       completion_url=url.format(code=code) if code and url else None)
+
+
+# -- the admin API (operators) ----------------------------------------------------------------
+admin_api = APIRouter()
+Admin = Annotated[str, Depends(admin)]
+
+
+@admin_api.get("/admin/api/overview", dependencies=[Depends(admin)])
+def overview(gw: Gateway) -> dict:
+    store, links = gw.store, gw.links
+    counts = store.counts()
+    stats = annotator_stats(store.rows(), gw.oracle)
+    actors = links.actors() if links else []
+    return {"counts": counts, "annotators": stats, "invites": store.invite_rows(),
+            "selector": links.versions() if links else None, "actors": actors,
+            "learning_curve": links.learning_curve() if links else [],
+            "audit": store.audit(50), "estop": estop_latched(actors, store.last_audit("estop"))}
+
+
+@admin_api.get("/admin/api/heatmap.png", dependencies=[Depends(admin)], response_class=Response,
+               responses={200: {"content": {"image/png": {}}}, 404: {"description": "no heatmap for this env yet"}})
+def heatmap(gw: Gateway) -> Response:
+    png = gw.need_links().heatmap_png()
+    if png is None:
+        raise HTTPException(404, "no heatmap: not a 2-D env, or no selector version yet")
+    return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+
+@admin_api.post("/admin/api/selector")
+def selector_control(body: ControlRequest, who: Admin, gw: Gateway) -> dict:
+    bus = gw.need_links()
+    if body.action in ("promote", "pin") and body.version is None:
+        raise HTTPException(422, f"{body.action} needs a version")
+    bus.control(body.action, body.version)
+    gw.record(body.action, who, "" if body.version is None else f"v{body.version}")  # as the operator CLI's
+    return {"sent": body.action, "version": body.version}
+
+
+@admin_api.post("/admin/api/actors")
+def actor_control(body: ActorControlRequest, who: Admin, gw: Gateway) -> dict:
+    bus = gw.need_links()
+    if body.action == "reset_done" and body.actor_id == "*":
+        raise HTTPException(422, "reset_done needs the actor_id of the robot that was reset")
+    bus.actor_control(body.action, body.actor_id)
+    gw.record(body.action, who, body.actor_id)
+    return {"sent": body.action, "actor_id": body.actor_id}
+
+
+@admin_api.post("/admin/api/annotators/{annotator_id}/weight")
+def set_weight(annotator_id: Annotated[str, PathParam(pattern=ANNOTATOR_ID)], body: WeightRequest, who: Admin,
+               gw: Gateway) -> dict:
+    if not gw.store.set_weight(annotator_id, body.weight):
+        raise HTTPException(404, f"unknown annotator {annotator_id!r}")
+    if gw.links is not None:
+        gw.links.weight(annotator_id, body.weight)
+    gw.record("weight", who, f"{annotator_id}={body.weight:g}")
+    return {"annotator_id": annotator_id, "weight": body.weight}
+
+
+@admin_api.post("/admin/api/gold")
+def set_gold(body: GoldRequest, who: Admin, gw: Gateway) -> dict:
+    if not gw.store.set_gold(body.question_id, body.closer):
+        raise HTTPException(404, f"unknown question {body.question_id!r}")
+    gw.record("gold", who, f"{body.question_id}={body.closer}")
+    return {"question_id": body.question_id, "gold": body.closer}
+
+
+@admin_api.post("/admin/api/invites")
+def new_invite(body: InviteRequest, request: Request, who: Admin, gw: Gateway) -> dict:
+    token = gw.store.add_invite(note=body.note)
+    gw.record("invite", who, body.note)  # the note, not the token: the audit travels on the bus
+    return {"invite": token, "url": f"{str(request.base_url).rstrip('/')}/?invite={token}"}
+
+
+@admin_api.post("/admin/api/admin-token")
+def rotate_admin_token(request: Request, who: Admin, gw: Gateway) -> dict:
+    """A new admin token; the one this request came with stops working now."""
+    token = gw.store.rotate_admin_token()
+    gw.on_admin_token(token)
+    gw.record("rotate_admin_token", who)
+    return {"admin_url": f"{str(request.base_url).rstrip('/')}/admin#token={token}"}
+
+
+@admin_api.get("/admin/api/export.{fmt}", dependencies=[Depends(admin)], response_class=Response)
+def export(fmt: Literal["csv", "jsonl"], gw: Gateway) -> Response:
+    rows = gw.store.rows()
+    if fmt == "jsonl":
+        text = "".join(json.dumps(r) + "\n" for r in rows)
+        return Response(text, media_type="application/x-ndjson",
+                        headers={"Content-Disposition": "attachment; filename=answers.jsonl"})
+    buf = io.StringIO()
+    if rows:
+        writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
+    return Response(buf.getvalue(), media_type="text/csv",
+                    headers={"Content-Disposition": "attachment; filename=answers.csv"})
+
+
+# -- the app ------------------------------------------------------------------------------------
+
+def server_error(request: Request, exc: Exception) -> JSONResponse:  # (the error is still raised and logged)
+    return JSONResponse({"detail": "internal error"}, status_code=500, headers=SECURITY_HEADERS)
+
+
+def rejected(request: Request, exc: AnswerRejected) -> JSONResponse:
+    return JSONResponse({"detail": exc.reason}, status_code=exc.status)
+
+
 def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", admin_token: str | None,
                instructions: str, links: BusLinks | None = None, oracle=None, code_secret: str = "",
                on_answer: Callable[[], None] = lambda: None,
@@ -297,243 +591,16 @@ def create_app(cfg: GatewayConfig, store: LabelStore, images: "ImageSource", adm
     if cfg.cors_origins:  # closed unless the operator names the origins
         app.add_middleware(CORSMiddleware, allow_origins=list(cfg.cors_origins), allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "Content-Type", "Idempotency-Key"])
-    limiter = RateLimiter(cfg.rate_per_s, cfg.rate_burst)
     # Joins are limited per client address; a classroom behind one NAT shares it, hence 10x.
-    join_limiter = RateLimiter(10 * cfg.rate_per_s, 10 * cfg.rate_burst)
-    wakeups = Wakeups()
-    app.state.wakeups = wakeups
-    app.state.store = store
-    window = 1 + cfg.prefetch
-
+    gw = GatewayContext(cfg, store, images, instructions, links, oracle, code_secret, on_answer, on_admin_token,
+                        limiter=RateLimiter(cfg.rate_per_s, cfg.rate_burst),
+                        join_limiter=RateLimiter(10 * cfg.rate_per_s, 10 * cfg.rate_burst))
+    app.state.gateway, app.state.wakeups, app.state.store = gw, gw.wakeups, store
     app.add_middleware(RequestMetrics)
     app.add_middleware(SecurityHeaders)  # the last added is the outermost: CORS answers get them too
-
-    @app.exception_handler(Exception)
-    def server_error(request: Request, exc: Exception) -> JSONResponse:  # (the error is still raised and logged)
-        return JSONResponse({"detail": "internal error"}, status_code=500, headers=SECURITY_HEADERS)
-
-    def session_of(request: Request, authorization: str | None) -> tuple[str, bool]:
-        token = None
-        if authorization and authorization.startswith("Bearer "):
-            token = authorization[7:]
-        token = token or request.cookies.get(SESSION_COOKIE)
-        found = store.session(token) if token else None
-        if found is None:
-            raise HTTPException(401, "no valid session: join with your invite link first",
-                                headers={"WWW-Authenticate": "Bearer"})
-        return found
-
-    # async: after the first request a session is a dict lookup, not worth a thread-pool hop
-    async def annotator(request: Request, authorization: Annotated[str | None, Header()] = None) -> tuple[str, bool]:
-        try:
-            annotator_id, preview = session_of(request, authorization)
-        except HTTPException:  # a wrong token counts against its address, so guessing is slow
-            if not join_limiter.allow(client_address(request)):
-                raise HTTPException(429, "too many failed attempts; slow down", headers={"Retry-After": "1"}) from None
-            raise
-        if not limiter.allow(annotator_id):
-            raise HTTPException(429, "too many requests; slow down", headers={"Retry-After": "1"})
-        return annotator_id, preview
-
-    async def answering_annotator(who: Annotated[tuple, Depends(annotator)]) -> str:
-        annotator_id, preview = who
-        if preview:
-            raise HTTPException(403, "preview mode: accept the task before answering")
-        return annotator_id
-
-    def admin(request: Request, authorization: Annotated[str | None, Header()] = None) -> str:
-        """Who is asking (``admin@<client address>``, for the audit), if the header holds the admin token.
-        Plain def: the hash is read from the database, off the event loop."""
-        token = authorization[7:] if authorization and authorization.startswith("Bearer ") else ""
-        if not token or not store.is_admin_token(token):
-            # a wrong token counts against its address, as a wrong session does: guessing is slow
-            if not join_limiter.allow(client_address(request)):
-                raise HTTPException(429, "too many failed attempts; slow down", headers={"Retry-After": "1"})
-            raise HTTPException(401, "admin token required (Authorization: Bearer ...)",
-                                headers={"WWW-Authenticate": "Bearer"})
-        return f"admin@{client_address(request)}"
-
-    def record(action: str, who: str, target: str = "") -> None:
-        """Keep an admin action in the audit table and tell the bus, after it was taken."""
-        entry = store.add_audit(action, who, target, published=links is not None)
-        if links is not None:
-            links.audit(action, who, target, entry["at"])
-
-    def need_links() -> BusLinks:
-        if links is None:
-            raise HTTPException(503, "the gateway is not connected to a bus")
-        return links
-
-    # -- pages ---------------------------------------------------------------------------
+    app.exception_handler(Exception)(server_error)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
-
-    @app.get("/", include_in_schema=False)
-    def page() -> FileResponse:
-        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
-
-    @app.get("/admin", include_in_schema=False)
-    def admin_page() -> FileResponse:
-        return FileResponse(STATIC / "admin.html", headers={"Cache-Control": "no-cache"})
-
-    # -- annotators ----------------------------------------------------------------------
-    @app.post("/api/join", responses={401: {"description": "invalid invite"}})
-    def join(body: JoinRequest, request: Request, response: Response) -> JoinReply:
-        client = client_address(request)
-        if not join_limiter.allow(client):
-            raise HTTPException(429, "too many join attempts; slow down", headers={"Retry-After": "1"})
-        if not store.valid_invite(body.invite):
-            raise HTTPException(401, "this invite link is not valid")
-        annotator_id, source, preview = annotator_identity(body.params, body.client_id)
-        session = store.join(annotator_id, source, body.params, body.invite, preview)
-        response.set_cookie(SESSION_COOKIE, session, httponly=True, samesite="strict")
-        return JoinReply(session=session, annotator_id=annotator_id, preview=preview,
-                         answered=store.answered_count(annotator_id),
-                         batch_size=cfg.batch_size, timeout_s=cfg.question_timeout_s, instructions=instructions)
-
-    @app.get("/api/events", response_class=EventSourceResponse,
-             responses={401: {"description": "no session"}, 403: {"description": "preview"}})
-    async def events(request: Request, annotator_id: Annotated[str, Depends(answering_annotator)]
-                     ) -> AsyncIterable[ServerSentEvent]:
-        wake = wakeups.event(annotator_id)
-        sent: list[str] | None = None
-        n = 0
-        while not await request.is_disconnected():
-            wake.clear()
-            leases = await run_in_threadpool(store.active_leases, annotator_id, window)
-            (wakeups.hungry.add if len(leases) < window else wakeups.hungry.discard)(annotator_id)
-            ids = [lease.id for lease in leases]
-            if ids != sent:  # the current question and the prefetched ones, whenever they change
-                sent, n = ids, n + 1
-                yield ServerSentEvent(event="questions", id=str(n), data={
-                    "leases": [lease.payload(cfg.question_timeout_s) for lease in leases]})
-            try:  # an answer or a new question wakes us; the timeout also catches expired leases
-                await asyncio.wait_for(wake.wait(), timeout=2.0)
-            except TimeoutError:
-                pass
-        wakeups.hungry.discard(annotator_id)
-
-    @app.get("/api/questions/{question_id}/{which}.jpg", response_class=Response,
-             responses={200: {"content": {"image/jpeg": {}}}, 404: {"description": "unknown question"}})
-    async def image(question_id: Annotated[str, PathParam(pattern=KEY)], which: Literal["a", "b"],
-                    who: Annotated[tuple, Depends(annotator)]) -> Response:
-        data = images.cached_image(question_id, which)  # a dict lookup: fine on the event loop
-        if data is None:  # not in memory (after a restart): read the states and draw, off the event loop
-            data = await run_in_threadpool(images.image, question_id, which)
-        if data is None:
-            raise HTTPException(404, f"unknown question {question_id!r}")
-        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=86400, immutable"})
-
-    @app.post("/api/answers", responses={
-        401: {"description": "no session"}, 403: {"description": "preview or someone else's lease"},
-        404: {"description": "unknown question or lease"}, 409: {"description": "already answered"},
-        410: {"description": "lease expired"}, 413: {"description": "body too large"},
-        422: {"description": "invalid body, or key reused with another body"}, 429: {"description": "rate limit"}})
-    def answer(body: AnswerRequest, annotator_id: Annotated[str, Depends(answering_annotator)],
-               idempotency_key: Annotated[str, Header(pattern=KEY)]) -> AnswerReply:
-        try:
-            result, replayed = store.answer(annotator_id, idempotency_key, body.question_id, body.lease_id,
-                                            body.answer, body.client_latency_ms)
-        except AnswerRejected as e:
-            metrics.GATEWAY_REJECTED.labels(str(e.status)).inc()
-            raise HTTPException(e.status, e.reason) from None
-        if not replayed:
-            metrics.GATEWAY_ANSWERS.labels(body.answer).inc()
-            if result["late"]:
-                metrics.GATEWAY_LATE.inc()
-            on_answer()
-        wakeups.notify(annotator_id)
-        done = body.answer != "timeout" and result["answered"] % cfg.batch_size == 0
-        code = completion_code(code_secret, annotator_id, result["answered"] // cfg.batch_size) if done else None
-        return AnswerReply(**result, replayed=replayed, batch_done=done, completion_code=code,
-                           completion_url=cfg.completion_url.format(code=code) if code and cfg.completion_url
-                           else None)
-
-    # -- operators -----------------------------------------------------------------------
-    @app.get("/admin/api/overview", dependencies=[Depends(admin)])
-    def overview() -> dict:
-        counts = store.counts()
-        stats = annotator_stats(store.rows(), oracle)
-        actors = links.actors() if links else []
-        return {"counts": counts, "annotators": stats, "invites": store.invite_rows(),
-                "selector": links.versions() if links else None, "actors": actors,
-                "learning_curve": links.learning_curve() if links else [],
-                "audit": store.audit(50), "estop": estop_latched(actors, store.last_audit("estop"))}
-
-    @app.get("/admin/api/heatmap.png", dependencies=[Depends(admin)], response_class=Response,
-             responses={200: {"content": {"image/png": {}}}, 404: {"description": "no heatmap for this env yet"}})
-    def heatmap() -> Response:
-        png = need_links().heatmap_png()
-        if png is None:
-            raise HTTPException(404, "no heatmap: not a 2-D env, or no selector version yet")
-        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
-
-    @app.post("/admin/api/selector")
-    def selector_control(body: ControlRequest, who: Annotated[str, Depends(admin)]) -> dict:
-        bus = need_links()
-        if body.action in ("promote", "pin") and body.version is None:
-            raise HTTPException(422, f"{body.action} needs a version")
-        bus.control(body.action, body.version)
-        record(body.action, who, "" if body.version is None else f"v{body.version}")  # as the operator CLI's
-        return {"sent": body.action, "version": body.version}
-
-    @app.post("/admin/api/actors")
-    def actor_control(body: ActorControlRequest, who: Annotated[str, Depends(admin)]) -> dict:
-        bus = need_links()
-        if body.action == "reset_done" and body.actor_id == "*":
-            raise HTTPException(422, "reset_done needs the actor_id of the robot that was reset")
-        bus.actor_control(body.action, body.actor_id)
-        record(body.action, who, body.actor_id)
-        return {"sent": body.action, "actor_id": body.actor_id}
-
-    @app.post("/admin/api/annotators/{annotator_id}/weight")
-    def set_weight(annotator_id: Annotated[str, PathParam(pattern=ANNOTATOR_ID)], body: WeightRequest,
-                   who: Annotated[str, Depends(admin)]) -> dict:
-        if not store.set_weight(annotator_id, body.weight):
-            raise HTTPException(404, f"unknown annotator {annotator_id!r}")
-        if links is not None:
-            links.weight(annotator_id, body.weight)
-        record("weight", who, f"{annotator_id}={body.weight:g}")
-        return {"annotator_id": annotator_id, "weight": body.weight}
-
-    @app.post("/admin/api/gold")
-    def set_gold(body: GoldRequest, who: Annotated[str, Depends(admin)]) -> dict:
-        if not store.set_gold(body.question_id, body.closer):
-            raise HTTPException(404, f"unknown question {body.question_id!r}")
-        record("gold", who, f"{body.question_id}={body.closer}")
-        return {"question_id": body.question_id, "gold": body.closer}
-
-    @app.post("/admin/api/invites")
-    def new_invite(body: InviteRequest, request: Request, who: Annotated[str, Depends(admin)]) -> dict:
-        token = store.add_invite(note=body.note)
-        record("invite", who, body.note)  # the note, not the token: the audit travels on the bus
-        return {"invite": token, "url": f"{str(request.base_url).rstrip('/')}/?invite={token}"}
-
-    @app.post("/admin/api/admin-token")
-    def rotate_admin_token(request: Request, who: Annotated[str, Depends(admin)]) -> dict:
-        """A new admin token; the one this request came with stops working now."""
-        token = store.rotate_admin_token()
-        on_admin_token(token)
-        record("rotate_admin_token", who)
-        return {"admin_url": f"{str(request.base_url).rstrip('/')}/admin#token={token}"}
-
-    @app.get("/admin/api/export.{fmt}", dependencies=[Depends(admin)], response_class=Response)
-    def export(fmt: Literal["csv", "jsonl"]) -> Response:
-        rows = store.rows()
-        if fmt == "jsonl":
-            text = "".join(json.dumps(r) + "\n" for r in rows)
-            return Response(text, media_type="application/x-ndjson",
-                            headers={"Content-Disposition": "attachment; filename=answers.jsonl"})
-        buf = io.StringIO()
-        if rows:
-            writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
-            writer.writeheader()
-            for r in rows:
-                writer.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
-        return Response(buf.getvalue(), media_type="text/csv",
-                        headers={"Content-Disposition": "attachment; filename=answers.csv"})
-
-    @app.exception_handler(AnswerRejected)
-    def rejected(request: Request, exc: AnswerRejected) -> JSONResponse:
-        return JSONResponse({"detail": exc.reason}, status_code=exc.status)
-
+    for router in (pages, labelling_api, admin_api):
+        app.include_router(router)
+    app.exception_handler(AnswerRejected)(rejected)
     return app
