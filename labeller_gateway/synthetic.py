@@ -1,8 +1,9 @@
-"""Synthetic annotators: answer "which state is closer to the goal?" from an oracle distance.
+"""Synthetic labellers: answer "which state is closer to the goal?" from an oracle distance.
 
 They stand in for people in benchmarks and tests; each profile models one way
 real answers go wrong (paper 3.3, D.3). An answer is "left" (the left state is
-closer), "right", "dont_know", or None (no answer: the annotator is silent).
+closer), "right", "dont_know", or None (no answer: the labeller is silent). The bus labeller and the
+synthetic annotators of ``fewhug annotate`` answer with one (see the package's docstring).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from fewhug.config import LABELLER_PROFILES, LabellerConfig
 
 
 class SyntheticLabeller:
-    """One annotator with a profile:
+    """One synthetic labeller with a profile:
 
     perfect      true answer
     noisy        N(0, sigma) added to each distance before comparing
