@@ -194,7 +194,9 @@ class SelectorControl:
 
 
 ACTOR_ACTIONS = ("pause", "resume", "estop", "clear", "reset_done")
-ACTOR_STATES = ("running", "paused", "estopped", "waiting_for_reset")
+ACTOR_STATES = ("running", "paused", "estopped", "waiting_for_reset",  # the operators' (fewhug.actors.robot)
+                "waiting_for_learner", "waiting_for_learner_backlog", "waiting_for_weights",  # fewhug.actors.loop
+                "waiting_for_selector")
 SELECTOR_ACTIONS = ("promote", "pin", "rollback", "latest", "weight")
 
 
@@ -213,7 +215,9 @@ class ActorControl:
 class ActorState:
     actor_id: str
     state: str
-    """running, paused, estopped (latched until cleared) or waiting_for_reset (a person must reset the robot)."""
+    """running, paused, estopped (latched until cleared), waiting_for_reset (a person must reset the robot), or
+    waiting for the run: waiting_for_learner (its status stopped), waiting_for_learner_backlog, waiting_for_weights,
+    waiting_for_selector (no breadcrumb answer). An operator's state comes first."""
     control_hz: float
     """Steps per second over the last steps of an episode (0 before the first)."""
     target_hz: float

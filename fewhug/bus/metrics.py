@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, start_http_server
 
+from fewhug.bus.codec import ACTOR_STATES
+
 
 def _counter(name: str, doc: str, labels=(), **kw) -> Counter:
     return Counter(name, doc, labels, registry=None, **kw)
@@ -63,8 +65,8 @@ GATEWAY_ANNOTATORS = _gauge("fewhug_gateway_active_annotators", "Annotators who 
 ACTOR_CONTROL_HZ = _gauge("fewhug_actor_control_rate_hz", "Steps per second an actor's env achieves within episodes")
 ACTOR_TARGET_HZ = _gauge("fewhug_actor_control_target_hz", "The control rate the actor's env declares (0: none)")
 ACTOR_LATE_STEPS = _counter("fewhug_actor_late_steps_total", "Steps more than 5 % after their tick")
-ACTOR_STATE = _gauge("fewhug_actor_state", "1 for the actor's state: running, paused, estopped, waiting_for_reset",
-                     ["state"])
+ACTOR_STATE = _gauge("fewhug_actor_state", "1 for the actor's state (running, paused, estopped, waiting_for_reset, "
+                     "waiting_for_learner, ...: fewhug.bus.codec.ACTOR_STATES)", ["state"])
 ALIVE = _gauge("fewhug_alive_processes", "Processes alive on the bus, by role", ["of_role"])
 RESTARTS = _counter("fewhug_supervisor_restarts_total", "Roles restarted by the fewhug run supervisor", ["child"])
 HEARTBEAT = _gauge("fewhug_heartbeat_timestamp_seconds", "Unix time of this process's last loop iteration")
@@ -142,7 +144,7 @@ def _known_labels() -> None:
         BUS_DUPLICATES.labels(kind)
     for answer in ("left", "right", "dont_know"):
         GATEWAY_ANSWERS.labels(answer)
-    for state in ("running", "paused", "estopped", "waiting_for_reset"):  # fewhug.actors.robot.RobotControls
+    for state in ACTOR_STATES:
         ACTOR_STATE.labels(state)
     for reason in DROP_REASONS:
         BUS_MALFORMED.labels(reason)
