@@ -17,13 +17,13 @@ def free_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-def wait_until(cond, timeout: float) -> bool:
-    """Poll a condition (not a sleep-and-hope): False only if it never held within the timeout."""
+def wait_until(cond, timeout: float, every: float = 0.02) -> bool:
+    """Poll a condition every ``every`` s (not a sleep-and-hope): False only if it never held within the timeout."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if cond():
             return True
-        time.sleep(0.02)
+        time.sleep(every)
     return False
 
 
