@@ -1,7 +1,8 @@
 """Robot-time operation of an actor's env: control rate, operator controls, manual resets, limits.
 
 No bus code here: ``RobotControls`` holds what operators asked (pause, resume, a latched emergency
-stop, "reset done") and ``RobotClock`` wraps one env. The actor service feeds the controls from
+stop, "reset done") and ``RobotClock`` wraps one env (``make_actor_env``: the configured env, so wrapped, as
+``fewhug train`` and the actor node step it). The actor node feeds the controls from
 the bus (``fewhug actor pause|resume|estop|clear|reset-done``, the gateway's admin page).
 
 What ``RobotClock`` does with what the env declares (``fewhug.envs.robot_time`` lists it):
@@ -26,7 +27,9 @@ from collections.abc import Callable
 import gymnasium as gym
 
 from fewhug.actors.rollout import EpisodeInterrupted
-from fewhug.bus.codec import ACTOR_STATES
+from fewhug.builder import make_env
+from fewhug.config import ConfigError, TrainConfig
+from fewhug.envs.robot_time import RobotTime
 
 LATE = 1.05
 """A step is late when it comes more than 5 % of a period after its tick."""
@@ -34,8 +37,6 @@ LATE = 1.05
 
 class RobotControls:
     """What the operators asked of one actor, thread-safe (set from bus callbacks, read by the env loop)."""
-
-    STATES = ACTOR_STATES
 
     def __init__(self, should_stop: Callable[[], bool] = lambda: False, on_wait: Callable[[], None] = lambda: None):
         """``should_stop``: the process is stopping (a wait ends); ``on_wait``: called while waiting (a heartbeat)."""
@@ -154,3 +155,17 @@ class RobotClock(gym.Wrapper):
             truncated = True
         return obs, reward, terminated, truncated, info
 
+
+def make_actor_env(cfg: TrainConfig, controls: RobotControls | None = None) -> gym.Env:
+    """An env an actor steps: the configured env, in robot time (``RobotClock``: the env's declared control
+    rate, operator controls, manual resets, time limit), simulated hardware first when
+    ``robot.simulate_step_s`` is set. ``controls``: the actor's ``RobotControls`` (none: never halted)."""
+    env = make_env(cfg)
+    step_s, manual_reset, limit_s = cfg.robot.simulate_step_s, cfg.robot.simulate_manual_reset, \
+        cfg.robot.simulate_max_episode_s
+    if step_s > 0:
+        env = RobotTime(env, step_s, reset_needs_person=manual_reset, max_episode_s=limit_s)
+    elif manual_reset or limit_s is not None:
+        raise ConfigError("robot.simulate_manual_reset and robot.simulate_max_episode_s simulate hardware: "
+                          "set robot.simulate_step_s too")
+    return RobotClock(env, controls or RobotControls())

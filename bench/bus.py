@@ -126,8 +126,9 @@ def random_walks(n: int, rng: np.random.Generator):
 def bench_trajectory(tmp: Path, episodes: int) -> dict:
     import torch
 
+    from fewhug.actors.robot import make_actor_env
     from fewhug.actors.rollout import ExplorationActor, run_lockstep
-    from fewhug.builder import env_info, make_actor_env, make_env, make_policy
+    from fewhug.builder import env_info, make_env, make_policy
     from fewhug.bus.codec import trajectory_to_msg
 
     torch.set_num_threads(1)

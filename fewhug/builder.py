@@ -39,24 +39,6 @@ def make_env(cfg: TrainConfig) -> gym.Env:
         raise ConfigError(f"env_kwargs: {e}" if cfg.env in envs.ENVS else f"env: {e}") from None
 
 
-def make_actor_env(cfg: TrainConfig, controls=None) -> gym.Env:
-    """An env an actor steps: the configured env, in robot time (``fewhug.actors.robot.RobotClock``: the
-    env's declared control rate, operator controls, manual resets, time limit), simulated hardware first
-    when ``robot.simulate_step_s`` is set. ``controls``: the actor's ``RobotControls`` (none: never halted)."""
-    from fewhug.actors.robot import RobotClock, RobotControls
-    from fewhug.envs.robot_time import RobotTime
-
-    env = make_env(cfg)
-    step_s, manual_reset, limit_s = cfg.robot.simulate_step_s, cfg.robot.simulate_manual_reset, \
-        cfg.robot.simulate_max_episode_s
-    if step_s > 0:
-        env = RobotTime(env, step_s, reset_needs_person=manual_reset, max_episode_s=limit_s)
-    elif manual_reset or limit_s is not None:
-        raise ConfigError("robot.simulate_manual_reset and robot.simulate_max_episode_s simulate hardware: "
-                          "set robot.simulate_step_s too")
-    return RobotClock(env, controls or RobotControls())
-
-
 @dataclass
 class EnvInfo:
     """What the networks and loops need to know about an env, read off one reset."""
@@ -130,18 +112,6 @@ def breadcrumb_candidates(buffer: TrajectoryBuffer, cfg, rng: np.random.Generato
             pool = pool[rng.choice(len(pool), cfg.num_candidates, replace=False)]
         return pool
     return buffer.sample_states(cfg.num_candidates, rng)
-
-
-def go_steps(cfg: TrainConfig, episodes: int, horizon: int) -> int:
-    """The growing go-phase cap after ``episodes`` episodes (the episode frontier)."""
-    e = cfg.exploration
-    return min(horizon, e.horizon_start + e.horizon_growth * (episodes // e.horizon_every))
-
-
-def random_episodes(cfg: TrainConfig) -> int:
-    """Random-action episodes of the whole run before the policy acts; none with demos (the policy
-    starts cloned from them)."""
-    return 0 if cfg.demos.num_demos else cfg.exploration.random_episodes
 
 
 def plot_inputs(task, info: EnvInfo, goal: np.ndarray, visited: np.ndarray | None, selector_distance=None):

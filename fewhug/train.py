@@ -13,8 +13,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from fewhug.actors.loop import ActorLoop
+from fewhug.actors.robot import make_actor_env
 from fewhug.actors.rollout import ExplorationActor
-from fewhug.builder import env_info, go_steps, make_actor_env, make_env, plot_inputs, random_episodes
+from fewhug.builder import env_info, make_env, plot_inputs
 from fewhug.config import BASELINES, TrainConfig, validate
 from fewhug.demos import demo_trajectories
 from fewhug.labeller_gateway.synthetic import SyntheticLabeller
@@ -53,6 +55,7 @@ def train(cfg: TrainConfig) -> dict:
     labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance, rng,
                                  default_wrong_goal=info.start)
     actor = ExplorationActor(make_actor_env(cfg), cfg.exploration, rng, seed=cfg.seed)
+    schedule = ActorLoop(cfg, info.horizon)  # the warm-up and go-phase cap an actor node keeps too
     policy = learning.policy
     breadcrumb_ranks: list[float] = []  # how good each breadcrumb was by the oracle, since the last evaluation
     bar = tqdm(total=cfg.budget_steps, unit="step", dynamic_ncols=True, disable=not cfg.progress,
@@ -79,7 +82,7 @@ def train(cfg: TrainConfig) -> dict:
     try:
         while not learning.at_budget:
             # 1. Exploration: command a breadcrumb, then explore (Algorithm 2).
-            warmup = learning.episodes < random_episodes(cfg)
+            warmup = schedule.warming_up(learning.episodes)
             breadcrumb = None
             if not warmup:
                 candidates = selecting.draw_candidates(rng)
@@ -89,7 +92,7 @@ def train(cfg: TrainConfig) -> dict:
                     if candidates.ndim == 2:
                         breadcrumb_ranks.append(oracle_rank(task.oracle_distance(candidates, goal), idx))
             traj = actor.run_episode(None if warmup else policy.act, breadcrumb,
-                                     go_steps(cfg, learning.episodes, info.horizon))
+                                     schedule.go_steps(learning.episodes))
             traj.policy_version, traj.selector_version = learning.learner.version, selecting.version
             bar.update(traj.env_steps)
 

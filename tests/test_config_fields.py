@@ -28,7 +28,7 @@ PATH_ONLY = {
     "labeller_params.wrong_goal": "the adversarial profile",
     "labeller_params.silent_after": "the silent profile",
     "labeller_params.dont_know_margin": "the unsure profile",
-    "exploration.random_episodes": "runs without demos (fewhug.builder.random_episodes)",
+    "exploration.random_episodes": "runs without demos (fewhug.actors.loop.random_episodes)",
     "full_budget": "read once the target is reached twice in a row",
     **{f"ddl.{f}": "the ddl baseline (fewhug train only; tests/test_ppo_baselines.py)"
        for f in ("lr", "batch_size", "buffer_states", "train_every_episodes", "steps_per_round")},

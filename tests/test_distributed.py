@@ -285,7 +285,7 @@ def test_an_actor_counts_what_it_sent_against_the_learners_headroom_first():
     """Decoupled collection: a status names the steps the learner can still take in above its replay-ratio
     floor; what the actors sent since then eats that first, and only the rest counts as backlog. Held
     collection (no headroom): everything sent counts."""
-    from fewhug.actors.service import learner_backlog
+    from fewhug.actors.loop import learner_backlog
     from fewhug.bus.codec import LearnerStatus
 
     held = LearnerStatus(1, 1000, 10, backlog_steps=120, success_rate=0.0, stop=False)

@@ -12,9 +12,8 @@ import numpy as np
 import pytest
 from helpers import free_endpoint, stop_process, wait_until
 
-from fewhug.actors.robot import RobotClock, RobotControls
+from fewhug.actors.robot import RobotClock, RobotControls, make_actor_env
 from fewhug.actors.rollout import EpisodeInterrupted, ExplorationActor
-from fewhug.builder import make_actor_env
 from fewhug.cli import parse_train_args
 from fewhug.envs.robot_time import RobotTime
 
