@@ -141,11 +141,3 @@ class FourRooms(PlanarWallEnv):
                 d = np.where(ra == rg, direct, via)
                 best = d if best is None else np.minimum(best, d)
         return best
-
-
-# The image-observation variant has its own name so that it gets its own config preset
-# (fewhug/config.py ENV_PRESETS: a conv encoder and a CPU-sized replay ratio). Registered here,
-# next to the class, rather than in registry.py; ``make("four_rooms", image_obs=True)`` is the same env.
-from .registry import register_env  # noqa: E402
-
-register_env("four_rooms_image", "fewhug.envs.four_rooms:FourRooms", max_episode_steps=70, image_obs=True)

@@ -15,10 +15,14 @@ from collections.abc import Callable
 
 import gymnasium as gym
 
+from . import presets
+
 NAMESPACE = "fewhug"
 
 #: short name -> gymnasium id
 ENVS: dict[str, str] = {}
+#: short name -> the config values its runs start from (``envs/presets.py``; ``fewhug.config.defaults_for``)
+PRESETS: dict[str, dict] = {}
 
 
 def env_id(name: str) -> str:
@@ -26,11 +30,12 @@ def env_id(name: str) -> str:
 
 
 def register_env(name: str, entry_point: str | Callable[..., gym.Env], max_episode_steps: int,
-                 **kwargs) -> str:
+                 preset: dict | None = None, **kwargs) -> str:
     """Register an env under the short ``name`` (id ``fewhug/<name>-v0``); returns the id.
 
-    ``entry_point`` is ``"package.module:ClassName"`` or a callable returning the env; ``kwargs``
-    become default constructor kwargs. Registering the same name again replaces the entry.
+    ``entry_point`` is ``"package.module:ClassName"`` or a callable returning the env; ``preset`` the
+    config values its runs start from, nested like the config (``{"selector": {"temperature": 0.3}}``);
+    ``kwargs`` become default constructor kwargs. Registering the same name again replaces the entry.
     """
     if not name or not name.replace("_", "").isalnum():
         raise ValueError(f"name must be letters, digits and underscores, got {name!r}")
@@ -41,7 +46,18 @@ def register_env(name: str, entry_point: str | Callable[..., gym.Env], max_episo
         del gym.registry[gid]
     gym.register(id=gid, entry_point=entry_point, max_episode_steps=int(max_episode_steps), kwargs=kwargs)
     ENVS[name] = gid
+    PRESETS.pop(name, None)
+    if preset:
+        PRESETS[name] = preset
     return gid
+
+
+def preset(name: str) -> dict:
+    """The preset registered with the env ``name`` ({} for none: a ``package.module:ClassName`` env, say);
+    an unknown short name loads the ``fewhug.envs`` entry points first, as ``resolve`` does."""
+    if name not in ENVS and ":" not in name:
+        load_entry_points()
+    return PRESETS.get(name, {})
 
 
 ENTRY_POINT_GROUP = "fewhug.envs"
@@ -127,17 +143,25 @@ def known(name: str) -> bool:
         return False
 
 
-register_env("four_rooms", "fewhug.envs.four_rooms:FourRooms", max_episode_steps=70)
-register_env("maze", "fewhug.envs.maze:Maze", max_episode_steps=250)
+register_env("four_rooms", "fewhug.envs.four_rooms:FourRooms", max_episode_steps=70, preset=presets.FOUR_ROOMS)
+register_env("maze", "fewhug.envs.maze:Maze", max_episode_steps=250, preset=presets.MAZE)
 # the simulator envs import MuJoCo / PyBullet on make, not here
-register_env("pusher_walls", "fewhug.envs.pusher_walls:PusherWalls", max_episode_steps=150)  # MuJoCo
-register_env("block_stacking", "fewhug.envs.block_stacking:BlockStacking", max_episode_steps=10)  # PyBullet
+register_env("pusher_walls", "fewhug.envs.pusher_walls:PusherWalls", max_episode_steps=150,  # MuJoCo
+             preset=presets.PUSHER_WALLS)
+register_env("block_stacking", "fewhug.envs.block_stacking:BlockStacking", max_episode_steps=10,  # PyBullet
+             preset=presets.BLOCK_STACKING)
 # block stacking seen through 64x64 synthetic views (its own name: its own config preset)
-register_env("block_stacking_image", "fewhug.envs.block_stacking:BlockStacking", max_episode_steps=10, image_obs=True)
+register_env("block_stacking_image", "fewhug.envs.block_stacking:BlockStacking", max_episode_steps=10,
+             preset=presets.BLOCK_STACKING_IMAGE, image_obs=True)
 # block stacking with a stepping tool and a divider between the cubes and the spot (T = 70)
 register_env("block_stacking_divider", "fewhug.envs.block_stacking_divider:BlockStackingDivider",
-             max_episode_steps=70)
-register_env("bandu", "fewhug.envs.bandu:Bandu", max_episode_steps=12)  # PyBullet
+             max_episode_steps=70, preset=presets.BLOCK_STACKING_DIVIDER)
+register_env("bandu", "fewhug.envs.bandu:Bandu", max_episode_steps=12, preset=presets.BANDU)  # PyBullet
 # Bandu with a stepping tool and a divider between the objects and the castle (T = 90)
-register_env("bandu_divider", "fewhug.envs.bandu_divider:BanduDivider", max_episode_steps=90)
-register_env("kitchen", "fewhug.envs.kitchen:Kitchen", max_episode_steps=200)  # MuJoCo, gymnasium-robotics assets
+register_env("bandu_divider", "fewhug.envs.bandu_divider:BanduDivider", max_episode_steps=90,
+             preset=presets.BANDU_DIVIDER)
+register_env("kitchen", "fewhug.envs.kitchen:Kitchen", max_episode_steps=200,  # MuJoCo, gymnasium-robotics assets
+             preset=presets.KITCHEN)
+# four rooms through 64x64 images: its own name for its own preset (make("four_rooms", image_obs=True) is the same env)
+register_env("four_rooms_image", "fewhug.envs.four_rooms:FourRooms", max_episode_steps=70,
+             preset=presets.FOUR_ROOMS_IMAGE, image_obs=True)

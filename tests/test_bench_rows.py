@@ -49,11 +49,11 @@ def test_table_counts_seeds_that_fell_below_the_target_apart(tmp_path):
 
 def test_budget_is_the_rows_then_the_flags_then_the_env_presets():
     from bench.run import Row, run_budget
-    from fewhug.config import ENV_PRESETS
+    from fewhug.envs import preset
 
     assert run_budget(Row("kitchen", "gcsl", name="bc", budget=0), 5000) == 0  # BC alone: no env steps
     assert run_budget(Row("maze", "fewhug"), 700_000) == 700_000
-    assert run_budget(Row("maze", "fewhug"), None) == ENV_PRESETS["maze"]["budget_steps"] == 3_000_000
+    assert run_budget(Row("maze", "fewhug"), None) == preset("maze")["budget_steps"] == 3_000_000
     assert run_budget(Row("four_rooms", "fewhug"), None) == 100_000  # no preset value: the dataclass default
 
 

@@ -116,6 +116,38 @@ def test_an_installed_packages_entry_point_registers_its_env(user_module, tmp_pa
     registry.ENVS.pop("user_line_ep")
 
 
+def test_a_preset_registered_with_an_env_is_where_its_config_starts(user_module, tmp_path, monkeypatch):
+    """``register_env(..., preset=)``: under a config file and the flags; registered again without one, gone; an
+    installed package's env (entry point) gets its preset too. A ``module:Class`` name starts from the defaults."""
+    from fewhug.config import defaults_for
+
+    line = importlib.import_module(user_module).Line
+    plain = defaults_for(f"{user_module}:Line")
+    try:
+        envs.register_env("user_line_preset", line, max_episode_steps=30,
+                          preset={"budget_steps": 1234, "selector": {"temperature": 0.3}})
+        cfg = defaults_for("user_line_preset")
+        assert (cfg.budget_steps, cfg.selector.temperature, cfg.selector.lr) == (1234, 0.3, plain.selector.lr)
+        assert defaults_for("user_line_preset", {"budget_steps": 99}).budget_steps == 99  # a file wins
+        envs.register_env("user_line_preset", line, max_episode_steps=30)
+        assert defaults_for("user_line_preset").budget_steps == plain.budget_steps
+
+        (tmp_path / "user_line_plugin.py").write_text(
+            f"from fewhug import envs\nfrom {user_module} import Line\n\n\ndef register():\n"
+            "    envs.register_env('user_line_plugin', Line, max_episode_steps=30, preset={'budget_steps': 4321})\n")
+        dist = tmp_path / "user_line_plugin-1.0.dist-info"
+        dist.mkdir()
+        (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: user-line-plugin\nVersion: 1.0\n")
+        (dist / "entry_points.txt").write_text("[fewhug.envs]\nuser_line_plugin = user_line_plugin:register\n")
+        monkeypatch.setattr(registry, "_entry_points_loaded", False)
+        importlib.invalidate_caches()
+        assert defaults_for("user_line_plugin").budget_steps == 4321
+    finally:
+        sys.modules.pop("user_line_plugin", None)
+        for name in ("user_line_preset", "user_line_plugin"):
+            registry.PRESETS.pop(name, None)
+
+
 def test_fewhug_run_trains_an_outside_env_through_the_gateway(user_module, tmp_path):
     """Every role fewhug run starts (and the gateway drawing the questions, and the HTTP annotator)
     resolves the user's env from the run's config; it learns, with labels only from the web path."""
