@@ -339,10 +339,10 @@ class GatewayNode(Node):
         return sock
 
     def _server(self) -> uvicorn.Server:
-        server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", access_log=False, lifespan="off",
-                                               timeout_graceful_shutdown=2))
-        server.install_signal_handlers = lambda: None  # the CLI's signal thread owns SIGTERM/SIGINT
-        return server
+        # uvicorn (>= 0.29) takes signals only when it runs in the main thread; here it runs in "http", so the
+        # CLI's signal thread keeps SIGTERM/SIGINT
+        return uvicorn.Server(uvicorn.Config(self.app, log_level="warning", access_log=False, lifespan="off",
+                                             timeout_graceful_shutdown=2))
 
     def _outbox(self, gateway_id: str) -> threading.Thread:
         # the seqs are the store's answer ids: a restart resends them as the same sender (deduplicated), a new
