@@ -6,7 +6,8 @@ way in the rules). The roles a run has once (learner, selector, gateway, recorde
 operator and a read-only observer each have their own user (``fewhug-learner``, ...). Actors and
 labellers run on many hosts: each host has its own user (``fewhug-host-<host>``), which owns the
 actor and labeller ids that host runs and no others. The router admits only known users and, with
-``default_permission`` deny, lets each do only its part:
+``default_permission`` deny, lets each do only its part: what the channels table (``fewhug.bus.channels``) says
+the role publishes and serves, so that
 
 - everyone may subscribe, query and watch liveliness anywhere in the run, and receive it all;
 - only the learner publishes weights and its status and serves the latest-policy query;
