@@ -27,7 +27,7 @@ import yaml
 
 METHODS = ("fewhug", "oracle", "gcsl", "uniform")
 BASELINES = ("ppo_sparse", "ppo_dense", "human_preferences", "ddl")
-"""The PPO baselines (learner/ppo.py, learner/ddl.py): methods of fewhug train only, with SB3's own loop."""
+"""The PPO baselines (learner/baselines/): methods of fewhug train only, with SB3's own loop."""
 LABELLER_PROFILES = ("perfect", "noisy", "dont_know", "flip", "left_bias", "adversarial", "silent")
 
 
@@ -144,7 +144,7 @@ class SelectorConfig:
 
 @dataclass
 class DDLConfig:
-    """The ddl baseline's dynamical distance (learner/ddl.py; paper Table B.2); its net is selector.net's."""
+    """The ddl baseline's dynamical distance (learner/baselines/ddl.py; paper Table B.2); its net is selector.net's."""
 
     lr: float = 5e-4
     """Adam learning rate."""
@@ -160,7 +160,7 @@ class DDLConfig:
 
 @dataclass
 class PreferencesConfig:
-    """The human_preferences baseline's reward (learner/ppo.py; Christiano et al. 2017)."""
+    """The human_preferences baseline's reward (learner/baselines/preferences.py; Christiano et al. 2017)."""
 
     normalise_reward: bool = True
     """Scale the reward, minus f, to zero mean and unit std over visited states after each round (their
@@ -382,7 +382,7 @@ class TrainConfig:
                     "ddl"] = "fewhug"
     """Breadcrumb choice: learned selector, true distance, always the true goal, or lowest density; or a PPO
     baseline on the env's sparse reward, its oracle distance, a reward learned from the comparisons or a
-    dynamical distance to the labeller's pick (learner/ppo.py, learner/ddl.py; fewhug train only)."""
+    dynamical distance to the labeller's pick (learner/baselines/; fewhug train only)."""
     seed: int = 0
     """Seeds the env, torch and every sampler."""
     budget_steps: int = 100_000

@@ -46,7 +46,7 @@ def train(cfg: TrainConfig) -> dict:
     goal = info.goal
     report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device)  # wall clock starts here
     if cfg.method in BASELINES:  # the PPO baselines: SB3's own loop
-        from fewhug.learner.ppo import train_ppo
+        from fewhug.learner.baselines.ppo import train_ppo
 
         return train_ppo(cfg, report, device)
     learning = LearnerLoop(cfg, info, task, report, device, rng)

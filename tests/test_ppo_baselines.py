@@ -1,4 +1,4 @@
-"""The PPO baselines (learner/ppo.py): methods of fewhug train, same evaluation and label accounting."""
+"""The PPO baselines (learner/baselines/): methods of fewhug train, same evaluation and label accounting."""
 
 import dataclasses
 import json
@@ -13,8 +13,8 @@ from scipy import stats
 from fewhug.builder import env_info, make_env
 from fewhug.cli import parse_train_args
 from fewhug.config import ConfigError, DDLConfig, NetworkConfig, QueryConfig, TrainConfig, validate
-from fewhug.learner.ddl import DynamicalDistance
-from fewhug.learner.ppo import DDL, Preferences
+from fewhug.learner.baselines.ddl import DDL, DynamicalDistance
+from fewhug.learner.baselines.preferences import Preferences
 from fewhug.selector.pick import ClosestPick
 from fewhug.types import Trajectory
 

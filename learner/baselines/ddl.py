@@ -7,7 +7,7 @@ in the loop): a distance learned from time, a goal chosen by the person, no goal
 - **The person's pick** (``selector/pick.py: ClosestPick``): the visited state they judge closest to the
   goal, kept as it is (non-parametric: nothing generalises from it), found one binary comparison at a time
   on fewhug's schedule (``queries.*``) of the same labeller, counted as fewhug counts labels.
-- **The policy** climbs minus d(s', pick) / T with PPO (``learner/ppo.py``), as the paper's DDL climbs its
+- **The policy** climbs minus d(s', pick) / T with PPO (``learner/baselines/ppo.py``), as the paper's DDL climbs its
   learned reward to the selected state.
 
 What it lacks against fewhug: the comparisons are not generalised by a model (each one moves the pick or
@@ -21,9 +21,11 @@ from collections import deque
 import numpy as np
 import torch
 
-from fewhug.config import DDLConfig, NetworkConfig
+from fewhug.config import DDLConfig, NetworkConfig, TrainConfig
+from fewhug.learner.baselines.preferences import Preferences
 from fewhug.nets import as_tensor
 from fewhug.selector.model import GoalSelectorNet, net_distance
+from fewhug.types import Trajectory
 
 
 class DynamicalDistance:
@@ -75,3 +77,40 @@ class DynamicalDistance:
     def __call__(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """d(s, goal) for a batch of states and one goal (or one goal per state)."""
         return net_distance(self.net, states, goal)
+
+
+class DDL(Preferences):
+    """ddl's reward: minus the dynamical distance to the labeller's pick, over the horizon (0 before a pick).
+    The same selector loop asks the questions; for ddl it keeps the pick (``SelectorLoop.closest``), no model."""
+
+    def __init__(self, cfg: TrainConfig, info, task, device: torch.device):
+        super().__init__(cfg, info, task, device)
+        self.cfg = cfg
+        self.distance = DynamicalDistance(info.net_goal, cfg.ddl, cfg.selector.net, device, seed=cfg.seed)
+        self.episodes = 0
+
+    @property
+    def version(self) -> int:
+        return self.distance.rounds
+
+    @property
+    def pick(self) -> np.ndarray | None:
+        return self.selecting.closest.state
+
+    def reward(self, achieved: np.ndarray, goal: np.ndarray) -> float:
+        if self.pick is None:
+            return 0.0
+        d = self.distance(np.asarray(achieved, np.float32)[None], self.pick)[0]
+        return -float(d) / self.info.horizon
+
+    def heatmap_distance(self, states: np.ndarray, _goal: np.ndarray) -> np.ndarray:
+        """d(s, pick) (the goal the policy is rewarded for reaching)."""
+        return self.distance(states, self.pick if self.pick is not None else self.info.goal)
+
+    def episode(self, traj: Trajectory) -> None:
+        """Train the distance every ``ddl.train_every_episodes``; store and ask as human_preferences does."""
+        self.distance.add(traj.achieved_goals)
+        self.episodes += 1
+        if self.episodes % self.cfg.ddl.train_every_episodes == 0:
+            self.distance.train_round()
+        super().episode(traj)

@@ -7,15 +7,9 @@ evaluation and metrics rows as every other method.
 - ``ppo_sparse``: the env's own reward, 1 at the goal, 0 elsewhere (what fewhug is given, less the people).
 - ``ppo_dense``: minus the env's oracle distance to the goal at every step: the shaped reward a person
   would have to write, and what fewhug's comparisons stand in for.
-- ``human_preferences`` (Christiano et al. 2017): a reward model learned from the same binary comparisons
-  fewhug asks ("which of these two visited states is closer to the goal?", the same labeller, schedule
-  and label accounting: ``queries.*``, ``selector.*``), with the same Bradley-Terry loss, and PPO on its
-  reward, minus f(s', g) at every step, scaled to zero mean and unit std over visited states after each
-  round as Christiano et al. do (``preferences.normalise_reward``). The task's goal is fixed, so f(., g)
-  is a reward of the state alone (goal-agnostic, as in the paper's baseline); what it lacks against fewhug
-  is GCSL's relabelling and the breadcrumbs: the learned reward is the only guidance.
-
-- ``ddl`` (Hartikainen et al. 2020, ``learner/ddl.py``): PPO on minus a dynamical distance (learned from
+- ``human_preferences`` (Christiano et al. 2017, ``learner/baselines/preferences.py``): PPO on a reward
+  model learned from the same binary comparisons fewhug asks, with the same Bradley-Terry loss.
+- ``ddl`` (Hartikainen et al. 2020, ``learner/baselines/ddl.py``): PPO on minus a dynamical distance (learned from
   the time between states of one episode) to the state the labeller picked as closest to the goal, by the
   same comparisons on the same schedule; no goal selector.
 
@@ -31,10 +25,9 @@ import torch
 
 from fewhug.builder import env_info, make_env, plot_inputs
 from fewhug.config import TrainConfig
-from fewhug.labeller_gateway.synthetic import SyntheticLabeller
-from fewhug.learner.ddl import DynamicalDistance
+from fewhug.learner.baselines.ddl import DDL
+from fewhug.learner.baselines.preferences import Preferences
 from fewhug.reporting import RunReport
-from fewhug.selector.loop import SelectorLoop, candidate_buffer
 from fewhug.types import Trajectory
 
 KEYS = ("observation", "desired_goal")  # what the policy sees, as fewhug's does
@@ -83,91 +76,6 @@ class GoalReward(gym.Wrapper):
                                        actions=np.asarray(actions[1:]), commanded_goal=np.asarray(goal),
                                        env_steps=len(actions) - 1))
         return kept, reward, terminated, truncated, info
-
-
-class Preferences:
-    """human_preferences' reward model: fewhug's selector loop (labels, schedule, Bradley-Terry rounds) on the
-    PPO agent's own episodes, asked of the run's synthetic labeller."""
-
-    def __init__(self, cfg: TrainConfig, info, task, device: torch.device):
-        self.info, self.task, self.prefs = info, task, cfg.preferences
-        self.rng = np.random.default_rng(cfg.seed)
-        self.selecting = SelectorLoop(cfg, info, task, device, candidates=candidate_buffer(cfg))
-        self.labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, task.oracle_distance, self.rng,
-                                          default_wrong_goal=info.start)
-        # the Bradley-Terry loss fixes f only up to an offset and its scale grows with training: the reward's
-        # mean and std over visited states, taken after each round (own generator: the labeller's draws stay)
-        self._scale_rng = np.random.default_rng([cfg.seed, 1])
-        self._scaled_version, self._mean, self._std = -1, 0.0, 1.0
-
-    @property
-    def version(self) -> int:
-        """What the metrics rows call the selector version."""
-        return self.selecting.version
-
-    def reward(self, achieved: np.ndarray, goal: np.ndarray) -> float:
-        f = float(self.selecting.selector.distance(np.asarray(achieved, np.float32)[None], goal)[0])
-        if not self.prefs.normalise_reward:
-            return -f
-        if self._scaled_version != self.selecting.version:
-            self._rescale(goal)
-        return -(f - self._mean) / self._std
-
-    def _rescale(self, goal: np.ndarray) -> None:
-        """The mean and std of f(., goal) over up to ``normalise_states`` visited states (none yet: 0, 1)."""
-        self._scaled_version = self.selecting.version
-        if self.selecting.candidates.num_states < 2:
-            return
-        states = self.selecting.candidates.sample_states(self.prefs.normalise_states, self._scale_rng)
-        f = self.selecting.selector.distance(states, goal)
-        self._mean, self._std = float(np.mean(f)), max(float(np.std(f)), 1e-6)
-
-    def heatmap_distance(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """The learned reward's distance, for the heatmap."""
-        return self.selecting.selector.distance(states, goal)
-
-    def episode(self, traj: Trajectory) -> None:
-        """Store the episode; every ``queries.every_episodes`` ask, take the answers and train a round."""
-        self.selecting.observe(traj)
-        if self.selecting.questions_due():
-            self.selecting.ask(self.labeller, self.rng)
-
-
-class DDL(Preferences):
-    """ddl's reward: minus the dynamical distance to the labeller's pick, over the horizon (0 before a pick).
-    The same selector loop asks the questions; for ddl it keeps the pick (``SelectorLoop.closest``), no model."""
-
-    def __init__(self, cfg: TrainConfig, info, task, device: torch.device):
-        super().__init__(cfg, info, task, device)
-        self.cfg = cfg
-        self.distance = DynamicalDistance(info.net_goal, cfg.ddl, cfg.selector.net, device, seed=cfg.seed)
-        self.episodes = 0
-
-    @property
-    def version(self) -> int:
-        return self.distance.rounds
-
-    @property
-    def pick(self) -> np.ndarray | None:
-        return self.selecting.closest.state
-
-    def reward(self, achieved: np.ndarray, goal: np.ndarray) -> float:
-        if self.pick is None:
-            return 0.0
-        d = self.distance(np.asarray(achieved, np.float32)[None], self.pick)[0]
-        return -float(d) / self.info.horizon
-
-    def heatmap_distance(self, states: np.ndarray, _goal: np.ndarray) -> np.ndarray:
-        """d(s, pick) (the goal the policy is rewarded for reaching)."""
-        return self.distance(states, self.pick if self.pick is not None else self.info.goal)
-
-    def episode(self, traj: Trajectory) -> None:
-        """Train the distance every ``ddl.train_every_episodes``; store and ask as human_preferences does."""
-        self.distance.add(traj.achieved_goals)
-        self.episodes += 1
-        if self.episodes % self.cfg.ddl.train_every_episodes == 0:
-            self.distance.train_round()
-        super().episode(traj)
 
 
 class GreedyPPO:
