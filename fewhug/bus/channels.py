@@ -108,6 +108,12 @@ class Channel:
         return next((s for s in self.segments if s in HOST_ROLES), None)
 
     @property
+    def role_ids(self) -> tuple[str, ...]:
+        """On a channel hosts' ids own, the id prefixes the other roles publishing there speak under (``gateway-``:
+        a gateway's answers carry its annotators' ids, which it vouches for)."""
+        return tuple(role_id_prefix(r) for r in self.publishers if r not in HOST_ROLES) if self.owner else ()
+
+    @property
     def stream(self) -> str:
         """Its recording stream: the pattern without its segments (``traj``, ``selector/snapshot``); the id or
         version is in the payload too, so a long run's streams stay few."""

@@ -242,12 +242,13 @@ class KeySpace:
         labeller id its ``labels/answer/<labeller>`` (a gateway's answers carry the annotators' ids). With the
         router's rules (each host's user puts and serves only on its own ids' keys) no one can speak for, or
         squat the sequence numbers of, an id it does not own."""
-        owner, named = self.owner(key), _NAMED_BY.get(type(msg))
-        if owner is None or named is None:
+        (found, parts), named = self._of(key), _NAMED_BY.get(type(msg))
+        if found is None or found.owner is None or named is None:
             return None
+        owner = found.fill(parts)[found.owner]
         said = next((getattr(msg, f) for f in named.sender if getattr(msg, f)), "")
         claimed = {sender_owner(said)}
-        if not owner.startswith(GATEWAY_PREFIX):
+        if not owner.startswith(found.role_ids):  # a host's key: the ids it carries are its own
             claimed |= {getattr(msg, f) for f in named.speaks_for}
         if claimed != {owner}:
             return codec.CodecError("wrong_sender", f"a {msg.TYPE} from {', '.join(sorted(claimed - {owner}))} on "
