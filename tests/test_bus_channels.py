@@ -136,6 +136,34 @@ def test_every_channels_publishers_and_servers_are_in_the_access_rules_and_no_on
                    ("publish", "reliable", "serve"))
 
 
+#: each role's node code, and the Node methods that name a channel, with the table's column each says the role is in
+NODE_CODE = {"actor": ("actors/service.py",), "learner": ("learner/service.py",), "selector": ("selector/service.py",),
+             "gateway": ("labeller_gateway/service.py", "labeller_gateway/app.py"),
+             "labeller": ("labeller_gateway/bus_labeller.py",)}
+USES = {"listen": "subscribers", "serve": "servers", "ask": "queriers", "ask_all": "queriers",
+        "publish": "publishers", "reliable_publisher": "publishers"}
+
+
+def _channels_used(path: Path) -> list[tuple[int, str, str]]:
+    """(line, method, channel name) of every ``listen("name", ...)``-like call in a file."""
+    return [(n.lineno, n.func.attr, n.args[0].value) for n in ast.walk(ast.parse(path.read_text()))
+            if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr in USES and n.args
+            and isinstance(n.args[0], ast.Constant) and isinstance(n.args[0].value, str)]
+
+
+def test_the_nodes_use_their_channels_as_the_table_says():
+    """A node that listens to, serves, asks or publishes on a channel is in that column of the table (so the
+    access rules, derived from it, let it)."""
+    wrong, used = [], 0
+    for role, files in NODE_CODE.items():
+        for name in files:
+            for line, method, used_channel in _channels_used(ROOT / name):
+                used += 1
+                if role not in getattr(channel(used_channel), USES[method]):
+                    wrong.append(f"{name}:{line}: the {role} {method}s {used_channel!r}, not in its {USES[method]}")
+    assert used >= 20 and not wrong, wrong
+
+
 MAP_LINE = re.compile(r"^\s*fewhug/<run>/\S+\s{2,}\S")
 
 
