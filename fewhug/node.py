@@ -28,33 +28,17 @@ from fewhug.config import TrainConfig
 EXIT_FATAL = 3
 
 
-class Node:
-    """One process of the run: a bus session, a metrics port, a liveliness token, a heartbeat and a stop event.
+class Channels:
+    """A bus session spoken through the channels table (``fewhug.bus.channels``), as one sender: what a ``Node``
+    is built on, and what a tool holding a bare session uses (``Channels(bus, ident)``)."""
 
-    Subclasses set ``role`` and implement ``tick()``; ``run()`` is their main loop. Used as it is (a role
-    given), it is the bare session the router and the launcher hold."""
-
-    role: str = ""
-    """The role this node plays (``fewhug.bus.channels.ROLES``)."""
-
-    def __init__(self, cfg: TrainConfig, ident: str, spec=None, stop_event: threading.Event | None = None,
-                 role: str | None = None, mode: str = "client", listen: str | None = None,
-                 connect_timeout_s: float | None = None):
-        from fewhug.bus.session import bus_from_config  # here: importing Zenoh starts threads (stop_on_signals)
-
-        self.cfg, self.ident = cfg, ident
-        self.role = role or self.role
-        self.stop_event = stop_event or threading.Event()
+    def __init__(self, bus, ident: str):
+        self.bus = bus
+        self.keys = bus.keys
         self.sender = incarnation(ident)
         """This life's sender name, ``<id>@<nonce>``: a restarted process never collides with its former self."""
         self.incarnation = self.sender.split("@", 1)[1]
-        self.metrics_port = None if mode == "router" else metrics.serve_metrics(self.role)
-        self.bus = bus_from_config(cfg.bus, mode=mode, listen=listen, spec=spec, connect_timeout_s=connect_timeout_s,
-                                   identity=self.role, ident=ident)  # an actor or labeller: its host's user, by its id
-        self.keys = self.bus.keys
-        self._last_census = 0.0
 
-    # -- the channels a node uses (fewhug.bus.channels) -----------------------------------------------
     def key(self, name: str, **segments) -> str:
         """The key of channel ``name`` with ``segments`` filled (a segment not given: every one, ``*``)."""
         return self.keys.key(name, **segments)
@@ -82,6 +66,30 @@ class Node:
 
     def ask_all(self, name: str, request=None, timeout: float = 1.0, **segments) -> list:
         return self.bus.query_all(self.key(name, **segments), request, timeout=timeout)
+
+
+class Node(Channels):
+    """One process of the run: a bus session, a metrics port, a liveliness token, a heartbeat and a stop event.
+
+    Subclasses set ``role`` and implement ``tick()``; ``run()`` is their main loop. Used as it is (a role
+    given), it is the bare session the router and the launcher hold."""
+
+    role: str = ""
+    """The role this node plays (``fewhug.bus.channels.ROLES``)."""
+
+    def __init__(self, cfg: TrainConfig, ident: str, spec=None, stop_event: threading.Event | None = None,
+                 role: str | None = None, mode: str = "client", listen: str | None = None,
+                 connect_timeout_s: float | None = None):
+        from fewhug.bus.session import bus_from_config  # here: importing Zenoh starts threads (stop_on_signals)
+
+        self.cfg, self.ident = cfg, ident
+        self.role = role or self.role
+        self.stop_event = stop_event or threading.Event()
+        self.metrics_port = None if mode == "router" else metrics.serve_metrics(self.role)
+        super().__init__(bus_from_config(cfg.bus, mode=mode, listen=listen, spec=spec,
+                                         connect_timeout_s=connect_timeout_s, identity=self.role, ident=ident),
+                         ident)  # an actor or labeller: its host's user, by its id
+        self._last_census = 0.0
 
     # -- the main loop -----------------------------------------------------------------------------------
     def announce(self) -> None:

@@ -20,14 +20,13 @@ import socket
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
 import uvicorn
 
 from fewhug import atomic
 from fewhug.bus import metrics
-from fewhug.bus.channels import channel
 from fewhug.bus.codec import (
     ActorControl,
     ActorState,
@@ -40,12 +39,12 @@ from fewhug.bus.codec import (
     SelectorControl,
     SelectorVersions,
 )
-from fewhug.bus.keys import GATEWAY_PREFIX, incarnation
+from fewhug.bus.keys import GATEWAY_PREFIX
 from fewhug.config import GatewayConfig, TrainConfig
 from fewhug.labeller_gateway.app import create_app
 from fewhug.labeller_gateway.intake import QuestionIntake
 from fewhug.labeller_gateway.store import LabelStore
-from fewhug.node import Node
+from fewhug.node import Channels, Node
 
 if TYPE_CHECKING:
     from fewhug.bus.session import Bus  # (not imported to run: Zenoh starts threads on import)
@@ -53,49 +52,14 @@ if TYPE_CHECKING:
 log = logging.getLogger("fewhug.gateway")
 
 
-class Channels(Protocol):
-    """The channel methods ``GatewayBus`` uses: a ``Node``'s (the gateway node), or ``BusChannels``'."""
-
-    sender: str
-
-    def listen(self, name: str, callback: Callable[[str, Any], None], **segments) -> None: ...
-    def publish(self, name: str, msg, block: bool = False, **segments) -> None: ...
-    def ask(self, name: str, request=None, timeout: float = 1.0, **segments) -> Any: ...
-    def ask_all(self, name: str, request=None, timeout: float = 1.0, **segments) -> list: ...
-
-
-class BusChannels:
-    """A bare bus session's channels, as a node's (``Node.listen`` ...), for a ``GatewayBus`` over a session
-    that is not a gateway node's (tests, tools)."""
-
-    def __init__(self, bus: Bus, ident: str):
-        self.bus = bus
-        self.sender = incarnation(ident)  # as a node's: this life's name
-
-    def _key(self, name: str, **segments) -> str:
-        return f"{self.bus.keys.prefix}/{channel(name).below_prefix(**segments)}"
-
-    def listen(self, name: str, callback: Callable[[str, Any], None], **segments) -> None:
-        self.bus.subscribe(self._key(name, **segments), callback, reliable=channel(name).reliable)
-
-    def publish(self, name: str, msg, block: bool = False, **segments) -> None:
-        self.bus.publish(self._key(name, **segments), msg, block=block)
-
-    def ask(self, name: str, request=None, timeout: float = 1.0, **segments) -> Any:
-        return self.bus.query(self._key(name, **segments), request, timeout=timeout)
-
-    def ask_all(self, name: str, request=None, timeout: float = 1.0, **segments) -> list:
-        return self.bus.query_all(self._key(name, **segments), request, timeout=timeout)
-
-
 class GatewayBus:
     """The admin API's view of the bus (see ``app.BusLinks``), through a node's channels (the gateway node's, or
     a bare session's). With a ``store``, the audit entries of other senders (the operator CLI's) are kept in its
     audit table beside the admin page's own."""
 
-    def __init__(self, node: Node | Bus, env_task, goal, store: LabelStore | None = None,
+    def __init__(self, node: Channels | Bus, env_task, goal, store: LabelStore | None = None,
                  gateway_id: str = "gateway"):
-        self.node: Channels = node if isinstance(node, Node) else BusChannels(node, gateway_id)
+        self.node = node if isinstance(node, Channels) else Channels(node, gateway_id)
         self.task = env_task
         self.goal = goal
         self.store = store
