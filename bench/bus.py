@@ -170,9 +170,10 @@ def bench_trajectory(tmp: Path, episodes: int) -> dict:
 # -- breadcrumb -----------------------------------------------------------------------------
 
 def bench_breadcrumb(tmp: Path, requests: int) -> list[dict]:
-    from fewhug.builder import breadcrumb_candidates, env_info, make_env
+    from fewhug.builder import env_info, make_env
     from fewhug.bus.codec import BreadcrumbReply, BreadcrumbRequest, trajectory_to_msg
     from fewhug.learner.replay import TrajectoryBuffer
+    from fewhug.selector.breadcrumbs import breadcrumb_candidates
     from fewhug.selector.loop import candidate_buffer
 
     rows = []

@@ -1,4 +1,4 @@
-"""Builders: the one place a config becomes envs, networks and samplers.
+"""Builders: the one place a config becomes envs and networks (breadcrumb samplers: ``selector/breadcrumbs.py``).
 
 ``fewhug train`` and every service assemble their pieces from here, so the
 single-process loop and the distributed processes are built the same way.
@@ -14,14 +14,6 @@ import numpy as np
 
 from fewhug import envs
 from fewhug.config import ConfigError, TrainConfig
-from fewhug.learner.replay import TrajectoryBuffer
-from fewhug.selector.breadcrumbs import (
-    LowDensitySampler,
-    OracleSampler,
-    SelectorSampler,
-    SometimesTrueGoal,
-    TrueGoalSampler,
-)
 
 if TYPE_CHECKING:  # torch only where a network is built: the roles that train nothing never import it
     import torch
@@ -86,32 +78,6 @@ def make_policy(cfg: TrainConfig, info: EnvInfo, device: torch.device | str = "c
 
     return GoalConditionedPolicy(info.net_obs, info.net_goal, info.action_space, cfg.policy.net,
                                  cfg.policy.action_bins, cfg.policy.mixture_components).to(device)
-
-
-def make_sampler(cfg: TrainConfig, distance_fn, task):
-    """The breadcrumb sampler of ``cfg.method``; ``distance_fn`` is the learned selector's f."""
-    if cfg.method == "gcsl":
-        return TrueGoalSampler()
-    if cfg.method == "fewhug":
-        sampler = SelectorSampler.from_config(distance_fn, cfg.selector)
-    elif cfg.method == "oracle":
-        sampler = OracleSampler(task.oracle_distance)
-    else:
-        sampler = LowDensitySampler()
-    # p = 0 draws nothing, so runs without it stay as they were
-    return SometimesTrueGoal(sampler, cfg.selector.true_goal_prob) if cfg.selector.true_goal_prob else sampler
-
-
-def breadcrumb_candidates(buffer: TrajectoryBuffer, cfg, rng: np.random.Generator) -> np.ndarray:
-    """Visited states the sampler chooses a breadcrumb from (``cfg`` is the SelectorConfig)."""
-    if len(buffer) == 0:
-        return np.zeros((0, 0), np.float32)
-    if cfg.candidates == "recent":
-        pool = buffer.recent_states(cfg.candidate_trajectories, cfg.candidate_steps)
-        if len(pool) > cfg.num_candidates:
-            pool = pool[rng.choice(len(pool), cfg.num_candidates, replace=False)]
-        return pool
-    return buffer.sample_states(cfg.num_candidates, rng)
 
 
 def plot_inputs(task, info: EnvInfo, goal: np.ndarray, visited: np.ndarray | None, selector_distance=None):

@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from scipy.stats import rankdata
+
+if TYPE_CHECKING:
+    from fewhug.config import SelectorConfig, TrainConfig
+    from fewhug.learner.replay import TrajectoryBuffer
 
 
 class BreadcrumbSampler(Protocol):
@@ -151,3 +155,29 @@ class LowDensitySampler:
         kth = np.partition(d2, self.k, axis=1)[:, self.k]  # column 0 is the point itself
         best = np.flatnonzero(kth >= kth.max() - 1e-12)
         return int(rng.choice(best))
+
+
+def make_sampler(cfg: TrainConfig, distance_fn, task):
+    """The breadcrumb sampler of ``cfg.method``; ``distance_fn`` is the learned selector's f."""
+    if cfg.method == "gcsl":
+        return TrueGoalSampler()
+    if cfg.method == "fewhug":
+        sampler = SelectorSampler.from_config(distance_fn, cfg.selector)
+    elif cfg.method == "oracle":
+        sampler = OracleSampler(task.oracle_distance)
+    else:
+        sampler = LowDensitySampler()
+    # p = 0 draws nothing, so runs without it stay as they were
+    return SometimesTrueGoal(sampler, cfg.selector.true_goal_prob) if cfg.selector.true_goal_prob else sampler
+
+
+def breadcrumb_candidates(buffer: TrajectoryBuffer, cfg: SelectorConfig, rng: np.random.Generator) -> np.ndarray:
+    """Visited states the sampler chooses a breadcrumb from (``selector.candidates``)."""
+    if len(buffer) == 0:
+        return np.zeros((0, 0), np.float32)
+    if cfg.candidates == "recent":
+        pool = buffer.recent_states(cfg.candidate_trajectories, cfg.candidate_steps)
+        if len(pool) > cfg.num_candidates:
+            pool = pool[rng.choice(len(pool), cfg.num_candidates, replace=False)]
+        return pool
+    return buffer.sample_states(cfg.num_candidates, rng)

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from fewhug.builder import EnvInfo, breadcrumb_candidates, make_sampler
+from fewhug.builder import EnvInfo
 from fewhug.config import TrainConfig
 from fewhug.demos import warm_start_comparisons
 from fewhug.learner.replay import TrajectoryBuffer
-from fewhug.selector.breadcrumbs import SelectorSampler
+from fewhug.selector.breadcrumbs import SelectorSampler, breadcrumb_candidates, make_sampler
 from fewhug.selector.model import GoalSelector
 from fewhug.selector.pick import ClosestPick
 from fewhug.selector.queries import choose_pairs

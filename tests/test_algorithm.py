@@ -120,8 +120,8 @@ def test_rank_scaled_breadcrumbs_keep_the_selectors_order_where_outliers_flatten
     label-budget runs: f up to 2,700 beside -150..150 elsewhere) squeezes every other candidate's z-score
     together, so the z-scored draw is near uniform among them; on ranks the best candidates keep their
     weight, and any order-keeping change of f gives the same draw."""
-    from fewhug.builder import make_sampler
     from fewhug.config import TrainConfig
+    from fewhug.selector.breadcrumbs import make_sampler
 
     rng = np.random.default_rng(0)
     f = np.concatenate([np.linspace(-150.0, 150.0, 95), rng.uniform(1500.0, 2700.0, 5)])
@@ -191,8 +191,8 @@ def test_sometimes_true_goal_commands_the_goal_at_its_rate_and_otherwise_asks_th
 
 
 def test_true_goal_prob_zero_leaves_the_sampler_unwrapped_and_is_validated():
-    from fewhug.builder import make_sampler
     from fewhug.config import ConfigError, TrainConfig, validate
+    from fewhug.selector.breadcrumbs import make_sampler
     assert isinstance(make_sampler(TrainConfig(method="fewhug"), None, None), SelectorSampler)
     cfg = TrainConfig(method="fewhug")
     cfg.selector.true_goal_prob = 0.1
