@@ -1,15 +1,20 @@
 """The selector's part of Algorithm 1, once, with no bus code.
 
-``fewhug train`` and the selector service (``selector/service.py``) both drive a ``SelectorLoop``:
+``fewhug train`` and the selector node (``selector/service.py``) both drive a ``SelectorLoop``:
 
-    warm start on demos (optional) -> count episodes -> every N episodes choose M pairs to ask
-    -> take in answers (until the freeze) -> train a round (a new version) -> draw breadcrumbs.
+    warm start on demos (optional) -> count episodes (``observe``) -> ``step``: every N episodes choose
+    M pairs to ask, take in answers (until the freeze), train a round (a new version)
+    -> draw breadcrumbs (``choose_breadcrumb``).
 
 In ``fewhug train`` the candidates buffer is the learner's replay buffer and answers come back at
-once; in the service it is a copy built from the bus and answers arrive whenever people give them.
+once; in the node it is a copy built from the bus and answers arrive whenever people give them.
 """
 
 from __future__ import annotations
+
+import collections
+import threading
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -21,7 +26,27 @@ from fewhug.selector.breadcrumbs import SelectorSampler, breadcrumb_candidates, 
 from fewhug.selector.model import GoalSelector
 from fewhug.selector.pick import ClosestPick
 from fewhug.selector.queries import choose_pairs
-from fewhug.types import Comparison, Trajectory
+from fewhug.types import Answer, Comparison, Trajectory
+
+
+class Labeller(Protocol):
+    """Who ``SelectorLoop.step`` asks: a synthetic labeller answers at once; the selector node's asks over the
+    bus, so its answers come later (``step``'s ``answers``)."""
+
+    labeller_id: str
+
+    def answer(self, left: np.ndarray, right: np.ndarray, goal: np.ndarray) -> Answer | None:
+        """Which is closer to ``goal`` (or dont_know); None: no answer now (a silent one, or not yet)."""
+        ...
+
+
+class SelectorStep(NamedTuple):
+    """What one ``SelectorLoop.step`` did."""
+
+    labels: int
+    """Answers taken in (new labels)."""
+    trained: bool
+    """Whether a training round ran (a new version of f)."""
 
 
 def candidate_buffer(cfg: TrainConfig) -> TrajectoryBuffer:
@@ -39,6 +64,9 @@ class SelectorLoop:
         self.cfg, self.info, self.task = cfg, info, task
         self.selector = GoalSelector(info.net_goal, cfg.selector, device, seed=cfg.seed)
         self.candidates = candidates
+        # held while the candidates change or are drawn from: the selector node observes trajectories and serves
+        # breadcrumbs on the bus's threads
+        self.lock = threading.Lock()
         # selector.goal_choice closest_pick (the breadcrumb) and ddl (its reward's goal): the labeller's pick,
         # f is never trained
         self.closest = ClosestPick() if cfg.selector.goal_choice == "closest_pick" or cfg.method == "ddl" else None
@@ -68,14 +96,17 @@ class SelectorLoop:
             self.selector.labels.add(c)
         return train and self.selector.train_round()
 
-    def observe(self, traj: Trajectory, store: bool = True) -> None:
+    def observe(self, traj: Trajectory, store: bool = True) -> bool:
         """One more episode; ``store``: keep it as a candidate (False where the buffer is the learner's, which
-        has it already)."""
-        if store:
-            self.candidates.add(traj)
-        if self._watch_goal and not self.goal_reached and not self.info.images:
-            self.goal_reached = bool(np.any(self.task.is_success(traj.achieved_goals, self.info.goal)))
-        self.episodes += 1
+        has it already). True if it is the first seen to reach the goal (when that is watched)."""
+        with self.lock:
+            if store:
+                self.candidates.add(traj)
+            reached = (self._watch_goal and not self.goal_reached and not self.info.images
+                       and bool(np.any(self.task.is_success(traj.achieved_goals, self.info.goal))))
+            self.goal_reached = self.goal_reached or reached
+            self.episodes += 1
+        return reached
 
     def questions_due(self) -> bool:
         """fewhug, human_preferences and ddl only (the others use no labels), every ``queries.every_episodes``
@@ -86,26 +117,49 @@ class SelectorLoop:
 
     def questions(self, rng: np.random.Generator, distance_fn) -> list[tuple[np.ndarray, np.ndarray]]:
         """The next M pairs to ask; ``distance_fn`` is the f breadcrumbs are drawn with (pair_choice=breadcrumb)."""
-        self._asked_at = self.episodes
         focus = SelectorSampler.from_config(distance_fn, self.cfg.selector)
-        return choose_pairs(self.candidates, self.cfg.queries, rng, lambda pool: focus.probs(pool, self.info.goal))
+        with self.lock:
+            self._asked_at = self.episodes
+            return choose_pairs(self.candidates, self.cfg.queries, rng,
+                                lambda pool: focus.probs(pool, self.info.goal))
 
-    def ask(self, labeller, rng: np.random.Generator) -> int:
-        """Ask a synthetic ``labeller`` the next questions (drawn with the current f), store the answers and
-        train a round if any came; returns the labels added."""
-        goal, new = self.info.goal, 0
+    def step(self, rng: np.random.Generator, labeller: Labeller,
+             answers: collections.deque[Comparison] | None = None, distance_fn=None,
+             round_due: bool = True) -> SelectorStep:
+        """One turn of the selector's schedule, the same in ``fewhug train`` (after each episode) and in the
+        selector node (each turn of its main loop):
+
+        1. questions due (``questions_due``): M pairs, drawn with ``distance_fn`` (the f breadcrumbs are
+           served with; default the selector's own), put to ``labeller``; what it answers at once joins
+           ``answers`` (fewhug train's synthetic labeller; the node's answers come later, off the bus);
+        2. while ``round_due`` (the node's pace: ``selector.min_round_interval_s``), the waiting answers are
+           taken in, until the freeze;
+        3. a training round if any was new (none for closest_pick: it has no model)."""
+        answers = collections.deque() if answers is None else answers
+        if self.questions_due():
+            answers.extend(self._ask(labeller, rng, distance_fn or self.selector.distance))
+        new = 0
+        while round_due and answers and self.add_label(answers.popleft()):
+            new += 1
+        return SelectorStep(new, bool(new) and self.closest is None and self.train_round())
+
+    def _ask(self, labeller: Labeller, rng: np.random.Generator, distance_fn) -> list[Comparison]:
+        """The questions due, put to ``labeller``; the comparisons it answered at once."""
+        goal, q = self.info.goal, self.cfg.queries
         if self.closest is not None:  # no model to train: each answer keeps the pick or replaces it
-            self._asked_at, q = self.episodes, self.cfg.queries
+            self._asked_at = self.episodes
             pool = self.candidates.recent_states(q.last_trajectories, q.last_steps)
-            return sum(self.add_label(c) for c in self.closest.ask(pool, q.pairs_per_round, labeller, goal, rng))
-        for left, right in self.questions(rng, self.selector.distance):
+            return self.closest.ask(pool, q.pairs_per_round, labeller, goal, rng)
+        answered = []
+        for left, right in self.questions(rng, distance_fn):
             answer = labeller.answer(left, right, goal)
-            if answer is None:
-                continue  # the annotator is silent: nothing to store, nothing counted
-            new += self.add_label(Comparison(left, right, goal, answer, labeller.labeller_id))
-        if new:
-            self.train_round()
-        return new
+            if answer is not None:  # a silent annotator, or one asked over the bus: nothing to store now
+                answered.append(Comparison(left, right, goal, answer, labeller.labeller_id))
+        return answered
+
+    def ask(self, labeller: Labeller, rng: np.random.Generator) -> int:
+        """``step`` with a ``labeller`` in this process (the PPO baselines'): the labels it added."""
+        return self.step(rng, labeller).labels
 
     def add_label(self, c: Comparison) -> bool:
         """Take in one answered comparison; False once frozen (it is not used)."""
@@ -133,7 +187,15 @@ class SelectorLoop:
         if self.closest is not None:
             pick = self.closest.state
             return np.zeros((0, *self.info.goal.shape), np.float32) if pick is None else pick[None]
-        return breadcrumb_candidates(self.candidates, self.cfg.selector, rng)
+        with self.lock:
+            return breadcrumb_candidates(self.candidates, self.cfg.selector, rng)
+
+    def choose_breadcrumb(self, sampler, goal: np.ndarray, rng: np.random.Generator,
+                          ) -> tuple[np.ndarray, int | None]:
+        """The candidates (``draw_candidates``) and the index of the one ``sampler`` commands; None: the true
+        goal (also when there are no candidates)."""
+        candidates = self.draw_candidates(rng)
+        return candidates, sampler.choose(candidates, goal, rng) if len(candidates) else None
 
     def sampler(self, distance_fn):
         """The breadcrumb sampler of ``cfg.method`` over f = ``distance_fn`` (the served version's)."""
