@@ -1,11 +1,11 @@
-"""The selector process: learns f from labels on the bus, serves breadcrumbs, asks questions.
+"""The selector's process: learns f from labels on the bus, serves breadcrumbs, asks questions.
 
-Drives the same ``SelectorLoop`` as ``fewhug train`` (``selector/loop.py``); this file only adapts
-it to the bus: answers arrive on it, questions and versions go out on it. Training runs in this
-process's main loop; breadcrumbs are served from a separate copy of the *active* version, so a
-training round never blocks an actor and a hot swap (promote / pin / rollback) is one pointer change under a lock.
+``SelectorNode`` drives the same ``SelectorLoop`` as ``fewhug train`` (``selector/loop.py``): each turn of
+its main loop is one ``SelectorLoop.step``; this file only adapts it to the bus: answers arrive on it,
+questions and versions go out on it. Training runs in the main loop; breadcrumbs are served from a separate
+copy of the *active* version, so a training round never blocks an actor and a hot swap (promote / pin /
+rollback) is one pointer change under a lock.
 """
-
 from __future__ import annotations
 
 import collections
@@ -15,6 +15,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -39,12 +40,12 @@ from fewhug.bus.session import Deduplicator
 from fewhug.config import TrainConfig
 from fewhug.demos import demo_trajectories
 from fewhug.nets import pick_device
+from fewhug.node import Node
 from fewhug.selector.breadcrumbs import RememberedDistance
 from fewhug.selector.loop import SelectorLoop, candidate_buffer
 from fewhug.selector.model import GoalSelector, net_distance
 from fewhug.selector.store import SelectorStore
-from fewhug.service import Service
-from fewhug.types import Comparison
+from fewhug.types import Answer, Comparison
 
 log = logging.getLogger("fewhug.selector")
 KEEP_VERSIONS = 50
@@ -70,7 +71,7 @@ class VersionStore:
     def restore(self, selector: GoalSelector) -> bool:
         """Load the held versions from the store; the selector continues from the newest. False if none."""
         saved = self.store.versions() if self.store else {}
-        if not saved:
+        if not saved or self.store is None:
             return False
         active, pinned, history = self.store.serving()  # read first: adding the versions re-activates each
         for version, state in saved.items():
@@ -131,6 +132,12 @@ class VersionStore:
             return self.active, self.nets[self.active]
 
 
+def comparison_of(m: LabelAnswer) -> Comparison:
+    """The comparison a label answer gives (left and right as the person saw them)."""
+    left, right = (m.state_a, m.state_b) if m.left_is_a else (m.state_b, m.state_a)
+    return Comparison(left, right, m.goal, cast(Answer, m.answer), m.labeller_id)  # the spec checked it
+
+
 class AnswerInbox:
     """Label answers as they come off the bus: a repeat of (sender incarnation, seq) (a resend after
     a reconnect or a gateway restart) is dropped; the first answer to a question is the one used.
@@ -141,7 +148,7 @@ class AnswerInbox:
         self.store = store
         self.dedup = Deduplicator("label_answer")
         self.answered: set[str] = set()
-        self.queue: collections.deque[LabelAnswer] = collections.deque()
+        self.queue: collections.deque[Comparison] = collections.deque()
         self.later_answers = 0
 
     def restore(self) -> list[LabelAnswer]:
@@ -155,10 +162,8 @@ class AnswerInbox:
                 self.later_answers += 1
         return used
 
-    def offer(self, msg) -> bool:
-        """True if ``msg`` is a new label to train on."""
-        if not isinstance(msg, LabelAnswer):
-            return False
+    def offer(self, msg: LabelAnswer) -> bool:
+        """True if ``msg`` is a new label to train on (then queued, as a comparison)."""
         sender = msg.sender or msg.labeller_id
         if not self.dedup.first_time(sender, msg.seq):
             return False
@@ -170,7 +175,7 @@ class AnswerInbox:
             self.later_answers += 1
             return False
         self.answered.add(msg.question_id)
-        self.queue.append(msg)
+        self.queue.append(comparison_of(msg))
         return True
 
 
@@ -190,164 +195,188 @@ class RoundPacer:
         self.last = time.monotonic()
 
 
-def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
-    torch.set_num_threads(1)
-    rng = np.random.default_rng(cfg.seed + 7)  # the main loop's (query pairs)
-    ahead_rng = np.random.default_rng(cfg.seed + 13)  # candidates scored ahead of the actors' requests
-    # breadcrumbs are served on Zenoh's callback threads, several at once: each thread draws from its own
-    # generator (spawned in turn from one seed), so no lock is held while a request is scored
-    breadcrumb_seeds, breadcrumb_rngs = np.random.SeedSequence(cfg.seed + 11), threading.local()
-    device = pick_device(cfg.device)
-    env = make_env(cfg)
-    task = env.unwrapped
-    info = env_info(env, cfg.seed)
-    goal = info.goal
-    # the same loop as fewhug train's; its candidates are a copy of what the learner's buffer holds
-    selecting = SelectorLoop(cfg, info, task, device, candidates=candidate_buffer(cfg))
-    selector = selecting.selector
-    store = SelectorStore(Path(cfg.out) / "selector.sqlite", KEEP_VERSIONS)
-    versions = VersionStore(selector, store)
-    for labeller_id, weight in store.weights().items():
-        selector.labels.labeller_weights[labeller_id] = weight
-    candidates_lock = threading.Lock()
-    inbox = AnswerInbox(store)
-    demos = demo_trajectories(cfg, np.random.default_rng(cfg.seed)) if cfg.demos.num_demos else []
-    for d in demos:
-        selecting.candidates.add(d)  # breadcrumb candidates, as in fewhug train's buffer
-    restored = inbox.restore()  # a restart: every label used so far is back in the buffer, none asked again
-    for m in restored:
-        selecting.restore_label(_comparison(m))
-    # stop_at_goal, true_goal_once_reached: the candidates that reached the goal are gone, the fact is not
-    selecting.goal_reached = store.goal_reached()
-    # paper D.1's warm start; after a restart too, but without a new version
-    if demos and selecting.warm_start(demos, rng, train=not (restored or selector.version)):
-        versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
-    if selecting.labels_used or selector.version:
-        print(f"[selector] restored {selecting.labels_used} labels, versions up to v{selector.version} "
-              f"(serving v{versions.active}) from {store.path}", flush=True)
-    metrics.LABELS_USED.set(selecting.labels_used)
-    traj_dedup = Deduplicator("trajectory")
-    samplers: dict[int, tuple] = {}  # (breadcrumb sampler, its remembered f) of the served version
+class LabelRequests:
+    """The run's labellers as the selector's loop asks them (``SelectorLoop.step``): each question goes out as a
+    label request; its answer comes back later, off the bus (``AnswerInbox``), so none is given now."""
 
-    def sampler_for(version: int, net) -> tuple:
-        """The served version's sampler, built once (call with candidates_lock held); only that one is kept."""
-        if version not in samplers:
-            samplers.clear()
-            distance = RememberedDistance(lambda s, g: net_distance(net, s, g))
-            samplers[version] = (selecting.sampler(distance), distance)
-        return samplers[version]
+    labeller_id = "bus"
 
-    def score_ahead() -> None:
+    def __init__(self, node: Node, selector: GoalSelector):
+        self.node, self.selector = node, selector
+
+    def answer(self, left: np.ndarray, right: np.ndarray, goal: np.ndarray) -> None:
+        cfg, question = self.node.cfg, uuid.uuid4().hex[:12]
+        self.node.publish("label_requests", LabelRequest(
+            question_id=question, env=cfg.env, goal=goal, state_a=left, state_b=right,
+            selector_version=self.selector.version, env_kwargs=cfg.env_kwargs), block=True, question=question)
+        return None
+
+
+class SelectorNode(Node):
+    """The selector's process: a ``SelectorLoop`` fed from the bus, its versions kept and served.
+
+    Trajectories and answers arrive on the bus's threads (``on_trajectory``, ``AnswerInbox.offer``); the main
+    loop (``tick``) asks, takes answers in and trains; breadcrumbs and distances are served on the bus's
+    threads from the active version (``serve_breadcrumb``, ``serve_distances``)."""
+
+    role = "selector"
+
+    def __init__(self, cfg: TrainConfig, stop_event: threading.Event | None = None):
+        torch.set_num_threads(1)
+        self.rng = np.random.default_rng(cfg.seed + 7)  # the main loop's (query pairs)
+        self.ahead_rng = np.random.default_rng(cfg.seed + 13)  # candidates scored ahead of the actors' requests
+        # breadcrumbs are served on Zenoh's callback threads, several at once: each thread draws from its own
+        # generator (spawned in turn from one seed), so no lock is held while a request is scored
+        self.breadcrumb_seeds, self.breadcrumb_rngs = np.random.SeedSequence(cfg.seed + 11), threading.local()
+        env = make_env(cfg)
+        self.task, self.info = env.unwrapped, env_info(env, cfg.seed)
+        # the same loop as fewhug train's; its candidates are a copy of what the learner's buffer holds
+        self.selecting = SelectorLoop(cfg, self.info, self.task, pick_device(cfg.device),
+                                      candidates=candidate_buffer(cfg))
+        self.selector = self.selecting.selector
+        self.store = SelectorStore(Path(cfg.out) / "selector.sqlite", KEEP_VERSIONS)
+        self.versions = VersionStore(self.selector, self.store)
+        self.inbox = AnswerInbox(self.store)
+        self.trajectories_seen = Deduplicator("trajectory")
+        self.samplers: dict[int, tuple] = {}
+        """The served version's (breadcrumb sampler, its remembered f): only that one is kept."""
+        self.samplers_lock = threading.Lock()  # also for spawning breadcrumb generators (spawn is not thread-safe)
+        self.pacer = RoundPacer(cfg.selector.min_round_interval_s)
+        self.restore(cfg)
+        super().__init__(cfg, "selector", spec=run_spec(cfg, self.info), stop_event=stop_event)
+        self.questions = LabelRequests(self, self.selector)
+        self.listen("trajectories", self.on_trajectory)
+        self.listen("label_answers", self.on_answer)
+        self.listen("selector_control", self.on_control)
+        self.serve("breadcrumb", self.serve_breadcrumb)
+        self.serve("selector_versions", self.versions.describe)
+        self.serve("selector_distance", self.serve_distances)
+
+    def restore(self, cfg: TrainConfig) -> None:
+        """What the store kept (weights, the labels used, whether the goal was reached), the demos as candidates,
+        and paper D.1's warm start: after a restart too, but without a new version."""
+        selecting, selector = self.selecting, self.selector
+        for labeller_id, weight in self.store.weights().items():
+            selector.labels.labeller_weights[labeller_id] = weight
+        demos = demo_trajectories(cfg, np.random.default_rng(cfg.seed)) if cfg.demos.num_demos else []
+        for d in demos:
+            selecting.candidates.add(d)  # breadcrumb candidates, as in fewhug train's buffer
+        restored = self.inbox.restore()  # a restart: every label used so far is back in the buffer, none asked again
+        for m in restored:
+            selecting.restore_label(comparison_of(m))
+        # stop_at_goal, true_goal_once_reached: the candidates that reached the goal are gone, the fact is not
+        selecting.goal_reached = self.store.goal_reached()
+        if demos and selecting.warm_start(demos, self.rng, train=not (restored or selector.version)):
+            self.versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
+        if selecting.labels_used or selector.version:
+            print(f"[selector] restored {selecting.labels_used} labels, versions up to v{selector.version} "
+                  f"(serving v{self.versions.active}) from {self.store.path}", flush=True)
+        metrics.LABELS_USED.set(selecting.labels_used)
+
+    # -- the main loop -------------------------------------------------------------------------------
+    def announce(self) -> None:
+        super().announce()
+        if self.selecting.labels_used or self.selector.version:
+            self.publish_snapshot()  # say at once what this selector holds (a restarted learner listens)
+
+    def tick(self) -> None:
+        """Ask the questions due (drawn with the served version, as breadcrumbs are), train on whatever answers
+        arrived (until the freeze), a round at most every ``selector.min_round_interval_s``."""
+        self.census()
+        _, serving = self.versions.serving()
+        step = self.selecting.step(self.rng, self.questions, self.inbox.queue,
+                                   lambda s, g: net_distance(serving, s, g), round_due=self.pacer.due())
+        if step.trained:
+            self.new_version()
+        elif not step.labels:
+            time.sleep(0.01)
+
+    def new_version(self) -> None:
+        """A round was trained: keep the version (served unless pinned), publish it, score ahead with it."""
+        self.pacer.trained()
+        self.versions.add(self.selector.version, self.selector.net.state_dict(), self.selecting.labels_used)
+        self.publish_snapshot()
+        metrics.LABELS_USED.set(self.selecting.labels_used)
+        if self.cfg.method == "fewhug":
+            self.score_ahead()
+
+    def publish_snapshot(self) -> None:
+        self.publish("selector_snapshots", SelectorSnapshot(
+            version=self.selector.version, weights=state_dict_to_numpy(self.selector.net.state_dict()),
+            labels_used=self.selecting.labels_used), block=True, version=self.selector.version)
+
+    def close(self) -> None:
+        super().close()
+        self.store.close()
+
+    # -- breadcrumbs ---------------------------------------------------------------------------------
+    def sampler_for(self, version: int, net: torch.nn.Module) -> tuple:
+        """The served version's (sampler, remembered f), built once; only that one is kept."""
+        with self.samplers_lock:
+            if version not in self.samplers:
+                self.samplers.clear()
+                distance = RememberedDistance(lambda s, g: net_distance(net, s, g))
+                self.samplers[version] = (self.selecting.sampler(distance), distance)
+            return self.samplers[version]
+
+    def score_ahead(self) -> None:
         """Score the candidates under a newly served version here, before an actor asks for a breadcrumb."""
-        with candidates_lock:
-            candidates = selecting.draw_candidates(ahead_rng)
-            _, distance = sampler_for(*versions.serving())
+        candidates = self.selecting.draw_candidates(self.ahead_rng)
+        _, distance = self.sampler_for(*self.versions.serving())
         if len(candidates):
-            distance(candidates, goal)
+            distance(candidates, self.info.goal)
 
-    def on_trajectory(key, msg) -> None:
-        if isinstance(msg, TrajectoryMsg) and traj_dedup.first_time(msg.actor_id, msg.seq):
-            with candidates_lock:
-                reached_before = selecting.goal_reached
-                selecting.observe(trajectory_from_msg(msg))
-            if selecting.goal_reached and not reached_before:
-                store.mark_goal_reached()
-                log.warning("an explored trajectory reached the goal: %s",
-                            ", ".join(what for what, on in (("no more questions", cfg.queries.stop_at_goal),
-                                                            ("the true goal from now on",
-                                                             cfg.selector.true_goal_once_reached)) if on))
+    def breadcrumb_rng(self) -> np.random.Generator:
+        """This bus thread's own generator."""
+        if not hasattr(self.breadcrumb_rngs, "rng"):
+            with self.samplers_lock:
+                self.breadcrumb_rngs.rng = np.random.default_rng(self.breadcrumb_seeds.spawn(1)[0])
+        return self.breadcrumb_rngs.rng
 
-    def breadcrumb_rng() -> np.random.Generator:
-        if not hasattr(breadcrumb_rngs, "rng"):
-            with candidates_lock:  # spawn() is not thread-safe
-                breadcrumb_rngs.rng = np.random.default_rng(breadcrumb_seeds.spawn(1)[0])
-        return breadcrumb_rngs.rng
-
-    def serve_breadcrumb(request) -> BreadcrumbReply:
-        version, net = versions.serving()
-        if not isinstance(request, BreadcrumbRequest):
+    def serve_breadcrumb(self, request: BreadcrumbRequest | None) -> BreadcrumbReply:
+        version, net = self.versions.serving()
+        if request is None:
             raise ValueError("expected a breadcrumb_request")
-        rng = breadcrumb_rng()
-        with candidates_lock:  # only while drawing: actors' trajectories change the pool
-            candidates = selecting.draw_candidates(rng)
-            sampler, _ = sampler_for(version, net)
-        if len(candidates) == 0:
-            return BreadcrumbReply(breadcrumb=None, selector_version=version)
-        idx = sampler.choose(candidates, request.goal, rng)  # one batched forward over every candidate
+        rng = self.breadcrumb_rng()
+        sampler, _ = self.sampler_for(version, net)
+        # one batched forward over every candidate
+        candidates, idx = self.selecting.choose_breadcrumb(sampler, request.goal, rng)
         return BreadcrumbReply(breadcrumb=None if idx is None else candidates[idx], selector_version=version)
 
-    def serve_distances(query_key: str, request) -> DistanceReply:
+    def serve_distances(self, query_key: str, request: DistanceRequest | None) -> DistanceReply:
         """f(states, goal) of the version named in the key (``selector/<v>/distance``)."""
         version = int(query_key.split("/")[-2])
-        net = versions.get(version)
+        net = self.versions.get(version)
         if net is None:
-            raise ValueError(f"selector version {version} is not held (have {versions.describe().versions})")
-        if not isinstance(request, DistanceRequest):
+            raise ValueError(f"selector version {version} is not held (have {self.versions.describe().versions})")
+        if request is None:
             raise ValueError("expected a distance_request")
         return DistanceReply(distances=net_distance(net, request.states, request.goal).astype(np.float32),
                              selector_version=version)
 
-    def on_control(key, msg) -> None:
-        if not isinstance(msg, SelectorControl):
+    # -- what arrives on the bus -----------------------------------------------------------------------
+    def on_trajectory(self, key: str, msg: TrajectoryMsg) -> None:
+        if not self.trajectories_seen.first_time(msg.actor_id, msg.seq):
             return
+        if self.selecting.observe(trajectory_from_msg(msg)):  # the first to reach the goal
+            self.store.mark_goal_reached()
+            cfg = self.cfg
+            log.warning("an explored trajectory reached the goal: %s",
+                        ", ".join(what for what, on in (("no more questions", cfg.queries.stop_at_goal),
+                                                        ("the true goal from now on",
+                                                         cfg.selector.true_goal_once_reached)) if on))
+
+    def on_answer(self, key: str, msg: LabelAnswer) -> None:
+        self.inbox.offer(msg)
+
+    def on_control(self, key: str, msg: SelectorControl) -> None:
         if msg.action == "weight" and msg.labeller_id is not None and msg.weight is not None and msg.weight >= 0:
-            selector.labels.labeller_weights[msg.labeller_id] = float(msg.weight)  # applies from the next round
-            store.set_weight(msg.labeller_id, float(msg.weight))
+            self.selector.labels.labeller_weights[msg.labeller_id] = float(msg.weight)  # applies from the next round
+            self.store.set_weight(msg.labeller_id, float(msg.weight))
             log.warning("labeller %s weighted %.2f", msg.labeller_id, msg.weight)
         else:
-            versions.control(msg)
-
-    service = Service(cfg, "selector", "selector", spec=run_spec(cfg, info), stop_event=stop_event)
-    bus, keys = service.bus, service.keys
-    bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
-    bus.subscribe(keys.all_label_answers, lambda key, msg: inbox.offer(msg), reliable=True)
-    bus.subscribe(keys.selector_control, on_control)
-    bus.queryable(keys.breadcrumb, serve_breadcrumb)
-    bus.queryable(keys.selector_versions, versions.describe)
-    bus.queryable(keys.all_selector_distances, serve_distances, with_key=True)
-    service.announce()
-
-    def publish_snapshot() -> None:
-        bus.publish(keys.selector_snapshot(selector.version), SelectorSnapshot(
-            version=selector.version, weights=state_dict_to_numpy(selector.net.state_dict()),
-            labels_used=selecting.labels_used), block=True)
-
-    if selecting.labels_used or selector.version:
-        publish_snapshot()  # say at once what this selector holds (a restarted learner listens)
-    pacer = RoundPacer(cfg.selector.min_round_interval_s)
-    try:
-        while service.running():
-            service.census()
-            # Ask questions every N episodes, drawn with the served version (as breadcrumbs are).
-            with candidates_lock:
-                due = selecting.questions_due()
-                if due:
-                    _, serving_net = versions.serving()
-                    pairs = selecting.questions(rng, lambda s, g: net_distance(serving_net, s, g))
-            for a, b in pairs if due else []:
-                qid = uuid.uuid4().hex[:12]
-                bus.publish(keys.label_request(qid), LabelRequest(
-                    question_id=qid, env=cfg.env, goal=goal, state_a=a, state_b=b,
-                    selector_version=selector.version, env_kwargs=cfg.env_kwargs), block=True)
-            # Train on whatever answers arrived (until the freeze), a round at most every min_round_interval_s;
-            # each round is a new version.
-            new = 0
-            while pacer.due() and inbox.queue and selecting.add_label(_comparison(inbox.queue.popleft())):
-                new += 1
-            if new and selecting.train_round():
-                pacer.trained()
-                versions.add(selector.version, selector.net.state_dict(), selecting.labels_used)
-                publish_snapshot()
-                metrics.LABELS_USED.set(selecting.labels_used)
-                if cfg.method == "fewhug":
-                    score_ahead()
-            elif not new:
-                time.sleep(0.01)
-    finally:
-        service.close()
-        store.close()
+            self.versions.control(msg)
 
 
-def _comparison(m: LabelAnswer) -> Comparison:
-    left, right = (m.state_a, m.state_b) if m.left_is_a else (m.state_b, m.state_a)
-    return Comparison(left, right, m.goal, m.answer, m.labeller_id)
+def run_selector(cfg: TrainConfig, stop_event: threading.Event | None = None) -> None:
+    return SelectorNode(cfg, stop_event).run()
