@@ -492,34 +492,45 @@ def cmd_record(argv):
 def _check_run_builds(cfg: TrainConfig) -> None:
     """Resolve the env and build the networks and learner once, so a wrong --env, bad --env-kwargs or a
     network that does not fit the env is a ConfigError now, not a traceback in a child's log later."""
-    import concurrent.futures
-    import multiprocessing
+    import subprocess
+    import tempfile
+
+    from fewhug.config import to_dict
 
     if cfg.method in BASELINES:
         raise ConfigError(f"method: {cfg.method} is a baseline of fewhug train only (SB3's own loop, no bus)")
     if cfg.selector.goal_choice != "learned":
         raise ConfigError("selector.goal_choice: closest_pick is an ablation of fewhug train only (the selector "
                           "service serves versions of a learned f)")
-    # built in a process of its own: the networks import torch, which the launcher would then hold (~300 MB)
-    # for the whole run without needing it
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        problem = pool.submit(_build_problem, cfg).result()
-    if problem is not None:
-        raise ConfigError(problem)
+    # built in a child python, from the config as run_config.json carries it: the networks import torch, which
+    # the launcher would then hold (~250 MB) for the whole run without needing it (a multiprocessing child would
+    # leave its resource tracker process running beside the launcher)
+    with tempfile.TemporaryDirectory() as tmp:
+        config, problem = Path(tmp) / "config.json", Path(tmp) / "problem.txt"
+        config.write_text(json.dumps(to_dict(cfg)))
+        code = "import sys; from fewhug.cli import write_build_problem; write_build_problem(*sys.argv[1:])"
+        subprocess.run([sys.executable, "-c", code, str(config), str(problem)], stdout=subprocess.DEVNULL,
+                       check=True)  # (a crash that is no config problem: its traceback, then this one)
+        if problem.read_text():
+            raise ConfigError(problem.read_text())
 
 
-def _build_problem(cfg: TrainConfig) -> str | None:
-    """What is wrong building the env, the networks and the learner of ``cfg`` (None: nothing)."""
+def write_build_problem(config: str, problem: str) -> None:
+    """``_check_run_builds``' child: writes to ``problem`` what is wrong building the env, the networks and the
+    learner of the config file ``config`` (nothing if all is well)."""
     from fewhug.builder import env_info, make_env, make_policy, run_spec
+    from fewhug.config import from_dict
     from fewhug.learner.gcsl import GCSLLearner
 
+    cfg = from_dict(json.loads(Path(config).read_text()))
     try:
         info = env_info(make_env(cfg), cfg.seed)
         run_spec(cfg, info)
         GCSLLearner(make_policy(cfg, info), cfg.policy)
     except ValueError as e:  # a ConfigError, or the networks' own shape checks
-        return str(e)
-    return None
+        Path(problem).write_text(str(e))
+        return
+    Path(problem).write_text("")
 
 
 def cmd_run(argv):
