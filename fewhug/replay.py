@@ -8,6 +8,8 @@ trajectories (GCSL at the configured replay ratio), then evaluates the policy.
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +24,6 @@ from fewhug.bus.codec import (
     PolicyWeights,
     TrajectoryMsg,
     decode,
-    trajectory_from_msg,
 )
 from fewhug.config import TrainConfig
 from fewhug.evaluation import evaluate
@@ -199,9 +200,7 @@ def _payloads(path: Path):
 def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
     import torch  # here, not at the top: the launcher uses unread_line and imports no torch
 
-    from fewhug.builder import env_info, make_env, make_policy, run_spec
-    from fewhug.learner.gcsl import GCSLLearner
-    from fewhug.learner.replay import TrajectoryBuffer
+    from fewhug.builder import env_info, make_env, run_spec
     from fewhug.selector.model import GoalSelector
 
     torch.set_num_threads(1)
@@ -229,18 +228,27 @@ def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
         state = {"selector": selector.state_dict()}
         atomic.replace_whole(out / "replayed_selector.pt", lambda tmp: torch.save(state, tmp))
     if what in ("policy", "both") and trajs:
-        policy = make_policy(cfg, info)
-        learner = GCSLLearner(policy, cfg.policy, seed=cfg.seed)
-        buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
-        for m in trajs:
-            t = trajectory_from_msg(m)
-            buffer.add(t)
-            learner.earn(t.env_steps)
-        learner.train(buffer)
-        ev = evaluate(policy, [make_env(cfg) for _ in range(cfg.eval_episodes)], seed=1_000_000 + cfg.seed * 1000)
+        learner = _retrain_policy(cfg, env, info, trajs)
+        ev = evaluate(learner.policy, [make_env(cfg) for _ in range(cfg.eval_episodes)],
+                      seed=1_000_000 + cfg.seed * 1000)
         result.update(policy_gradient_steps=learner.version, success_rate=ev.success_rate,
                       mean_final_distance=ev.mean_final_distance)
         policy = {"learner": learner.state_dict()}
         atomic.replace_whole(out / "replayed_policy.pt", lambda tmp: torch.save(policy, tmp))
     atomic.write_json(out / "replay_summary.json", result)
     return result
+
+
+def _retrain_policy(cfg: TrainConfig, env, info, trajectories: list[TrajectoryMsg]):
+    """GCSL on the recorded trajectories: one step of the learner's schedule (``LearnerLoop.step``) with the
+    whole recording incoming, offline: nothing is evaluated on the way and there is no budget but what was
+    recorded, so every trajectory is taken in, and all the credit they earn is trained on at once. Returns the
+    learner (``GCSLLearner``)."""
+    import torch
+
+    from fewhug.learner.loop import LearnerLoop, NoSelector
+
+    offline = dataclasses.replace(cfg, budget_steps=sys.maxsize)
+    learning = LearnerLoop(offline, info, env.unwrapped, None, torch.device("cpu"), np.random.default_rng(cfg.seed))
+    learning.step(collections.deque(trajectories), NoSelector())
+    return learning.learner

@@ -1,12 +1,15 @@
 """The learner's part of Algorithm 1, once, with no bus code.
 
-``fewhug train`` and the learner service (``learner/service.py``) both drive a ``LearnerLoop``:
+``fewhug train``, ``fewhug replay`` and the learner node (``learner/service.py``) all drive a ``LearnerLoop``
+by calling ``step`` (``resume`` and ``pretrain`` before):
 
-    pretrain on demos (optional) -> take in trajectories -> train at the replay ratio
-    -> evaluate and checkpoint every ``eval_every_steps`` env steps -> summary.
+    pretrain on demos (optional) -> step: take in trajectories -> train at the replay ratio
+    -> evaluate and checkpoint every ``eval_every_steps`` env steps -> ... -> summary.
 
-What differs between the runners is only where trajectories come from (the same process's actor,
-or the bus) and where the selector's counters come from (passed in at each evaluation).
+``step`` holds the whole schedule: held or decoupled collection, the training slices, a data-parallel group's
+agreement and when to evaluate. What differs between the drivers is only where trajectories come from (the
+same process's actor, the recording, or the bus), where the selector's counters come from, and what they do
+around a step (``StepHooks``).
 """
 
 from __future__ import annotations
@@ -16,7 +19,9 @@ import copy
 import json
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Callable, Iterable, Protocol
 
 import numpy as np
 import torch
@@ -31,20 +36,98 @@ from fewhug.learner.replay import TrajectoryBuffer
 from fewhug.reporting import RunReport
 from fewhug.types import Trajectory
 
+if TYPE_CHECKING:
+    from fewhug.learner.group import LearnerGroup
+    from fewhug.replay import RecordingDamage
+
 log = logging.getLogger("fewhug.learner")
 STALENESS_WINDOW = 200  # trajectories the staleness means in a metrics row are taken over
 GOOD_STATE_EVERY = 500
 """Gradient steps between the copies of the last good state a non-finite training slice is undone to (a copy
 costs about what one gradient step of the default net does: every 500 steps it is ~0.2 % of training)."""
+SLICE_STEPS = 25
+"""Gradient steps a node's learner trains in one step: between two slices it serves the bus (a status every 10 ms,
+its weights on time), and slices of the credit train what one call on all of it would, step for step."""
+
+
+class SelectorCounts(Protocol):
+    """What the learner knows of the goal selector: its newest version and the labels used (a ``SelectorLoop``
+    in one process; in a node, the newest snapshot heard)."""
+
+    @property
+    def version(self) -> int: ...
+
+    @property
+    def labels_used(self) -> int: ...
+
+
+@dataclass(frozen=True)
+class NoSelector:
+    """No selector heard of (``fewhug replay``'s policy part)."""
+
+    version: int = 0
+    labels_used: int = 0
+
+
+@dataclass
+class StepHooks:
+    """What a driver does around a step (each one optional)."""
+
+    taken_in: Callable[[Trajectory], None] | None = None
+    """Told each trajectory as it is taken in, before the training: ``fewhug train``'s selector takes its turn
+    there (so an evaluation counts its labels, as the node's counts the snapshots heard meanwhile); the node
+    counts it in its metrics."""
+    trained: Callable[[], None] | None = None
+    """After each step's training, before an evaluation: the node publishes its weights and status there (an
+    evaluation takes seconds, and the actors go on with the newest)."""
+    row: Callable[[], dict] | None = None
+    """More columns for a metrics row (``fewhug train``: how good its breadcrumbs were)."""
+    checkpoint: Callable[[], dict] | None = None
+    """More state for a checkpoint (``fewhug train``: its selector's)."""
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """What one ``LearnerLoop.step`` did."""
+
+    trained: int = 0
+    """Gradient steps taken."""
+    evaluated: bool = False
+    """A metrics row and a checkpoint were written."""
+    done: bool = False
+    """The schedule is over (the target reached, the budget spent, or asked to stop): step no more."""
+
+
+@dataclass(frozen=True)
+class Resumed:
+    """What ``LearnerLoop.resume`` found."""
+
+    selector_version: int
+    """The selector counters the former learner last reported (a row may be newer than its checkpoint)."""
+    labels_used: int
+    taken: int
+    """How many of the recording's trajectories (the first ones) were taken in: the rest lie past the budget."""
 
 
 class LearnerLoop:
     """Replay buffer, GCSL learner, counters and the evaluation schedule of one run."""
 
     def __init__(self, cfg: TrainConfig, info: EnvInfo, task, report: RunReport | None, device,
-                 rng: np.random.Generator, group=None):
-        """``report``: None in a data-parallel member that does not evaluate (``group``: ``learner.group``)."""
+                 rng: np.random.Generator, group: LearnerGroup | None = None, ratio_floor: float | None = None,
+                 slice_steps: int | None = None):
+        """``report``: None where nothing is evaluated (a data-parallel member that does not lead, ``fewhug
+        replay``); ``group``: the data-parallel group this learner is one member of (``learner.group``);
+        ``ratio_floor``: decoupled collection (``bus.collection``: actors collect on without waiting for the
+        learner, the replay ratio a ceiling) keeps the replay ratio met above this floor (``bus.min_replay_ratio``);
+        None: held collection (actors pause on the learner's backlog, or wait for it in one process);
+        ``slice_steps``: the most gradient steps a ``step`` trains (None: all the credit, where nothing waits to
+        be served meanwhile)."""
         self.cfg, self.info, self.task, self.report, self.rng = cfg, info, task, report, rng
+        self.group, self.slice_steps = group, slice_steps
+        self.decoupled, self.ratio_floor = ratio_floor is not None, ratio_floor or 0.0
+        self.leads = group is None or group.leads
+        """Its credit sets the steps the group trains (rank 0 of a group, or a learner alone)."""
+        self._ending = False  # an evaluation said the run is over (a group hears it at the next agreement)
         self.policy = make_policy(cfg, info, device)
         self.learner = GCSLLearner(self.policy, cfg.policy, seed=cfg.seed, group=group)
         self.buffer = TrajectoryBuffer(cfg.policy.buffer_trajectories)
@@ -72,6 +155,64 @@ class LearnerLoop:
         """Paper D.1: the demos go in the buffer and the policy is cloned from them."""
         self.demo_steps = behaviour_cloning(self.learner, self.buffer, demos, self.cfg, self.rng)
         self._keep_finite(remember=True)
+        self.next_eval = 0  # the next step evaluates what behaviour cloning alone achieves, at 0 env steps
+
+    # -- the schedule: one step, every driver's ---------------------------------------------
+    def step(self, incoming: collections.deque[Trajectory], selector: SelectorCounts, stop: bool = False,
+             hooks: StepHooks | None = None) -> StepResult:
+        """One turn of the learner's schedule, the same for ``fewhug train`` (after each episode), ``fewhug
+        replay`` (once, on the whole recording) and the learner node (each turn of its main loop):
+
+        1. take in what ``incoming`` holds, from the left (what is left waits for a later step), up to the
+           budget: held collection nothing past an evaluation that is due (it evaluates what was taken in,
+           trained on); decoupled collection, or a learner that does not evaluate, everything at once;
+        2. decoupled: keep at most ``bus.max_backlog_steps`` env steps' worth of untrained credit;
+        3. train at the replay ratio, at most ``slice_steps`` gradient steps; a data-parallel group agrees on
+           the steps (its leader's credit: a member that missed a trajectory must not hold the group back) and
+           on whether to stop (any member asks), so the collective calls pair up;
+        4. evaluate (a metrics row, a checkpoint) every ``eval_every_steps`` env steps taken in, at the budget
+           and after behaviour cloning: held, once what was taken in is trained on; decoupled, on schedule.
+
+        ``stop``: the driver stops (a signal); a group hears it at this step's agreement, as it hears an
+        evaluation's end of the run at the step after it."""
+        hooks = hooks or StepHooks()
+        stop = stop or self._ending
+        if not stop:
+            self._take_in_from(incoming, selector, hooks.taken_in)
+        if self.decoupled:
+            metrics.LEARNER_SKIPPED_SAMPLES.inc(self.cap_credit(self.cfg.bus.max_backlog_steps))
+        steps = self._slice()
+        if self.group is not None:
+            steps, stop = self.group.agree(steps, stop)
+        if stop:
+            return StepResult(done=True)
+        trained = self.train(max_steps=steps) if self.leads else self.train(exactly=steps)
+        if hooks.trained is not None:
+            hooks.trained()
+        if self.report is None or not self.evaluation_due(trained_first=not self.decoupled):
+            return StepResult(trained)
+        self._ending = self.evaluate(selector.labels_used, selector.version, hooks.row() if hooks.row else None,
+                                     hooks.checkpoint() if hooks.checkpoint else None)
+        return StepResult(trained, evaluated=True, done=self._ending and self.group is None)
+
+    def _take_in_from(self, incoming: collections.deque[Trajectory], selector: SelectorCounts,
+                      taken_in: Callable[[Trajectory], None] | None) -> None:
+        """Step 1: held collection stops at an evaluation that is due; decoupled, or not evaluating, does not."""
+        while incoming and not self.at_budget and (
+                self.decoupled or self.report is None or self.env_steps < self.next_eval):
+            traj = incoming.popleft()
+            self.take_in(traj, selector.version)
+            if taken_in is not None:
+                taken_in(traj)
+
+    def _slice(self) -> int:
+        """Step 3's gradient steps: what the credit pays for, at most ``slice_steps``; a member of a group that
+        does not lead offers a whole slice once it holds data (the group takes the fewest any member offers)."""
+        most = self.slice_steps
+        if self.leads:
+            available = self.learner.steps_available()
+            return available if most is None else min(available, most)
+        return (SLICE_STEPS if most is None else most) * (len(self.buffer) > 0)
 
     # -- 2. taking in and training ---------------------------------------------------------
     def take_in(self, traj: Trajectory, selector_version: int) -> None:
@@ -146,6 +287,21 @@ class LearnerLoop:
             return 0
         return max(int(self.env_steps - self.learner.samples_trained / min_ratio), 0)
 
+    def backlog(self, waiting_steps: int) -> int:
+        """What actors pause on (a learner status's ``backlog_steps``): the env steps received and not trained
+        on yet, ``waiting_steps`` of them not taken in yet; held collection: every one counts; decoupled: only
+        those below the replay-ratio floor (``bus.min_replay_ratio``)."""
+        untrained = self.steps_below_ratio(self.ratio_floor) if self.decoupled else self.backlog_steps
+        return untrained + waiting_steps
+
+    def headroom(self, waiting_steps: int, most: int) -> int:
+        """Decoupled collection: the env steps actors may still send before the replay ratio met falls to its
+        floor (at most ``most``). What they sent meanwhile, ``waiting_steps``, eats it first: a late status, say
+        during an evaluation, must not pause actors while the learner is far above its floor. Held: 0."""
+        if not self.decoupled:
+            return 0
+        return max(self.steps_above_ratio(self.ratio_floor, most) - waiting_steps, 0)
+
     def steps_above_ratio(self, min_ratio: float, most: int) -> int:
         """Env steps that may still be taken in before the replay ratio met falls to ``min_ratio`` (at most
         ``most``; no floor: ``most``)."""
@@ -197,9 +353,13 @@ class LearnerLoop:
         return self.buffer.sample_states(n, self.rng) if len(self.buffer) else None
 
     # -- a restart ----------------------------------------------------------------------------
-    def resume(self, first_time, spec=None) -> dict:
-        """Load OUT/checkpoint.pt (if there is one yet) and rebuild the buffer and counters from the
-        recording. Returns the selector counters the former learner last reported.
+    def resume(self, trajectories: Iterable[Trajectory], max_policy_version: int = -1,
+               damage: RecordingDamage | None = None) -> Resumed:
+        """Load OUT/checkpoint.pt (if there is one yet) and rebuild the buffer and counters from the recorded
+        ``trajectories`` (decoded, deduplicated, in the order recorded: ``learner.service.resume_from_recording``
+        reads them). ``max_policy_version``: the highest version the recording shows published or reported;
+        ``damage``: what the recording could not give back (``fewhug.replay.RecordingDamage``; None: no
+        recording at all).
 
         A checkpoint whose digest fails, or that holds a tensor that is not finite, is refused (one warning, and
         ``fewhug_learner_checkpoints_refused_total``) and the previous one (checkpoint.prev.pt) used, or none
@@ -207,39 +367,30 @@ class LearnerLoop:
         damaged chunk, trajectories the former learner had taken in that it lacks) is said in one warning and
         counted in ``fewhug_learner_resume_unread_*``; the launcher says both on its stderr.
 
-        The counters come from the recording, not the checkpoint: every distinct trajectory recorded
-        (by sender and sequence number) counts once, including those that arrived after the last
-        checkpoint, and ``first_time(sender, seq)`` marks it seen, so a resend from an actor's cache
-        is not counted again. The replay-ratio credit is what those env steps earned minus what the
-        checkpoint had trained.
+        The counters come from the recording, not the checkpoint: every distinct trajectory recorded counts
+        once, including those that arrived after the last checkpoint, up to the budget (``Resumed.taken``: the
+        caller marks those seen, so a resend from an actor's cache is not counted again). The replay-ratio
+        credit is what those env steps earned minus what the checkpoint had trained.
         """
-        from fewhug.bus.codec import trajectory_from_msg
-        from fewhug.replay import read_recording
-
         cfg, out = self.cfg, Path(self.cfg.out)
         state = self._load_checkpoint(out)
         counters: dict = state.get("counters", {}) if state else {}
-        recorded: dict = {}
-        paths = sorted((out / "mcap").glob("*.mcap"))
-        trajs, _answers, skipped = read_recording(paths, spec, recorded)
-        if skipped:
-            log.warning("bus.resume: skipped %d recorded messages that are malformed or do not fit this run", skipped)
-            metrics.BUS_MALFORMED.labels("recorded").inc(skipped)
-        taken = []
-        for msg in trajs:
+        kept: collections.deque[Trajectory] = collections.deque(maxlen=cfg.policy.buffer_trajectories)
+        taken = 0
+        for traj in trajectories:
             if self.env_steps >= cfg.budget_steps:
                 break  # the live learner stops taking in at the budget too
-            first_time(msg.actor_id, msg.seq)
-            self.env_steps += msg.env_steps
+            self.env_steps += traj.env_steps
             self.episodes += 1
-            distance = self.task.oracle_distance(msg.achieved_goals, self.info.goal)
-            self.frontier = min(self.frontier, float(distance.min()))
-            taken.append(msg)
-        for msg in taken[-cfg.policy.buffer_trajectories:]:
-            self.buffer.add(trajectory_from_msg(msg))
+            self.frontier = min(self.frontier, float(self.task.oracle_distance(traj.achieved_goals,
+                                                                               self.info.goal).min()))
+            kept.append(traj)
+            taken += 1
+        for traj in kept:
+            self.buffer.add(traj)
         last_row = _last_metrics_row(out)
-        if paths:  # (none: bus.record off, or nothing recorded yet; the counters then come from the checkpoint)
-            self._say_what_the_recording_lacks(recorded["damage"], counters, last_row)
+        if damage is not None:  # (None: bus.record off, or nothing recorded yet: the checkpoint's counters count)
+            self._say_what_the_recording_lacks(damage, counters, last_row)
         if counters.get("env_steps", 0) > self.env_steps:  # no recording (bus.record off) or one cut short
             log.warning("bus.resume: the recording holds %d env steps, the checkpoint %d; counting from the "
                         "checkpoint (exact only with the recorder on)", self.env_steps, counters["env_steps"])
@@ -251,12 +402,13 @@ class LearnerLoop:
                                          - self.samples_skipped, 0.0) / self.learner.members
         # The former learner may have published (and reported) versions past its last checkpoint: continue
         # above all of them, so a version number never names two nets.
-        self.learner.version = max(self.learner.version, recorded["max_policy_version"] + 1,
+        self.learner.version = max(self.learner.version, max_policy_version + 1,
                                    last_row.get("policy_version", -1) + 1)
         self.next_eval = (self.env_steps // cfg.eval_every_steps + 1) * cfg.eval_every_steps
         self._keep_finite(remember=True)
         # a row may be newer than the checkpoint (killed in between): a metrics row never shows fewer than before
-        return {key: max(counters.get(key, 0), last_row.get(key, 0)) for key in ("selector_version", "labels_used")}
+        seen = {key: max(counters.get(key, 0), last_row.get(key, 0)) for key in ("selector_version", "labels_used")}
+        return Resumed(seen["selector_version"], seen["labels_used"], taken)
 
     def _load_checkpoint(self, out: Path) -> dict | None:
         """The newest good checkpoint's state, loaded into the learner (checkpoint.pt, else checkpoint.prev.pt);

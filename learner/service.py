@@ -1,19 +1,22 @@
 """The learner process: GCSL on trajectories from the bus; publishes weights; evaluates.
 
-Drives the same ``LearnerLoop`` as ``fewhug train`` (``learner/loop.py``): this file only adapts
-it to the bus. Trains at the configured replay ratio on the env steps it *received*; publishes its
-backlog so actors pause rather than outrun it (which would silently lower the ratio). Started by
-torchrun, it is one member of a data-parallel group (``learner/group.py``): every member takes in
-and trains, rank 0 alone evaluates, checkpoints and publishes.
+``LearnerNode`` drives the same ``LearnerLoop`` as ``fewhug train`` (``learner/loop.py``, whose ``step`` is the
+whole schedule: what to take in, how much to train, when to evaluate): this file only adapts it to the bus.
+It trains at the configured replay ratio on the env steps it *received*, and publishes its backlog so actors
+pause rather than outrun it (which would silently lower the ratio). Started by torchrun, it is one member of a
+data-parallel group (``learner/group.py``): every member takes in and trains, rank 0 alone evaluates,
+checkpoints and publishes.
 """
 
 from __future__ import annotations
 
 import collections
+import logging
 import os
 import threading
 import time
-import uuid
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -27,21 +30,221 @@ from fewhug.bus.codec import (
     TrajectoryMsg,
     numpy_to_state_dict,
     state_dict_to_numpy,
-    trajectory_from_msg,
 )
 from fewhug.bus.session import Deduplicator
 from fewhug.bus.spec import MAX_COUNT
 from fewhug.config import TrainConfig
 from fewhug.demos import demo_trajectories
 from fewhug.learner.group import LearnerGroup
-from fewhug.learner.loop import LearnerLoop
+from fewhug.learner.loop import SLICE_STEPS, LearnerLoop, Resumed, StepHooks
 from fewhug.nets import pick_device
+from fewhug.node import Node
+from fewhug.replay import read_recording
 from fewhug.reporting import RunReport
 from fewhug.selector.model import GoalSelectorNet, net_distance
-from fewhug.service import Service
+from fewhug.types import Trajectory
 
+log = logging.getLogger("fewhug.learner")
+STATUS_EVERY_S = 0.01
+"""A learner status at most this often: small, and actors pause on its backlog, so it must be fresh."""
+
+
+@dataclass
+class SelectorSeen:
+    """The newest goal selector the learner has heard of (a resume: what the former learner last reported)."""
+
+    version: int = 0
+    labels_used: int = 0
+    weights: dict[str, np.ndarray] | None = None
+    """Its net's weights, for the summary's heatmap (None: no snapshot heard)."""
+
+    def hear(self, snapshot: SelectorSnapshot) -> None:
+        """A snapshot replaces what was seen unless it counts fewer versions or labels (an older one, late)."""
+        if snapshot.version >= self.version and snapshot.labels_used >= self.labels_used:
+            self.version, self.labels_used, self.weights = snapshot.version, snapshot.labels_used, snapshot.weights
+
+
+def resume_from_recording(learning: LearnerLoop, first_time, spec=None) -> Resumed:
+    """Resume ``learning`` from OUT/checkpoint.pt and the recording in OUT/mcap (``LearnerLoop.resume``): the
+    recorded trajectories that fit the run (``spec``: its ``RunSpec``), each one taken in marked seen
+    (``first_time(sender, seq)``), so a resend from an actor's cache is not counted again."""
+    paths = sorted((Path(learning.cfg.out) / "mcap").glob("*.mcap"))
+    recorded: dict = {}
+    trajectories, _answers, skipped = read_recording(paths, spec, recorded)
+    if skipped:
+        log.warning("bus.resume: skipped %d recorded messages that are malformed or do not fit this run", skipped)
+        metrics.BUS_MALFORMED.labels("recorded").inc(skipped)
+    resumed = learning.resume(trajectories, recorded["max_policy_version"], recorded["damage"] if paths else None)
+    for msg in trajectories[:resumed.taken]:
+        first_time(msg.actor_id, msg.seq)
+    return resumed
+
+
+class LearnerNode(Node):
+    """The learner's process: trajectories from the bus into its ``LearnerLoop``, a step each turn; the leader
+    (rank 0, or the only learner) also publishes weights and statuses and evaluates."""
+
+    role = "learner"
+
+    def __init__(self, cfg: TrainConfig, stop_event: threading.Event | None, rng: np.random.Generator,
+                 device: torch.device, group: LearnerGroup | None):
+        self.group = group
+        self.leads = group is None or group.leads
+        """Evaluates, checkpoints and publishes (rank 0 of a group, or the only learner)."""
+        env = make_env(cfg)
+        self.task, self.info = env.unwrapped, env_info(env, cfg.seed)
+        self.report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device,
+                                resume=cfg.bus.resume) if self.leads else None
+        decoupled, floor = cfg.bus.collection == "decoupled", cfg.bus.min_replay_ratio
+        self.learning = LearnerLoop(cfg, self.info, self.task, self.report, device, rng, group,
+                                    ratio_floor=floor if decoupled else None, slice_steps=SLICE_STEPS)
+        self.inbox: collections.deque[Trajectory] = collections.deque()
+        """Trajectories heard and not taken in yet, the oldest first (each one once: ``dedup``)."""
+        self.dedup = Deduplicator("trajectory")
+        self.selector = SelectorSeen()
+        spec = run_spec(cfg, self.info)  # what a message must look like in this run (bus and recording alike)
+        self._start(cfg, rng, spec)
+        super().__init__(cfg, "learner" if group is None or self.leads else f"learner-rank{group.rank}",
+                         spec=spec, stop_event=stop_event)
+        self.published = self.weights_msg()
+        """What a late joiner is served (``policy_latest``): one message, replaced whole."""
+        self.last_publish = self.last_status = 0.0  # perf_counter times of the last weights and status
+        self.done = False  # the schedule ended the run (not a signal)
+        self.hooks = StepHooks(taken_in=self._count, trained=self._publish_due) if self.leads else StepHooks()
+        self.listen("trajectories", self.on_trajectory)
+        if self.leads:
+            self.listen("selector_snapshots", lambda key, snapshot: self.selector.hear(snapshot))
+            self.serve("policy_latest", lambda request: self.published)
+        metrics.REPLAY_RATIO.set(cfg.policy.replay_ratio)
+
+    def _start(self, cfg: TrainConfig, rng: np.random.Generator, spec) -> None:
+        """Resume, or clone the demos, before the bus: the actors' caches replay their history to a new
+        subscriber at once, and what the recording holds must already be known (deduplicated, counted) when it
+        arrives; no weights are served before. A group's members then start from rank 0's state (its
+        optimiser's moments too)."""
+        learning = self.learning
+        # the same seeded demos as the selector node's warm start (fewhug.demos), kept in the buffer
+        demos = demo_trajectories(cfg, rng) if cfg.demos.num_demos else []
+        if cfg.bus.resume:
+            for d in demos:
+                learning.buffer.add(d)  # the checkpoint's policy was cloned from them already
+            resumed = resume_from_recording(learning, self.dedup.first_time, spec)
+            self.selector.version, self.selector.labels_used = resumed.selector_version, resumed.labels_used
+            print(f"[learner] resumed at env steps {learning.env_steps}, policy v{learning.learner.version}, "
+                  f"{len(learning.buffer)} trajectories rebuilt from the recording", flush=True)
+        elif demos:  # paper D.1: behaviour cloning before any actor acts with the policy (the first step evaluates it)
+            learning.pretrain(demos)
+            print(f"[learner] behaviour cloning: {len(demos)} demos ({learning.demo_steps} env steps), "
+                  f"{cfg.demos.pretrain_steps} steps", flush=True)
+        if self.group is not None:
+            state = learning.learner.state_dict() if self.leads else None
+            learning.learner.load_state_dict(self.group.share_state(state))
+            print(f"[learner] rank {self.group.rank} of {self.group.size} data-parallel learners", flush=True)
+
+    # -- the bus's callbacks (its threads) ----------------------------------------------------------------
+    def on_trajectory(self, key: str, msg: TrajectoryMsg) -> None:
+        if self.dedup.first_time(msg.actor_id, msg.seq):
+            self.inbox.append(msg)
+
+    # -- the main loop ----------------------------------------------------------------------------------
+    def tick(self) -> bool:
+        """One step of the schedule (``LearnerLoop.step``) on what the inbox holds."""
+        result = self.learning.step(self.inbox, self.selector, hooks=self.hooks)
+        self.done = result.done
+        if result.evaluated:
+            self._say_evaluation()
+        if not result.trained and not self.inbox:
+            time.sleep(0.002)
+        return not result.done
+
+    def finish(self) -> dict:
+        """The last weights and a stop status (actors stop on it), the summary and plots."""
+        stopped = not self.done  # by a signal before its target or budget
+        if stopped:  # a group hears it at one last agreement
+            self.learning.step(self.inbox, self.selector, stop=True)
+        if not self.leads:
+            return {"rank": self.group.rank if self.group else 0, "env_steps": self.learning.env_steps,
+                    "grad_samples": self.learning.learner.samples_trained}
+        self._publish_weights()
+        self._publish_status(True)  # tells actors to stop
+        return self._summary(stopped)
+
+    def _count(self, traj: Trajectory) -> None:
+        metrics.ENV_STEPS.inc(traj.env_steps)
+        metrics.EPISODES.inc()
+
+    def _publish_due(self) -> None:
+        """After each training slice: the weights every ``bus.weights_every_s``, a status every 10 ms."""
+        now = time.perf_counter()
+        if now - self.last_publish >= self.cfg.bus.weights_every_s:
+            self._publish_weights()
+            self.last_publish, self.last_status = now, 0.0  # a status right after: it says the version published
+        if now - self.last_status >= STATUS_EVERY_S:
+            self._publish_status(self.learning.at_budget)  # at the budget, actors stop at once
+            self.last_status = now
+
+    def weights_msg(self) -> PolicyWeights:
+        learner = self.learning.learner
+        return PolicyWeights(version=learner.version, weights=state_dict_to_numpy(self.learning.policy.state_dict()),
+                             samples_trained=learner.samples_trained, incarnation=self.incarnation)
+
+    def _publish_weights(self) -> None:
+        self.published = self.weights_msg()
+        self.publish("policy", self.published)
+        metrics.POLICY_VERSION.set(self.learning.learner.version)
+
+    def _publish_status(self, stop: bool) -> None:
+        """Small and frequent: actors pause on the backlog (``LearnerLoop.backlog``: every env step received and
+        not trained on yet, in the inbox or as unspent credit; decoupled: those below the ratio floor)."""
+        learning, rows = self.learning, self._report.rows
+        waiting = sum(t.env_steps for t in list(self.inbox))
+        backlog = learning.backlog(waiting)
+        metrics.LEARNER_BACKLOG.set(backlog)
+        metrics.REPLAY_RATIO_MET.set(learning.replay_ratio_met)
+        self.publish("learner_status", LearnerStatus(
+            policy_version=learning.learner.version, env_steps=learning.env_steps, episodes=learning.episodes,
+            backlog_steps=backlog, success_rate=rows[-1]["success_rate"] if rows else 0.0, stop=stop,
+            labels_used=self.selector.labels_used, selector_version=self.selector.version,
+            headroom_steps=learning.headroom(waiting, MAX_COUNT)), block=stop)
+
+    def _say_evaluation(self) -> None:
+        """The latest metrics row, in the gauges and on stdout."""
+        row = self._report.rows[-1]
+        metrics.SUCCESS_RATE.set(row["success_rate"])
+        metrics.STEPS_PER_SECOND.set(row["steps_per_s"])
+        metrics.TRAIN_SAMPLES_PER_SECOND.set(row["grad_samples_per_s"])
+        metrics.MEAN_POLICY_LAG.set(row["mean_policy_lag"] or 0.0)
+        print(f"[learner] env steps {self.learning.env_steps} {self._report.progress_text()}", flush=True)
+
+    @property
+    def _report(self) -> RunReport:
+        assert self.report is not None, "only the leader reports"
+        return self.report
+
+    def _summary(self, stopped: bool) -> dict:
+        """Summary and plots, with the latest selector version heard for the heatmap."""
+        learning, selector, cfg = self.learning, self.selector, self.cfg
+        selector_distance = None
+        if selector.weights is not None:
+            net = GoalSelectorNet(self.info.net_goal, cfg.selector.net)
+            net.load_state_dict(numpy_to_state_dict(selector.weights))
+
+            def selector_distance(states, g):
+                return net_distance(net, states, g)
+        plot_goal, visited, selector_distance = plot_inputs(self.task, self.info, self.info.goal,
+                                                            learning.visited_states(), selector_distance)
+        extra = {"actors": cfg.bus.actors, "envs_per_actor": cfg.bus.envs_per_actor,
+                 "labeller": None,  # another process's, not the learner's to know (fewhug run names the one it started)
+                 "demo_env_steps": learning.demo_steps,
+                 "learner_niceness": os.getpriority(os.PRIO_PROCESS, 0),  # read wall clocks with it
+                 # distinct trajectories that reached the learner: taken in, or queued at its stop
+                 "trajectories_received": learning.episodes + len(self.inbox),
+                 "status": "stopped" if stopped else "completed"}
+        return self._report.finish(learning.counters(selector.labels_used), self.task, plot_goal, visited,
+                                   selector_distance, selector.version, extra=extra)
 
 def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> dict:
+    """Train until the target, the budget or a stop; returns the summary (a member that does not lead: its counts)."""
     torch.set_num_threads(1)
     if cfg.bus.learner_nice:
         os.nice(cfg.bus.learner_nice)  # bus.learner_nice: collection first where the roles share cores
@@ -50,181 +253,7 @@ def run_learner(cfg: TrainConfig, stop_event: threading.Event | None = None) -> 
     device = LearnerGroup.member_device(cfg.device, pick_device(cfg.device))
     group = LearnerGroup.join(device)  # None: the only learner
     try:
-        return _run_learner(cfg, stop_event, rng, device, group)
+        return LearnerNode(cfg, stop_event, rng, device, group).run()
     finally:
         if group is not None:
             group.close()
-
-
-def _run_learner(cfg: TrainConfig, stop_event, rng, device, group: LearnerGroup | None) -> dict:
-    leads = group is None or group.leads  # evaluates, checkpoints, publishes (rank 0 of a group)
-    env = make_env(cfg)
-    task = env.unwrapped
-    info = env_info(env, cfg.seed)
-    goal = info.goal
-    report = RunReport(cfg, [make_env(cfg) for _ in range(cfg.eval_episodes)], device,
-                       resume=cfg.bus.resume) if leads else None
-    learning = LearnerLoop(cfg, info, task, report, device, rng, group)
-    policy = learning.policy
-
-    inbox: collections.deque[TrajectoryMsg] = collections.deque()
-    # decoupled collection: the replay ratio is a ceiling and bus.min_replay_ratio a floor
-    decoupled, ratio_floor = cfg.bus.collection == "decoupled", cfg.bus.min_replay_ratio
-    dedup = Deduplicator("trajectory")
-    latest_selector: dict = {"version": 0, "labels_used": 0, "weights": None}
-    weights_lock = threading.Lock()
-    incarnation = uuid.uuid4().hex[:12]
-    published: dict = {"msg": None}  # nothing is served before resume / behaviour cloning is done
-
-    def on_trajectory(key: str, msg) -> None:
-        if isinstance(msg, TrajectoryMsg) and dedup.first_time(msg.actor_id, msg.seq):
-            inbox.append(msg)
-
-    def on_snapshot(key: str, msg) -> None:
-        if isinstance(msg, SelectorSnapshot) and msg.version >= latest_selector["version"] \
-                and msg.labels_used >= latest_selector["labels_used"]:
-            latest_selector.update(version=msg.version, labels_used=msg.labels_used, weights=msg.weights)
-
-    def latest_weights(_request):
-        with weights_lock:
-            return published["msg"]  # None: no reply (the actor waits for the first weights)
-
-    spec = run_spec(cfg, info)  # what a message must look like in this run (bus and recording alike)
-    # the same seeded demos as the selector service's warm start (fewhug.demos), kept in the buffer
-    demos = demo_trajectories(cfg, rng) if cfg.demos.num_demos else []
-    if cfg.bus.resume:
-        # before subscribing: the actors' caches replay their history to a new subscriber at once, and
-        # what the recording holds must already be known (deduplicated, counted) when it arrives
-        for d in demos:
-            learning.buffer.add(d)  # the checkpoint's policy was cloned from them already
-        seen = learning.resume(dedup.first_time, spec)  # what the former learner last reported of the selector
-        latest_selector.update(version=seen["selector_version"], labels_used=seen["labels_used"])
-        print(f"[learner] resumed at env steps {learning.env_steps}, policy v{learning.learner.version}, "
-              f"{len(learning.buffer)} trajectories rebuilt from the recording", flush=True)
-    elif demos:  # paper D.1: behaviour cloning before any actor acts with the policy
-        learning.pretrain(demos)
-        print(f"[learner] behaviour cloning: {len(demos)} demos ({learning.demo_steps} env steps), "
-              f"{cfg.demos.pretrain_steps} steps", flush=True)
-    if group is not None:  # every member from rank 0's resumed state (its optimiser's moments too)
-        learning.learner.load_state_dict(group.share_state(learning.learner.state_dict() if leads else None))
-        print(f"[learner] rank {group.rank} of {group.size} data-parallel learners", flush=True)
-
-    def weights_msg() -> PolicyWeights:
-        return PolicyWeights(version=learning.learner.version, weights=state_dict_to_numpy(policy.state_dict()),
-                             samples_trained=learning.learner.samples_trained, incarnation=incarnation)
-
-    published["msg"] = weights_msg()
-    ident = "learner" if group is None or leads else f"learner-rank{group.rank}"
-    service = Service(cfg, "learner", ident, spec=spec, stop_event=stop_event)
-    bus, keys = service.bus, service.keys
-    bus.subscribe(keys.all_trajectories, on_trajectory, reliable=True)
-    if leads:
-        bus.subscribe(keys.all_selector_snapshots, on_snapshot)
-        bus.queryable(keys.policy_latest, latest_weights)
-    service.announce()
-    metrics.REPLAY_RATIO.set(cfg.policy.replay_ratio)
-
-    def publish_weights() -> None:
-        msg = weights_msg()
-        with weights_lock:
-            published["msg"] = msg
-        bus.publish(keys.policy, msg)
-        metrics.POLICY_VERSION.set(learning.learner.version)
-
-    def publish_status(stop_flag: bool) -> None:
-        """Small and frequent: actors pause on the backlog, so it must be fresh. The backlog is every
-        env step received and not trained on yet, in the inbox or as unspent credit (decoupled: those
-        below the ratio floor, ``bus.min_replay_ratio``)."""
-        # held: every untrained step counts; decoupled: only the steps below the replay-ratio floor
-        untrained = learning.steps_below_ratio(ratio_floor) if decoupled else learning.backlog_steps
-        in_inbox = sum(m.env_steps for m in list(inbox))
-        backlog = untrained + in_inbox
-        # decoupled: what actors send between two statuses eats this headroom first (a late status, say
-        # during an evaluation, must not pause actors while the learner is far above its floor)
-        headroom = max(learning.steps_above_ratio(ratio_floor, MAX_COUNT) - in_inbox, 0) if decoupled else 0
-        metrics.LEARNER_BACKLOG.set(backlog)
-        metrics.REPLAY_RATIO_MET.set(learning.replay_ratio_met)
-        bus.publish(keys.learner_status, LearnerStatus(
-            policy_version=learning.learner.version, env_steps=learning.env_steps, episodes=learning.episodes,
-            backlog_steps=backlog, success_rate=report.rows[-1]["success_rate"] if report.rows else 0.0,
-            stop=stop_flag, labels_used=latest_selector["labels_used"], selector_version=latest_selector["version"],
-            headroom_steps=headroom),
-            block=stop_flag)
-
-    def log_evaluation() -> bool:
-        """Evaluate, write a metrics row and a checkpoint; True when it is time to stop."""
-        done = learning.evaluate(latest_selector["labels_used"], latest_selector["version"])
-        metrics.SUCCESS_RATE.set(report.rows[-1]["success_rate"])
-        metrics.STEPS_PER_SECOND.set(report.rows[-1]["steps_per_s"])
-        metrics.TRAIN_SAMPLES_PER_SECOND.set(report.rows[-1]["grad_samples_per_s"])
-        metrics.MEAN_POLICY_LAG.set(report.rows[-1]["mean_policy_lag"] or 0.0)
-        print(f"[learner] env steps {learning.env_steps} {report.progress_text()}", flush=True)
-        return done
-
-    last_publish = last_status = 0.0
-    stop = False
-    try:
-        if demos and not cfg.bus.resume and leads:
-            stop = log_evaluation()  # what behaviour cloning alone achieves, at 0 env steps
-        while True:
-            stop = stop or not service.running()
-            # 1. Take in what the actors sent (held: not past an evaluation that is due, which sees what was
-            # taken in trained on; decoupled, or a member that does not evaluate: everything, at once).
-            while not stop and inbox and not learning.at_budget and (
-                    decoupled or not leads or learning.env_steps < learning.next_eval):
-                traj = trajectory_from_msg(inbox.popleft())
-                learning.take_in(traj, latest_selector["version"])
-                if leads:
-                    metrics.ENV_STEPS.inc(traj.env_steps)
-                    metrics.EPISODES.inc()
-            if decoupled:
-                metrics.LEARNER_SKIPPED_SAMPLES.inc(learning.cap_credit(cfg.bus.max_backlog_steps))
-            # 2. Train a slice at the replay ratio (small slices keep the loop responsive). A group takes the
-            # steps its leader's credit pays for once every member holds data to sample, and stops when any
-            # member stops (the leader's credit: a member that missed a trajectory must not hold the group back).
-            steps = min(learning.learner.steps_available() if leads else 25 * (len(learning.buffer) > 0), 25)
-            if group is not None:
-                steps, stop = group.agree(steps, stop)
-            if stop:
-                break
-            trained = learning.train(max_steps=steps) if leads else learning.train(exactly=steps)
-            if not trained and not inbox:
-                time.sleep(0.002)
-            if not leads:
-                continue
-            now = time.perf_counter()
-            if now - last_publish >= cfg.bus.weights_every_s:
-                publish_weights()
-                last_publish, last_status = now, 0.0  # a status right after: it records the version just published
-            if now - last_status >= 0.01:
-                publish_status(learning.at_budget)  # at the budget, actors stop at once
-                last_status = now
-            # 3. Evaluate every eval_every_steps received steps, once they are trained on.
-            if learning.evaluation_due(trained_first=not decoupled):
-                stop = log_evaluation()
-        if not leads:
-            return {"rank": group.rank if group else 0, "env_steps": learning.env_steps,
-                    "grad_samples": learning.learner.samples_trained}
-        publish_weights()
-        publish_status(True)  # tells actors to stop
-        # 4. Summary and plots, with the latest selector version for the heatmap.
-        selector_distance = None
-        if latest_selector["weights"] is not None:
-            net = GoalSelectorNet(info.net_goal, cfg.selector.net)
-            net.load_state_dict(numpy_to_state_dict(latest_selector["weights"]))
-
-            def selector_distance(states, g):
-                return net_distance(net, states, g)
-        plot_goal, visited, selector_distance = plot_inputs(task, info, goal, learning.visited_states(),
-                                                            selector_distance)
-        return report.finish(learning.counters(latest_selector["labels_used"]), task, plot_goal, visited,
-                             selector_distance, latest_selector["version"], extra={
-                                 "actors": cfg.bus.actors, "envs_per_actor": cfg.bus.envs_per_actor,
-                                 "demo_env_steps": learning.demo_steps,
-                                 "learner_niceness": os.getpriority(os.PRIO_PROCESS, 0),  # read wall clocks with it
-                                 # distinct trajectories that reached the learner: taken in, or queued at its stop
-                                 "trajectories_received": learning.episodes + len(inbox),
-                                 # stopped: by a signal before its target or budget
-                                 "status": "completed" if stop else "stopped"})
-    finally:
-        service.close()

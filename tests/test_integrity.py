@@ -24,6 +24,7 @@ from fewhug.bus.metrics import registry_for
 from fewhug.bus.session import Deduplicator
 from fewhug.cli import parse_train_args
 from fewhug.learner.loop import LearnerLoop
+from fewhug.learner.service import resume_from_recording
 from fewhug.reporting import RunReport
 
 SMALL = ["--method", "gcsl", "--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "16",
@@ -100,7 +101,7 @@ def _former_learner(cfg, env, info, msgs, checkpoint_after: list[int]) -> list[d
 
 def _resume(cfg, env, info) -> LearnerLoop:
     loop = LearnerLoop(cfg, info, env.unwrapped, None, "cpu", np.random.default_rng(0))
-    loop.resume(Deduplicator("trajectory").first_time)
+    resume_from_recording(loop, Deduplicator("trajectory").first_time)
     return loop
 
 

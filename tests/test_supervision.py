@@ -138,6 +138,7 @@ def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_say
     from fewhug.cli import parse_train_args
     from fewhug.learner.gcsl import GCSLLearner
     from fewhug.learner.loop import LearnerLoop
+    from fewhug.learner.service import resume_from_recording
 
     cfg = parse_train_args(["--out", str(tmp_path), *SMALL])
     env = make_env(cfg)
@@ -158,7 +159,7 @@ def test_resume_counts_each_recorded_trajectory_once_whatever_the_checkpoint_say
         w.finish()
     dedup = Deduplicator("trajectory")
     loop = LearnerLoop(cfg, info, env.unwrapped, report=None, device="cpu", rng=np.random.default_rng(0))
-    loop.resume(dedup.first_time)
+    resume_from_recording(loop, dedup.first_time)
     assert (loop.env_steps, loop.episodes, len(loop.buffer)) == (2 * (10 + 11 + 12), 6, 6)
     assert not dedup.first_time("actor-0@1", 2) and dedup.first_time("actor-0@1", 3)
     assert loop.learner.sample_credit == pytest.approx(loop.env_steps * cfg.policy.replay_ratio)
