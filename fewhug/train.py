@@ -85,8 +85,7 @@ def train(cfg: TrainConfig) -> dict:
             warmup = schedule.warming_up(learning.episodes)
             breadcrumb = None
             if not warmup:
-                candidates = selecting.draw_candidates(rng)
-                idx = sampler.choose(candidates, goal, rng) if len(candidates) else None
+                candidates, idx = selecting.choose_breadcrumb(sampler, goal, rng)
                 if idx is not None:
                     breadcrumb = candidates[idx]
                     if candidates.ndim == 2:
@@ -101,9 +100,8 @@ def train(cfg: TrainConfig) -> dict:
             selecting.observe(traj, store=False)  # the buffer it draws from is the learner's: already stored
             learning.train()
 
-            # 3. Every N episodes ask M comparisons; answers train the selector.
-            if selecting.questions_due():
-                selecting.ask(labeller, rng)
+            # 3. Every N episodes ask M comparisons; answers train the selector (the selector node's schedule).
+            selecting.step(rng, labeller)
 
             # 4. Evaluate on the true goal every eval_every_steps env steps.
             if learning.evaluation_due() and log_evaluation():
