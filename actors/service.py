@@ -127,7 +127,7 @@ class ActorNode(Node):
         """When (monotonic) the latest learner status came: the learner is away once it is too old."""
         self.unseen_steps = 0
         """Env steps sent since the latest status (the learner's backlog in it does not count them yet)."""
-        self.policy_version, self.policy_incarnation = -1, None  # of the weights loaded
+        self.policy_version, self.policy_incarnation = -1, ""  # of the weights loaded ("": none yet)
         self.waiting: str | None = None
         """What the main loop waits for (a state of ``fewhug.actors.loop``); None while it collects."""
         self.seq = self.episodes = self.steps = 0

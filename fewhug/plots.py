@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 import matplotlib
 
@@ -43,7 +44,7 @@ def learning_curve(rows: list[dict], path: Path, title: str, target: float = 0.9
 
 
 def distance_heatmap(env, distance_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], goal: np.ndarray,
-                     path: Path, title: str, visited: np.ndarray | None = None, n: int = 60,
+                     path: Path | BinaryIO, title: str, visited: np.ndarray | None = None, n: int = 60,
                      units: str = "distance to goal") -> None:
     """A 2-D env's map coloured by a distance to ``goal`` (like the paper's Fig. D.5): walls in grey,
     visited states on top, the colour bar saying what the numbers are (``units``)."""

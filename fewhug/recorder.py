@@ -32,6 +32,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -372,7 +373,8 @@ class Recorder:
             self.failed = self.error
 
     def _write_loop(self) -> None:
-        f = writer = None
+        f: Any = None  # the open file and its writer, or None (before the first, or after a write failed)
+        writer: Any = None
         channels: dict = {}
         unflushed: list = []  # written into the chunk in progress: on disk only once flush() returns
         last_flush = last_free = 0.0

@@ -3,11 +3,13 @@
 The same pieces (ExplorationActor, LearnerLoop, SelectorLoop, labellers) are what the
 distributed services drive over the bus; here one loop drives them in turn:
 
-    roll out to a breadcrumb -> store -> train the policy at the replay ratio
-    -> every N episodes ask M comparisons -> train the selector -> evaluate.
+    roll out to a breadcrumb -> store (every N episodes: ask M comparisons, train the selector)
+    -> train the policy at the replay ratio -> evaluate when due (``LearnerLoop.step``, as the learner node).
 """
 
 from __future__ import annotations
+
+import collections
 
 import numpy as np
 import torch
@@ -20,10 +22,11 @@ from fewhug.builder import env_info, make_env, plot_inputs
 from fewhug.config import BASELINES, TrainConfig, validate
 from fewhug.demos import demo_trajectories
 from fewhug.labeller_gateway.synthetic import SyntheticLabeller
-from fewhug.learner.loop import LearnerLoop
+from fewhug.learner.loop import LearnerLoop, StepHooks
 from fewhug.nets import pick_device
 from fewhug.reporting import RunReport
 from fewhug.selector.loop import SelectorLoop
+from fewhug.types import Trajectory
 
 
 def oracle_rank(distances: np.ndarray, chosen: int) -> float:
@@ -61,26 +64,38 @@ def train(cfg: TrainConfig) -> dict:
     bar = tqdm(total=cfg.budget_steps, unit="step", dynamic_ncols=True, disable=not cfg.progress,
                desc=f"{cfg.env}/{cfg.method}/s{cfg.seed}", mininterval=1.0)
 
-    def log_evaluation() -> bool:
-        """Evaluate, write a metrics row and a checkpoint; True when it is time to stop."""
-        stop = learning.evaluate(selecting.labels_used, selecting.version, {
-            "breadcrumb_oracle_rank": round(float(np.mean(breadcrumb_ranks)), 4) if breadcrumb_ranks else None},
-            checkpoint_extra={"selector": selecting.selector.state_dict()})
-        breadcrumb_ranks.clear()
-        bar.set_postfix_str(report.progress_text())
-        return stop
+    def selector_turn(traj: Trajectory) -> None:
+        """The selector's part of each trajectory, as the learner takes it in (before it trains and evaluates)."""
+        selecting.observe(traj, store=False)  # the buffer it draws from is the learner's: already stored
+        # Every N episodes ask M comparisons; answers train the selector (the selector node's schedule).
+        selecting.step(rng, labeller)
+
+    incoming: collections.deque[Trajectory] = collections.deque()  # the episode just run
+    hooks = StepHooks(taken_in=selector_turn, row=lambda: {
+        "breadcrumb_oracle_rank": round(float(np.mean(breadcrumb_ranks)), 4) if breadcrumb_ranks else None},
+        checkpoint=lambda: {"selector": selecting.selector.state_dict()})
+
+    def learner_step() -> bool:
+        """The learner's schedule (``LearnerLoop.step``, as the learner node's): take in what the actor ran,
+        train on it at the replay ratio, evaluate when due; True when it is time to stop."""
+        result = learning.step(incoming, selecting, hooks=hooks)
+        if result.evaluated:
+            breadcrumb_ranks.clear()
+            bar.set_postfix_str(report.progress_text())
+        return result.done
 
     # -- demonstrations (paper D.1): BC pretraining and selector warm start -----------
+    done = False
     if cfg.demos.num_demos:
         demos = demo_trajectories(cfg, rng)
         learning.pretrain(demos)
         selecting.warm_start(demos, rng)
-        log_evaluation()  # what behaviour cloning alone achieves, at 0 env steps
+        done = learner_step()  # evaluates what behaviour cloning alone achieves, at 0 env steps
 
     # -- the loop ------------------------------------------------------------------------
     stopped = False  # Ctrl-C: the summary and the plots are still written
     try:
-        while not learning.at_budget:
+        while not done:
             # 1. Exploration: command a breadcrumb, then explore (Algorithm 2).
             warmup = schedule.warming_up(learning.episodes)
             breadcrumb = None
@@ -95,17 +110,10 @@ def train(cfg: TrainConfig) -> dict:
             traj.policy_version, traj.selector_version = learning.learner.version, selecting.version
             bar.update(traj.env_steps)
 
-            # 2. Store and train the policy by hindsight relabelling at the replay ratio.
-            learning.take_in(traj, selecting.version)
-            selecting.observe(traj, store=False)  # the buffer it draws from is the learner's: already stored
-            learning.train()
-
-            # 3. Every N episodes ask M comparisons; answers train the selector (the selector node's schedule).
-            selecting.step(rng, labeller)
-
-            # 4. Evaluate on the true goal every eval_every_steps env steps.
-            if learning.evaluation_due() and log_evaluation():
-                break
+            # 2. Store it (the selector takes its turn: selector_turn) and train the policy by hindsight
+            # relabelling at the replay ratio; 3. evaluate on the true goal every eval_every_steps env steps.
+            incoming.append(traj)
+            done = learner_step()
     except KeyboardInterrupt:
         stopped = True
     bar.close()

@@ -33,7 +33,8 @@ class LabellerNode(Node):
 
         env = make_env(cfg)
         info = env_info(env, cfg.seed)
-        self.labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, env.unwrapped.oracle_distance,
+        oracle = env.unwrapped.oracle_distance  # type: ignore[attr-defined]  # every GoalEnv has one
+        self.labeller = SyntheticLabeller(cfg.labeller, cfg.labeller_params, oracle,
                                           np.random.default_rng(zlib.crc32(labeller_id.encode())),
                                           default_wrong_goal=info.start, labeller_id=labeller_id)
         super().__init__(cfg, labeller_id, spec=run_spec(cfg, info, weights=False), stop_event=stop_event)

@@ -242,3 +242,11 @@ def test_no_key_pattern_is_written_outside_the_channels_table():
             found += [f"{path.relative_to(ROOT)}:{line}: {text!r}" for line, text in _key_patterns_in(path.read_text())]
     assert not found, "key patterns written outside fewhug/bus/channels.py (use KeySpace / Node.key):\n" + \
         "\n".join(found)
+
+
+def test_the_readme_channels_table_is_the_tables():
+    """The README's architecture section shows the channels as ``channels.markdown_table()`` writes them."""
+    table = channels.markdown_table()
+    assert table.count("\n") == len(channels.CHANNELS) + 1 and "| `traj/<actor>` | TrajectoryMsg | actor |" in table
+    assert table in (ROOT / "README.md").read_text(), "regenerate: python -c 'from fewhug.bus import channels; " \
+                                                      "print(channels.markdown_table())'"

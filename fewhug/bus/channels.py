@@ -208,3 +208,19 @@ def describe(indent: str = "    ") -> str:
     """The key map, a line per channel: its full key pattern and what travels on it (the docs hold exactly this:
     the ``fewhug.bus.keys`` docstring; tests/test_bus_channels.py checks)."""
     return "\n".join(f"{indent}{f'{ROOT}/<run>/{c.pattern}':<47}{c.doc}" for c in CHANNELS)
+
+
+def markdown_table() -> str:
+    """The channels as the README's table: key, what travels on it and who speaks and listens (README.md holds
+    exactly this; tests/test_bus_channels.py checks)."""
+
+    def names(roles) -> str:
+        return ", ".join(roles) or "-"
+
+    rows = ["| key below `fewhug/<run>/` | carries | put by | heard by | served by | asked by | reliable |",
+            "|---|---|---|---|---|---|---|"]
+    for c in CHANNELS:
+        carries = " / ".join(t.__name__ for t in (c.put, c.request, c.reply) if t is not None) or "liveliness token"
+        rows.append(f"| `{c.pattern}` | {carries} | {names(c.publishers)} | {names(c.subscribers)} | "
+                    f"{names(c.servers)} | {names(c.queriers)} | {'yes' if c.reliable else 'no'} |")
+    return "\n".join(rows)
