@@ -80,6 +80,8 @@ HELP = {
     "fewhug replay": "Retrain from a recording (OUT/mcap) without a bus.",
     **{f"fewhug selector {a}": f"Operator control of a running selector:\n{SELECTOR_CONTROLS}" + _JOIN
        for a in ("list", "pin", "promote", "rollback", "latest", "weight")},
+    **{f"fewhug actor {a}": f"Operator control of a run's actors:\n{ACTOR_CONTROLS}" + _JOIN
+       for a in ("status", "pause", "resume", "estop", "clear", "reset-done")},
 }
 
 
@@ -167,9 +169,12 @@ def _role_args(prog: str, argv: list[str], *flags: tuple[str, dict]):
 def _service(run, argv, prog, *flags):
     """Run a service: ``run(known_flags, cfg, stop_event)`` (its int result is the exit code); Zenoh sessions
     always closed at the end."""
+    import faulthandler
+
     from fewhug.stopping import stop_on_signals
 
     stop = stop_on_signals()  # first, before anything (zenoh's import) starts threads that would take the signal
+    faulthandler.enable()  # a crash, or fewhug run's SIGABRT to a role that hung, leaves each thread's stack in its log
     try:
         known, cfg = _role_args(prog, argv, *flags)
     except ConfigError as e:
@@ -189,19 +194,24 @@ def _service(run, argv, prog, *flags):
 
 def cmd_router(argv):
     def run(known, cfg, stop):
+        from fewhug import watchdog
         from fewhug.bus.session import DEFAULT_ENDPOINT
-        from fewhug.service import Service
+        from fewhug.node import Node
 
         listen = known.listen or cfg.bus.connect or DEFAULT_ENDPOINT
         import zenoh
 
         # RUST_LOG=zenoh::net::routing::interceptor::access_control=trace shows each refusal in the router's log
         zenoh.try_init_log_from_env()
-        with Service(cfg, "router", known.nonce or "router", stop_event=stop, mode="router", listen=listen) as router:
+        with Node(cfg, known.nonce or "router", role="router", stop_event=stop, mode="router", listen=listen) as router:
             if known.nonce:  # fewhug run checks that the router it reaches is the one it started
                 router.announce()
+            else:
+                watchdog.ready()  # (announce() says it too) systemd's Type=notify: started
             print(f"router listening on {listen}", flush=True)
-            stop.wait()
+            while not stop.is_set():  # the heartbeat of the one loop the router's Python runs
+                router.beat()
+                stop.wait(1.0)
 
     return _service(run, argv, "fewhug router", ("--listen", {"help": "endpoint to listen on, tcp/HOST:PORT"}),
                     ("--nonce", {"default": None, "help": "an id to declare (fewhug run checks it is its router)"}))
@@ -286,7 +296,7 @@ def _actor_control(action: str, argv: list[str]) -> int:
     target = "*"
     if argv and not argv[0].startswith("-"):
         target, argv = argv[0], argv[1:]
-    if action == "reset_done" and target == "*":
+    if action == "reset_done" and target == "*" and not {"-h", "--help"} & set(argv):
         print(f"{prog}: error: give the actor ID (a person resets one robot at a time)", file=sys.stderr)
         return 2
     try:
@@ -358,7 +368,11 @@ def _selector_control(action: str, argv: list[str]) -> int:
     import time
 
     prog = f"fewhug selector {action}"
-    bus, where = _operator_bus(cfg, prog)
+    try:
+        bus, where = _operator_bus(cfg, prog)
+    except ConfigError as e:  # a credentials file without the operator's line, say
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
     if bus is None:
         return 1
     with bus:
@@ -495,6 +509,7 @@ def _check_run_builds(cfg: TrainConfig) -> None:
     import subprocess
     import tempfile
 
+    from fewhug import atomic
     from fewhug.config import to_dict
 
     if cfg.method in BASELINES:
@@ -507,7 +522,7 @@ def _check_run_builds(cfg: TrainConfig) -> None:
     # leave its resource tracker process running beside the launcher)
     with tempfile.TemporaryDirectory() as tmp:
         config, problem = Path(tmp) / "config.json", Path(tmp) / "problem.txt"
-        config.write_text(json.dumps(to_dict(cfg)))
+        atomic.write_json(config, to_dict(cfg))
         code = "import sys; from fewhug.cli import write_build_problem; write_build_problem(*sys.argv[1:])"
         subprocess.run([sys.executable, "-c", code, str(config), str(problem)], stdout=subprocess.DEVNULL,
                        check=True)  # (a crash that is no config problem: its traceback, then this one)
@@ -518,6 +533,7 @@ def _check_run_builds(cfg: TrainConfig) -> None:
 def write_build_problem(config: str, problem: str) -> None:
     """``_check_run_builds``' child: writes to ``problem`` what is wrong building the env, the networks and the
     learner of the config file ``config`` (nothing if all is well)."""
+    from fewhug import atomic
     from fewhug.builder import env_info, make_env, make_policy, run_spec
     from fewhug.config import from_dict
     from fewhug.learner.gcsl import GCSLLearner
@@ -528,9 +544,9 @@ def write_build_problem(config: str, problem: str) -> None:
         run_spec(cfg, info)
         GCSLLearner(make_policy(cfg, info), cfg.policy)
     except ValueError as e:  # a ConfigError, or the networks' own shape checks
-        Path(problem).write_text(str(e))
+        atomic.write_text(Path(problem), str(e))
         return
-    Path(problem).write_text("")
+    atomic.write_text(Path(problem), "")
 
 
 def cmd_run(argv):

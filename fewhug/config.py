@@ -314,6 +314,17 @@ class BusConfig:
     """Wait before a role's first restart; doubled for each further restart in the window, at most 30 s."""
     learner_timeout_s: float = 15.0
     """Actors pause (holding what they collected) when the learner's status is older than this."""
+    watchdog_s: float = 300.0
+    """A role whose main loop has not beaten its heartbeat (fewhug.watchdog) for this long is hung: ``fewhug run``
+    kills and restarts it as if it had died (systemd: WatchdogSec=, the same); a child still starting must show a sign
+    of life (its log grows, its main thread runs) as often. 0: off. 300: the longest gap measured in healthy runs on
+    a loaded 2-core machine was ~60 s (README, "Running for a week")."""
+    start_wait_s: float = 0.0
+    """The longest ``fewhug run`` waits for a child to start (the router to listen, the gateway to write
+    OUT/gateway.json). 0: no limit, as long as the child lives and shows a sign of life (``watchdog_s``)."""
+    stop_grace_s: float = 120.0
+    """A role's time to end once its main loop has (the learner's summary and plots) before it is killed; ``fewhug
+    run`` gives its other roles 5 s once it stops them."""
 
 
 @dataclass
@@ -538,6 +549,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     _check(b.restart_window_s > 0, "bus.restart_window_s", "must be > 0")
     _check(b.restart_backoff_s >= 0, "bus.restart_backoff_s", "must be >= 0")
     _check(b.learner_timeout_s > 0, "bus.learner_timeout_s", "must be > 0")
+    _check(b.watchdog_s >= 0, "bus.watchdog_s", "must be >= 0 (0: no watchdog)")
+    _check(b.start_wait_s >= 0, "bus.start_wait_s", "must be >= 0 (0: no limit while the child shows a sign of life)")
+    _check(b.stop_grace_s > 0, "bus.stop_grace_s", "must be > 0")
     g = cfg.gateway
     _check(g.synthetic_annotators >= 0, "gateway.synthetic_annotators", "must be >= 0")
     _check(0 <= g.port <= 65535, "gateway.port", "must be in [0, 65535]")

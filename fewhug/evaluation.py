@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from fewhug import watchdog
+
 
 @dataclass
 class EvalResult:
@@ -29,6 +31,7 @@ def evaluate(policy, envs: list[gym.Env], seed: int) -> EvalResult:
     success = np.zeros(n, dtype=bool)
     steps = 0
     while active.any():
+        watchdog.beat()  # a long evaluation is the main loop working (image envs on a loaded machine: minutes)
         idx = np.flatnonzero(active)
         actions = policy.act(np.stack([obs[i]["observation"] for i in idx]),
                              np.stack([obs[i]["desired_goal"] for i in idx]), greedy=True)

@@ -19,6 +19,7 @@ import ctypes
 import json
 import logging
 import os
+import resource
 import secrets
 import signal
 import socket
@@ -30,11 +31,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from fewhug import watchdog
 from fewhug.atomic import write_json
 from fewhug.bus import metrics
 from fewhug.bus.access import one_host_per_id, read_credentials, write_credentials
 from fewhug.config import ConfigError, TrainConfig, to_dict
-from fewhug.service import EXIT_FATAL
+from fewhug.node import EXIT_FATAL
 
 log = logging.getLogger("fewhug.launcher")
 
@@ -51,6 +53,13 @@ def die_with_parent() -> None:
         pass  # not Linux: Ctrl-C / SIGTERM handling below still stops the children
 
 
+def _child_setup() -> None:
+    """In each child before it starts: it dies with the launcher, and a role killed for hanging (SIGABRT) leaves
+    the stacks of its threads in its log (faulthandler) but no core file."""
+    die_with_parent()
+    resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+
+
 def _endpoint_host_port(endpoint: str) -> tuple[str, int]:
     proto, _, addr = endpoint.partition("/")
     host, _, port = addr.rpartition(":")
@@ -63,19 +72,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _wait_for_port(host: str, port: int, timeout: float, proc: subprocess.Popen) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            raise RunFailed(f"the router exited with code {proc.returncode}; is {host}:{port} already in use?")
-        try:
-            with socket.create_connection((host, port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise RunFailed(f"the router did not listen on {host}:{port} within {timeout:.0f} s")
 
 
 def _scrape(port: int) -> list:
@@ -108,15 +104,72 @@ def _describe_exit(code: int) -> str:
     return f"exit code {code}"
 
 
-class Child:
-    """One supervised role: how to start it, its process, and its recent restarts."""
+def _main_thread_cpu(pid: int) -> int:
+    """Clock ticks of CPU time the main thread of process ``pid`` has used (0 if it cannot be read)."""
+    try:
+        fields = Path(f"/proc/{pid}/task/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])  # utime, stime
+    except (OSError, IndexError, ValueError):
+        return 0
 
-    def __init__(self, name: str, args: list[str], module: str = "fewhug.cli"):
+
+def _mtime(path: Path) -> float | None:
+    try:
+        return path.stat().st_mtime
+    except OSError:
+        return None
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
+
+
+class Child:
+    """One supervised role: how to start it, its process, its recent restarts and its signs of life."""
+
+    def __init__(self, name: str, args: list[str], module: str = "fewhug.cli", watched: bool = True):
         self.name, self.args, self.module = name, args, module  # python -m MODULE ARGS
+        self.watched = watched
+        """Its main loop beats a heartbeat (fewhug.watchdog) the supervisor checks (not the annotators: no role)."""
         self.proc: subprocess.Popen | None = None
         self.restart_times: collections.deque[float] = collections.deque()
         self.restarts = 0
         self.restart_at: float | None = None  # when a pending restart is due
+        self.log = self.beat_file = Path()  # set by Launcher.spawn
+        self.beaten = False  # this life has beaten its heartbeat at least once
+        self.first_beat_at = 0.0  # when it was first seen to (monotonic)
+        self.sign: tuple = ()  # what last showed this life alive, and when (monotonic)
+        self.sign_at = 0.0
+        self.hung: str | None = None  # why this life was killed as hung ("31 s without a heartbeat")
+        self.kill_at: float | None = None  # SIGKILL then, if a hung life did not end on SIGABRT
+        self.longest_gap_s = 0.0  # the longest time between two heartbeats seen, over every life
+
+    def started(self, proc: subprocess.Popen) -> None:
+        """A new life: nothing seen of it yet."""
+        self.proc, self.beaten, self.hung, self.kill_at = proc, False, None, None
+        self.sign, self.sign_at = (), time.monotonic()
+
+    def silence(self, now: float) -> float:
+        """Seconds this life has shown no sign of life. Once it beats, only the heartbeat counts (the main loop
+        beats it; a thread serving /metrics does not); before its first beat, its log growing or its main
+        thread's CPU time moving count too (a start importing torch or reading a recording)."""
+        beat = _mtime(self.beat_file)
+        if beat is not None and not self.beaten:
+            self.beaten, self.first_beat_at = True, now
+        sign = (beat,) if self.beaten else (beat, _size(self.log), _main_thread_cpu(self.proc.pid if self.proc else 0))
+        if sign != self.sign:
+            if self.beaten and len(self.sign) == 1:
+                self.longest_gap_s = max(self.longest_gap_s, now - self.sign_at)
+            self.sign, self.sign_at = sign, now
+        return now - self.sign_at
+
+    def stopping(self) -> bool:
+        """Its main loop has ended: what is left (a summary, plots, closing) ends the process (``watchdog.stopping``
+        writes the heartbeat file)."""
+        return _size(self.beat_file) > 0
 
 
 class Launcher:
@@ -127,70 +180,86 @@ class Launcher:
         self.logs = self.out / "logs"
         self.status = "completed"
         self.reason: str | None = None
+        self.latest: dict = {}
+        """The learner's latest status heard on the bus ("status": LearnerStatus): the counts a summary falls back
+        on before the learner's first evaluation."""
         self._said: set[tuple[int, str]] = set()  # (learner pid, kind) of the learner problems said (learner_problems)
         self.targets: dict[tuple[str, str], int] = {}
         """(role, id) -> the metrics port of that process's latest life: a Prometheus target while the run lives."""
         self._ports_seen: set[tuple[str, str, int]] = set()  # every (role, id, port) a liveliness token carried
 
     # -- processes -------------------------------------------------------------------
-    def spawn(self, name: str, args: list[str], module: str = "fewhug.cli") -> subprocess.Popen:
+    def spawn(self, name: str, args: list[str], module: str = "fewhug.cli", watched: bool = True) -> subprocess.Popen:
         restart = name in self.children
-        child = self.children[name] if restart else Child(name, args, module)
+        child = self.children[name] if restart else Child(name, args, module, watched)
         self.children[name] = child
         metrics.RESTARTS.labels(name)  # 0 from the start, so the dashboard's restarts panel has a series
         # a restart appends, so the log keeps what the role's previous life wrote (why it died)
         # 0600: a role's log can hold a secret (the gateway's admin link)
-        path = self.logs / f"{name}.log"
+        path = child.log = self.logs / f"{name}.log"
         log = os.fdopen(os.open(path, os.O_WRONLY | os.O_CREAT | (os.O_APPEND if restart else os.O_TRUNC), 0o600), "w")
         os.chmod(path, 0o600)  # (a log a former run left readable)
-        child.proc = subprocess.Popen([sys.executable, "-m", child.module, *child.args], stdout=log,
-                                      stderr=subprocess.STDOUT, preexec_fn=die_with_parent)
+        child.beat_file = self.logs / f"{name}.heartbeat"  # touched by the child's main loop (fewhug.watchdog)
+        child.beat_file.unlink(missing_ok=True)  # this life has not beaten yet
+        child.started(subprocess.Popen([sys.executable, "-m", child.module, *child.args], stdout=log,
+                                       stderr=subprocess.STDOUT, preexec_fn=_child_setup,
+                                       env={**os.environ, watchdog.ENV_FILE: str(child.beat_file)}))
         log.close()
         write_json(self.out / "pids.json", {n: c.proc.pid for n, c in self.children.items() if c.proc})
         return child.proc
 
     def stop_all(self, grace: float = 5.0) -> None:
-        """Workers first, then the recorder (so it keeps their last messages), then the router."""
+        """Workers first, then the recorder (so it keeps their last messages), then the router. The learner has
+        ``bus.stop_grace_s`` for its summary and plots (and gives itself as long once its loop ends: ``Node.run``)."""
         last = ("recorder", "router")
         workers = [n for n in self.children if n not in last]
         for group in (workers, ["recorder"], ["router"]):
-            procs = [self.children[n].proc for n in group if n in self.children and self.children[n].proc]
-            for proc in procs:
+            procs = [(n, self.children[n].proc) for n in group if n in self.children and self.children[n].proc]
+            for _, proc in procs:
                 if proc.poll() is None:
                     proc.terminate()
-            end = time.monotonic() + grace
-            for proc in procs:
+            start = time.monotonic()
+            for name, proc in procs:
+                end = start + (self.cfg.bus.stop_grace_s + grace if name == "learner" else grace)
                 try:
                     proc.wait(timeout=max(end - time.monotonic(), 0.01))
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait()
 
-    def supervise(self, now: float | None = None) -> None:
-        """Restart what died (after its backoff); raise RunFailed for a role past its limit.
+    def supervise(self, now: float | None = None, but: str | None = None) -> None:
+        """Restart what died or hung (after its backoff); raise RunFailed for a role past its limit. ``but``: a
+        child this leaves alone (one whose start the launcher is waiting for: ``wait_for_start``).
 
         A role that exits 0 decided to stop (an actor told to by the learner): it is not restarted. One that
-        exits ``EXIT_FATAL`` (3) stops the run: restarting it would not help (``bus.record_errors stop``)."""
+        exits ``EXIT_FATAL`` (3) stops the run: restarting it would not help (``bus.record_errors stop``). One
+        silent for ``bus.watchdog_s`` is hung: killed (``kill_hung``), then restarted as if it had died."""
         bus = self.cfg.bus
         now = time.monotonic() if now is None else now
         for child in self.children.values():
-            code = child.proc.poll() if child.proc else None
-            if code is None or code == 0:
+            if child.name == but:
                 continue
-            if code == EXIT_FATAL:  # the role asked for the run to stop (a recording that cannot be written)
-                raise RunFailed(f"{child.name} stopped the run (exit {code}); see {self.logs / (child.name + '.log')}")
+            code = child.proc.poll() if child.proc else None
+            if code is None:
+                self.kill_hung(child, now)
+                continue
+            if child.hung is None and code == 0:
+                continue
+            if child.hung is None and code == EXIT_FATAL:  # the role asked for the run to stop (a recording
+                # that cannot be written)
+                raise RunFailed(f"{child.name} stopped the run (exit {code}); see {child.log}")
             if child.restart_at is None:  # just found dead
                 while child.restart_times and now - child.restart_times[0] > bus.restart_window_s:
                     child.restart_times.popleft()
-                log_file = self.logs / f"{child.name}.log"
+                what = f"hung ({child.hung})" if child.hung is not None else f"died ({_describe_exit(code)})"
                 if len(child.restart_times) >= bus.restart_limit:
-                    raise RunFailed(f"{child.name} died ({_describe_exit(code)}) {len(child.restart_times) + 1} "
-                                    f"times in {bus.restart_window_s:.0f} s, past bus.restart_limit "
-                                    f"{bus.restart_limit}; see {log_file}")
+                    raise RunFailed(f"{child.name} {what} {len(child.restart_times) + 1} times in "
+                                    f"{bus.restart_window_s:.0f} s, past bus.restart_limit {bus.restart_limit}; "
+                                    f"see {child.log}")
                 delay = min(bus.restart_backoff_s * 2 ** len(child.restart_times), 30.0)
                 child.restart_at = now + delay
-                print(f"fewhug run: {child.name} died ({_describe_exit(code)}), log {log_file}; restart "
-                      f"{child.restarts + 1} in {delay:.1f} s", file=sys.stderr, flush=True)
+                print(f"fewhug run: {child.name} {what}, log {child.log}; restart {child.restarts + 1} in "
+                      f"{delay:.1f} s", file=sys.stderr, flush=True)
             if now >= child.restart_at:
                 child.restart_at = None
                 child.restart_times.append(now)
@@ -198,10 +267,69 @@ class Launcher:
                 metrics.RESTARTS.labels(child.name).inc()
                 if child.name == "learner" and "--bus.resume" not in child.args:
                     child.args = [*child.args, "--bus.resume"]  # back from its checkpoint and the recording
-                self.spawn(child.name, child.args, child.module)
+                self.spawn(child.name, child.args, child.module, child.watched)
+
+    def kill_hung(self, child: Child, now: float) -> None:
+        """Kill a child silent for longer than ``bus.watchdog_s`` (``Child.silence``), or still there
+        ``bus.stop_grace_s`` after its main loop ended (``Child.stopping``: its summary and plots): SIGABRT, so its
+        log gets the stack of each thread (faulthandler; SIGCONT lets a stopped one take it), then SIGKILL 5 s later
+        if it is still there. Not SIGTERM: a clean stop would end the run (a stopping learner tells the actors to stop,
+        an actor that stops cleanly exits 0 and is not restarted). Once it is gone, ``supervise`` restarts it."""
+        if not self.cfg.bus.watchdog_s or not child.watched or child.proc is None:
+            return
+        if child.kill_at is not None:
+            if now >= child.kill_at:
+                child.proc.kill()
+            return
+        silent, stopping = child.silence(now), child.stopping()
+        if silent > (self.cfg.bus.stop_grace_s if stopping else self.cfg.bus.watchdog_s):
+            child.hung = f"{silent:.0f} s after its main loop ended, not exiting" if stopping else \
+                f"{silent:.0f} s without a heartbeat"
+            child.kill_at = now + 5.0
+            child.proc.send_signal(signal.SIGABRT)
+            child.proc.send_signal(signal.SIGCONT)
 
     # -- the run ---------------------------------------------------------------------
     def run(self) -> dict:
+        """Start the run's processes (router first), watch them until the learner is done, stop them, and return
+        the summary (written to OUT/summary.json however the run ended)."""
+        cfg = self.cfg
+        actor_ids, labeller_ids = self._prepare()
+        config_path = self.out / "run_config.json"
+        write_json(config_path, to_dict(cfg))
+        common = ["--config", str(config_path)]
+        print(f"fewhug run: router {cfg.bus.connect}, run id {cfg.bus.run_id}; other commands join with "
+              f"--config {config_path}", file=sys.stderr, flush=True)
+        (self.out / "summary.json").unlink(missing_ok=True)  # never a previous run's
+
+        def on_signal(signum, frame):
+            self.reason = f"the launcher was stopped by {signal.Signals(signum).name}"
+            raise KeyboardInterrupt
+
+        # SIGINT too, explicitly: a launcher started in the background inherits SIGINT ignored (Python then
+        # installs no KeyboardInterrupt), and Ctrl-C or a supervisor's SIGINT must still stop the run
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            self._start(common, actor_ids, labeller_ids)
+            self._watch()
+        except KeyboardInterrupt:
+            self.status = "stopped"
+            raise
+        except RunFailed as e:
+            self.status, self.reason = "failed", str(e)
+        finally:
+            self.stop_all()
+            self._write_targets([])  # the run is over: none of its processes is expected up any more
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            summary = self._final_summary()
+        if self.status == "failed":
+            raise RunFailed(self.reason)
+        return summary
+
+    def _prepare(self) -> tuple[list[str], list[str]]:
+        """Fill in what the run's processes share (the router's address, the run id, the credentials: each role
+        its own user, each actor its own) and set a former run's state aside; the actors' and labellers' ids."""
         cfg = self.cfg
         self.logs.mkdir(parents=True, exist_ok=True)
         self.logs.chmod(0o700)  # the roles' logs are the operator's only
@@ -229,61 +357,38 @@ class Launcher:
             for role, ident in [(r, None) for r in roles] + [("actor", a) for a in actor_ids] + \
                     [("labeller", i) for i in labeller_ids]:
                 creds.login(role, ident)  # CredentialsError (fewhug run: error: ...) names what is missing
-        host, port = _endpoint_host_port(cfg.bus.connect)
+        _endpoint_host_port(cfg.bus.connect)  # tcp/HOST:PORT or tls/HOST:PORT, or a ValueError now
         if not cfg.bus.resume:
             self._set_aside_previous_state()
-        config_path = self.out / "run_config.json"
-        write_json(config_path, to_dict(cfg))
-        common = ["--config", str(config_path)]
+        return actor_ids, labeller_ids
+
+    def _start(self, common: list[str], actor_ids: list[str], labeller_ids: list[str]) -> None:
+        """Spawn the router (and wait until it is this run's), the recorder, the learner, the selector, the
+        gateway or the labeller, and the actors."""
+        cfg = self.cfg
         nonce = secrets.token_hex(8)
-        print(f"fewhug run: router {cfg.bus.connect}, run id {cfg.bus.run_id}; other commands join with "
-              f"--config {config_path}", file=sys.stderr, flush=True)
-        (self.out / "summary.json").unlink(missing_ok=True)  # never a previous run's
-
-        def on_signal(signum, frame):
-            raise KeyboardInterrupt
-
-        # SIGINT too, explicitly: a launcher started in the background inherits SIGINT ignored (Python then
-        # installs no KeyboardInterrupt), and Ctrl-C or a supervisor's SIGINT must still stop the run
-        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
-        try:
-            router = self.spawn("router", ["router", "--listen", cfg.bus.connect, "--nonce", nonce, *common])
-            _wait_for_port(host, port, 30.0, router)
-            self._check_own_router(nonce)
-            if cfg.bus.record:
-                self.spawn("recorder", ["record", *common, "--dir", str(self.out / "mcap")])
-            if cfg.bus.learners > 1:  # data-parallel (learner/group.py): torchrun starts, watches and stops the
-                # group as one role; a member that dies ends the group, and the supervisor restarts it whole
-                self.spawn("learner", ["--standalone", "--nproc-per-node", str(cfg.bus.learners), "--max-restarts",
-                                       "0", "-m", "fewhug.cli", "learner", *common], module="torch.distributed.run")
-            else:
-                self.spawn("learner", ["learner", *common])
-            self.spawn("selector", ["selector", "serve", *common])
-            if cfg.gateway.enabled:  # labels come through the web gateway (people and/or synthetic annotators)
-                (self.out / "gateway.json").unlink(missing_ok=True)  # not a previous run's URLs
-                self.spawn("gateway", ["gateway", *common])
-                if cfg.method == "fewhug" and cfg.gateway.synthetic_annotators > 0:
-                    self.spawn("annotate", ["annotate", *common, "--count", str(cfg.gateway.synthetic_annotators)])
-                self._announce_gateway()
-            elif labeller_ids:
-                self.spawn("labeller", ["labeller", *common, "--id", LABELLER_ID])
-            for i, actor_id in enumerate(actor_ids):
-                self.spawn(actor_id, ["actor", *common, "--id", actor_id, "--index", str(i)])
-            self._watch()
-        except KeyboardInterrupt:
-            self.status = "stopped"
-            raise
-        except RunFailed as e:
-            self.status, self.reason = "failed", str(e)
-        finally:
-            self.stop_all()
-            self._write_targets([])  # the run is over: none of its processes is expected up any more
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-            summary = self._final_summary()
-        if self.status == "failed":
-            raise RunFailed(self.reason)
-        return summary
+        self.spawn("router", ["router", "--listen", cfg.bus.connect, "--nonce", nonce, *common])
+        self._wait_for_router(nonce)
+        if cfg.bus.record:
+            self.spawn("recorder", ["record", *common, "--dir", str(self.out / "mcap")])
+        if cfg.bus.learners > 1:  # data-parallel (learner/group.py): torchrun starts, watches and stops the
+            # group as one role; a member that dies ends the group, and the supervisor restarts it whole
+            self.spawn("learner", ["--standalone", "--nproc-per-node", str(cfg.bus.learners), "--max-restarts",
+                                   "0", "-m", "fewhug.cli", "learner", *common], module="torch.distributed.run")
+        else:
+            self.spawn("learner", ["learner", *common])
+        self.spawn("selector", ["selector", "serve", *common])
+        if cfg.gateway.enabled:  # labels come through the web gateway (people and/or synthetic annotators)
+            (self.out / "gateway.json").unlink(missing_ok=True)  # not a previous run's URLs
+            self.spawn("gateway", ["gateway", *common])
+            self._announce_gateway()  # before the annotators, who need its URL
+            if cfg.method == "fewhug" and cfg.gateway.synthetic_annotators > 0:
+                self.spawn("annotate", ["annotate", *common, "--count", str(cfg.gateway.synthetic_annotators)],
+                           watched=False)  # people's stand-ins on HTTP: no role, no heartbeat
+        elif labeller_ids:
+            self.spawn("labeller", ["labeller", *common, "--id", LABELLER_ID])
+        for i, actor_id in enumerate(actor_ids):
+            self.spawn(actor_id, ["actor", *common, "--id", actor_id, "--index", str(i)])
 
     def _set_aside_previous_state(self) -> None:
         """A new run in an old OUT: the old recording and selector state are moved aside (never deleted),
@@ -300,33 +405,63 @@ class Launcher:
             if (self.out / name).exists():
                 (self.out / name).rename(self.out / f"{name}.previous-{stamp}")
 
-    def _check_own_router(self, nonce: str, timeout_s: float = 30.0) -> None:
-        """The router on our address must be the one we started: another process may hold the port, in
-        which case ours exits (it cannot listen) and whatever answers there is not ours (or refuses us)."""
+    def wait_for_start(self, name: str, ready, what: str, exited: str = "") -> None:
+        """Wait until ``ready()`` for child ``name`` to ``what`` (its words on the waiting line): as long as it lives
+        and shows a sign of life at least every ``bus.watchdog_s`` (``Child.silence``), at most ``bus.start_wait_s``
+        if set, meanwhile supervising the others; RunFailed saying which if not (``exited``: what its exit means)."""
+        bus, child, start = self.cfg.bus, self.children[name], time.monotonic()
+        said = 0.0
+        while not ready():
+            now = time.monotonic()
+            if child.proc.poll() is not None:
+                raise RunFailed(f"the {name} exited ({_describe_exit(child.proc.returncode)}) before it could {what}"
+                                f"{exited}; see {child.log}")
+            silent = child.silence(now)
+            if bus.watchdog_s and silent > bus.watchdog_s:
+                raise RunFailed(f"the {name} showed no sign of life for {silent:.0f} s (no log line, no CPU time, "
+                                f"no heartbeat; bus.watchdog_s {bus.watchdog_s:g}) before it could {what}; see "
+                                f"{child.log}")
+            if bus.start_wait_s and now - start > bus.start_wait_s:
+                raise RunFailed(f"the {name} did not {what} within bus.start_wait_s {bus.start_wait_s:g} s; see "
+                                f"{child.log}")
+            if now - start >= said + (10.0 if not said else 60.0):  # at 10 s, then every minute
+                said = now - start
+                print(f"fewhug run: waiting for the {name} to {what} ({said:.0f} s; it is alive, its last sign of "
+                      f"life {silent:.0f} s ago)", file=sys.stderr, flush=True)
+            self.supervise(but=name)
+            time.sleep(0.1)
+
+    def _wait_for_router(self, nonce: str) -> None:
+        """Wait for the router we started: listening on bus.connect and declaring ``nonce``. Another process may
+        hold the port, in which case ours exits (it cannot listen) or, once ours beats (it listens and declared
+        itself), what answers there is still not ours after 30 s."""
         from fewhug.bus.session import bus_from_config
 
-        router, end, bus = self.children["router"].proc, time.monotonic() + timeout_s, None
+        router, sessions = self.children["router"], []
+
+        def ours() -> bool:
+            if not sessions:
+                try:
+                    sessions.append(bus_from_config(self.cfg.bus, connect_timeout_s=2.0, identity="launcher"))
+                except Exception:  # not listening yet, or what listens there does not speak Zenoh (to us)
+                    return False
+            if ("router", nonce, None) in sessions[0].alive(timeout=0.5):
+                return True
+            if router.beaten and time.monotonic() - router.first_beat_at > 30.0:
+                raise RunFailed(f"the router at {self.cfg.bus.connect} is not this run's (another process listens "
+                                "there)")
+            return False
+
         try:
-            while time.monotonic() < end:
-                if router.poll() is not None:
-                    raise RunFailed(f"the router could not listen on {self.cfg.bus.connect} (exit {router.returncode})"
-                                    f"; is the address in use? see {self.logs / 'router.log'}")
-                if bus is None:
-                    try:
-                        bus = bus_from_config(self.cfg.bus, connect_timeout_s=2.0, identity="launcher")
-                    except Exception:  # what listens there does not speak Zenoh, or not to our credentials
-                        time.sleep(0.2)
-                        continue
-                if ("router", nonce, None) in bus.alive(timeout=0.5):
-                    return
-                time.sleep(0.1)
-            raise RunFailed(f"the router at {self.cfg.bus.connect} is not this run's (another process listens there)")
+            self.wait_for_start("router", ours, f"listen on {self.cfg.bus.connect}",
+                                exited=f": it could not listen on {self.cfg.bus.connect}; is the address in use?")
         finally:
-            if bus is not None:
+            for bus in sessions:
                 bus.close()
 
     def _final_summary(self) -> dict:
-        """The learner's summary (if it wrote one) with the run's status and restarts, written atomically."""
+        """The learner's summary (if it wrote one: its counts are exact) with the run's status, its reason, the
+        labeller started and the restarts, written atomically; the learning curve drawn if the learner did not."""
         path = self.out / "summary.json"
         summary = {}
         if path.exists():
@@ -338,34 +473,79 @@ class Launcher:
         if self.status == "completed" and (not summary or learner is None or learner.proc.returncode != 0):
             self.status = "failed"
             self.reason = self.reason or f"the learner wrote no summary; see {self.logs / 'learner.log'}"
-        if not summary:  # what the metrics say so far, so a failed or stopped run still reports
-            rows = [json.loads(x) for x in (self.out / "metrics.jsonl").read_text().splitlines() if x.strip()] \
-                if (self.out / "metrics.jsonl").exists() else []
-            last = rows[-1] if rows else {}
+        rows = self._metrics_rows()
+        if not summary:  # what the metrics and the learner's last status say so far, so a failed or stopped run
+            # still reports
             summary = {"env": self.cfg.env, "method": self.cfg.method, "seed": self.cfg.seed,
-                       "env_steps": last.get("env_steps", 0), "labels_used": last.get("labels_used", 0),
-                       "final_success_rate": last.get("success_rate")}
-        if summary.get("status") == "stopped" and self.status == "completed":
-            self.status = "stopped"  # the learner was stopped before its target or budget
-        summary.update(status=self.status, reason=self.reason,
-                       restarts={n: c.restarts for n, c in self.children.items() if c.restarts})
+                       "final_success_rate": rows[-1]["success_rate"] if rows else None, **self._latest_counts(rows)}
+        if self.status == "completed":  # the learner ended by itself: its own word on why (its target or budget,
+            # or stopped from outside, say by a kill of the learner alone)
+            self.status, self.reason = summary.get("status", "completed"), summary.get("reason")
+        summary.update(status=self.status, reason=self.reason, labeller=self._labeller(),
+                       restarts={n: c.restarts for n, c in self.children.items() if c.restarts},
+                       longest_heartbeat_gap_s={n: round(c.longest_gap_s, 1) for n, c in self.children.items()
+                                                if c.beaten or c.longest_gap_s})
         try:
             write_json(path, summary)
         except OSError as e:
             print(f"fewhug run: could not write {path}: {e}", file=sys.stderr, flush=True)
+        self._draw_learning_curve(rows)
         return summary
 
-    def _announce_gateway(self, timeout_s: float = 60.0) -> None:
+    def _metrics_rows(self) -> list[dict]:
+        path = self.out / "metrics.jsonl"
+        try:
+            lines = path.read_text().splitlines()
+        except OSError:
+            return []
+        rows = []
+        for line in lines:
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                pass  # a line torn by a kill mid-write
+        return rows
+
+    def _latest_counts(self, rows: list[dict]) -> dict:
+        """Env steps, episodes, labels and versions: the latest of the last metrics row and the learner's last
+        status on the bus (which moves between evaluations)."""
+        last = rows[-1] if rows else {}
+        status = self.latest.get("status")
+        heard = {"env_steps": status.env_steps, "episodes": status.episodes, "labels_used": status.labels_used,
+                 "policy_version": status.policy_version, "selector_version": status.selector_version} if status else {}
+        return {k: max(last.get(k) or 0, heard.get(k, 0)) for k in
+                ("env_steps", "episodes", "labels_used", "policy_version", "selector_version")}
+
+    def _labeller(self) -> str | None:
+        """The labelling this run started: the bus labeller's profile, the gateway's (people, and the profile of its
+        synthetic annotators), or None (a method that asks no questions)."""
+        cfg = self.cfg
+        if cfg.method != "fewhug":
+            return None
+        if not cfg.gateway.enabled:
+            return cfg.labeller
+        n = cfg.gateway.synthetic_annotators
+        return f"gateway: people and {n} synthetic {cfg.labeller}" if n else "gateway: people"
+
+    def _draw_learning_curve(self, rows: list[dict]) -> None:
+        """plots/learning_curve.png from metrics.jsonl, where the learner did not draw it (it died, or was
+        killed before it could)."""
+        path = self.out / "plots" / "learning_curve.png"
+        if not rows or path.exists():
+            return
+        from fewhug import plots
+
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            plots.learning_curve(rows, path, f"{self.cfg.env} / {self.cfg.method} / seed {self.cfg.seed}",
+                                 self.cfg.target_success)
+        except (OSError, KeyError, ValueError) as e:
+            print(f"fewhug run: could not draw {path}: {e}", file=sys.stderr, flush=True)
+
+    def _announce_gateway(self) -> None:
         """Wait for the gateway's URLs and print the link to share and the admin page."""
         path = self.out / "gateway.json"
-        end = time.monotonic() + timeout_s
-        while not path.exists():
-            proc = self.children["gateway"].proc
-            if proc.poll() is not None:
-                raise RunFailed(f"the gateway exited with code {proc.returncode}; see {self.logs / 'gateway.log'}")
-            if time.monotonic() > end:
-                raise RunFailed(f"the gateway wrote no {path} within {timeout_s:.0f} s")
-            time.sleep(0.1)
+        self.wait_for_start("gateway", path.exists, f"write {path}")
         info = json.loads(path.read_text())
         print(f"label gateway: share {info['invite_url']}\n  admin page: {info['admin_url']}\n"
               f"  answers are stored in {info['db']}", file=sys.stderr, flush=True)
@@ -444,23 +624,21 @@ class Launcher:
     def _watch(self) -> None:
         """Live progress from the learner's metrics and supervision until the learner finishes."""
         from fewhug.builder import env_info, make_env, run_spec
-        from fewhug.service import Service
+        from fewhug.node import Node
 
         # its progress line believes no junk; it hears no weights, so no networks (torch) are built here
         spec = run_spec(self.cfg, env_info(make_env(self.cfg), self.cfg.seed), weights=False)
-        with Service(self.cfg, "launcher", self.cfg.bus.run_id or "default", spec=spec) as service:
+        with Node(self.cfg, self.cfg.bus.run_id or "default", role="launcher", spec=spec) as service:
             service.announce()
             self._watch_loop(service.bus)
 
     def _watch_loop(self, bus) -> None:
         """Supervise the children until the learner is done; the progress line follows the learner's status
         (env steps taken in, last success, labels and versions), so it moves between evaluations."""
-        from fewhug.bus.codec import LearnerStatus
         from fewhug.reporting import RUN_BAR_FORMAT, progress_text
 
-        latest: dict = {}
-        bus.subscribe(bus.keys.learner_status,
-                      lambda key, msg: latest.update(status=msg) if isinstance(msg, LearnerStatus) else None)
+        latest = self.latest  # the Bus delivers only LearnerStatus on this key (fewhug.bus.channels)
+        bus.subscribe(bus.keys.learner_status, lambda key, msg: latest.update(status=msg))
         last_targets = 0.0
         recording = ""  # what is wrong with the recording, shown on the progress line
         bar = tqdm(total=self.cfg.budget_steps, unit="step", unit_scale=True, disable=not self.cfg.progress,

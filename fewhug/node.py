@@ -23,6 +23,7 @@ from fewhug.bus import metrics
 from fewhug.bus.channels import ROLES, channel
 from fewhug.bus.keys import incarnation
 from fewhug.config import TrainConfig
+from fewhug.stopping import StopEvent
 
 #: exit code of a role that asks for the whole run to stop (the supervisor does not restart it)
 EXIT_FATAL = 3
@@ -123,6 +124,9 @@ class Node(Channels):
             while self.running():
                 if self.tick() is False:
                     break
+            watchdog.stopping()  # no more beats: the supervisor gives what is left bus.stop_grace_s
+            if isinstance(self.stop_event, StopEvent):  # and so does the signal's grace (fewhug.stopping)
+                self.stop_event.grace_s = max(self.stop_event.grace_s, self.cfg.bus.stop_grace_s)
             return self.finish()
         finally:
             self.close()

@@ -111,6 +111,18 @@ class RunReport:
         checkpoint.save(self.out / "checkpoint.pt",
                         {"config": to_dict(self.cfg), "progress": self.rows[-1] if self.rows else None, **state})
 
+    def ending(self, env_steps: int) -> dict:
+        """``status`` completed with the ``reason`` (its target or its budget), or stopped before either (a
+        signal, an operator, a launcher that went away)."""
+        cfg = self.cfg
+        if self.at_target_streak >= 2 and not cfg.full_budget:
+            return {"status": "completed", "reason": f"reached the target success {cfg.target_success:g} in two "
+                                                     "evaluations in a row"}
+        if env_steps >= cfg.budget_steps:
+            return {"status": "completed", "reason": f"reached its budget of {cfg.budget_steps} env steps"}
+        return {"status": "stopped", "reason": f"stopped at {env_steps} of {cfg.budget_steps} env steps, before "
+                                               "its target or budget"}
+
     def finish(self, counters: dict, task, goal: np.ndarray, visited: np.ndarray | None,
                selector_distance: Callable | None = None, selector_version: int = 0, extra: dict | None = None) -> dict:
         """Write summary.json and the plots; returns the summary."""
@@ -138,6 +150,7 @@ class RunReport:
             "load_1m_max": max(loads) if loads else None,
             "load_1m_at_end": load_1m(),
             **(extra or {}),
+            **self.ending(counters["env_steps"]),  # whatever the caller believed: what the counts say
         }
         atomic.write_json(self.out / "summary.json", summary)
         self._plots(task, goal, visited, selector_distance, selector_version)

@@ -10,7 +10,16 @@ import threading
 import time
 
 
-def stop_on_signals(grace_s: float = 10.0) -> threading.Event:
+class StopEvent(threading.Event):
+    """Set by SIGTERM / SIGINT; the process exits anyway ``grace_s`` after the signal (a node whose main loop has
+    ended raises it to ``bus.stop_grace_s``: the learner's summary and plots)."""
+
+    def __init__(self, grace_s: float):
+        super().__init__()
+        self.grace_s = grace_s
+
+
+def stop_on_signals(grace_s: float = 10.0) -> StopEvent:
     """A threading.Event set by SIGTERM / SIGINT, so nodes close their Zenoh session cleanly.
 
     The signals are taken by a thread of their own (sigwait), not by a Python handler, which
@@ -19,14 +28,16 @@ def stop_on_signals(grace_s: float = 10.0) -> threading.Event:
     ``grace_s``, the process exits anyway: no orphan outlives its launcher. Call it first, before
     anything (Zenoh's import) starts threads that would take the signal.
     """
-    event = threading.Event()
+    event = StopEvent(grace_s)
     signals = {signal.SIGTERM, signal.SIGINT}
     signal.pthread_sigmask(signal.SIG_BLOCK, signals)  # threads started from here on inherit the mask
 
     def wait_for_signal():
         signal.sigwait(signals)
         event.set()
-        time.sleep(grace_s)
+        start = time.monotonic()
+        while time.monotonic() - start < event.grace_s:  # read each time: the grace may be raised meanwhile
+            time.sleep(0.1)
         os._exit(143)
 
     threading.Thread(target=wait_for_signal, name="stop-signal", daemon=True).start()

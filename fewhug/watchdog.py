@@ -1,9 +1,11 @@
 """The main loop's heartbeat, as the supervisor sees it: a hung process is found by its silence.
 
-A node's main loop calls ``beat()`` every turn (``Node.running``). At most once a second it touches the
-file the launcher named in ``FEWHUG_WATCHDOG_FILE`` (the launcher kills and restarts a child whose file
-is older than ``bus.watchdog_s``) and, under systemd (``NOTIFY_SOCKET``, ``Type=notify``), tells systemd
-``WATCHDOG=1`` (``WatchdogSec=``). The HTTP metrics thread never beats: only the loop that does the work.
+A node's main loop calls ``beat()`` every turn (``Node.running``), and so do the long phases it runs (an
+evaluation, a selector's training round). At most once a second it touches the file the launcher named in
+``FEWHUG_WATCHDOG_FILE`` (the launcher kills and restarts a child whose file is older than ``bus.watchdog_s``)
+and, under systemd (``NOTIFY_SOCKET``, ``Type=notify``), tells systemd ``WATCHDOG=1`` (``WatchdogSec=``). The
+HTTP metrics thread never beats: only the loop that does the work. ``ready()`` says the node serves (systemd's
+start is complete), ``stopping()`` that its loop has ended.
 """
 
 from __future__ import annotations
@@ -50,6 +52,20 @@ def beat() -> None:
         except OSError:
             pass
     _notify(b"WATCHDOG=1")
+
+
+def stopping() -> None:
+    """The main loop has ended and no more beats come: what is left (a summary, plots, closing) ends the process.
+    The file then says so (the launcher gives it ``bus.stop_grace_s`` to end, not the heartbeat's limit), and systemd
+    hears ``STOPPING=1`` (its stop timeout, not the watchdog's, then applies)."""
+    path = os.environ.get(ENV_FILE)
+    if path:
+        try:
+            with open(path, "w") as f:
+                f.write("stopping\n")
+        except OSError:
+            pass  # the supervisor's directory is gone or full: it sees the silence
+    _notify(b"STOPPING=1")
 
 
 def ready() -> None:

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from fewhug import watchdog
 from fewhug.config import NetworkConfig, SelectorConfig
 from fewhug.nets import as_tensor, check_coordinate_scale, encode_pair, input_shape, make_encoder, trunk
 from fewhug.types import Comparison
@@ -106,6 +107,7 @@ class GoalSelector:
         weight = None if all(w == 1.0 for w in weights) else torch.tensor(weights, device=d)
         b = self.cfg.batch_size
         for _ in range(self.cfg.steps_per_round if steps is None else steps):
+            watchdog.beat()  # a round is the selector's main loop working (a conv net on a loaded CPU: minutes)
             i = torch.as_tensor(self.rng.integers(len(data), size=b), device=d)
             # left and right states in one forward pass (half the per-call overhead of two)
             f = self.net(torch.cat([left[i], right[i]]), goal[i].repeat(2, *([1] * (goal.dim() - 1))))

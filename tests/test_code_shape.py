@@ -6,10 +6,10 @@ from pathlib import Path
 from fewhug.bus import codec
 
 ROOT = Path(__file__).resolve().parents[1]
-#: each role's process: its Node subclass and the functions around it
+#: each role's process: its Node subclass and the functions around it, and the launcher that supervises them
 NODE_FILES = [ROOT / name for name in (
     "fewhug/node.py", "learner/service.py", "selector/service.py", "actors/service.py", "labeller_gateway/service.py",
-    "labeller_gateway/app.py", "labeller_gateway/bus_labeller.py", "fewhug/recorder.py")]
+    "labeller_gateway/app.py", "labeller_gateway/bus_labeller.py", "fewhug/recorder.py", "fewhug/launcher.py")]
 MAX_LINES = 60
 
 

@@ -2,26 +2,47 @@
 a gateway killed with SIGKILL under load loses no acknowledged answer."""
 
 import json
+import signal
 import sqlite3
 import subprocess
 import sys
 
-from helpers import free_endpoint
+from helpers import free_endpoint, stop_process, wait_until
 from test_distributed import SMALL, alive
 
 from bench.gateway_load import run as gateway_load
 from fewhug.selector.store import SelectorStore
 
 
+def _labelled_rows(out) -> bool:
+    """An evaluation row of metrics.jsonl counts labels the selector trained on."""
+    path = out / "metrics.jsonl"
+    try:
+        return any(json.loads(x).get("labels_used", 0) > 0 for x in path.read_text().splitlines() if x.strip())
+    except (OSError, ValueError):
+        return False
+
+
 def test_fewhug_run_takes_its_labels_through_the_gateway_http_api(tmp_path):
-    out = tmp_path / "run"
+    """The run goes on until an evaluation counts labels (however fast the learner is next to the annotators on
+    HTTP), then is stopped by SIGINT; every label it used came through the gateway."""
+    out, err_path = tmp_path / "run", tmp_path / "stderr.txt"
     cmd = [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "1", "--seed", "0",
-           "--budget-steps", "3000", "--full-budget", "--eval-every-steps", "1500", "--out", str(out),
+           "--budget-steps", "10000000", "--eval-every-steps", "1500", "--out", str(out),
            "--bus.connect", free_endpoint(), "--no-progress", "--bus.no-record", "--gateway.enabled",
            "--gateway.port", "0", "--gateway.synthetic-annotators", "2", "--queries.every-episodes", "2", *SMALL]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "label gateway: share http://127.0.0.1:" in proc.stderr  # the link to give people
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        assert wait_until(lambda: _labelled_rows(out) or proc.poll() is not None, 600, every=0.5)
+        assert proc.poll() is None, err_path.read_text()[-3000:]
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=300)
+    finally:
+        stop_process(proc)
+    stderr = err_path.read_text()
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "label gateway: share http://127.0.0.1:" in stderr  # the link to give people
     summary = json.loads((out / "summary.json").read_text())
     pids = json.loads((out / "pids.json").read_text())
     assert {"gateway", "annotate"} <= set(pids) and "labeller" not in pids  # no bus shortcut
