@@ -23,7 +23,7 @@ import torch
 from fewhug.actors.loop import RECHECK_S, WAITING_FOR_LEARNER, WAITING_FOR_SELECTOR, ActorLoop, learner_backlog
 from fewhug.actors.robot import RobotControls, make_actor_env
 from fewhug.actors.rollout import EpisodeInterrupted, ExplorationActor, run_lockstep
-from fewhug.builder import env_info, make_env, make_policy, run_spec
+from fewhug.builder import env_info, make_env, make_policy
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     ACTOR_STATES,
@@ -37,6 +37,7 @@ from fewhug.bus.codec import (
     trajectory_to_msg,
 )
 from fewhug.bus.session import ReliablePublisher
+from fewhug.bus.spec import run_spec
 from fewhug.config import TrainConfig
 from fewhug.node import Node
 from fewhug.types import Trajectory

@@ -97,25 +97,3 @@ def plot_inputs(task, info: EnvInfo, goal: np.ndarray, visited: np.ndarray | Non
     return task.state_of(goal_image), states, fn
 
 
-def run_spec(cfg: TrainConfig, info: EnvInfo, weights: bool = True):
-    """What this run's bus messages must look like (``fewhug.bus.spec.RunSpec``), from the env and nets.
-
-    ``weights=False``: without the networks' parameter shapes (weights then go unchecked), for the roles that
-    never receive weights (launcher, labeller, gateway): building the networks would import torch there."""
-    from fewhug.bus.spec import RunSpec
-
-    space = info.action_space
-    discrete = isinstance(space, gym.spaces.Discrete)
-    policy_shapes: dict[str, tuple[int, ...]] = {}
-    selector_shapes: dict[str, tuple[int, ...]] = {}
-    if weights:
-        from fewhug.selector.model import GoalSelectorNet  # torch
-
-        policy_shapes = {k: tuple(v.shape) for k, v in make_policy(cfg, info).state_dict().items()}
-        selector_shapes = {k: tuple(v.shape) for k, v in GoalSelectorNet(info.net_goal, cfg.selector.net)
-                           .state_dict().items()}
-    return RunSpec(obs_shape=info.obs_shape, goal_shape=info.goal_shape,
-                   action_shape=() if discrete else tuple(space.shape), action_n=int(space.n) if discrete else None,
-                   max_episode_steps=info.horizon + cfg.exploration.explore_steps,
-                   policy_shapes=policy_shapes, selector_shapes=selector_shapes,
-                   obs_kind="u" if info.images else "f", goal_kind="u" if len(info.goal_shape) == 3 else "f")

@@ -534,7 +534,8 @@ def write_build_problem(config: str, problem: str) -> None:
     """``_check_run_builds``' child: writes to ``problem`` what is wrong building the env, the networks and the
     learner of the config file ``config`` (nothing if all is well)."""
     from fewhug import atomic
-    from fewhug.builder import env_info, make_env, make_policy, run_spec
+    from fewhug.builder import env_info, make_env, make_policy
+    from fewhug.bus.spec import run_spec
     from fewhug.config import from_dict
     from fewhug.learner.gcsl import GCSLLearner
 

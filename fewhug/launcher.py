@@ -623,7 +623,8 @@ class Launcher:
 
     def _watch(self) -> None:
         """Live progress from the learner's metrics and supervision until the learner finishes."""
-        from fewhug.builder import env_info, make_env, run_spec
+        from fewhug.builder import env_info, make_env
+        from fewhug.bus.spec import run_spec
         from fewhug.node import Node
 
         # its progress line believes no junk; it hears no weights, so no networks (torch) are built here

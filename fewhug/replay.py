@@ -200,7 +200,8 @@ def _payloads(path: Path):
 def replay(cfg: TrainConfig, paths: list[Path], what: str = "both") -> dict:
     import torch  # here, not at the top: the launcher uses unread_line and imports no torch
 
-    from fewhug.builder import env_info, make_env, run_spec
+    from fewhug.builder import env_info, make_env
+    from fewhug.bus.spec import run_spec
     from fewhug.selector.model import GoalSelector
 
     torch.set_num_threads(1)

@@ -29,7 +29,8 @@ class LabellerNode(Node):
 
     def __init__(self, cfg: TrainConfig, labeller_id: str, stop_event: threading.Event | None = None,
                  max_answers: int | None = None):
-        from fewhug.builder import env_info, make_env, run_spec
+        from fewhug.builder import env_info, make_env
+        from fewhug.bus.spec import run_spec
 
         env = make_env(cfg)
         info = env_info(env, cfg.seed)

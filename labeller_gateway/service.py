@@ -253,7 +253,8 @@ class GatewayNode(Node):
     role = "gateway"
 
     def __init__(self, cfg: TrainConfig, stop_event: threading.Event | None = None):
-        from fewhug.builder import env_info, make_env, run_spec
+        from fewhug.builder import env_info, make_env
+        from fewhug.bus.spec import run_spec
 
         g = cfg.gateway
         self.out = Path(cfg.out)

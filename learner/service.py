@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fewhug.builder import env_info, make_env, plot_inputs, run_spec
+from fewhug.builder import env_info, make_env, plot_inputs
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     LearnerStatus,
@@ -32,7 +32,7 @@ from fewhug.bus.codec import (
     state_dict_to_numpy,
 )
 from fewhug.bus.session import Deduplicator
-from fewhug.bus.spec import MAX_COUNT
+from fewhug.bus.spec import MAX_COUNT, run_spec
 from fewhug.config import TrainConfig
 from fewhug.demos import demo_trajectories
 from fewhug.learner.group import LearnerGroup

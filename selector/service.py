@@ -20,7 +20,7 @@ from typing import cast
 import numpy as np
 import torch
 
-from fewhug.builder import env_info, make_env, run_spec
+from fewhug.builder import env_info, make_env
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     BreadcrumbReply,
@@ -37,6 +37,7 @@ from fewhug.bus.codec import (
     trajectory_from_msg,
 )
 from fewhug.bus.session import Deduplicator
+from fewhug.bus.spec import run_spec
 from fewhug.config import TrainConfig
 from fewhug.demos import demo_trajectories
 from fewhug.nets import pick_device

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from helpers import free_endpoint, selector_on_a_router, wait_until
 
-from fewhug.builder import env_info, make_env, make_policy, run_spec
+from fewhug.builder import env_info, make_env, make_policy
 from fewhug.bus import metrics
 from fewhug.bus.codec import (
     MESSAGES,
@@ -28,6 +28,7 @@ from fewhug.bus.codec import (
     encode,
     state_dict_to_numpy,
 )
+from fewhug.bus.spec import run_spec
 from fewhug.cli import parse_train_args
 from fewhug.selector.model import GoalSelectorNet
 

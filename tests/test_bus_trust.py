@@ -171,8 +171,9 @@ def test_a_fuzz_of_every_message_type_sent_to_live_roles_crashes_none_and_each_r
     received that do not fit the run."""
     from test_bus_spec import _mutations, good_messages
 
-    from fewhug.builder import env_info, make_env, run_spec
+    from fewhug.builder import env_info, make_env
     from fewhug.bus.codec import CodecError, decode, encode
+    from fewhug.bus.spec import run_spec
     from fewhug.cli import parse_train_args
 
     out, endpoint = tmp_path / "run", free_endpoint()

@@ -274,3 +274,30 @@ def _weights(weights: dict[str, np.ndarray], shapes: dict[str, tuple[int, ...]],
         raise SpecError("bad_shape", f"{what} weights have other parameters than this run's network")
     for k, v in weights.items():
         _array(v, f"{what} weight {k}", shapes[k], "fiub")  # float weights, integer buffers
+
+
+def run_spec(cfg, info, weights: bool = True) -> RunSpec:
+    """What this run's bus messages must look like (a ``RunSpec``), from the config, the env's
+    ``fewhug.builder.EnvInfo`` and the networks.
+
+    ``weights=False``: without the networks' parameter shapes (weights then go unchecked), for the roles that
+    never receive weights (launcher, labeller, gateway): building the networks would import torch there."""
+    import gymnasium as gym
+
+    from fewhug.builder import make_policy  # (the env's info: fewhug.builder.env_info)
+
+    space = info.action_space
+    discrete = isinstance(space, gym.spaces.Discrete)
+    policy_shapes: dict[str, tuple[int, ...]] = {}
+    selector_shapes: dict[str, tuple[int, ...]] = {}
+    if weights:
+        from fewhug.selector.model import GoalSelectorNet  # torch
+
+        policy_shapes = {k: tuple(v.shape) for k, v in make_policy(cfg, info).state_dict().items()}
+        selector_shapes = {k: tuple(v.shape) for k, v in GoalSelectorNet(info.net_goal, cfg.selector.net)
+                           .state_dict().items()}
+    return RunSpec(obs_shape=info.obs_shape, goal_shape=info.goal_shape,
+                   action_shape=() if discrete else tuple(space.shape), action_n=int(space.n) if discrete else None,
+                   max_episode_steps=info.horizon + cfg.exploration.explore_steps,
+                   policy_shapes=policy_shapes, selector_shapes=selector_shapes,
+                   obs_kind="u" if info.images else "f", goal_kind="u" if len(info.goal_shape) == 3 else "f")
