@@ -318,7 +318,7 @@ class BusConfig:
     """A role whose main loop has not beaten its heartbeat (fewhug.watchdog) for this long is hung: ``fewhug run``
     kills and restarts it as if it had died (systemd: WatchdogSec=, the same); a child still starting must show a sign
     of life (its log grows, its main thread runs) as often. 0: off. 300: the longest gap measured in healthy runs on
-    a loaded 2-core machine was ~60 s (README, "Running for a week")."""
+    a loaded 2-core machine was 4.5 s (bench/results/heartbeat_gaps.json; README, "Running for a week")."""
     start_wait_s: float = 0.0
     """The longest ``fewhug run`` waits for a child to start (the router to listen, the gateway to write
     OUT/gateway.json). 0: no limit, as long as the child lives and shows a sign of life (``watchdog_s``)."""
