@@ -2,6 +2,7 @@
 
 import contextlib
 import dataclasses
+import json
 import socket
 import threading
 import time
@@ -149,3 +150,26 @@ class RecordingLinks:
 
     def audit(self, action, operator, target, at):
         self.audited.append((action, operator, target))
+
+
+def run_pids(out) -> dict:
+    """The pids a ``fewhug run`` in ``out`` last wrote to pids.json (empty while there is none)."""
+    try:
+        return json.loads((out / "pids.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def metrics_rows(out) -> list[dict]:
+    """The evaluation rows of ``out/metrics.jsonl`` so far."""
+    path = out / "metrics.jsonl"
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
+
+
+def process_gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended (a zombie, not reaped yet, counts as ended)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True

@@ -12,7 +12,7 @@ import time
 import urllib.request
 
 import pytest
-from helpers import free_endpoint, stop_process, wait_until
+from helpers import free_endpoint, metrics_rows, process_gone, run_pids, stop_process, wait_until
 
 from fewhug.bus import access
 from fewhug.cli import parse_train_args
@@ -20,26 +20,6 @@ from fewhug.reporting import RunReport
 
 SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64",
          "--policy.replay-ratio", "20"]
-
-
-def _rows(out):
-    path = out / "metrics.jsonl"
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
-
-
-def _pids(out):
-    try:
-        return json.loads((out / "pids.json").read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def _gone(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
-    except OSError:
-        return True
 
 
 def _learner_metric(out, name: str) -> int:
@@ -87,11 +67,11 @@ def test_a_run_whose_launcher_is_killed_says_stopped_with_a_reason(tmp_path):
     summary must say stopped, not completed at a fraction of the budget."""
     launcher, out, stderr = _run(tmp_path, "--budget-steps", "10000000", "--eval-every-steps", "500")
     try:
-        assert wait_until(lambda: _rows(out), 600, every=0.5), stderr.read_text()[-3000:]
-        learner = _pids(out)["learner"]
+        assert wait_until(lambda: metrics_rows(out), 600, every=0.5), stderr.read_text()[-3000:]
+        learner = run_pids(out)["learner"]
         launcher.send_signal(signal.SIGKILL)
         launcher.wait()
-        assert wait_until(lambda: _gone(learner), 120)
+        assert wait_until(lambda: process_gone(learner), 120)
     finally:
         stop_process(launcher)
     summary = json.loads((out / "summary.json").read_text())
@@ -140,13 +120,13 @@ def test_an_early_ctrl_c_reports_the_env_steps_taken_in_before_any_evaluation(tm
         taken = _learner_metric(out, "fewhug_env_steps_total")
         # weights published since: each is followed at once by a status, which counts at least those steps
         assert wait_until(lambda: _learner_metric(out, "fewhug_policy_version") > version, 300, every=0.2)
-        os.kill(_pids(out)["learner"], signal.SIGSTOP)
+        os.kill(run_pids(out)["learner"], signal.SIGSTOP)
         launcher.send_signal(signal.SIGINT)
         launcher.wait(timeout=180)
     finally:
         stop_process(launcher)
     assert launcher.returncode == 130, stderr.read_text()[-3000:]
-    assert not _rows(out)  # no evaluation happened
+    assert not metrics_rows(out)  # no evaluation happened
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "stopped" and summary["reason"] == "the launcher was stopped by SIGINT", summary
     assert summary["env_steps"] >= taken > 0, (summary, taken)
@@ -158,8 +138,8 @@ def test_ctrl_c_after_an_evaluation_gives_the_learner_time_for_its_summary_and_p
     writes its summary and every plot before the launcher ends."""
     launcher, out, stderr = _run(tmp_path, "--budget-steps", "10000000", "--eval-every-steps", "500")
     try:
-        assert wait_until(lambda: _rows(out), 600, every=0.5), stderr.read_text()[-3000:]
-        learner = _pids(out)["learner"]
+        assert wait_until(lambda: metrics_rows(out), 600, every=0.5), stderr.read_text()[-3000:]
+        learner = run_pids(out)["learner"]
         os.kill(learner, signal.SIGSTOP)
         launcher.send_signal(signal.SIGINT)
         time.sleep(8.0)  # the point of the test: longer than the old grace
@@ -180,8 +160,8 @@ def test_a_learner_killed_before_its_plots_still_leaves_the_learning_curve(tmp_p
     launcher, out, stderr = _run(tmp_path, "--budget-steps", "10000000", "--eval-every-steps", "500",
                                  "--bus.stop-grace-s", "3")
     try:
-        assert wait_until(lambda: _rows(out), 600, every=0.5), stderr.read_text()[-3000:]
-        os.kill(_pids(out)["learner"], signal.SIGSTOP)
+        assert wait_until(lambda: metrics_rows(out), 600, every=0.5), stderr.read_text()[-3000:]
+        os.kill(run_pids(out)["learner"], signal.SIGSTOP)
         launcher.send_signal(signal.SIGTERM)
         launcher.wait(timeout=180)
     finally:
@@ -190,7 +170,7 @@ def test_a_learner_killed_before_its_plots_still_leaves_the_learning_curve(tmp_p
     assert (out / "plots" / "learning_curve.png").stat().st_size > 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "stopped" and summary["reason"] == "the launcher was stopped by SIGTERM", summary
-    assert summary["env_steps"] >= _rows(out)[-1]["env_steps"]
+    assert summary["env_steps"] >= metrics_rows(out)[-1]["env_steps"]
 
 
 # -- the operator commands ---------------------------------------------------------------------------------------

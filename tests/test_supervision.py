@@ -9,24 +9,12 @@ import sys
 
 import numpy as np
 import pytest
-from helpers import free_endpoint, wait_until
+from helpers import free_endpoint, metrics_rows, run_pids, wait_until
 
 from fewhug.bus.codec import LabelAnswer, SelectorControl, decode
 
 SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64",
          "--policy.replay-ratio", "20"]
-
-
-def _pids(out):
-    try:
-        return json.loads((out / "pids.json").read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def _rows(out):
-    path = out / "metrics.jsonl"
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
 
 
 def _log(out, name):
@@ -45,9 +33,9 @@ def _senders(out):
 
 def _kill_and_wait_for_restart(out, name, ready, timeout=180):
     """kill -9 ``name``; wait until the supervisor started a new process and ``ready()`` holds."""
-    old = _pids(out)[name]
+    old = run_pids(out)[name]
     os.kill(old, signal.SIGKILL)
-    assert wait_until(lambda: _pids(out).get(name) not in (None, old), timeout), f"{name} was not restarted"
+    assert wait_until(lambda: run_pids(out).get(name) not in (None, old), timeout), f"{name} was not restarted"
     assert wait_until(ready, timeout), f"{name} did not come back: {_log(out, name)[-2000:]}"
 
 
@@ -59,10 +47,10 @@ def test_every_role_killed_in_turn_is_restarted_and_nothing_counted_goes_down(tm
            "--queries.every-episodes", "2", *SMALL]
     launcher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert wait_until(lambda: len(_rows(out)) >= 1 and _rows(out)[-1]["labels_used"] > 0, 300), \
+        assert wait_until(lambda: len(metrics_rows(out)) >= 1 and metrics_rows(out)[-1]["labels_used"] > 0, 300), \
             _log(out, "learner")[-2000:]
         # the learner: back from its checkpoint and the recording, counting what it had received
-        before = _rows(out)[-1]
+        before = metrics_rows(out)[-1]
         _kill_and_wait_for_restart(out, "learner", lambda: "resumed at env steps" in _log(out, "learner"))
         resumed = int(_log(out, "learner").split("resumed at env steps ")[1].split(",")[0])
         assert resumed >= before["env_steps"]
@@ -71,8 +59,8 @@ def test_every_role_killed_in_turn_is_restarted_and_nothing_counted_goes_down(tm
         for name in ("actor-0", "labeller", "recorder", "router"):
             _kill_and_wait_for_restart(out, name, lambda: True)
         # after all that, learning goes on: two more evaluations, and the labeller's second life is heard
-        n = len(_rows(out))
-        assert wait_until(lambda: len(_rows(out)) >= n + 2, 300), _log(out, "learner")[-2000:]
+        n = len(metrics_rows(out))
+        assert wait_until(lambda: len(metrics_rows(out)) >= n + 2, 300), _log(out, "learner")[-2000:]
         assert wait_until(lambda: len(_senders(out)) == 2, 300), _senders(out)
         launcher.send_signal(signal.SIGTERM)
         _, err = launcher.communicate(timeout=120)
@@ -87,7 +75,7 @@ def test_every_role_killed_in_turn_is_restarted_and_nothing_counted_goes_down(tm
     assert summary["status"] == "stopped"
     assert summary["restarts"] == {n: 1 for n in ("learner", "selector", "actor-0", "labeller", "recorder",
                                                   "router")}
-    rows = _rows(out)
+    rows = metrics_rows(out)
     for key in ("env_steps", "labels_used", "selector_version", "policy_version"):
         values = [r[key] for r in rows]
         assert values == sorted(values), (key, values)  # never went down across the restarts
@@ -109,8 +97,8 @@ def test_a_role_past_its_restart_limit_fails_the_run_with_one_line(tmp_path):
            "--method", "gcsl", *SMALL]
     launcher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert wait_until(lambda: "actor-0" in _pids(out), 120)
-        os.kill(_pids(out)["actor-0"], signal.SIGKILL)
+        assert wait_until(lambda: "actor-0" in run_pids(out), 120)
+        os.kill(run_pids(out)["actor-0"], signal.SIGKILL)
         _, err = launcher.communicate(timeout=120)
     finally:
         if launcher.poll() is None:

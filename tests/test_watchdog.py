@@ -13,33 +13,13 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import free_endpoint, wait_until
+from helpers import free_endpoint, metrics_rows, process_gone, run_pids, wait_until
 
 from fewhug.config import BusConfig
 
 SMALL = ["--policy.net.hidden-sizes", "64", "64", "--selector.net.hidden-sizes", "64", "64",
          "--policy.replay-ratio", "20"]
 UNITS = sorted((Path(__file__).parents[1] / "deploy" / "systemd").glob("*.service"))
-
-
-def _pids(out):
-    try:
-        return json.loads((out / "pids.json").read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def _rows(out):
-    path = out / "metrics.jsonl"
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
-
-
-def _gone(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] == "Z"  # a zombie is gone for our purposes
-    except OSError:
-        return True
 
 
 def test_a_stopped_learner_then_selector_are_restarted_as_hung_and_the_run_goes_on(tmp_path):
@@ -56,19 +36,19 @@ def test_a_stopped_learner_then_selector_are_restarted_as_hung_and_the_run_goes_
     with open(err_path, "w") as err:
         launcher = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
     try:
-        assert wait_until(lambda: len(_rows(out)) >= 1, 600, every=0.5), err_path.read_text()[-3000:]
+        assert wait_until(lambda: len(metrics_rows(out)) >= 1, 600, every=0.5), err_path.read_text()[-3000:]
         for name in ("learner", "selector"):
-            old = _pids(out)[name]
+            old = run_pids(out)[name]
             os.kill(old, signal.SIGSTOP)
             stopped = time.monotonic()
-            assert wait_until(lambda: _pids(out).get(name, old) != old, watchdog_s + 300, every=0.2), \
+            assert wait_until(lambda: run_pids(out).get(name, old) != old, watchdog_s + 300, every=0.2), \
                 f"{name} was not restarted: {err_path.read_text()[-3000:]}"
             took = time.monotonic() - stopped
             assert watchdog_s <= took <= watchdog_s + backoff_s + 15, took
-            assert wait_until(lambda: _gone(old), 30)
+            assert wait_until(lambda: process_gone(old), 30)
             assert f"fewhug run: {name} hung (" in err_path.read_text()
-        rows = len(_rows(out))
-        assert wait_until(lambda: len(_rows(out)) > rows, 600, every=0.5), err_path.read_text()[-3000:]
+        rows = len(metrics_rows(out))
+        assert wait_until(lambda: len(metrics_rows(out)) > rows, 600, every=0.5), err_path.read_text()[-3000:]
         assert launcher.poll() is None, err_path.read_text()[-3000:]
         launcher.send_signal(signal.SIGINT)
         launcher.wait(timeout=300)
