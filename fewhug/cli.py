@@ -24,7 +24,7 @@ commands:
              weight LABELLER W, list)
   actor      an actor service stepping K envs in lockstep, and its operator controls (pause, resume,
              estop, clear, reset-done ID, status)
-  labeller   a synthetic annotator on the bus
+  labeller   a synthetic labeller on the bus
   gateway    the label gateway: a web page where people answer comparisons
   annotate   synthetic annotators that answer through the gateway's HTTP API
   record     record all bus traffic of a run to MCAP files
@@ -71,7 +71,7 @@ HELP = {
     "fewhug actor": "An actor service: steps --bus.envs-per-actor envs in lockstep with the learner's policy, to "
                     "breadcrumbs from the selector, and publishes the trajectories, in robot time (the env's "
                     "control rate, operator controls, manual resets). Operator controls:\n" + ACTOR_CONTROLS + _JOIN,
-    "fewhug labeller": "A synthetic annotator on the bus (--profile: perfect, noisy, ...)." + _JOIN,
+    "fewhug labeller": "A synthetic labeller on the bus (--profile: perfect, noisy, ...)." + _JOIN,
     "fewhug gateway": ("The label gateway: a web page where people answer the selector's comparisons." + _JOIN
                        + "\n\n`fewhug gateway rotate-admin-token --out OUT` makes a new admin token; the old one "
                        "stops working at once (see its --help)."),

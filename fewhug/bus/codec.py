@@ -186,7 +186,7 @@ class SelectorVersions:
 @message("selector_control")
 class SelectorControl:
     action: str
-    """promote / pin / rollback / latest (versions), or weight (an annotator's labels)."""
+    """promote / pin / rollback / latest (versions), or weight (a labeller's labels)."""
     version: int | None = None
     labeller_id: str | None = None
     weight: float | None = None
@@ -242,7 +242,7 @@ class AuditEntry:
     at: float
     """Unix time at which it was sent."""
     target: str = ""
-    """What it was for: an actor id ('*': every actor), a selector version, an annotator id, an invite note."""
+    """What it was for: an actor id ('*': every actor), a selector version, a labeller id, an invite note."""
     sender: str = ""
     """The publishing process with its incarnation (``gateway-8700@nonce``), so a gateway skips its own echo."""
 
