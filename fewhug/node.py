@@ -28,6 +28,10 @@ from fewhug.stopping import StopEvent
 #: exit code of a role that asks for the whole run to stop (the supervisor does not restart it)
 EXIT_FATAL = 3
 
+# a beat from a long phase (an evaluation, a selector round) moves the heartbeat metric too, so
+# FewhugHeartbeatStale and the supervisor's watchdog hear the same loop
+watchdog.also_beat(lambda: metrics.HEARTBEAT.set(time.time()))
+
 
 class Channels:
     """A bus session spoken through the channels table (``fewhug.bus.channels``), as one sender: what a ``Node``

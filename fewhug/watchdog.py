@@ -5,7 +5,8 @@ evaluation, a selector's training round). At most once a second it touches the f
 ``FEWHUG_WATCHDOG_FILE`` (the launcher kills and restarts a child whose file is older than ``bus.watchdog_s``)
 and, under systemd (``NOTIFY_SOCKET``, ``Type=notify``), tells systemd ``WATCHDOG=1`` (``WatchdogSec=``). The
 HTTP metrics thread never beats: only the loop that does the work. ``ready()`` says the node serves (systemd's
-start is complete), ``stopping()`` that its loop has ended.
+start is complete), ``stopping()`` that its loop has ended. ``also_beat(fn)`` adds what else a beat sets (the
+node's ``fewhug_heartbeat_timestamp`` metric: one heartbeat for the supervisor and for Prometheus alike).
 """
 
 from __future__ import annotations
@@ -13,10 +14,17 @@ from __future__ import annotations
 import os
 import socket
 import time
+from typing import Callable
 
 ENV_FILE = "FEWHUG_WATCHDOG_FILE"
 _EVERY_S = 1.0
 _last = 0.0
+_also: list[Callable[[], None]] = []
+
+
+def also_beat(fn: Callable[[], None]) -> None:
+    """Call ``fn`` with every beat that does its work (at most once a second)."""
+    _also.append(fn)
 
 
 def _notify(message: bytes) -> None:
@@ -39,6 +47,8 @@ def beat() -> None:
     if now - _last < _EVERY_S:
         return
     _last = now
+    for fn in _also:
+        fn()
     path = os.environ.get(ENV_FILE)
     if path:
         try:

@@ -130,3 +130,15 @@ def test_beats_touch_the_supervisors_file_and_tell_systemd_at_most_once_a_second
         watchdog.stopping()  # the main loop has ended: the supervisor gives it bus.stop_grace_s, not the beat's limit
         assert sock.recv(64) == b"STOPPING=1"
         assert (tmp_path / "learner.heartbeat").read_text() == "stopping\n"
+
+
+def test_a_beat_from_a_long_phase_moves_the_heartbeat_metric_too(monkeypatch):
+    """An evaluation or a selector round beats through fewhug.watchdog alone; the node's heartbeat metric (what
+    FewhugHeartbeatStale reads) moves with it."""
+    from fewhug import node, watchdog  # noqa: F401 (importing the node base links the metric to the beat)
+    from fewhug.bus import metrics
+
+    metrics.HEARTBEAT.set(0.0)
+    monkeypatch.setattr(watchdog, "_last", 0.0)
+    watchdog.beat()
+    assert abs(metrics.HEARTBEAT._value.get() - time.time()) < 60
