@@ -261,6 +261,7 @@ class Recorder:
         self.on_error, self.retry_s = on_error, retry_s
         self.error: str | None = None  # the last write error
         self.failed: str | None = None  # set when on_error is stop
+        self.holds_chunks = False  # the file being written has a chunk on disk (else a failed one is removed)
         self._last_logged = -float("inf")
         self._last_weights = -float("inf")
         try:
@@ -353,11 +354,12 @@ class Recorder:
     def _open(self):
         path = self.dir / f"fewhug-{time.strftime('%Y%m%d-%H%M%S')}-{time.time_ns() % 10**6:06d}.mcap"
         f = open(path, "wb")
+        self.holds_chunks = False  # nothing of this file is on disk yet
         try:  # chunked, zstd-compressed and indexed: a viewer seeks by time without reading the file
             writer = Writer(f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
             writer.start(profile="fewhug", library="fewhug-recorder")
         except OSError:
-            _abandon(f)
+            _abandon(f, discard=True)
             raise
         return f, writer, {}
 
@@ -367,7 +369,7 @@ class Recorder:
         if time.monotonic() - self._last_logged > 30.0:  # once per 30 s, not per message
             log.error("recording: write failed (%s); %s", self.error,
                       "stopping the run (bus.record_errors stop)" if self.on_error == "stop" else
-                      f"retrying every {self.retry_s:.0f} s, messages wait in the ring")
+                      f"retrying every {self.retry_s:g} s, messages wait in the ring")
             self._last_logged = time.monotonic()
         if self.on_error == "stop":
             self.failed = self.error
@@ -392,7 +394,9 @@ class Recorder:
                 self.error = None
             except OSError as e:
                 self._write_failed(e)
-                _abandon(f)  # its complete chunks are recovered into a valid file on the next start
+                # its complete chunks are recovered into a valid file on the next start; a file that got none holds
+                # nothing to recover (each retry on a full disk would otherwise leave one more empty file)
+                _abandon(f, discard=not self.holds_chunks)
                 f = writer = None
                 if not self._requeue(unflushed):
                     break
@@ -407,7 +411,7 @@ class Recorder:
                 f.close()
         except OSError as e:
             self._write_failed(e)
-            _abandon(f)
+            _abandon(f, discard=not self.holds_chunks)
 
     def _write_one(self, writer: Writer, channels: dict, unflushed: list, item: tuple[str, bytes, int]) -> None:
         """Write one message of the ring into the chunk in progress (and its JSON view, where it has one); a
@@ -436,6 +440,7 @@ class Recorder:
 
     def _flush(self, writer: Writer, unflushed: list) -> None:
         writer.flush()  # closes the chunk: at most FLUSH_S of messages are lost to a crash
+        self.holds_chunks = True
         RECORDED.inc(len(unflushed))
         RECORDED_BYTES.inc(sum(len(d) for _, d, _ in unflushed))
         unflushed.clear()
@@ -492,14 +497,17 @@ def _export_disk_free(directory: Path) -> None:
         pass
 
 
-def _abandon(f) -> None:
-    """Close a file whose writes failed, ignoring that closing fails too (its buffer cannot be written)."""
+def _abandon(f, discard: bool = False) -> None:
+    """Close a file whose writes failed, ignoring that closing fails too (its buffer cannot be written); with
+    ``discard``, remove it (it holds no complete chunk)."""
     if f is None:
         return
     try:
         f.close()
     except OSError:
         pass
+    if discard:
+        Path(f.name).unlink(missing_ok=True)
 
 
 class RecorderNode(Node):

@@ -207,6 +207,12 @@ def test_a_full_or_read_only_disk_is_counted_retried_and_nothing_waiting_is_lost
         assert wait_until(lambda: _count(RECORDER_WRITE_ERRORS) > errors_before, 60), "the fault never showed"
         send(10)  # while it lasts: these wait in the ring
         assert wait_until(lambda: len(rec.ring) >= 10, 60), len(rec.ring)
+        errors = _count(RECORDER_WRITE_ERRORS)  # each retry (every 0.2 s here) fails again ...
+        assert wait_until(lambda: _count(RECORDER_WRITE_ERRORS) >= errors + 5, 60)
+        files = sorted((small_disk / "mcap").glob("*.mcap")) if (small_disk / "mcap").exists() else []
+        # ... and leaves no file behind: at most the one cut by the fault (its chunks) and the one being tried
+        assert len(files) <= 2 and all(p.stat().st_size > 0 for p in files[:-1]), [(p.name, p.stat().st_size)
+                                                                                   for p in files]
         assert rec.thread.is_alive() and rec.failed is None  # warn: the recorder goes on
         assert ("No space" if fault == "full" else "Read-only") in (rec.error or "")
         recorded_before = _count(RECORDED)
