@@ -187,6 +187,9 @@ class Launcher:
         self.targets: dict[tuple[str, str], int] = {}
         """(role, id) -> the metrics port of that process's latest life: a Prometheus target while the run lives."""
         self._ports_seen: set[tuple[str, str, int]] = set()  # every (role, id, port) a liveliness token carried
+        # when the recording's problems were last said and last changed, and whether their end was said
+        self._recording_said_at = self._recording_changed_at = 0.0
+        self._recording_quiet = False
 
     # -- processes -------------------------------------------------------------------
     def spawn(self, name: str, args: list[str], module: str = "fewhug.cli", watched: bool = True) -> subprocess.Popen:
@@ -633,6 +636,22 @@ class Launcher:
             service.announce()
             self._watch_loop(service.bus)
 
+    def _say_recording(self, problems: str, before: str) -> None:
+        """One stderr line when the recording's problems start, again at most once a minute while they grow (a
+        disk still full), and one once they have not grown for a minute (the recorder's error counters only go
+        up, so "no new errors" is what says the recording is written again)."""
+        now = time.monotonic()
+        if problems != before:
+            self._recording_changed_at, self._recording_quiet = now, False
+            if problems and (not before or now - self._recording_said_at >= 60.0):
+                self._recording_said_at = now
+                print(f"fewhug run: the recording has {problems}; see {self.logs / 'recorder.log'}",
+                      file=sys.stderr, flush=True)
+        elif problems and not self._recording_quiet and now - self._recording_changed_at >= 60.0:
+            self._recording_quiet = True
+            print(f"fewhug run: the recording has had no new errors for a minute ({problems} in all)",
+                  file=sys.stderr, flush=True)
+
     def _watch_loop(self, bus) -> None:
         """Supervise the children until the learner is done; the progress line follows the learner's status
         (env steps taken in, last success, labels and versions), so it moves between evaluations."""
@@ -659,9 +678,7 @@ class Launcher:
             if time.monotonic() - last_targets > 2.0:
                 alive = self.write_scrape_targets(bus)
                 problems = self.recording_problems(alive) if self.cfg.bus.record else ""
-                if problems and not recording:  # once when it starts, not at every count
-                    print(f"fewhug run: the recording has {problems}; see {self.logs / 'recorder.log'}",
-                          file=sys.stderr, flush=True)
+                self._say_recording(problems, recording)
                 recording = problems
                 for line in self.learner_problems(alive):
                     print(f"fewhug run: {line}; see {self.logs / 'learner.log'}", file=sys.stderr, flush=True)

@@ -370,3 +370,29 @@ def test_the_write_once_window_is_bounded_and_keeps_the_newest():
     assert [seen.add(d) for d in (b"a", b"b", b"a", b"c", b"d")] == [True, True, False, True, True]
     assert len(seen) == 3 and b"a" not in seen and b"d" in seen  # the oldest went first
     assert not seen.add(b"b") and seen.add(b"a")  # a recent resend is caught; an old one is written again
+
+
+def test_the_launcher_repeats_the_recordings_errors_once_a_minute_while_they_grow_and_says_when_they_stop(
+        tmp_path, monkeypatch, capsys):
+    """A disk full for minutes: the first error is said at once, growing counts at most once a minute (not once,
+    as before, nor every 2 s), and a minute without new errors is said once."""
+    from fewhug import launcher as launcher_module
+    from fewhug.cli import parse_train_args
+
+    clock = [1000.0]
+    monkeypatch.setattr(launcher_module.time, "monotonic", lambda: clock[0])
+    launcher = launcher_module.Launcher(parse_train_args(["--out", str(tmp_path)]))
+    said = []
+    before = ""
+    for t, problems in [(0, ""), (2, "1 write errors"), (4, "2 write errors"), (30, "9 write errors"),
+                        (62, "20 write errors"), (64, "21 write errors"), (100, "21 write errors"),
+                        (124, "21 write errors"), (126, "21 write errors"), (200, "22 write errors")]:
+        clock[0] = 1000.0 + t
+        launcher._say_recording(problems, before)
+        before = problems
+        said += [(t, line) for line in capsys.readouterr().err.splitlines()]
+    assert [t for t, _ in said] == [2, 62, 124, 200], said
+    assert said[0][1].startswith("fewhug run: the recording has 1 write errors; see ")
+    assert said[1][1].startswith("fewhug run: the recording has 20 write errors; see ")
+    assert said[2][1] == "fewhug run: the recording has had no new errors for a minute (21 write errors in all)"
+    assert said[3][1].startswith("fewhug run: the recording has 22 write errors")
