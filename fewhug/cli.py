@@ -569,6 +569,9 @@ def cmd_run(argv):
     except RunFailed as e:
         print(f"fewhug run: failed: {e}", file=sys.stderr)
         return 1
+    except OSError as e:  # OUT cannot be written before any role started (full, read-only)
+        print(f"fewhug run: failed: could not write {e.filename or cfg.out}: {e.strerror or e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("fewhug run: stopped; every child process was stopped", file=sys.stderr)
         return 130

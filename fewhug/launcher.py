@@ -17,7 +17,6 @@ from __future__ import annotations
 import collections
 import ctypes
 import json
-import logging
 import os
 import resource
 import secrets
@@ -38,11 +37,13 @@ from fewhug.bus.access import one_host_per_id, read_credentials, write_credentia
 from fewhug.config import ConfigError, TrainConfig, to_dict
 from fewhug.node import EXIT_FATAL
 
-log = logging.getLogger("fewhug.launcher")
-
 PR_SET_PDEATHSIG = 1
 LABELLER_ID = "synthetic-0"
 """The id of the synthetic labeller a run without the gateway starts."""
+
+
+RESERVE = ".summary-reserve"
+RESERVE_BYTES = 256 * 1024  # summary.json is ~2-5 KB; its temporary copy and the learning curve's plot fit too
 
 
 def die_with_parent() -> None:
@@ -190,6 +191,7 @@ class Launcher:
         # when the recording's problems were last said and last changed, and whether their end was said
         self._recording_said_at = self._recording_changed_at = 0.0
         self._recording_quiet = False
+        self._out_full_said_at = 0.0  # when a failed write in OUT was last said
 
     # -- processes -------------------------------------------------------------------
     def spawn(self, name: str, args: list[str], module: str = "fewhug.cli", watched: bool = True) -> subprocess.Popen:
@@ -208,7 +210,10 @@ class Launcher:
                                        stderr=subprocess.STDOUT, preexec_fn=_child_setup,
                                        env={**os.environ, watchdog.ENV_FILE: str(child.beat_file)}))
         log.close()
-        write_json(self.out / "pids.json", {n: c.proc.pid for n, c in self.children.items() if c.proc})
+        try:
+            write_json(self.out / "pids.json", {n: c.proc.pid for n, c in self.children.items() if c.proc})
+        except OSError as e:  # a full OUT: the run goes on (pids.json is for the operator's tools)
+            self._say_out_full(e)
         return child.proc
 
     def stop_all(self, grace: float = 5.0) -> None:
@@ -304,6 +309,15 @@ class Launcher:
         print(f"fewhug run: router {cfg.bus.connect}, run id {cfg.bus.run_id}; other commands join with "
               f"--config {config_path}", file=sys.stderr, flush=True)
         (self.out / "summary.json").unlink(missing_ok=True)  # never a previous run's
+        # set aside the room for summary.json, freed when it is written: a run whose OUT fills up still says why it
+        # ended
+        try:
+            with open(self.out / RESERVE, "wb") as f:
+                f.write(bytes(RESERVE_BYTES))
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as e:
+            raise RunFailed(f"could not write in {self.out}: {e.strerror or e}") from None
 
         def on_signal(signum, frame):
             self.reason = f"the launcher was stopped by {signal.Signals(signum).name}"
@@ -320,6 +334,8 @@ class Launcher:
             raise
         except RunFailed as e:
             self.status, self.reason = "failed", str(e)
+        except OSError as e:  # a write of the launcher's own failed (a full or read-only OUT): one line, not a trace
+            self.status, self.reason = "failed", f"could not write in {self.out}: {e.strerror or e}"
         finally:
             self.stop_all()
             self._write_targets([])  # the run is over: none of its processes is expected up any more
@@ -490,8 +506,13 @@ class Launcher:
                                                 if c.beaten or c.longest_gap_s})
         try:
             write_json(path, summary)
-        except OSError as e:
-            print(f"fewhug run: could not write {path}: {e}", file=sys.stderr, flush=True)
+        except OSError:  # a full disk: the space set aside at the start is the summary's
+            (self.out / RESERVE).unlink(missing_ok=True)
+            try:
+                write_json(path, summary)
+            except OSError as e:
+                print(f"fewhug run: could not write {path}: {e}", file=sys.stderr, flush=True)
+        (self.out / RESERVE).unlink(missing_ok=True)
         self._draw_learning_curve(rows)
         return summary
 
@@ -573,7 +594,7 @@ class Launcher:
         try:
             write_json(self.out / "prometheus_targets.json", groups)
         except OSError as e:  # a full disk must not end the run; the next write tries again
-            log.warning("could not write the Prometheus targets: %s", e)
+            self._say_out_full(e)
 
     def recording_problems(self, alive) -> str:
         """What the recorder's own metrics say went wrong ("" if nothing): write errors, lost messages."""
@@ -635,6 +656,14 @@ class Launcher:
         with Node(self.cfg, self.cfg.bus.run_id or "default", role="launcher", spec=spec) as service:
             service.announce()
             self._watch_loop(service.bus)
+
+    def _say_out_full(self, e: OSError) -> None:
+        """A write of the launcher's in OUT failed: said at most once a minute."""
+        now = time.monotonic()
+        if now - self._out_full_said_at >= 60.0 or not self._out_full_said_at:
+            self._out_full_said_at = now
+            print(f"fewhug run: could not write in {self.out} ({e.strerror or e}); the run goes on", file=sys.stderr,
+                  flush=True)
 
     def _say_recording(self, problems: str, before: str) -> None:
         """One stderr line when the recording's problems start, again at most once a minute while they grow (a

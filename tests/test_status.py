@@ -198,3 +198,60 @@ def test_each_actor_control_describes_itself(action):
     assert proc.returncode == 0, proc.stderr
     assert f"usage: fewhug actor {action}" in proc.stdout and "Operator control of a run's actors" in proc.stdout
     assert "Train a goal-conditioned policy" not in proc.stdout
+
+
+# -- a full OUT ----------------------------------------------------------------------------------------------------
+
+@pytest.fixture
+def small_out(tmp_path):
+    """OUT on a 64 MiB tmpfs (root only: `mount -t tmpfs`), unmounted afterwards."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(mount)], capture_output=True)
+    if proc.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({proc.stderr.decode().strip()})")
+    yield mount
+    subprocess.run(["umount", "-l", str(mount)], capture_output=True)
+
+
+def _fill(disk) -> None:
+    """Write a filler file until the disk is full."""
+    with open(disk / "filler", "wb") as f:
+        try:
+            while True:
+                f.write(b"\0" * 2**20)
+                f.flush()
+        except OSError:
+            pass
+
+
+def test_a_run_whose_out_fills_up_ends_in_one_line_with_a_summary(tmp_path, small_out):
+    """OUT fills up after the first evaluation (the learner's checkpoint, metrics and summary cannot be written):
+    the launcher does not crash; the run ends, stopped or failed, with at most one 'failed' line, no traceback on
+    the launcher's stderr, and a summary.json (written into the room set aside at the start)."""
+    out, err_path = small_out / "run", tmp_path / "stderr.txt"
+    cmd = [sys.executable, "-m", "fewhug.cli", "run", "--actors", "1", "--out", str(out), "--bus.connect",
+           free_endpoint(), "--no-progress", "--bus.no-record", "--budget-steps", "10000000", "--eval-every-steps",
+           "500", "--bus.restart-limit", "1", "--bus.restart-backoff-s", "0.5", *SMALL]
+    with open(err_path, "w") as err:
+        launcher = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        assert wait_until(lambda: metrics_rows(out), 600, every=0.5), err_path.read_text()[-3000:]
+        _fill(small_out)
+        rows = len(metrics_rows(out))
+        # what a full OUT leads to: the learner fails to write and dies (then the run fails), or it goes on
+        # without its rows; either way no evaluation row is written any more
+        ended = wait_until(lambda: launcher.poll() is not None, 120, every=0.5)
+        if not ended:
+            assert len(metrics_rows(out)) <= rows + 1
+            launcher.send_signal(signal.SIGINT)
+        launcher.wait(timeout=300)
+    finally:
+        stop_process(launcher)
+    err = err_path.read_text()
+    assert "Traceback" not in err, err[-3000:]
+    assert len([x for x in err.splitlines() if x.startswith("fewhug run: failed:")]) <= 1, err[-3000:]
+    assert launcher.returncode in (1, 130), err[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] in ("failed", "stopped") and summary["reason"], summary
+    assert summary["env_steps"] > 0, summary
