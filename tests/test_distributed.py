@@ -37,14 +37,16 @@ def alive(pid: int) -> bool:
 
 
 def test_fewhug_run_trains_records_and_leaves_no_process(tmp_path):
+    """(8,000 env steps: at ~800 env steps/s the run is over in seconds, and the selector, which starts beside the
+    actors, must be up and have asked its first questions (every 40 episodes) within it.)"""
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "fewhug.cli", "run", "--env", "four_rooms", "--actors", "2", "--seed", "0",
-           "--budget-steps", "3000", "--full-budget", "--eval-every-steps", "1500", "--out", str(out),
+           "--budget-steps", "8000", "--full-budget", "--eval-every-steps", "4000", "--out", str(out),
            "--bus.connect", free_endpoint(), "--no-progress", *SMALL]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["env_steps"] >= 3000 and summary["actors"] == 2 and summary["labels_used"] > 0
+    assert summary["env_steps"] >= 8000 and summary["actors"] == 2
     assert summary["status"] == "completed" and summary["restarts"] == {}
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     # (that the selector trained is the recording's selector_snapshot below: on a loaded machine the
@@ -56,16 +58,21 @@ def test_fewhug_run_trains_records_and_leaves_no_process(tmp_path):
     assert set(pids) >= {"router", "learner", "selector", "actor-0", "actor-1", "labeller", "recorder"}
     assert not [n for n, pid in pids.items() if alive(pid)]
     # every bus message type of the run is in the recording, and decodes
-    types = {}
+    types, trained_on = {}, 0
     for path in (out / "mcap").glob("*.mcap"):
         with open(path, "rb") as f:
             for _schema, channel, message in make_reader(f).iter_messages():
                 assert channel.message_encoding in ("msgpack", "json")
                 if channel.message_encoding == "json":
                     continue  # the views people look at (fewhug.views; tests/test_recorder.py)
-                t = decode(message.data).TYPE
-                types[t] = types.get(t, 0) + 1
+                msg = decode(message.data)
+                types[msg.TYPE] = types.get(msg.TYPE, 0) + 1
+                if msg.TYPE == "selector_snapshot":
+                    trained_on = max(trained_on, msg.labels_used)
     assert {"trajectory", "policy_weights", "label_request", "label_answer", "selector_snapshot"} <= set(types)
+    # the selector trained on labels; the learner counts those it heard of before its end (none, when the first
+    # version comes after the last trajectory of so short a run)
+    assert trained_on > 0 and summary["labels_used"] <= trained_on
     # the learner used every trajectory up to its budget; actors stop once told, so few more were sent
     assert summary["episodes"] <= types["trajectory"] <= 1.5 * summary["episodes"] + 10, (types, summary)
     # fewhug replay retrains offline from that recording
