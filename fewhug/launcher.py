@@ -660,7 +660,7 @@ class Launcher:
     def _say_out_full(self, e: OSError) -> None:
         """A write of the launcher's in OUT failed: said at most once a minute."""
         now = time.monotonic()
-        if now - self._out_full_said_at >= 60.0 or not self._out_full_said_at:
+        if now - self._out_full_said_at >= 60.0:  # (0.0 at first: said at once)
             self._out_full_said_at = now
             print(f"fewhug run: could not write in {self.out} ({e.strerror or e}); the run goes on", file=sys.stderr,
                   flush=True)

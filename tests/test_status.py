@@ -108,6 +108,14 @@ def test_a_standalone_learner_stopped_by_ctrl_c_says_stopped_and_claims_no_label
 
 # -- the counts and the plots of a stop --------------------------------------------------------------------------
 
+def _stop_with_the_learner_held(launcher, out, sig) -> None:
+    """Stop the run with ``sig`` while its learner is held (SIGSTOP): it cannot write its summary or plots, and is
+    killed after bus.stop_grace_s."""
+    os.kill(run_pids(out)["learner"], signal.SIGSTOP)
+    launcher.send_signal(sig)
+    launcher.wait(timeout=180)
+
+
 def test_an_early_ctrl_c_reports_the_env_steps_taken_in_before_any_evaluation(tmp_path):
     """Ctrl-C before the first evaluation, with a learner that cannot write its summary (stopped, then killed
     after bus.stop_grace_s): the launcher's summary has the env steps of the learner's last status, not 0."""
@@ -120,9 +128,7 @@ def test_an_early_ctrl_c_reports_the_env_steps_taken_in_before_any_evaluation(tm
         taken = _learner_metric(out, "fewhug_env_steps_total")
         # weights published since: each is followed at once by a status, which counts at least those steps
         assert wait_until(lambda: _learner_metric(out, "fewhug_policy_version") > version, 300, every=0.2)
-        os.kill(run_pids(out)["learner"], signal.SIGSTOP)
-        launcher.send_signal(signal.SIGINT)
-        launcher.wait(timeout=180)
+        _stop_with_the_learner_held(launcher, out, signal.SIGINT)
     finally:
         stop_process(launcher)
     assert launcher.returncode == 130, stderr.read_text()[-3000:]
@@ -161,9 +167,7 @@ def test_a_learner_killed_before_its_plots_still_leaves_the_learning_curve(tmp_p
                                  "--bus.stop-grace-s", "3")
     try:
         assert wait_until(lambda: metrics_rows(out), 600, every=0.5), stderr.read_text()[-3000:]
-        os.kill(run_pids(out)["learner"], signal.SIGSTOP)
-        launcher.send_signal(signal.SIGTERM)
-        launcher.wait(timeout=180)
+        _stop_with_the_learner_held(launcher, out, signal.SIGTERM)
     finally:
         stop_process(launcher)
     assert launcher.returncode == 130, stderr.read_text()[-3000:]
